@@ -1,0 +1,43 @@
+"""The `fsg-jax` command line. Each subcommand lives next to the code it drives.
+
+A subcommand module exposes `add_arguments(parser)` and `run(args) -> int`; it is imported only when used,
+so `fsg-jax convert` never pays for importing JAX.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help). Modules are imported lazily.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "convert": ("fsg_jax.data.convert", "convert a GraspNet-format root into the offline array_record dataset"),
+    "inspect": ("fsg_jax.data.inspect", "print an offline dataset's splits and classes and draw one frame"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fsg-jax", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (module_name, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module_name)
+        # Arguments are declared by the module itself; importing it here is cheap (no JAX at import).
+        importlib.import_module(module_name).add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    module = importlib.import_module(args._module)
+    try:
+        return int(module.run(args) or 0)
+    except (FileNotFoundError, ValueError) as err:  # our documented input errors: one clear line, no trace
+        print(f"fsg-jax {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
