@@ -1,0 +1,112 @@
+"""Per-frame grasp maps (owner / angle / width) and the target-conditioned quality map.
+
+Each kept rect is drawn as its **compact patch**: centred on the rect centre, opening/6 along the closing
+axis x jaw/2 across it (the paper's h/6 x w/2), filled with the inclusive polygon rule of
+``skimage.draw.polygon`` (`fsg_jax.data.rects`), clipped to the image.
+
+Overwrite order (documented, deterministic): rects are drawn in ascending score order, ties in input
+order (a stable sort), and a later patch overwrites an earlier one. So where patches overlap, the pixel
+shows the best-scored grasp (lowest friction coefficient).
+
+Maps, all (H, W) uint8 at the frame's resolution:
+  owner  object id + 1 of the winning patch, 0 where no patch is drawn
+  angle  angle bin of the winning grasp: 18 bins of 10 degrees over [-pi/2, pi/2) (`angle_to_bin`),
+         with the angle convention of `fsg_jax.data.rects` (positive = counter-clockwise in the image)
+  width  width bin of the winning grasp's *metric* opening: 15 bins of 10 mm over [0, 150) mm, widths
+         >= 150 mm in the last bin (`width_to_bin`)
+On pixels with owner 0 the angle and width maps hold 0; use owner > 0 as the mask. Bins decode to their
+centres. `quality` (optional, float32) holds the winning grasp's score.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.ndimage
+
+from fsg_jax.data.rects import paint_winner, rect_angle, rect_corners
+
+NUM_ANGLE_BINS = 18
+NUM_WIDTH_BINS = 15
+MAX_WIDTH_MM = 150.0
+# rect_corners' `a` spans half the opening on each side of the centre (2|a| = opening). The compact patch
+# is opening/6 long, i.e. |a|/6 on each side: length_scale = 1/6. Across, the full rect is the jaw size h;
+# the patch is h/2: height_scale = 1/2.
+COMPACT_LENGTH_SCALE = 1.0 / 6.0
+COMPACT_HEIGHT_SCALE = 1.0 / 2.0
+UPSTREAM_SIGMA_PX, UPSTREAM_KERNEL_PX, UPSTREAM_SIZE_PX = 18.0, 55, 721
+
+
+def angle_to_bin(theta: np.ndarray) -> np.ndarray:
+    """Angle (rad, any range; pi-periodic) -> bin 0..17 of [-pi/2, pi/2) in 10 degree steps."""
+    wrapped = (np.asarray(theta, np.float64) + np.pi / 2) % np.pi
+    return np.clip(np.floor(wrapped / (np.pi / NUM_ANGLE_BINS)), 0, NUM_ANGLE_BINS - 1).astype(np.uint8)
+
+
+def bin_to_angle(b: np.ndarray) -> np.ndarray:
+    """Angle bin -> its centre in radians, -pi/2 + (b + 0.5) * pi/18."""
+    return -np.pi / 2 + (np.asarray(b, np.float64) + 0.5) * (np.pi / NUM_ANGLE_BINS)
+
+
+def width_to_bin(width_m: np.ndarray) -> np.ndarray:
+    """Metric gripper opening (m) -> bin 0..14 of 10 mm; >= 150 mm -> 14, negative -> 0."""
+    mm = np.asarray(width_m, np.float64) * 1000.0
+    return np.clip(np.floor(mm / (MAX_WIDTH_MM / NUM_WIDTH_BINS)), 0, NUM_WIDTH_BINS - 1).astype(np.uint8)
+
+
+def bin_to_width_m(b: np.ndarray) -> np.ndarray:
+    """Width bin -> its centre in metres, (b + 0.5) * 10 mm."""
+    return (np.asarray(b, np.float64) + 0.5) * (MAX_WIDTH_MM / NUM_WIDTH_BINS) / 1000.0
+
+
+def draw_order(rects: np.ndarray) -> np.ndarray:
+    """Indices in drawing order: ascending score, stable (see the module docstring)."""
+    return np.argsort(np.asarray(rects)[:, 5], kind="stable")
+
+
+def compact_patch_corners(rects: np.ndarray) -> np.ndarray:
+    """(N, 4, 2) corners (x, y) of each rect's compact patch (opening/6 x jaw/2)."""
+    return rect_corners(rects, COMPACT_LENGTH_SCALE, COMPACT_HEIGHT_SCALE)
+
+
+def grasp_maps(rects: np.ndarray, widths_m: np.ndarray, shape: tuple[int, int], with_quality: bool = False) -> dict:
+    """owner / angle / width uint8 maps (and optionally the float32 quality map) of one frame."""
+    rects = np.asarray(rects, np.float64)
+    if rects.size == 0:
+        rects = rects.reshape(0, 7)
+    if rects.ndim != 2 or rects.shape[1] < 7:
+        raise ValueError(f"rects must be (M, 7) rect rows, got shape {rects.shape}")
+    widths_m = np.asarray(widths_m, np.float64).reshape(-1)
+    if rects.shape[0] != widths_m.shape[0]:
+        raise ValueError(f"rects ({rects.shape[0]}) and widths_m ({widths_m.shape[0]}) differ in length")
+    h, w = int(shape[0]), int(shape[1])
+    order = draw_order(rects)
+    winner_sorted = paint_winner(compact_patch_corners(rects[order]), (h, w))
+    drawn = winner_sorted >= 0
+    winner = np.where(drawn, order[np.maximum(winner_sorted, 0)], 0)
+    owner = np.where(drawn, rects[winner, 6] + 1, 0).astype(np.uint8)
+    angle = np.where(drawn, angle_to_bin(rect_angle(rects))[winner] if rects.shape[0] else 0, 0).astype(np.uint8)
+    width = np.where(drawn, width_to_bin(widths_m)[winner] if rects.shape[0] else 0, 0).astype(np.uint8)
+    out = {"owner": owner, "angle": angle, "width": width}
+    if with_quality:
+        out["quality"] = np.where(drawn, rects[winner, 5] if rects.shape[0] else 0, 0).astype(np.float32)
+    return out
+
+
+def sigma_for_size(size_px: int) -> float:
+    """Upstream blurs with sigma 18 px at 721 px; scale linearly with the image size."""
+    return UPSTREAM_SIGMA_PX * float(size_px) / UPSTREAM_SIZE_PX
+
+
+def quality_target(owner: np.ndarray, target_id: int, sigma_px: float, other_value: float = 0.25) -> np.ndarray:
+    """Target-conditioned quality map: 1 on the target's patches, `other_value` on other objects', 0 elsewhere,
+    Gaussian-blurred with `sigma_px` (reflect borders, truncated at the upstream kernel's half-width ratio).
+
+    `target_id` is the 0-based object id (the owner map stores id + 1).
+    """
+    owner = np.asarray(owner)
+    raw = np.where(owner == target_id + 1, 1.0, np.where(owner > 0, other_value, 0.0)).astype(np.float32)
+    if sigma_px <= 0:
+        return raw
+    # upstream: cv2.GaussianBlur(kernel 55, sigma 18) -> radius 27 = 1.5 sigma
+    truncate = ((UPSTREAM_KERNEL_PX - 1) / 2) / UPSTREAM_SIGMA_PX
+    return scipy.ndimage.gaussian_filter(raw, sigma_px, mode="reflect", truncate=truncate).astype(np.float32)
