@@ -39,12 +39,18 @@ GRASPNET_API_INTRINSICS = {
 
 
 def generate_views(n: int = NUM_VIEWS, phi: float = (np.sqrt(5) - 1) / 2) -> np.ndarray:
-    """GraspNet's n Fibonacci-lattice view points on the unit sphere, (n, 3) float32."""
-    idx = np.arange(n, dtype=np.float32)
-    z = (2 * idx + 1) / n - 1
-    x = np.sqrt(1 - z**2) * np.cos(2 * idx * np.pi * phi)
-    y = np.sqrt(1 - z**2) * np.sin(2 * idx * np.pi * phi)
-    return np.stack([x, y, z], axis=1)
+    """GraspNet's n Fibonacci-lattice view points on the unit sphere, (n, 3) float32.
+
+    All arithmetic is float32, as graspnetAPI computes it under numpy 1.x (its supported numpy): there
+    the float64 scalar `phi` does not upcast the float32 index array. Under numpy 2's promotion rules the
+    same upstream line would silently compute in float64; we pin the numpy-1 values.
+    """
+    f32 = np.float32
+    idx = np.arange(n, dtype=f32)
+    z = (f32(2) * idx + f32(1)) / f32(n) - f32(1)
+    ang = f32(2) * idx * f32(np.pi) * f32(phi)
+    r = np.sqrt(f32(1) - z**2)
+    return np.stack([r * np.cos(ang), r * np.sin(ang), z], axis=1)
 
 
 def viewpoint_params_to_matrix(towards: np.ndarray, angle: np.ndarray) -> np.ndarray:
