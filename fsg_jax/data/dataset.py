@@ -1,0 +1,173 @@
+"""The offline dataset: one array_record example per GraspNet frame, written by tensorflow-datasets'
+``GeneratorBasedBuilder`` **without TensorFlow** (images are stored as PNG bytes that we encode and decode
+with OpenCV; tfds only writes and indexes the records) and read back with ``tfds.data_source``.
+
+Example fields (see `FEATURES`): PNG bytes of rgb / depth (uint16 mm) / label / owner / angle / width,
+the rect rows with their metric widths, object ids with their pixel counts, camK, scene and frame ids.
+Dataset metadata (``metadata.json``): the conversion parameters, the frames of each split in order
+(``frames[split][i] = [scene, ann]``; shuffling is disabled so record i is frame i), and the class index
+``class_frames[split][obj_id] = [record indices where the class covers >= min_class_pixels]``.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+from typing import Any, Iterator
+
+import cv2
+import numpy as np
+
+BUILDER_NAME = "graspnet_planar"
+VERSION = "1.0.0"
+PNG_FIELDS = ("rgb", "depth", "label", "owner", "angle", "width")
+SPLIT_ORDER = ("train", "test_seen", "test_similar", "test_novel")
+
+
+def encode_png(image: np.ndarray, what: str = "image") -> bytes:
+    """PNG bytes of a uint8 / uint16 image (RGB images are stored as RGB, i.e. swapped for OpenCV)."""
+    img = np.ascontiguousarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise ValueError(f"could not PNG-encode the {what} ({img.dtype}, {img.shape})")
+    return buf.tobytes()
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError("corrupt PNG bytes in the offline dataset")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
+
+
+def decode_example(example: dict) -> dict:
+    """A record from `tfds.data_source` with its PNG fields decoded to arrays (other fields unchanged)."""
+    out = dict(example)
+    for name in PNG_FIELDS:
+        key = f"{name}_png"
+        if key in out:
+            out[name] = decode_png(out.pop(key))
+    return out
+
+
+def _features():
+    import tensorflow_datasets as tfds
+
+    f = tfds.features
+    png = {f"{name}_png": f.Tensor(shape=(), dtype=np.object_) for name in PNG_FIELDS}
+    return f.FeaturesDict(
+        {
+            **png,
+            "rects": f.Tensor(shape=(None, 7), dtype=np.float32),
+            "rect_widths_m": f.Tensor(shape=(None,), dtype=np.float32),
+            "object_ids": f.Tensor(shape=(None,), dtype=np.int32),
+            "object_pixels": f.Tensor(shape=(None,), dtype=np.int32),
+            "camK": f.Tensor(shape=(3, 3), dtype=np.float64),
+            "scene_id": np.int32,
+            "ann_id": np.int32,
+        }
+    )
+
+
+def _builder_class():
+    """The builder class, created on first use so that importing this module does not import tfds."""
+    global _BUILDER_CLASS
+    if _BUILDER_CLASS is not None:
+        return _BUILDER_CLASS
+    import tensorflow_datasets as tfds
+
+    from fsg_jax.data.convert import iter_shard_examples
+
+    class GraspnetPlanar(tfds.core.GeneratorBasedBuilder):
+        """GraspNet-format frames with their planar grasp rects and owner/angle/width maps."""
+
+        VERSION = tfds.core.Version(VERSION)
+        name = BUILDER_NAME
+
+        def __init__(self, *, split_sources: dict[str, list[str]], metadata: dict[str, Any], **kwargs):
+            self._split_sources = split_sources
+            self._metadata = metadata
+            super().__init__(**kwargs)
+
+        def _info(self):
+            return tfds.core.DatasetInfo(
+                builder=self,
+                features=_features(),
+                metadata=tfds.core.MetadataDict(self._metadata),
+                disable_shuffling=True,  # record i == frames[split][i]
+            )
+
+        def _split_generators(self, dl_manager):
+            return {split: self._generate_examples(paths) for split, paths in self._split_sources.items()}
+
+        def _generate_examples(self, paths: list[str]) -> Iterator[tuple[str, dict]]:
+            for path in paths:
+                yield from iter_shard_examples(path)
+
+    GraspnetPlanar.__module__ = __name__  # tfds resolves the builder's code path from its module
+    _BUILDER_CLASS = GraspnetPlanar
+    return GraspnetPlanar
+
+
+_BUILDER_CLASS = None
+
+
+def make_builder(data_dir: str, split_sources: dict[str, list[str]], metadata: dict[str, Any]):
+    """A tfds builder whose splits read the per-scene shards listed in `split_sources`."""
+    return _builder_class()(split_sources=split_sources, metadata=metadata, data_dir=data_dir, file_format="array_record")
+
+
+def dataset_dir(out: str) -> str:
+    """The versioned folder of the dataset written under `out` by `fsg-jax convert`."""
+    path = os.path.join(out, BUILDER_NAME, VERSION)
+    if not os.path.isfile(os.path.join(path, "dataset_info.json")):
+        found = sorted(glob.glob(os.path.join(out, "**", "dataset_info.json"), recursive=True))
+        if not found:
+            raise FileNotFoundError(f"{path} (offline dataset) does not exist — run `fsg-jax convert --out {out}` first")
+        path = os.path.dirname(found[0])
+    return path
+
+
+class OfflineDataset:
+    """Read access to a converted dataset: ``ds.split('train')[i]`` is a decoded example."""
+
+    def __init__(self, out: str):
+        import tensorflow_datasets as tfds
+
+        self.path = dataset_dir(out)
+        self.builder = tfds.builder_from_directory(self.path)
+        meta_path = os.path.join(self.path, "metadata.json")
+        with open(meta_path) as f:
+            self.metadata = json.load(f)
+        self._sources: dict[str, Any] = {}
+
+    @property
+    def splits(self) -> list[str]:
+        return [s for s in SPLIT_ORDER if s in self.builder.info.splits] + sorted(
+            s for s in self.builder.info.splits if s not in SPLIT_ORDER
+        )
+
+    def raw(self, split: str):
+        if split not in self.builder.info.splits:
+            raise ValueError(f"split {split!r} is not in {self.path}; it has {self.splits}")
+        if split not in self._sources:
+            self._sources[split] = self.builder.as_data_source(split=split)
+        return self._sources[split]
+
+    def __len__(self) -> int:
+        return sum(len(self.raw(s)) for s in self.splits)
+
+    def example(self, split: str, index: int) -> dict:
+        return decode_example(self.raw(split)[index])
+
+    def frames(self, split: str) -> list[tuple[int, int]]:
+        return [tuple(x) for x in self.metadata["frames"][split]]
+
+    def class_frames(self, split: str) -> dict[int, list[int]]:
+        """obj_id -> record indices of `split` where the class covers >= min_class_pixels."""
+        return {int(k): v for k, v in self.metadata["class_frames"].get(split, {}).items()}
