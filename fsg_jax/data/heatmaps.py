@@ -79,16 +79,20 @@ def grasp_maps(rects: np.ndarray, widths_m: np.ndarray, shape: tuple[int, int], 
     if rects.shape[0] != widths_m.shape[0]:
         raise ValueError(f"rects ({rects.shape[0]}) and widths_m ({widths_m.shape[0]}) differ in length")
     h, w = int(shape[0]), int(shape[1])
+    out = {name: np.zeros((h, w), np.uint8) for name in ("owner", "angle", "width")}
+    if with_quality:
+        out["quality"] = np.zeros((h, w), np.float32)
+    if rects.shape[0] == 0:
+        return out
     order = draw_order(rects)
     winner_sorted = paint_winner(compact_patch_corners(rects[order]), (h, w))
     drawn = winner_sorted >= 0
-    winner = np.where(drawn, order[np.maximum(winner_sorted, 0)], 0)
-    owner = np.where(drawn, rects[winner, 6] + 1, 0).astype(np.uint8)
-    angle = np.where(drawn, angle_to_bin(rect_angle(rects))[winner] if rects.shape[0] else 0, 0).astype(np.uint8)
-    width = np.where(drawn, width_to_bin(widths_m)[winner] if rects.shape[0] else 0, 0).astype(np.uint8)
-    out = {"owner": owner, "angle": angle, "width": width}
+    winner = order[winner_sorted[drawn]]
+    out["owner"][drawn] = rects[winner, 6] + 1
+    out["angle"][drawn] = angle_to_bin(rect_angle(rects))[winner]
+    out["width"][drawn] = width_to_bin(widths_m)[winner]
     if with_quality:
-        out["quality"] = np.where(drawn, rects[winner, 5] if rects.shape[0] else 0, 0).astype(np.float32)
+        out["quality"][drawn] = rects[winner, 5]
     return out
 
 
