@@ -239,16 +239,16 @@ def _cone_views(obj: ObjectInFrame, views: np.ndarray, cos_min: float, strict: b
     return np.nonzero(z > cos_min if strict else z >= cos_min)[0]
 
 
-def _dedupe_depth_copies(rects: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """Mask of rows that are not an exact copy of an earlier depth of the same (object, point, view, angle).
-
-    Rows come in C order, so the up-to-4 depth copies of one grasp are adjacent.
+def _dedupe_depth_copies(rects: np.ndarray, widths: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Mask of rows that are not an exact copy (rect row and metric width) of an earlier depth of the same
+    (object, point, view, angle). Rows come in C order, so the depth copies of one grasp are adjacent.
     """
     keep = np.ones(rects.shape[0], bool)
     for lag in range(1, NUM_DEPTHS):
-        same_group = np.zeros(rects.shape[0], bool)
-        same_group[lag:] = (idx[lag:, :4] == idx[:-lag, :4]).all(axis=1) & (rects[lag:] == rects[:-lag]).all(axis=1)
-        keep &= ~same_group
+        same = np.zeros(rects.shape[0], bool)
+        same[lag:] = ((idx[lag:, :4] == idx[:-lag, :4]).all(axis=1) & (rects[lag:] == rects[:-lag]).all(axis=1)
+                      & (widths[lag:] == widths[:-lag]))
+        keep &= ~same
     return keep
 
 
@@ -276,7 +276,7 @@ def object_rects(
     rows = _rows_6d(labels, obj, views, p, v, a, d)
     rects = rects_from_grasps_6d(rows, intrinsics, cos_min=None)
     idx = np.stack([np.full_like(p, obj.index), p, v, a, d], axis=1).astype(np.int32)
-    keep = _dedupe_depth_copies(rects, idx) if dedupe else np.ones(rects.shape[0], bool)
+    keep = _dedupe_depth_copies(rects, rows[:, 1], idx) if dedupe else np.ones(rects.shape[0], bool)
     return FrameRects(rects[keep], rows[keep, 1], rows[keep, 3], idx[keep])
 
 
