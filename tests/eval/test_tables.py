@@ -1,0 +1,98 @@
+"""Pins fsg_jax/eval/tables.py: Table II and the few-shot table as Markdown / CSV / JSON, and the bar chart."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from fsg_jax.eval import tables as T
+from fsg_jax.eval.metrics import AccuracyTable, wilson_interval
+
+
+def _results():
+    acc = AccuracyTable()
+    hit = {"sem": True, "sem_gr": True, "agn_gr": True}
+    miss = {"sem": False, "sem_gr": False, "agn_gr": False}
+    located = {"sem": True, "sem_gr": False, "agn_gr": True}
+    # FSG-Net, similar: 10 episodes, 6 hits, 2 located-only, 2 misses -> 80 / 60 / 80 %.
+    acc.add_many("fsgnet", "test_similar", [hit] * 6 + [located] * 2 + [miss] * 2)
+    # GG-CNN + FSS, novel: 4 episodes, all misses.
+    acc.add_many("ggcnn_fss", "test_novel", [miss] * 4)
+    return {
+        "meta": {"dataset": "synthetic-tiny", "seed": 0},
+        "table2": acc.results(),
+        "fss": {"asgnet": {"fold_miou": {0: 0.5, 1: 0.4, 2: 0.45, 3: 0.35},
+                           "n_episodes": {0: 100, 1: 100, 2: 100, 3: 100}},
+                "pfenet": {"fold_miou": {0: 0.3}, "n_episodes": {0: 100}}},
+    }
+
+
+def test_paper_numbers_are_the_papers():
+    # fsgnet-paper.md, Table II, verbatim.
+    assert T.PAPER_TABLE2["test_similar"]["fsgnet"] == {"A_Sem": 51.54, "A_SemGR": 43.51, "A_AgnGR": 93.88}
+    assert T.PAPER_TABLE2["test_novel"]["fsgnet"] == {"A_Sem": 49.44, "A_SemGR": 40.95, "A_AgnGR": 94.42}
+    assert T.PAPER_TABLE2["test_similar"]["ggcnn_fss"]["A_AgnGR"] == 89.19
+    assert T.PAPER_TABLE2["test_novel"]["grconvnet_fss"] == {"A_Sem": 40.05, "A_SemGR": 28.04, "A_AgnGR": 73.74}
+    assert T.PAPER_TABLE2["test_novel"]["backbone_fss"] == {"A_Sem": 30.42, "A_SemGR": 18.77, "A_AgnGR": 67.95}
+    assert T.PAPER_FSS_MIOU == {"pfenet": None, "scl_pfenet": None, "asgnet": 45.9}
+
+
+def test_markdown_text():
+    md = T.tables_markdown(_results())
+    lo, hi = wilson_interval(6, 10)
+    expected_row = (f"| FSG-Net | 10 | 80.0 [{100 * wilson_interval(8, 10)[0]:.1f}, {100 * wilson_interval(8, 10)[1]:.1f}]"
+                    f" | 51.54 | 60.0 [{100 * lo:.1f}, {100 * hi:.1f}] | 43.51 | 80.0 [")
+    assert expected_row in md
+    assert "| GGCNN + FSS | — | — | 41.83 | — | 30.24 | — | 89.19 |" in md  # not run on similar
+    assert "| GGCNN + FSS | 4 | 0.0 [0.0, 49.0] | 43.32 |" in md
+    assert "| FSG-Net Backbone + FSS | — | — | 30.42 | — | 18.77 | — | 67.95 |" in md
+    assert "| ASGNet | 50.0 | 40.0 | 45.0 | 35.0 | 42.5 | 45.9 | 100/100/100/100 |" in md
+    assert "| PFENet | 30.0 | — | — | — | — | n/r | 100/—/—/— |" in md
+    assert "Paper: Barcellona et al., ICRA 2023, Table II" in md and "dataset = synthetic-tiny" in md
+    # The paper's row order in both split blocks.
+    sim = md.index("### Similar")
+    order = [md.index(f"| {label} |", sim) for _, label in T.TABLE2_MODELS]
+    assert order == sorted(order)
+
+
+def test_csv_rows(tmp_path):
+    paths = T.write_tables(_results(), tmp_path)
+    rows = list(csv.DictReader(open(paths["table2_csv"])))
+    assert len(rows) == 2 * 4 * 3
+    r = next(r for r in rows if r["model"] == "fsgnet" and r["split"] == "test_similar" and r["metric"] == "A_SemGR")
+    assert (r["correct"], r["n"], float(r["accuracy_pct"]), float(r["paper_pct"])) == ("6", "10", 60.0, 43.51)
+    assert float(r["ci_low_pct"]) == pytest.approx(100 * wilson_interval(6, 10)[0], abs=1e-4)
+    missing = next(r for r in rows if r["model"] == "grconvnet_fss" and r["split"] == "test_novel" and r["metric"] == "A_Sem")
+    assert missing["n"] == "" and missing["accuracy_pct"] == "" and float(missing["paper_pct"]) == 40.05
+    fss = {r["module"]: r for r in csv.DictReader(open(paths["fss_csv"]))}
+    assert float(fss["asgnet"]["mean_pct"]) == 42.5 and float(fss["asgnet"]["paper_mean_pct"]) == 45.9
+    assert fss["pfenet"]["mean_pct"] == "" and fss["scl_pfenet"]["fold0_pct"] == ""
+
+
+def test_json_round_trip(tmp_path):
+    res = _results()
+    paths = T.write_tables(res, tmp_path)
+    loaded = json.load(open(paths["json"]))
+    assert loaded["table2"] == json.loads(json.dumps(T.table2_records(res)))
+    assert loaded["paper"]["table2_pct"] == T.PAPER_TABLE2
+    # Feeding the stored results back reproduces the same tables (int fold keys became strings).
+    assert T.tables_markdown(loaded["results"]) == T.tables_markdown(res)
+    assert T.fss_records(loaded["results"]) == T.fss_records(res)
+
+
+def test_png_is_a_real_chart(tmp_path):
+    plt_image = pytest.importorskip("matplotlib.image")
+    path = T.write_tables(_results(), tmp_path)["png"]
+    assert path.stat().st_size > 20_000
+    img = plt_image.imread(path)
+    assert img.shape[0] > 400 and img.shape[1] > 1000
+    colours = np.unique((img[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)
+    assert len(colours) > 50  # bars, hatches, text: not a blank canvas
+
+
+def test_unknown_keys_are_rejected():
+    with pytest.raises(ValueError, match="unknown model"):
+        T.table2_records({"table2": {"FSG-Net": {}}})
+    with pytest.raises(ValueError, match="unknown module"):
+        T.fss_records({"fss": {"ASGNet": {}}})
