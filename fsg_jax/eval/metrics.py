@@ -49,6 +49,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from fsg_jax.data.rects import rasterize_polygons, rect_angle, rect_opening_px
+from fsg_jax.eval.rect_spans import is_degenerate, mask_overlap, pixel_counts, row_spans
 
 ANGLE_THRESHOLD = np.pi / 6  # 30 deg, GG-CNN's default
 GRASP_IOU_THRESHOLD = 0.25  # GG-CNN's hard-coded threshold, strict
@@ -147,7 +148,8 @@ def corners_iou(pred_rc: np.ndarray, gts_rc: np.ndarray, angle_threshold: float 
     """IoU of one rectangle (4, 2) against many (M, 4, 2), all corners as (row, col): ``GraspRectangle.iou``.
 
     Only GT rectangles that pass the angle test and whose corner box meets the prediction's pixels are
-    rasterised; the others have IoU 0 (empty intersection).
+    measured (others have IoU 0: empty intersection); their pixels are counted row by row
+    (:mod:`fsg_jax.eval.rect_spans`, identical pixel sets to ``rasterize_polygons``).
     """
     pred_rc = np.asarray(pred_rc, np.float64).reshape(1, 4, 2)
     gts_rc = np.asarray(gts_rc, np.float64).reshape(-1, 4, 2)
@@ -168,12 +170,22 @@ def corners_iou(pred_rc: np.ndarray, gts_rc: np.ndarray, angle_threshold: float 
         return ious
     pmask = np.zeros((r1 - r0 + 1, c1 - c0 + 1), bool)
     pmask[pr - r0, pc - c0] = True
-    k, gr, gc = rasterize_polygons(gts_rc[idx][..., ::-1], None)
-    inside = (gr >= r0) & (gr <= r1) & (gc >= c0) & (gc <= c1)
-    hit = np.zeros(k.shape, bool)
-    hit[inside] = pmask[gr[inside] - r0, gc[inside] - c0]
-    inter = np.bincount(k, weights=hit, minlength=idx.size)
-    g_size = np.bincount(k, minlength=idx.size)
+    gts_xy = gts_rc[idx][..., ::-1]
+    inter = np.zeros(idx.size, np.int64)
+    g_size = np.zeros(idx.size, np.int64)
+    # Row spans (fast, pixel-exact, see rect_spans) for proper quads; the pixel rasteriser for degenerate ones.
+    degenerate = is_degenerate(gts_xy)
+    if (~degenerate).any():
+        spans = row_spans(gts_xy[~degenerate])
+        inter[~degenerate] = mask_overlap(pmask, r0, c0, *spans)
+        g_size[~degenerate] = pixel_counts(spans[1], spans[2], spans[3][0])
+    if degenerate.any():
+        k, gr, gc = rasterize_polygons(gts_xy[degenerate], None)
+        inside = (gr >= r0) & (gr <= r1) & (gc >= c0) & (gc <= c1)
+        hit = np.zeros(k.shape, bool)
+        hit[inside] = pmask[gr[inside] - r0, gc[inside] - c0]
+        inter[degenerate] = np.bincount(k, weights=hit, minlength=int(degenerate.sum())).astype(np.int64)
+        g_size[degenerate] = np.bincount(k, minlength=int(degenerate.sum()))
     union = pr.size + g_size - inter
     ious[idx] = inter / union  # union >= |P| > 0
     return ious

@@ -185,8 +185,18 @@ def test_iou_edge_cases():
     # Symmetric, extra columns ignored.
     other = M.pred_rect(125, 103, 0.6, 50, 25)
     assert M.grasp_iou(gt, other[None])[0] == M.grasp_iou(other[:5], gt[None, :5])[0]
-    # Angle exactly at the threshold passes, as GG-CNN's "> pi/6" test.
-    assert M.angle_difference(np.pi / 6 + np.pi / 6, np.pi / 6) <= np.pi / 6 + 1e-15
+    # The angle test is "difference > threshold -> 0": a difference equal to the threshold still passes.
+    pred_rc = M.grasp_corners([(100, 120, np.pi / 6 + np.deg2rad(10), 60, 20)])[0]
+    gt_rc = M.grasp_corners([GT_VEC])
+    d = float(M.angle_difference(M.corners_angle(pred_rc[None]), M.corners_angle(gt_rc))[0])
+    assert M.corners_iou(pred_rc, gt_rc, angle_threshold=d)[0] > 0.5
+    assert M.corners_iou(pred_rc, gt_rc, angle_threshold=np.nextafter(d, 0))[0] == 0.0
+    # Degenerate GT rectangles (zero jaw, zero opening) go through the pixel rasteriser: same as GG-CNN
+    # (skimage's rule keeps only their vertex pixels).
+    for row in ([120, 100, 150, 100, 0.0], [120, 100, 120, 100, 9.0], [120, 100, 150, 100, 1e-9]):
+        row = np.array(row)
+        pred = M.pred_rect(120, 100, 0.0, 40, 10)
+        assert M.grasp_iou(pred, row[None])[0] == _gg_iou(_gg_rect_from_row(pred), _gg_rect_from_row(row))
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -1,0 +1,134 @@
+"""Pixel sets of convex quadrilaterals as one column interval per row — fast and pixel-exact.
+
+Rasterising every GT rectangle of a GraspNet frame pixel by pixel (``rasterize_polygons``) costs one
+point-in-polygon test per pixel of each rectangle's box: seconds per episode when a prediction lands among
+a few thousand rects. For a convex polygon the covered pixels of a row form one interval, whose ends follow
+from the edges' intercepts in O(1) per row. Only grid points lying (within ``_TOL``) on an edge or at a
+vertex's height are ambiguous under float arithmetic; for exactly those points we run the very test that
+``rasterize_polygons`` runs (``fsg_jax.data.rects._inside``), so the pixel sets are identical to
+``skimage.draw.polygon``'s (tested against ``rasterize_polygons`` on boundary-heavy random rectangles).
+
+Degenerate quads (an edge shorter than 1e-6 px) are not handled here; callers route them to
+``rasterize_polygons``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fsg_jax.data.rects import _inside
+
+_TOL = 1e-7  # far above the float error of the crossing test (~1e-12 px at image scales), far below 1 px
+
+
+def row_spans(corners_xy: np.ndarray):
+    """Column interval of every pixel row of convex quads (N, 4, 2) given as (x, y).
+
+    Returns ``(row0, lo, hi, (extra_poly, extra_row, extra_col))``: ``row0`` (N,) the first candidate row of
+    each polygon (>= 0); ``lo, hi`` (N, R) int64 the inclusive column range of row ``row0 + j`` (empty when
+    ``hi < lo``); and, for rows at a vertex's height, whose spans are left empty, the covered pixels one by
+    one. Pixels with a negative row or column are dropped, as ``skimage.draw.polygon`` without a shape does.
+    """
+    corners_xy = np.asarray(corners_xy, np.float64)
+    xp, yp = corners_xy[..., 0], corners_xy[..., 1]
+    n = xp.shape[0]
+    row0 = np.maximum(0.0, yp.min(axis=1)).astype(np.int64)
+    row1 = np.ceil(yp.max(axis=1)).astype(np.int64)
+    col_min = np.maximum(0.0, xp.min(axis=1)).astype(np.int64)
+    col_max = np.ceil(xp.max(axis=1)).astype(np.int64)
+    n_rows = int(max(1, (row1 - row0 + 1).max(initial=1)))
+    r = (row0[:, None] + np.arange(n_rows)[None, :]).astype(np.float64)  # (N, R)
+    valid_row = r <= row1[:, None]
+
+    # Intercepts of the row with the four edges (inclusive of the edge's end heights, with tolerance).
+    xl = np.full(r.shape, np.inf)
+    xr = np.full(r.shape, -np.inf)
+    near_vertex = np.zeros(r.shape, bool)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for k in range(4):
+            x0, y0 = xp[:, k - 1, None], yp[:, k - 1, None]
+            x1, y1 = xp[:, k, None], yp[:, k, None]
+            lo_y, hi_y = np.minimum(y0, y1), np.maximum(y0, y1)
+            crosses = (r >= lo_y - _TOL) & (r <= hi_y + _TOL)
+            t = np.clip((r - y0) / (y1 - y0), 0.0, 1.0)
+            x = np.where(y1 != y0, x0 + t * (x1 - x0), np.minimum(x0, x1))
+            x_hi = np.where(y1 != y0, x, np.maximum(x0, x1))
+            xl = np.where(crosses, np.minimum(xl, x), xl)
+            xr = np.where(crosses, np.maximum(xr, x_hi), xr)
+            near_vertex |= np.abs(r - y0) < _TOL
+    has = valid_row & np.isfinite(xl) & np.isfinite(xr)
+    xl = np.where(has, xl, 0.0)
+    xr = np.where(has, xr, -1.0)
+
+    lo = np.ceil(xl).astype(np.int64)
+    hi = np.floor(xr).astype(np.int64)
+    poly = np.broadcast_to(np.arange(n)[:, None], r.shape)
+
+    # Ambiguous interval ends: the nearest integer is within _TOL of the intercept -> ask the exact test.
+    ambiguous_rows = has & near_vertex
+    for end, sign in ((xl, -1), (xr, +1)):
+        k_int = np.rint(end)
+        amb = has & ~ambiguous_rows & (np.abs(end - k_int) < _TOL)
+        if amb.any():
+            ins = _inside(xp[poly[amb]], yp[poly[amb]], k_int[amb], r[amb])
+            if sign < 0:
+                lo[amb] = np.where(ins, k_int[amb], k_int[amb] + 1).astype(np.int64)
+            else:
+                hi[amb] = np.where(ins, k_int[amb], k_int[amb] - 1).astype(np.int64)
+
+    # Rows at a vertex's height (this includes every row along a horizontal edge, where float noise can make
+    # the covered set of a row non-contiguous): test every column of a widened interval exactly and return
+    # those pixels one by one instead of as a span.
+    extra = (np.zeros(0, np.int64),) * 3
+    if ambiguous_rows.any():
+        pi, ri = np.nonzero(ambiguous_rows)
+        c_lo = np.floor(xl[pi, ri]).astype(np.int64) - 1
+        c_hi = np.ceil(xr[pi, ri]).astype(np.int64) + 1
+        width = int((c_hi - c_lo + 1).max())
+        cols = c_lo[:, None] + np.arange(width)[None, :]
+        rows_f = np.broadcast_to(r[pi, ri][:, None], cols.shape)
+        ins = _inside(xp[pi], yp[pi], cols.astype(np.float64), rows_f) & (cols <= c_hi[:, None])
+        ins &= (cols >= col_min[pi, None]) & (cols <= col_max[pi, None])
+        k, j = np.nonzero(ins)
+        extra = (pi[k], rows_f[k, j].astype(np.int64), cols[k, j])
+        lo[pi, ri] = 0
+        hi[pi, ri] = -1
+
+    lo = np.maximum(lo, col_min[:, None])  # skimage's candidate box: negative columns are never drawn
+    hi = np.minimum(hi, col_max[:, None])
+    empty = ~has | (hi < lo)
+    lo = np.where(empty, 0, lo)
+    hi = np.where(empty, -1, hi)
+    return row0, lo, hi, extra
+
+
+def pixel_counts(lo: np.ndarray, hi: np.ndarray, extra_poly: np.ndarray) -> np.ndarray:
+    """Pixels per polygon from ``row_spans``' output."""
+    return np.maximum(hi - lo + 1, 0).sum(axis=1) + np.bincount(extra_poly, minlength=lo.shape[0])
+
+
+def mask_overlap(mask: np.ndarray, r0: int, c0: int, row0, lo, hi, extra) -> np.ndarray:
+    """Pixels of each polygon (``row_spans`` output) inside a boolean ``mask`` whose [0, 0] is pixel (r0, c0)."""
+    h, w = mask.shape
+    n, n_rows = lo.shape
+    csum = np.zeros((h, w + 1), np.int64)
+    np.cumsum(mask, axis=1, out=csum[:, 1:])
+    rows = row0[:, None] + np.arange(n_rows)[None, :] - r0
+    a = np.maximum(lo - c0, 0)
+    b = np.minimum(hi - c0, w - 1)
+    ok = (rows >= 0) & (rows < h) & (b >= a)
+    rows_c = np.clip(rows, 0, h - 1)
+    a_c, b_c = np.clip(a, 0, w), np.clip(b + 1, 0, w)
+    inter = np.where(ok, csum[rows_c, b_c] - csum[rows_c, a_c], 0).sum(axis=1)
+    ep, er, ec = extra
+    er, ec = er - r0, ec - c0
+    hit = (er >= 0) & (er < h) & (ec >= 0) & (ec < w)
+    hit[hit] = mask[er[hit], ec[hit]]
+    return inter + np.bincount(ep, weights=hit, minlength=n).astype(np.int64)
+
+
+def is_degenerate(corners_xy: np.ndarray, min_edge: float = 1e-6) -> np.ndarray:
+    """Quads with an edge shorter than ``min_edge`` px (zero opening or jaw): use the pixel rasteriser."""
+    c = np.asarray(corners_xy, np.float64)
+    edges = np.linalg.norm(c - np.roll(c, 1, axis=1), axis=2)
+    return ~(edges.min(axis=1) >= min_edge)  # nan counts as degenerate too
