@@ -282,8 +282,8 @@ def plot_table2(results: Mapping, path: Path) -> Path:
     return path
 
 
-def write_tables(results: Mapping, out_dir) -> dict[str, Path]:
-    """Write ``tables.md``, ``table2.csv``, ``fss_miou.csv``, ``tables.json`` and ``table2.png``."""
+def write_tables(results: Mapping, out_dir, plot: bool = True) -> dict[str, Path]:
+    """Write ``tables.md``, ``table2.csv``, ``fss_miou.csv``, ``tables.json`` and (``plot``) ``table2.png``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {
@@ -298,5 +298,8 @@ def write_tables(results: Mapping, out_dir) -> dict[str, Path]:
     _write_csv(paths["fss_csv"], FSS_CSV_FIELDS, fss_records(results))
     with open(paths["json"], "w") as f:
         json.dump(_json_safe(tables_json(results)), f, indent=2, allow_nan=False)
-    plot_table2(results, paths["png"])
+    if plot:
+        plot_table2(results, paths["png"])
+    else:
+        del paths["png"]
     return paths

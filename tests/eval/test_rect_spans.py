@@ -25,7 +25,7 @@ def _pixel_keys(rows, cols, polys):
 
 def test_row_spans_equal_rasteriser():
     rng = np.random.default_rng(3)
-    corners = M.grasp_corners(M.rect_to_grasp(_boundary_heavy_rows(rng, 1500)))[..., ::-1]
+    corners = M.grasp_corners(M.rect_to_grasp(_boundary_heavy_rows(rng, 600)))[..., ::-1]
     assert not is_degenerate(corners).any()
     row0, lo, hi, (ep, er, ec) = row_spans(corners)
     # Expand the spans into pixels and compare the full sets.

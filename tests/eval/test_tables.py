@@ -57,7 +57,8 @@ def test_markdown_text():
 
 
 def test_csv_rows(tmp_path):
-    paths = T.write_tables(_results(), tmp_path)
+    paths = T.write_tables(_results(), tmp_path, plot=False)
+    assert "png" not in paths and not (tmp_path / "table2.png").exists()
     rows = list(csv.DictReader(open(paths["table2_csv"])))
     assert len(rows) == 2 * 4 * 3
     r = next(r for r in rows if r["model"] == "fsgnet" and r["split"] == "test_similar" and r["metric"] == "A_SemGR")
@@ -72,7 +73,7 @@ def test_csv_rows(tmp_path):
 
 def test_json_round_trip(tmp_path):
     res = _results()
-    paths = T.write_tables(res, tmp_path)
+    paths = T.write_tables(res, tmp_path, plot=False)
     loaded = json.load(open(paths["json"]))
     assert loaded["table2"] == json.loads(json.dumps(T.table2_records(res)))
     assert loaded["paper"]["table2_pct"] == T.PAPER_TABLE2
