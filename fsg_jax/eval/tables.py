@@ -11,7 +11,8 @@ results = {
     "ggcnn_fss": {...}, "grconvnet_fss": {...}, "backbone_fss": {...},
   },
   "fss": {                                                     # module key -> per-fold mean IoU in [0, 1]
-    "asgnet": {"fold_miou": {"0": 0.41, "1": 0.38, "2": 0.44, "3": 0.35}, "n_episodes": {"0": 1000, ...}},
+    "asgnet": {"fold_miou": {"0": 0.41, "1": 0.38, "2": 0.44, "3": 0.35}, "n_episodes": {"0": 1000, ...},
+               "fold_fb_iou": {...}},                          # optional; fss_module_result() builds an entry
     "pfenet": {...}, "scl_pfenet": {...},
   },
 }
@@ -33,7 +34,7 @@ import math
 from pathlib import Path
 from typing import Mapping
 
-from fsg_jax.eval.metrics import METRICS, accuracy_cell
+from fsg_jax.eval.metrics import METRICS, SegmentationIoU, accuracy_cell
 
 # Table II row order and labels, as in the paper.
 TABLE2_MODELS = (
@@ -116,6 +117,7 @@ def fss_records(results: Mapping) -> list[dict]:
         entry = ours.get(module, {})
         fold = {f: _fold_value(entry.get("fold_miou", {}), f) for f in FOLDS}
         n_ep = {f: _fold_value(entry.get("n_episodes", {}), f) for f in FOLDS}
+        fb = [_fold_value(entry.get("fold_fb_iou", {}), f) for f in FOLDS]
         present = [v for v in fold.values() if v is not None]
         records.append({
             "module": module, "label": label,
@@ -123,9 +125,20 @@ def fss_records(results: Mapping) -> list[dict]:
             **{f"fold{f}_episodes": (None if n_ep[f] is None else int(n_ep[f])) for f in FOLDS},
             # The mean is printed only over all four folds, the protocol's number.
             "mean_pct": 100 * sum(present) / len(FOLDS) if len(present) == len(FOLDS) else None,
+            "fb_iou_mean_pct": 100 * sum(fb) / len(FOLDS) if all(v is not None for v in fb) else None,
             "paper_mean_pct": PAPER_FSS_MIOU[module],
         })
     return records
+
+
+def fss_module_result(folds: Mapping[int, SegmentationIoU], fold_classes: Mapping[int, list] | None = None) -> dict:
+    """One ``results['fss'][module]`` entry from each fold's accumulator (mean over the fold's classes)."""
+    return {
+        "fold_miou": {int(f): seg.mean_iou(None if fold_classes is None else fold_classes[f]) for f, seg in folds.items()},
+        "fold_fb_iou": {int(f): seg.fb_iou() for f, seg in folds.items()},
+        "n_episodes": {int(f): seg.n_episodes for f, seg in folds.items()},
+        "fold_class_iou": {int(f): seg.class_iou() for f, seg in folds.items()},
+    }
 
 
 def _fold_value(d: Mapping, fold: int):
@@ -174,8 +187,11 @@ def table2_markdown(results: Mapping) -> str:
 
 def fss_markdown(results: Mapping) -> str:
     records = fss_records(results)
-    head = ["Module"] + [f"fold {f}" for f in FOLDS] + ["mean ours", "mean paper", "episodes / fold"]
+    head = ["Module"] + [f"fold {f}" for f in FOLDS] + ["mean ours", "mean paper", "FB-IoU ours", "episodes / fold"]
     lines = ["## Few-shot modules — mean IoU (%) per fold (novel classes of each fold, PASCAL-5i protocol)", "",
+             "Class IoU = foreground intersection / union summed over the class's episodes; a fold's mIoU is "
+             "the mean over its classes; FB-IoU (extra) = mean of background and foreground IoU, averaged over "
+             "the folds.", "",
              f"Paper: {PAPER_FSS_SOURCE}; it reports only ASGNet's IoU (0.459), "
              "so the other paper cells are n/r (not reported).", "",
              "| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
@@ -183,7 +199,8 @@ def fss_markdown(results: Mapping) -> str:
         eps = [r[f"fold{f}_episodes"] for f in FOLDS]
         eps_text = _DASH if all(e is None for e in eps) else "/".join(_DASH if e is None else str(e) for e in eps)
         paper = "n/r" if r["paper_mean_pct"] is None else f"{r['paper_mean_pct']:.1f}"
-        row = [r["label"]] + [_fmt(r[f"fold{f}_pct"]) for f in FOLDS] + [_fmt(r["mean_pct"]), paper, eps_text]
+        row = ([r["label"]] + [_fmt(r[f"fold{f}_pct"]) for f in FOLDS]
+               + [_fmt(r["mean_pct"]), paper, _fmt(r["fb_iou_mean_pct"]), eps_text])
         lines.append("| " + " | ".join(row) + " |")
     lines.append("")
     return "\n".join(lines)
@@ -204,7 +221,7 @@ def tables_markdown(results: Mapping) -> str:
 TABLE2_CSV_FIELDS = ("split", "model", "label", "metric", "correct", "n", "accuracy_pct", "ci_low_pct",
                      "ci_high_pct", "paper_pct")
 FSS_CSV_FIELDS = (("module", "label") + tuple(f"fold{f}_pct" for f in FOLDS) + ("mean_pct", "paper_mean_pct")
-                  + tuple(f"fold{f}_episodes" for f in FOLDS))
+                  + ("fb_iou_mean_pct",) + tuple(f"fold{f}_episodes" for f in FOLDS))
 
 
 def _write_csv(path: Path, fields, records):

@@ -7,7 +7,19 @@ import numpy as np
 import pytest
 
 from fsg_jax.eval import tables as T
-from fsg_jax.eval.metrics import AccuracyTable, wilson_interval
+from fsg_jax.eval.metrics import AccuracyTable, SegmentationIoU, wilson_interval
+
+
+def _fss_from_masks():
+    """SCL-PFENet entry built from accumulators: one 2x2 episode per fold (classes 0, 14, 27, 52)."""
+    folds = {}
+    gt = np.array([[1, 1], [0, 0]])
+    # fg IoU 2/3, 1/2, 1/2, 1; bg IoU 1/2, 2/3, 0, 1.
+    preds = [np.array([[1, 1], [1, 0]]), np.array([[1, 0], [0, 0]]), np.ones((2, 2), int), gt]
+    for f, (cls, pred) in enumerate(zip((0, 14, 27, 52), preds)):
+        folds[f] = SegmentationIoU()
+        folds[f].add(pred, gt, cls)
+    return T.fss_module_result(folds, {0: [0], 1: [14], 2: [27], 3: [52]})
 
 
 def _results():
@@ -24,7 +36,8 @@ def _results():
         "table2": acc.results(),
         "fss": {"asgnet": {"fold_miou": {0: 0.5, 1: 0.4, 2: 0.45, 3: 0.35},
                            "n_episodes": {0: 100, 1: 100, 2: 100, 3: 100}},
-                "pfenet": {"fold_miou": {0: 0.3}, "n_episodes": {0: 100}}},
+                "pfenet": {"fold_miou": {0: 0.3}, "n_episodes": {0: 100}},
+                "scl_pfenet": _fss_from_masks()},
     }
 
 
@@ -47,8 +60,9 @@ def test_markdown_text():
     assert "| GGCNN + FSS | — | — | 41.83 | — | 30.24 | — | 89.19 |" in md  # not run on similar
     assert "| GGCNN + FSS | 4 | 0.0 [0.0, 49.0] | 43.32 |" in md
     assert "| FSG-Net Backbone + FSS | — | — | 30.42 | — | 18.77 | — | 67.95 |" in md
-    assert "| ASGNet | 50.0 | 40.0 | 45.0 | 35.0 | 42.5 | 45.9 | 100/100/100/100 |" in md
-    assert "| PFENet | 30.0 | — | — | — | — | n/r | 100/—/—/— |" in md
+    assert "| ASGNet | 50.0 | 40.0 | 45.0 | 35.0 | 42.5 | 45.9 | — | 100/100/100/100 |" in md
+    assert "| PFENet | 30.0 | — | — | — | — | n/r | — | 100/—/—/— |" in md
+    assert "| SCL-PFENet | 66.7 | 50.0 | 50.0 | 100.0 | 66.7 | n/r | 60.4 | 1/1/1/1 |" in md
     assert "Paper: Barcellona et al., ICRA 2023, Table II" in md and "dataset = synthetic-tiny" in md
     # The paper's row order in both split blocks.
     sim = md.index("### Similar")
@@ -68,7 +82,11 @@ def test_csv_rows(tmp_path):
     assert missing["n"] == "" and missing["accuracy_pct"] == "" and float(missing["paper_pct"]) == 40.05
     fss = {r["module"]: r for r in csv.DictReader(open(paths["fss_csv"]))}
     assert float(fss["asgnet"]["mean_pct"]) == 42.5 and float(fss["asgnet"]["paper_mean_pct"]) == 45.9
-    assert fss["pfenet"]["mean_pct"] == "" and fss["scl_pfenet"]["fold0_pct"] == ""
+    assert fss["pfenet"]["mean_pct"] == "" and fss["pfenet"]["fold1_pct"] == ""
+    # SCL-PFENet from masks (see _fss_from_masks).
+    assert float(fss["scl_pfenet"]["mean_pct"]) == pytest.approx(100 * (2 / 3 + 1 / 2 + 1 / 2 + 1) / 4, abs=1e-4)
+    fb = [(2 / 3 + 1 / 2) / 2, (1 / 2 + 2 / 3) / 2, (1 / 2 + 0) / 2, 1.0]
+    assert float(fss["scl_pfenet"]["fb_iou_mean_pct"]) == pytest.approx(100 * sum(fb) / 4, abs=1e-4)
 
 
 def test_json_round_trip(tmp_path):
