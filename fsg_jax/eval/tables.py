@@ -320,3 +320,29 @@ def write_tables(results: Mapping, out_dir, plot: bool = True) -> dict[str, Path
     else:
         del paths["png"]
     return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m fsg_jax.eval.tables RESULTS.json OUT_DIR``: write the tables of a stored results dict.
+
+    Accepts either a results dict or a ``tables.json`` written earlier (its ``results`` entry is used).
+    """
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m fsg_jax.eval.tables", description=main.__doc__.splitlines()[0])
+    parser.add_argument("results", type=Path, help="results JSON (see the fsg_jax.eval.tables docstring)")
+    parser.add_argument("out_dir", type=Path)
+    parser.add_argument("--no-plot", action="store_true", help="skip the PNG bar chart")
+    args = parser.parse_args(argv)
+    if not args.results.is_file():
+        raise SystemExit(f"{args.results} (results JSON) does not exist")
+    data = json.loads(args.results.read_text())
+    if "results" in data and "paper" in data:  # a tables.json
+        data = data["results"]
+    paths = write_tables(data, args.out_dir, plot=not args.no_plot)
+    print(paths["markdown"].read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -115,3 +115,10 @@ def test_unknown_keys_are_rejected():
         T.table2_records({"table2": {"FSG-Net": {}}})
     with pytest.raises(ValueError, match="unknown module"):
         T.fss_records({"fss": {"ASGNet": {}}})
+
+
+def test_main_rewrites_from_a_stored_json(tmp_path, capsys):
+    first = T.write_tables(_results(), tmp_path / "a", plot=False)
+    assert T.main([str(first["json"]), str(tmp_path / "b"), "--no-plot"]) == 0
+    assert (tmp_path / "b" / "tables.md").read_text() == first["markdown"].read_text()
+    assert "| FSG-Net | 10 |" in capsys.readouterr().out
