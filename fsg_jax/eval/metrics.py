@@ -17,6 +17,13 @@ angle used by the 30 deg test is, as in GG-CNN, re-measured from the corners (p1
 drawing (``c +- a +- n``, :func:`fsg_jax.data.rects.rect_corners`) is the same rectangle; it differs from
 these corners only in the last bits.
 
+A prediction can be scored as a rect row (:func:`grasp_iou` of :func:`pred_rect`) or from its own
+parameters (:func:`predicted_grasp_iou`, GG-CNN's ``Grasp(peak, angle, length, width).as_gr``). The two
+agree except for such on-edge grid points, because the detour through ``(ox, oy)`` moves the corners by a few
+ulps: the reference vector "L = 120, W = 60" is 0.166505 on the grasp path and 0.166528 (one pixel) on the
+rect-row path — which is exactly what GG-CNN itself gives for the rect rows. Both are GG-CNN-exact for their
+input.
+
 What we mirror about GG-CNN's centre truncation: ``GraspRectangle.center`` truncates with ``astype(int)``,
 but ``iou`` reads the corner ``points`` directly and never the centre, so GT rectangles here keep their float
 centre ``(cy, cx)``. Truncation would only enter if a GT rectangle loaded from a file were converted back
@@ -31,8 +38,18 @@ For one episode (a query frame, a target object id and one predicted grasp) with
   angle condition still holds, since a failed angle test gives IoU 0);
 * ``agn_gr`` (A_AgnGR): max IoU over the GT rects of **any** object ``> 0.25``.
 
-Thresholds are strict (``>``) as GG-CNN's ``calculate_iou_match``. An episode without a prediction (the
-predictor found no grasp) fails all three.
+Thresholds are strict (``>``) as GG-CNN's ``calculate_iou_match``. SPEC §6 writes ``|dtheta| < 30 deg``;
+GG-CNN lets exactly 30 deg pass and we follow GG-CNN (a measure-zero difference). An episode without a
+prediction (the predictor found no grasp) fails all three.
+
+The predicted rectangle's size: opening = the decoded width in pixels, jaw = GraspNet's 0.02 m finger
+projected at the grasp's depth (:func:`jaw_px_at_depth`). Upstream FSG-Net's ``calculate_iou_match`` in its
+FSS mode instead overwrote the predicted jaw with each compared GT's jaw (``overwrite_w``); we do not, so
+the prediction is one fixed rectangle, as in GG-CNN (whose jaw is length / 2).
+
+Negative coordinates: pixels with a negative row or column are dropped (skimage's ``polygon`` without a
+shape; reference notes §6). Upstream FSG-Net's notes mention them wrapping around with an older
+skimage; we do not reproduce that.
 
 The GT set: all rect rows of the query frame after the **same** filters as the training targets — the
 friction threshold (keep ``score >= 1.1 - mu_max``; GraspNet's column 5 is ``1.1 - mu``) and the approach

@@ -109,9 +109,10 @@ def test_iou_rect_rows_reference_vectors_up_to_boundary_pixels():
     # lying exactly on an edge: the value stays within one pixel of the reference, and equals the
     # independent GG-CNN on the same rows exactly (see the random test below).
     gt = _gt_row()
-    for _, (r, c, t, length, width), expected in VECTORS:
+    rect_path = {"L=120, W=60": 0.166528}  # 1199 / 7200 instead of 1199 / 7201: one on-edge pixel
+    for name, (r, c, t, length, width), expected in VECTORS:
         iou = float(M.grasp_iou(M.pred_rect(c, r, t, length, width), gt[None])[0])
-        assert abs(iou - expected) < 1e-4
+        assert round(iou, 6) == rect_path.get(name, expected)
         assert iou == _gg_iou(_gg_rect_from_row(M.pred_rect(c, r, t, length, width)), _gg_rect_from_row(gt))
 
 
