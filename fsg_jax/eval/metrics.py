@@ -151,9 +151,10 @@ def grasp_corners(grasps: np.ndarray) -> np.ndarray:
 def corners_angle(corners_rc: np.ndarray) -> np.ndarray:
     """GG-CNN's ``GraspRectangle.angle`` of (N, 4, 2) (row, col) corners, in [-pi/2, pi/2)."""
     c = np.asarray(corners_rc, np.float64)
-    dx = c[:, 1, 1] - c[:, 0, 1]
-    dy = c[:, 1, 0] - c[:, 0, 0]
-    return (np.arctan2(-dy, dx) + np.pi / 2) % np.pi - np.pi / 2
+    with np.errstate(invalid="ignore"):  # non-finite rows give nan, which fails the angle test
+        dx = c[:, 1, 1] - c[:, 0, 1]
+        dy = c[:, 1, 0] - c[:, 0, 0]
+        return (np.arctan2(-dy, dx) + np.pi / 2) % np.pi - np.pi / 2
 
 
 def angle_difference(theta_a, theta_b) -> np.ndarray:
@@ -161,7 +162,9 @@ def angle_difference(theta_a, theta_b) -> np.ndarray:
     return np.abs((np.asarray(theta_a) - np.asarray(theta_b) + np.pi / 2) % np.pi - np.pi / 2)
 
 
-def corners_iou(pred_rc: np.ndarray, gts_rc: np.ndarray, angle_threshold: float = ANGLE_THRESHOLD) -> np.ndarray:
+def corners_iou(
+    pred_rc: np.ndarray, gts_rc: np.ndarray, angle_threshold: float = ANGLE_THRESHOLD, max_cells: int = 1 << 21
+) -> np.ndarray:
     """IoU of one rectangle (4, 2) against many (M, 4, 2), all corners as (row, col): ``GraspRectangle.iou``.
 
     Only GT rectangles that pass the angle test and whose corner box meets the prediction's pixels are
@@ -192,10 +195,21 @@ def corners_iou(pred_rc: np.ndarray, gts_rc: np.ndarray, angle_threshold: float 
     g_size = np.zeros(idx.size, np.int64)
     # Row spans (fast, pixel-exact, see rect_spans) for proper quads; the pixel rasteriser for degenerate ones.
     degenerate = is_degenerate(gts_xy)
-    if (~degenerate).any():
-        spans = row_spans(gts_xy[~degenerate])
-        inter[~degenerate] = mask_overlap(pmask, r0, c0, *spans)
-        g_size[~degenerate] = pixel_counts(spans[1], spans[2], spans[3][0])
+    proper = np.nonzero(~degenerate)[0]
+    # Chunks of similar row counts keep the (polygons x rows) span arrays small even beside a huge rect.
+    ys = gts_xy[proper, :, 1]
+    n_rows = np.maximum(np.ceil(ys.max(axis=1)) - np.maximum(0.0, ys.min(axis=1)) + 1, 1.0)
+    order = proper[np.argsort(n_rows, kind="stable")]
+    n_rows = np.sort(n_rows, kind="stable")
+    start = 0
+    while start < order.size:
+        cells = np.arange(1, order.size - start + 1) * n_rows[start:]  # ascending: rows ascend
+        stop = start + max(1, int(np.searchsorted(cells, max_cells, side="right")))
+        sel = order[start:stop]
+        spans = row_spans(gts_xy[sel])
+        inter[sel] = mask_overlap(pmask, r0, c0, *spans)
+        g_size[sel] = pixel_counts(spans[1], spans[2], spans[3][0])
+        start = stop
     if degenerate.any():
         k, gr, gc = rasterize_polygons(gts_xy[degenerate], None)
         inside = (gr >= r0) & (gr <= r1) & (gc >= c0) & (gc <= c1)

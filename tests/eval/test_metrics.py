@@ -110,15 +110,16 @@ def test_iou_rect_rows_reference_vectors_up_to_boundary_pixels():
     # independent GG-CNN on the same rows exactly (see the random test below).
     gt = _gt_row()
     rect_path = {"L=120, W=60": 0.166528}  # 1199 / 7200 instead of 1199 / 7201: one on-edge pixel
+    ious = []
     for name, (r, c, t, length, width), expected in VECTORS:
-        iou = float(M.grasp_iou(M.pred_rect(c, r, t, length, width), gt[None])[0])
-        assert round(iou, 6) == rect_path.get(name, expected)
+        ious.append(float(M.grasp_iou(M.pred_rect(c, r, t, length, width), gt[None])[0]))
+        assert round(ious[-1], 6) == rect_path.get(name, expected)
+    for iou, (_, (r, c, t, length, width), _) in zip(ious, VECTORS):
         assert iou == _gg_iou(_gg_rect_from_row(M.pred_rect(c, r, t, length, width)), _gg_rect_from_row(gt))
 
 
 def test_full_rectangle_pixel_count():
-    # Reference notes §6: L = 60, W = 20 has 1199 pixels (full rectangle); IoU with a copy shifted far away
-    # is 0 and with itself 1.
+    # Reference notes §6: the L = 60, W = 20 rectangle has 1199 pixels (full rectangle, not the centre third).
     _, rr, _ = M.rasterize_polygons(M.grasp_corners([GT_VEC])[..., ::-1], None)
     assert rr.size == 1199
 
@@ -366,3 +367,22 @@ def test_segmentation_iou_accumulates_over_episodes():
         seg.add(np.zeros((2, 2)), np.zeros((3, 3)), 3)
     with pytest.raises(ValueError, match="GT values"):
         seg.add(np.zeros((2, 2)), np.full((2, 2), 4), 3)
+
+
+def test_iou_chunking_and_bad_values():
+    rng = np.random.default_rng(7)
+    gts = _random_rows(rng, 120)
+    gts[:, :4] = gts[:, :4] * 0.4 + 60
+    gts[5] = M.pred_rect(100, 90, 0.2, 900, 40)  # one huge rect among small ones
+    pred = np.array([100.0, 90.0, 130.0, 80.0, 20.0])
+    full = M.grasp_iou(pred, gts)
+    small = M.corners_iou(M.grasp_corners(M.rect_to_grasp(pred[None]))[0], M.grasp_corners(M.rect_to_grasp(gts)),
+                          max_cells=500)
+    np.testing.assert_array_equal(full, small)
+    assert full[5] == _gg_iou(_gg_rect_from_row(pred), _gg_rect_from_row(gts[5])) > 0
+    # Non-finite rows score 0 instead of raising.
+    bad = gts[:3].copy()
+    bad[0, 0] = np.nan
+    bad[1, 4] = np.inf
+    assert M.grasp_iou(pred, bad)[0] == 0.0
+    assert np.all(M.grasp_iou(np.array([np.nan, 0, 1, 1, 1.0]), gts) == 0.0)
