@@ -165,7 +165,13 @@ def paint_winner(corners_xy: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     "Later overwrites earlier" is made explicit with a max-reduction, so it does not rely on numpy's
     unspecified order for repeated fancy-index assignment.
     """
-    p, r, c = rasterize_polygons(corners_xy, shape)
+    corners_xy = np.asarray(corners_xy, np.float64)
+    if corners_xy.shape[1] == 4:  # quads: the fast row-span rasteriser (same pixels)
+        from fsg_jax.data.rect_spans import quad_pixels
+
+        p, r, c = quad_pixels(corners_xy, shape)
+    else:
+        p, r, c = rasterize_polygons(corners_xy, shape)
     winner = np.full(shape[0] * shape[1], -1, np.int64)
     np.maximum.at(winner, r * shape[1] + c, p)
     return winner.reshape(shape)

@@ -66,7 +66,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from fsg_jax.data.rects import rasterize_polygons, rect_angle, rect_opening_px
-from fsg_jax.eval.rect_spans import is_degenerate, mask_overlap, pixel_counts, row_spans
+from fsg_jax.data.rect_spans import is_degenerate, mask_overlap, pixel_counts, row_spans
 
 ANGLE_THRESHOLD = np.pi / 6  # 30 deg, GG-CNN's default
 GRASP_IOU_THRESHOLD = 0.25  # GG-CNN's hard-coded threshold, strict
@@ -169,7 +169,7 @@ def corners_iou(
 
     Only GT rectangles that pass the angle test and whose corner box meets the prediction's pixels are
     measured (others have IoU 0: empty intersection); their pixels are counted row by row
-    (:mod:`fsg_jax.eval.rect_spans`, identical pixel sets to ``rasterize_polygons``).
+    (:mod:`fsg_jax.data.rect_spans`, identical pixel sets to ``rasterize_polygons``).
     """
     pred_rc = np.asarray(pred_rc, np.float64).reshape(1, 4, 2)
     gts_rc = np.asarray(gts_rc, np.float64).reshape(-1, 4, 2)

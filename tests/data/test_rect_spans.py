@@ -1,10 +1,10 @@
-"""Pins fsg_jax/eval/rect_spans.py: row spans give exactly the pixels of rasterize_polygons (= skimage)."""
+"""Pins fsg_jax/data/rect_spans.py: row spans give exactly the pixels of rasterize_polygons (= skimage)."""
 
 import numpy as np
 
 from fsg_jax.data.rects import rasterize_polygons
 from fsg_jax.eval import metrics as M
-from fsg_jax.eval.rect_spans import is_degenerate, mask_overlap, pixel_counts, row_spans
+from fsg_jax.data.rect_spans import is_degenerate, mask_overlap, pixel_counts, row_spans
 
 
 def _boundary_heavy_rows(rng, n):
@@ -60,3 +60,20 @@ def test_degenerate_detection():
     rows = np.array([[10, 10, 20, 10, 0.0], [10, 10, 10, 10, 5.0], [10, 10, 20, 12, 4.0]])
     corners = M.grasp_corners(M.rect_to_grasp(rows))[..., ::-1]
     np.testing.assert_array_equal(is_degenerate(corners), [True, True, False])
+
+
+def test_quad_pixels_equals_rasterize_polygons_with_clipping():
+    from fsg_jax.data.rect_spans import quad_pixels
+    from fsg_jax.data.rects import rasterize_polygons, rect_corners
+
+    rng = np.random.default_rng(7)
+    rects = np.column_stack([rng.uniform(-10, 70, (300, 2)), rng.uniform(-10, 70, (300, 2)), rng.uniform(0, 15, 300)])
+    rects[::7, 2:4] = np.round(rects[::7, 2:4])  # integer corners: on-edge grid points
+    rects[::5, 3] = rects[::5, 1]  # axis-aligned
+    corners = rect_corners(rects, 1 / 6, 1 / 2)
+    corners[::11] = np.round(corners[::11])
+    for shape in ((48, 64), None):
+        want = rasterize_polygons(corners, shape)
+        got = quad_pixels(corners, shape, max_cells=500)  # many chunks
+        for a, b in zip(got, want):
+            assert np.array_equal(a, b)
