@@ -134,12 +134,12 @@ def is_degenerate(corners_xy: np.ndarray, min_edge: float = 1e-6) -> np.ndarray:
     return ~(edges.min(axis=1) >= min_edge)  # nan counts as degenerate too
 
 
-def quad_pixels(corners_xy: np.ndarray, shape: tuple[int, int] | None, max_cells: int = 1 << 23):
+def quad_pixels(corners_xy: np.ndarray, shape: tuple[int, int] | None, max_cells: int = 1 << 23, sort: bool = True):
     """``(poly_index, rows, cols)`` of convex quads (N, 4, 2), the same pixel sets as
     ``fsg_jax.data.rects.rasterize_polygons`` (hence ``skimage.draw.polygon``), from row spans.
 
     Degenerate quads go to ``rasterize_polygons``; work is chunked to about `max_cells` span cells.
-    Output is sorted by (polygon, row, column).
+    With `sort`, the output is sorted by (polygon, row, column).
     """
     from fsg_jax.data.rects import rasterize_polygons
 
@@ -156,13 +156,14 @@ def quad_pixels(corners_xy: np.ndarray, shape: tuple[int, int] | None, max_cells
         heights = np.ceil(corners_xy[good, :, 1].max(1)) - np.maximum(0, corners_xy[good, :, 1].min(1)) + 1
         order = good[np.argsort(heights, kind="stable")]
         hs = np.sort(heights)
-        start = 0
+        # chunks of consecutive (height-sorted) quads whose padded span arrays hold <= max_cells cells
+        bounds, start = [], 0
         while start < order.size:
-            stop = start + 1
-            while stop < order.size and (stop - start + 1) * hs[stop] <= max_cells:
-                stop += 1
-            sel = order[start:stop]
+            stop = start + max(1, int(np.searchsorted((np.arange(start, order.size) - start + 1) * hs[start:], max_cells, side="right")))
+            bounds.append((start, stop))
             start = stop
+        for start, stop in bounds:
+            sel = order[start:stop]
             row0, lo, hi, (ep, er, ec) = row_spans(corners_xy[sel])
             counts = np.maximum(hi - lo + 1, 0)
             k, j = np.nonzero(counts)
@@ -178,5 +179,7 @@ def quad_pixels(corners_xy: np.ndarray, shape: tuple[int, int] | None, max_cells
     if shape is not None:
         keep = (r < shape[0]) & (c < shape[1])
         p, r, c = p[keep], r[keep], c[keep]
+    if not sort:
+        return p, r, c
     srt = np.lexsort((c, r, p))
     return p[srt], r[srt], c[srt]

@@ -169,7 +169,7 @@ def paint_winner(corners_xy: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     if corners_xy.shape[1] == 4:  # quads: the fast row-span rasteriser (same pixels)
         from fsg_jax.data.rect_spans import quad_pixels
 
-        p, r, c = quad_pixels(corners_xy, shape)
+        p, r, c = quad_pixels(corners_xy, shape, sort=False)
     else:
         p, r, c = rasterize_polygons(corners_xy, shape)
     winner = np.full(shape[0] * shape[1], -1, np.int64)
