@@ -1,1 +1,117 @@
-"""Flax Linen modules of FSG-Net, its few-shot modules and the planar-grasp baselines (NHWC)."""
+"""Flax Linen modules of FSG-Net, its few-shot modules and the planar-grasp baselines (NHWC).
+
+`build(name, **overrides)` is the one way to make a module by name; every module is then called as
+``module.apply(variables, *inputs, train=False)``. Modules are imported lazily, inside `build`.
+
+| name          | class                                   | inputs (NHWC)                                   | output |
+|---------------|-----------------------------------------|-------------------------------------------------|--------|
+| backbone      | fsgnet.Backbone                         | depth (B,H,W,1)                                 | (B,H,W,2) logits |
+| angle         | fsgnet.Angle                            | depth (B,H,W,1), backbone logits (B,H,W,2)      | (B,H,W,18) logits |
+| width         | fsgnet.Width (15 bins; 16 upstream)     | depth, backbone logits                          | (B,H,W,15) logits |
+| quality       | fsgnet.Quality                          | backbone logits, few-shot logits (B,H,W,2)      | (B,H,W,1) |
+| asgnet        | asgnet.ASGNet                           | query, supports, support_masks, seeds           | (B,H,W,2) logits |
+| pfenet / scl  | pfenet.PFENet / scl.SCLPFENet           | same                                            | same |
+| prototype_fss | prototype_fss.PrototypeFSS (tiny)       | same                                            | same |
+| ggcnn/ggcnn2  | ggcnn.GGCNN / GGCNN2                    | depth (B,H,W,1)                                 | dict pos/cos/sin/width |
+| grconvnet     | grconvnet.GRConvNet                     | [depth, RGB] (B,H,W,4)                          | dict pos/cos/sin/width |
+| resnet50_v2   | resnet.ResNet (deep stem, dilated)      | RGB (B,H,W,3)                                   | features |
+| fsgnet        | fsgnet.FSGNet                           | rgb, depth, supports, masks, seeds              | dict of maps |
+
+Common overrides (where the class has the field): ``num_classes``, ``filters``, ``in_channels``,
+``internal_size``, ``dtype`` ('float32' / 'bfloat16' or a dtype). `fsgnet` takes ``fss`` (a registry name,
+default 'asgnet', or a module), ``dtype``, ``internal_size`` (Backbone and Quality), ``fss_overrides`` and
+per-part dicts ``backbone``, ``angle``, ``width``, ``quality``; ``width_classes`` sets Width's bins.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from typing import Any
+
+# name -> ("module:Class", default overrides). Upstream-compatible defaults unless noted.
+REGISTRY: dict[str, tuple[str, dict]] = {
+    "backbone": ("fsg_jax.models.fsgnet:Backbone", {}),
+    "angle": ("fsg_jax.models.fsgnet:Angle", {}),
+    "width": ("fsg_jax.models.fsgnet:Width", {}),
+    "quality": ("fsg_jax.models.fsgnet:Quality", {}),
+    "asgnet": ("fsg_jax.models.asgnet:ASGNet", {}),
+    "pfenet": ("fsg_jax.models.pfenet:PFENet", {}),
+    "scl": ("fsg_jax.models.scl:SCLPFENet", {}),
+    "prototype_fss": ("fsg_jax.models.prototype_fss:PrototypeFSS", {}),
+    "ggcnn": ("fsg_jax.models.ggcnn:GGCNN", {}),
+    "ggcnn2": ("fsg_jax.models.ggcnn:GGCNN2", {}),
+    "grconvnet": ("fsg_jax.models.grconvnet:GRConvNet", {}),
+    "resnet50_v2": ("fsg_jax.models.resnet:ResNet", {}),
+    "fsgnet": ("fsg_jax.models.fsgnet:FSGNet", {}),
+}
+FEW_SHOT_NAMES = ("asgnet", "pfenet", "scl", "prototype_fss")
+_FSGNET_PARTS = ("backbone", "angle", "width", "quality")
+
+
+def resolve_dtype(dtype: Any):
+    """'float32' / 'bfloat16' / 'float16' or a dtype -> a jnp dtype."""
+    import jax.numpy as jnp
+
+    if isinstance(dtype, str):
+        try:
+            return {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}[dtype]
+        except KeyError:
+            raise ValueError(f"dtype must be 'float32', 'bfloat16' or 'float16', got {dtype!r}") from None
+    return dtype
+
+
+def module_class(name: str):
+    """The class registered under `name` (imports its module)."""
+    if name not in REGISTRY:
+        raise ValueError(f"unknown model name {name!r}; known: {', '.join(REGISTRY)}")
+    target = REGISTRY[name][0]
+    mod_name, cls_name = target.split(":")
+    try:
+        mod = importlib.import_module(mod_name)
+    except ModuleNotFoundError as err:
+        raise ValueError(f"model {name!r} needs {mod_name}, which is not available here: {err}") from err
+    return getattr(mod, cls_name)
+
+
+def _fields(cls) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)} - {"parent", "name"}
+
+
+def build(name: str, **overrides):
+    """Build the registered module `name` with `overrides` of its fields (see the module docstring)."""
+    if name == "fsgnet":
+        return _build_fsgnet(**overrides)
+    cls = module_class(name)
+    kwargs = {**REGISTRY[name][1], **overrides}
+    if "dtype" in kwargs:
+        kwargs["dtype"] = resolve_dtype(kwargs["dtype"])
+    if "filters" in kwargs and isinstance(kwargs["filters"], list):
+        kwargs["filters"] = tuple(kwargs["filters"])
+    unknown = sorted(set(kwargs) - _fields(cls))
+    if unknown:
+        raise ValueError(f"{name} ({cls.__name__}) has no field(s) {unknown}; fields: {sorted(_fields(cls))}")
+    return cls(**kwargs)
+
+
+def _build_fsgnet(fss: Any = "asgnet", dtype: Any = None, internal_size: Any = None, fss_overrides=None,
+                  width_classes: int | None = None, **parts):
+    unknown = sorted(set(parts) - set(_FSGNET_PARTS))
+    if unknown:
+        raise ValueError(f"fsgnet has no override(s) {unknown}; use fss, dtype, internal_size, fss_overrides, "
+                         f"width_classes or per-part dicts {list(_FSGNET_PARTS)}")
+    common = {} if dtype is None else {"dtype": dtype}
+    if isinstance(fss, str):
+        if fss not in FEW_SHOT_NAMES:
+            raise ValueError(f"fss must be one of {FEW_SHOT_NAMES} or a module, got {fss!r}")
+        fss = build(fss, **{**common, **(fss_overrides or {})})
+    kwargs = {}
+    for part in _FSGNET_PARTS:
+        o = dict(common)
+        if internal_size is not None and part in ("backbone", "quality"):
+            o["internal_size"] = internal_size
+        if width_classes is not None and part == "width":
+            o["num_classes"] = width_classes
+        o.update(parts.get(part) or {})
+        kwargs[part] = build(part, **o)
+    return module_class("fsgnet")(fss=fss, **kwargs)

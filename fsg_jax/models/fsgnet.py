@@ -146,6 +146,9 @@ class Quality(nn.Module):
 
     @nn.compact
     def __call__(self, backbone_logits: jnp.ndarray, fss_logits: jnp.ndarray, train: bool = False) -> jnp.ndarray:
+        for what, t in (("backbone_logits", backbone_logits), ("fss_logits", fss_logits)):
+            if t.ndim != 4 or t.shape[-1] != 2:
+                raise ValueError(f"Quality: {what} must be (B, H, W, 2) logits, got shape {t.shape}")
         b, f = backbone_logits.astype(self.dtype), fss_logits.astype(self.dtype)
         x = jnp.concatenate([b[..., 1:2], b[..., 0:1], f[..., 1:2], f[..., 0:1]], axis=-1)
         _check_channels(x, self.in_channels, "Quality")

@@ -52,12 +52,15 @@ def default_transform(collection: str, leaf: str, value: np.ndarray) -> np.ndarr
 
 
 def conv_transpose_kernel(value: np.ndarray) -> np.ndarray:
-    """torch ConvTranspose2d weight (I, O, kh, kw) -> the HWIO kernel of `nn.ConvTranspose(transpose_kernel=True)`.
+    """torch ConvTranspose2d weight (I, O, kh, kw) -> the (kh, kw, I, O) kernel of our `ConvTranspose2d`.
 
-    With ``transpose_kernel=True`` flax flips the kernel spatially and swaps in/out itself, exactly like
-    PyTorch's gradient-of-conv definition, so only the axis order changes: (kh, kw, O, I).
+    `fsg_jax.models.conv_transpose.ConvTranspose2d` flips the kernel in its forward pass (PyTorch's
+    definition), so the stored kernel is the torch weight element for element, only the axes move.
+    (Verified against torch.nn.ConvTranspose2d in tests/models/test_torch_import.py. The earlier
+    (kh, kw, O, I) layout targeted flax's `ConvTranspose(transpose_kernel=True)`, whose padding argument
+    has lax rather than PyTorch semantics; we do not use it.)
     """
-    return np.transpose(value, (2, 3, 1, 0))
+    return np.transpose(value, (2, 3, 0, 1))
 
 
 def _flatten(tree: Mapping, prefix: tuple = ()) -> dict[tuple, Any]:
@@ -123,7 +126,9 @@ def convert_state_dict(
             if tuple(value.shape) != tuple(np.shape(leaf)):
                 shape_errors.append(f"{key}: checkpoint {tuple(value.shape)} vs model {tuple(np.shape(leaf))}")
                 continue
-            flat_out[path] = value.astype(np.asarray(leaf).dtype)
+            # `leaf` may be a jax.ShapeDtypeStruct (an eval_shape template): use its dtype, not np.asarray's.
+            dtype = leaf.dtype if hasattr(leaf, "dtype") else np.asarray(leaf).dtype
+            flat_out[path] = value.astype(dtype)
         converted[collection] = _unflatten(flat_out)
     unexpected = sorted(set(sd) - used) if strict else []
     if missing or unexpected or shape_errors:
@@ -172,3 +177,145 @@ def load_torch_checkpoint(path: str | os.PathLike) -> dict[str, np.ndarray]:
             key = key[len("module."):]
         out[key] = to_numpy(value)
     return out
+
+
+# --------------------------------------------------------------------------------------------------------
+# Registry-level conversion: convert(name, state_dict, **build_overrides)
+# --------------------------------------------------------------------------------------------------------
+
+# Sub-models that the released FSG-Net head checkpoints embed (the head module holds them as attributes):
+# the Angle / Width / Quality files carry `backbone_model.*`, the Quality file also `few_shot_model.*`.
+# They are copies of the standalone modules (with BatchNorm statistics drifted by upstream's train-mode
+# "frozen" modules, fsgnet-upstream.md §6.4), so a head import ignores them; import the backbone and the
+# few-shot module from their own files (or pass strip_prefix(sd, 'backbone_model.') explicitly).
+EMBEDDED_PREFIXES = ("backbone_model.", "few_shot_model.")
+_HEAD_NAMES = ("angle", "width", "quality")
+_FEW_SHOT_NAMES = ("asgnet", "pfenet", "scl", "prototype_fss")
+EXAMPLE_SIZE = 65  # any size works for parameter shapes; 65 satisfies ASGNet's (H - 1) % 8 == 0
+
+
+def example_inputs(name: str, module) -> tuple:
+    """Dummy inputs (jnp zeros) for `module.init` of registry model `name` (shapes only matter)."""
+    import jax.numpy as jnp
+
+    if hasattr(module, "example_inputs"):  # a module may declare its own
+        return tuple(module.example_inputs())
+    s = EXAMPLE_SIZE
+    z = lambda *shape, dtype=jnp.float32: jnp.zeros(shape, dtype)  # noqa: E731
+    cin = getattr(module, "in_channels", None)
+    if name == "backbone":
+        return (z(1, s, s, cin),)
+    if name in ("angle", "width"):
+        return (z(1, s, s, 1), z(1, s, s, cin - 1))
+    if name == "quality":
+        return (z(1, s, s, 2), z(1, s, s, 2))
+    if name in ("ggcnn", "ggcnn2", "grconvnet"):
+        return (z(1, 96, 96, cin),)
+    if name in _FEW_SHOT_NAMES or name == "fsgnet":
+        k = int(getattr(module, "shots", 1) or 1)
+        fs = (z(1, s, s, 3), z(1, k, s, s, 3), z(1, k, s, s), z(1, k, 5, 2, dtype=jnp.int32))
+        return fs if name != "fsgnet" else (fs[0], z(1, s, s, 1)) + fs[1:]
+    if name == "resnet50_v2":
+        return (z(1, s, s, 3),)
+    raise ValueError(f"no example inputs for model {name!r}")
+
+
+def template(name: str, module, inputs: tuple | None = None) -> tuple[dict, dict[str, Any]]:
+    """(abstract variables of `module.init`, torch-key overrides for its transposed convolutions).
+
+    `jax.eval_shape` computes nothing. The ConvTranspose2d leaves are found by intercepting the modules
+    while tracing init, so any model using `fsg_jax.models.conv_transpose.ConvTranspose2d` is handled.
+    """
+    import flax.linen as nn
+    import jax
+
+    from fsg_jax.models.conv_transpose import ConvTranspose2d
+
+    inputs = example_inputs(name, module) if inputs is None else inputs
+    transposed: set[str] = set()
+
+    def record(next_fun, args, kwargs, context):
+        if isinstance(context.module, ConvTranspose2d) and context.method_name == "__call__":
+            transposed.add(".".join(context.module.scope.path))
+        return next_fun(*args, **kwargs)
+
+    with nn.intercept_methods(record):
+        variables = jax.eval_shape(lambda: module.init(jax.random.PRNGKey(0), *inputs, train=False))
+    variables = {k: v for k, v in variables.items() if k in ("params", "batch_stats")}
+    overrides = {f"{p}.weight": conv_transpose_kernel for p in transposed}
+    return variables, overrides
+
+
+def prepare_state_dict(name: str, state_dict: Mapping[str, Any]) -> dict[str, Any]:
+    """Released-file quirks, per model: `module.` prefixes, embedded sub-models (see EMBEDDED_PREFIXES)."""
+    sd = {(k[len("module."):] if k.startswith("module.") else k): v for k, v in state_dict.items()}
+    if name in _HEAD_NAMES:
+        return without_prefixes(sd, EMBEDDED_PREFIXES)
+    if name == "backbone" and sd and all(k.startswith("backbone_model.") for k in sd):
+        return strip_prefix(sd, "backbone_model.")
+    if name in _FEW_SHOT_NAMES and any(k.startswith("few_shot_model.") for k in sd):
+        return strip_prefix(sd, "few_shot_model.")  # the few-shot module embedded in a Quality head file
+    return sd
+
+
+def convert(name: str, state_dict: Mapping[str, Any], *, strict: bool = True, **build_overrides) -> dict:
+    """Upstream `state_dict` -> Flax variables ``{'params', 'batch_stats'}`` for registry model `name`.
+
+    Builds ``fsg_jax.models.build(name, **build_overrides)``, takes its init's shapes as the template and
+    converts with `convert_state_dict`; any missing / unexpected / mis-shaped key raises one ValueError
+    listing all of them. A module class may define ``torch_overrides() -> {torch_key: fn}`` and
+    ``prepare_torch_state_dict(sd) -> sd`` for model-specific quirks.
+
+    `fsgnet` takes a mapping ``{'fss', 'backbone', 'angle', 'width', 'quality'} -> state_dict`` (each part
+    converted as its own registry name; the few-shot part as `build_overrides['fss']`, default 'asgnet').
+    """
+    from fsg_jax import models
+
+    if name == "fsgnet":
+        return _convert_fsgnet(state_dict, strict=strict, **build_overrides)
+    module = models.build(name, **build_overrides)
+    return convert_module(name, module, state_dict, strict=strict)
+
+
+def convert_module(name: str, module, state_dict: Mapping[str, Any], *, strict: bool = True) -> dict:
+    """`convert` for an already-built `module` of registry kind `name`."""
+    variables, overrides = template(name, module)
+    sd = prepare_state_dict(name, state_dict)
+    if hasattr(module, "prepare_torch_state_dict"):
+        sd = module.prepare_torch_state_dict(sd)
+    if hasattr(module, "torch_overrides"):
+        overrides.update(module.torch_overrides())
+    out = convert_state_dict(variables, sd, overrides=overrides, strict=strict, what=f"{name} ({type(module).__name__})")
+    out.setdefault("batch_stats", {})
+    return out
+
+
+def _convert_fsgnet(parts: Mapping[str, Mapping[str, Any]], *, strict: bool = True, **build_overrides) -> dict:
+    from fsg_jax import models
+
+    expected = ("fss", "backbone", "angle", "width", "quality")
+    missing = [p for p in expected if p not in parts]
+    if missing:
+        raise ValueError(f"fsgnet import needs state_dicts for {list(expected)}; missing {missing}")
+    model = models.build("fsgnet", **build_overrides)
+    fss_name = build_overrides.get("fss", "asgnet")
+    if not isinstance(fss_name, str):
+        fss_name = _few_shot_name(model.fss)
+    out: dict = {"params": {}, "batch_stats": {}}
+    for part in expected:
+        kind = fss_name if part == "fss" else part
+        v = convert_module(kind, getattr(model, part).clone(parent=None), parts[part], strict=strict)
+        out["params"][part] = v.get("params", {})
+        out["batch_stats"][part] = v.get("batch_stats", {})
+    return out
+
+
+def _few_shot_name(module) -> str:
+    """The registry name of a few-shot module instance (by class name)."""
+    from fsg_jax import models
+
+    for n in _FEW_SHOT_NAMES:
+        target = models.REGISTRY[n][0].split(":")[1]
+        if type(module).__name__ == target:
+            return n
+    raise ValueError(f"cannot tell the registry name of few-shot module {type(module).__name__}")

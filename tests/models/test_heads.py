@@ -1,0 +1,155 @@
+"""FSG-Net heads: parameter counts, PyTorch parity (random weights + BN statistics, eval mode, odd sizes),
+the FSGNet composition (jitted episode, cached support) against the PyTorch E2E wiring."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fsg_jax import models
+from fsg_jax.models import torch_import
+
+torch = pytest.importorskip("torch")
+from fsg_jax.testing import torch_reference as tr  # noqa: E402
+
+TOL = 1e-4
+
+
+def n_params(name, **overrides):
+    module = models.build(name, **overrides)
+    variables, _ = torch_import.template(name, module)
+    return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"]))
+
+
+@pytest.mark.parametrize("name,overrides,expected", [
+    ("backbone", {}, 270_762),
+    ("quality", {}, 6_153),
+    ("angle", {}, 4_318_962),
+    ("width", {"num_classes": 16}, 1_081_184),          # the released (active-filters) upstream head
+    ("width", {}, 1_081_167),                           # our 15-bin default
+    ("width", {"num_classes": 16, "filters": (32, 64, 128, 256, 512)}, 4_318_896),  # commented-out variant
+])
+def test_parameter_counts_match_upstream(name, overrides, expected):
+    assert n_params(name, **overrides) == expected
+
+
+def _rng(seed):
+    return np.random.default_rng(seed)
+
+
+def _parity(name, torch_module, jax_inputs, torch_inputs, seed, **overrides):
+    tr.randomize_(torch_module, seed)
+    variables = torch_import.convert(name, tr.state_dict_numpy(torch_module), **overrides)
+    module = models.build(name, **overrides)
+    got = jax.jit(lambda v, *x: module.apply(v, *x, train=False))(variables, *jax_inputs)
+    with torch.no_grad():
+        want = tr.nhwc(torch_module(*torch_inputs))
+    assert got.shape == want.shape
+    err = tr.relative_l2(got, want)
+    assert err < TOL, f"{name}: relative L2 error {err:.2e}"
+    assert np.abs(want).max() > 1e-2  # not a degenerate all-zero comparison
+    return err
+
+
+def test_backbone_parity_odd_sizes():
+    # 37 -> internal 35 (odd at every level: 35, 17, 8, 4, 2), logits resized back to 37.
+    depth = _rng(0).normal(size=(2, 37, 37, 1)).astype(np.float32)
+    _parity("backbone", tr.TorchBackbone(internal_size=35), [depth], [tr.nchw(depth)], 1, internal_size=35)
+
+
+def test_quality_parity_and_channel_order():
+    r = _rng(1)
+    back = r.normal(size=(2, 29, 29, 2)).astype(np.float32)
+    fss = r.normal(size=(2, 29, 29, 2)).astype(np.float32)
+    _parity("quality", tr.TorchQuality(internal_size=31), [back, fss], [tr.nchw(back), tr.nchw(fss)], 2,
+            internal_size=31)
+
+
+@pytest.mark.parametrize("name,n", [("angle", 18), ("width", 16)])
+def test_angle_width_parity_odd_size(name, n):
+    # Upstream filters are large; shrink them (the structure is the same) and use an odd size (33: the
+    # last Up pads 32 -> 33 on the right/bottom, upstream's 720 -> 721 case).
+    filters = (4, 8, 16, 32, 64)
+    r = _rng(3)
+    depth = r.normal(size=(1, 33, 33, 1)).astype(np.float32)
+    back = r.normal(size=(1, 33, 33, 2)).astype(np.float32)
+    x3 = tr.nchw(np.concatenate([depth, back], -1))
+    tm = tr.TorchDepthLogitsHead((3,) + filters + (n,))
+    _parity(name, tm, [depth, back], [x3], 4, filters=filters, num_classes=n)
+
+
+@pytest.fixture(scope="module")
+def episode():
+    """A tiny FSG-Net (PrototypeFSS + shrunk heads) in both frameworks, with the same random weights."""
+    size, k = 33, 2
+    small = dict(fss="prototype_fss", fss_overrides={"filters": 8}, internal_size=27,
+                 backbone={"filters": (2, 4, 8, 16, 32)}, angle={"filters": (2, 4, 8, 16, 32)},
+                 width={"filters": (2, 4, 8, 16, 32)}, width_classes=15)
+    model = models.build("fsgnet", **small)
+    tparts = {
+        "fss": tr.TorchPrototypeFSS(8),
+        "backbone": tr.TorchBackbone((1, 2, 4, 8, 16, 32, 2), internal_size=27),
+        "angle": tr.TorchDepthLogitsHead((3, 2, 4, 8, 16, 32, 18)),
+        "width": tr.TorchDepthLogitsHead((3, 2, 4, 8, 16, 32, 15)),
+        "quality": tr.TorchQuality(internal_size=27),
+    }
+    for i, m in enumerate(tparts.values()):
+        tr.randomize_(m, 10 + i)
+    tmodel = tr.TorchFSGNet(**tparts).eval()
+    variables = torch_import.convert("fsgnet", {p: tr.state_dict_numpy(m) for p, m in tparts.items()}, **small)
+    r = _rng(5)
+    inputs = dict(
+        rgb=r.normal(size=(2, size, size, 3)).astype(np.float32),
+        depth=r.normal(size=(2, size, size, 1)).astype(np.float32),
+        supports=r.normal(size=(2, k, size, size, 3)).astype(np.float32),
+        masks=(r.random((2, k, size, size)) > 0.5).astype(np.float32),
+        seeds=np.zeros((2, k, 5, 2), np.int32),
+    )
+    return model, tmodel, variables, inputs
+
+
+def test_fsgnet_params_tree_and_jitted_episode_parity(episode):
+    model, tmodel, variables, x = episode
+    assert set(variables["params"]) == {"fss", "backbone", "angle", "width", "quality"}
+    run = jax.jit(lambda v, *a: model.apply(v, *a, train=False))
+    out = run(variables, x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"])
+    with torch.no_grad():
+        q, a, w = tmodel(tr.nchw(x["rgb"]), tr.nchw(x["depth"]),
+                         torch.from_numpy(np.moveaxis(x["supports"], -1, 2).copy()), torch.from_numpy(x["masks"]))
+    for key, want in (("quality", q), ("angle", a), ("width", w)):
+        err = tr.relative_l2(out[key], tr.nhwc(want))
+        assert err < TOL, f"{key}: {err:.2e}"
+    assert out["angle"].shape == (2, 33, 33, 18) and out["width"].shape == (2, 33, 33, 15)
+
+
+def test_cached_support_equals_full_episode(episode):
+    model, _, variables, x = episode
+    full = model.apply(variables, x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"], train=False)
+    code = model.apply(variables, x["supports"], x["masks"], x["seeds"], method=model.encode_support)
+    cached = model.apply(variables, x["rgb"], x["depth"], code, method=model.predict_with_support)
+    for key in ("quality", "angle", "width", "fss"):
+        np.testing.assert_allclose(cached[key], full[key], rtol=1e-5, atol=1e-5)
+
+
+def test_bfloat16_close_to_float32(episode):
+    model, _, variables, x = episode
+    args = (x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"])
+    small = dict(fss="prototype_fss", fss_overrides={"filters": 8}, internal_size=27,
+                 backbone={"filters": (2, 4, 8, 16, 32)}, angle={"filters": (2, 4, 8, 16, 32)},
+                 width={"filters": (2, 4, 8, 16, 32)}, width_classes=15)
+    bf = models.build("fsgnet", dtype="bfloat16", **small)
+    ref = model.apply(variables, *args)
+    got = bf.apply(variables, *args)
+    assert got["quality"].dtype == jnp.bfloat16
+    for key in ("quality", "angle", "width"):
+        err = tr.relative_l2(np.asarray(got[key], np.float32), ref[key])
+        assert err < 0.05, f"{key}: bf16 relative error {err:.3f}"
+
+
+def test_wrong_channel_count_is_a_clear_error():
+    with pytest.raises(ValueError, match="fss_logits must be"):
+        jax.eval_shape(models.build("quality").init, jax.random.PRNGKey(0), jnp.zeros((1, 9, 9, 2)),
+                       jnp.zeros((1, 9, 9, 3)))
+    with pytest.raises(ValueError, match="in_channels"):
+        jax.eval_shape(models.build("angle").init, jax.random.PRNGKey(0), jnp.zeros((1, 9, 9, 1)),
+                       jnp.zeros((1, 9, 9, 3)))
