@@ -105,14 +105,14 @@ def episode():
         masks=(r.random((2, k, size, size)) > 0.5).astype(np.float32),
         seeds=np.zeros((2, k, 5, 2), np.int32),
     )
-    return model, tmodel, variables, inputs
+    run = jax.jit(lambda v, *a: model.apply(v, *a, train=False))
+    full = run(variables, inputs["rgb"], inputs["depth"], inputs["supports"], inputs["masks"], inputs["seeds"])
+    return model, tmodel, variables, inputs, full
 
 
 def test_fsgnet_params_tree_and_jitted_episode_parity(episode):
-    model, tmodel, variables, x = episode
+    model, tmodel, variables, x, out = episode
     assert set(variables["params"]) == {"fss", "backbone", "angle", "width", "quality"}
-    run = jax.jit(lambda v, *a: model.apply(v, *a, train=False))
-    out = run(variables, x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"])
     with torch.no_grad():
         q, a, w = tmodel(tr.nchw(x["rgb"]), tr.nchw(x["depth"]),
                          torch.from_numpy(np.moveaxis(x["supports"], -1, 2).copy()), torch.from_numpy(x["masks"]))
@@ -123,23 +123,23 @@ def test_fsgnet_params_tree_and_jitted_episode_parity(episode):
 
 
 def test_cached_support_equals_full_episode(episode):
-    model, _, variables, x = episode
-    full = model.apply(variables, x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"], train=False)
-    code = model.apply(variables, x["supports"], x["masks"], x["seeds"], method=model.encode_support)
-    cached = model.apply(variables, x["rgb"], x["depth"], code, method=model.predict_with_support)
+    model, _, variables, x, full = episode
+    encode = jax.jit(lambda v, *a: model.apply(v, *a, method=model.encode_support))
+    predict = jax.jit(lambda v, *a: model.apply(v, *a, method=model.predict_with_support))
+    code = encode(variables, x["supports"], x["masks"], x["seeds"])
+    cached = predict(variables, x["rgb"], x["depth"], code)
     for key in ("quality", "angle", "width", "fss"):
         np.testing.assert_allclose(cached[key], full[key], rtol=1e-5, atol=1e-5)
 
 
 def test_bfloat16_close_to_float32(episode):
-    model, _, variables, x = episode
+    _, _, variables, x, ref = episode
     args = (x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"])
     small = dict(fss="prototype_fss", fss_overrides={"filters": 8}, internal_size=27,
                  backbone={"filters": (2, 4, 8, 16, 32)}, angle={"filters": (2, 4, 8, 16, 32)},
                  width={"filters": (2, 4, 8, 16, 32)}, width_classes=15)
     bf = models.build("fsgnet", dtype="bfloat16", **small)
-    ref = model.apply(variables, *args)
-    got = bf.apply(variables, *args)
+    got = jax.jit(lambda v, *a: bf.apply(v, *a, train=False))(variables, *args)
     assert got["quality"].dtype == jnp.bfloat16
     for key in ("quality", "angle", "width"):
         err = tr.relative_l2(np.asarray(got[key], np.float32), ref[key])
