@@ -1,0 +1,89 @@
+"""`fsg-jax import-weights --name N --pth F --out DIR`: an upstream PyTorch checkpoint -> an orbax checkpoint.
+
+Examples (the released FSG-Net files and the baselines):
+
+    fsg-jax import-weights --name backbone --pth epoch_54_val_error_0.12_statedict.pt --out ckpt/backbone
+    fsg-jax import-weights --name width --pth width_head.pt --override num_classes=16 --out ckpt/width
+    fsg-jax import-weights --name ggcnn --pth ggcnn_epoch_23_cornell_statedict.pt --out ckpt/ggcnn
+
+The written tree is ``{'params', 'batch_stats'}`` (empty sub-trees dropped: orbax cannot store them);
+`load_variables(DIR)` restores it with both collections present. JAX is imported only inside `run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import os
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--name", required=True, help="registry model name (backbone, angle, width, quality, "
+                        "asgnet, pfenet, scl, ggcnn, ggcnn2, grconvnet, resnet50_v2, ...)")
+    parser.add_argument("--pth", required=True, help="the PyTorch .pth / .pt file (read with weights_only=True)")
+    parser.add_argument("--out", required=True, help="output directory of the orbax checkpoint")
+    parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                        help="a build override, e.g. num_classes=16 or filters=(32,64,128,256,512); repeatable")
+    parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """['num_classes=16', 'dtype=bfloat16'] -> {'num_classes': 16, 'dtype': 'bfloat16'}."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--override {item!r}: expected KEY=VALUE")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value  # a bare string such as bfloat16
+    return out
+
+
+def prune_empty(tree):
+    """Drop empty dict sub-trees (orbax cannot save them)."""
+    if not isinstance(tree, dict):
+        return tree
+    pruned = {k: prune_empty(v) for k, v in tree.items()}
+    return {k: v for k, v in pruned.items() if not (isinstance(v, dict) and not v)}
+
+
+def save_variables(path: str, variables: dict, force: bool = False) -> str:
+    import orbax.checkpoint as ocp
+
+    path = os.path.abspath(path)
+    if os.path.exists(path) and not force:
+        raise ValueError(f"{path} (output checkpoint) exists; pass --force to overwrite")
+    ckpt = ocp.StandardCheckpointer()
+    ckpt.save(path, prune_empty(variables), force=force)
+    ckpt.wait_until_finished()
+    return path
+
+
+def load_variables(path: str) -> dict:
+    """Restore a checkpoint written by `import-weights` as ``{'params', 'batch_stats'}``."""
+    import orbax.checkpoint as ocp
+
+    path = os.path.abspath(path)
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"{path} (orbax checkpoint directory) does not exist")
+    restored = dict(ocp.StandardCheckpointer().restore(path))
+    restored.setdefault("params", {})
+    restored.setdefault("batch_stats", {})
+    return restored
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+    import numpy as np
+
+    from fsg_jax.models import torch_import
+
+    overrides = parse_overrides(args.override)
+    state_dict = torch_import.load_torch_checkpoint(args.pth)
+    variables = torch_import.convert(args.name, state_dict, **overrides)
+    out = save_variables(args.out, variables, force=args.force)
+    n = sum(int(np.prod(np.shape(x))) for x in jax.tree.leaves(variables["params"]))
+    print(f"{args.name}: {len(state_dict)} tensors from {args.pth} -> {n:,} parameters in {out}")
+    return 0
