@@ -21,7 +21,7 @@ as 2, and (4, 4) is dropped). Upstream's released weights were trained with this
 Deliberate deviations (all numerically invisible on real data):
   * association = softmax over ROI pixels of -D, i.e. exactly exp(-D) / sum exp(-D) but without torch's
     0/0 when every distance exceeds ~88; an empty ROI gives zero prototypes, as upstream's empty sums do;
-  * clustering, cosines and the argmax run in float32 even when `dtype` is bfloat16.
+  * clustering, cosines and the argmax run in float32 (`geometry_dtype`) even when `dtype` is bfloat16.
 
 Training-mode caveats for the trainer: upstream runs query and each shot through the trunk as separate
 batches (BatchNorm statistics per batch); here the K shots form one (B*K) batch. In eval mode this is
@@ -36,7 +36,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from fsg_jax.models.fewshot_common import (FEM, check_episode, down_project, feature_size, masked_average_pool,
+from fsg_jax.models.fewshot_common import (FEM, check_episode, down_project, geometry_dtype, feature_size, masked_average_pool,
                                            support_mask_on_grid, unit, upsample_logits)
 from fsg_jax.models.resnet import ResNet, conv
 
@@ -51,7 +51,7 @@ def seed_count(seeds: jnp.ndarray) -> jnp.ndarray:
 def cluster_shot(feat: jnp.ndarray, mask: jnp.ndarray, seeds: jnp.ndarray, n_iter: int):
     """SGC (upstream `sp_center_iter`) or the MAP fallback for one shot, with static shapes.
 
-    feat (h, w, C) float32, mask (h, w) in {0, 1}, seeds (S, 2) int (row, col). Returns prototypes (S, C)
+    feat (h, w, C) float32 (or float64), mask (h, w) in {0, 1}, seeds (S, 2) int (row, col). Returns prototypes (S, C)
     (zeros in invalid slots) and valid (S,) bool: slots < num_sp when num_sp >= 2, else slot 0 (MAP).
 
     Each superpixel's association is normalised over pixels on its own, so centres never interact and
@@ -61,13 +61,13 @@ def cluster_shot(feat: jnp.ndarray, mask: jnp.ndarray, seeds: jnp.ndarray, n_ite
     s = seeds.shape[0]
     f = feat.reshape(h * w, c)
     m = mask.reshape(h * w)
-    rows, cols = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    rows, cols = jnp.meshgrid(jnp.arange(h, dtype=feat.dtype), jnp.arange(w, dtype=feat.dtype), indexing="ij")
     xy = jnp.stack([rows.reshape(-1), cols.reshape(-1)], -1)  # (hw, 2), feature-grid units
     roi = m == 1.0  # upstream: pixels where the resized mask is exactly 1
     has_roi = jnp.any(roi)
     r = jnp.clip(seeds[:, 0], 0, h - 1)
     cc = jnp.clip(seeds[:, 1], 0, w - 1)
-    init = (feat[r, cc], seeds.astype(jnp.float32))
+    init = (feat[r, cc], seeds.astype(feat.dtype))
 
     def step(_, centres):
         cf, cxy = centres
@@ -96,7 +96,7 @@ def allocate_prototypes(query_feat: jnp.ndarray, prototypes: jnp.ndarray, valid:
     cos = F.cosine_similarity(eps=1e-7); guide = [Fq ; prototype of the argmax cosine] (first index on
     ties, like torch); prob = sum of the valid cosines (a sum, not a mean: range [-P, P]).
     """
-    fq = query_feat.astype(jnp.float32)
+    fq = query_feat.astype(geometry_dtype(query_feat.dtype))
     cos = jnp.einsum("bhwc,bpc->bhwp", unit(fq), unit(prototypes), precision="highest")
     prob = jnp.sum(jnp.where(valid[:, None, None, :], cos, 0.0), -1, keepdims=True)
     best = jnp.argmax(jnp.where(valid[:, None, None, :], cos, -jnp.inf), -1)  # (B, h, w)
@@ -160,7 +160,7 @@ class ASGNet(nn.Module):
         check_episode(None, supports, support_masks, seeds, self.max_sp)
         b, k, h, w, _ = supports.shape
         feat = self._features(supports.reshape(b * k, h, w, 3), train)
-        feat = jax.lax.stop_gradient(feat).astype(jnp.float32)
+        feat = jax.lax.stop_gradient(feat).astype(geometry_dtype(feat.dtype))
         mask = support_mask_on_grid(support_masks.reshape(b * k, h, w), feat.shape[1:3])
         n_iter = self.train_iter if train else self.eval_iter
         protos, valid = jax.vmap(lambda f, m, s: cluster_shot(f, m, s, n_iter))(

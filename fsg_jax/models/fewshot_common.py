@@ -7,8 +7,9 @@
   is meant to be `nn.share_scope`-d into the model so that those names sit at the top of the tree.
 * input validation with errors that name the argument.
 
-Geometry (cosine similarities, clustering distances, priors) is computed in float32 even when the
-convolutions run in bfloat16: bfloat16 distances/argmaxes are not meaningful.
+Geometry (cosine similarities, clustering distances, priors) is computed in `geometry_dtype(dtype)`, at
+least float32, even when the convolutions run in bfloat16: bfloat16 distances/argmaxes are not meaningful.
+(float64, under `jax.enable_x64`, is kept: the tests use it to pin the semantics free of rounding.)
 """
 
 from __future__ import annotations
@@ -27,6 +28,11 @@ IMAGENET_MEAN_255 = np.array([0.485, 0.456, 0.406], np.float32) * 255.0
 IMAGENET_STD_255 = np.array([0.229, 0.224, 0.225], np.float32) * 255.0
 COSINE_EPS = 1e-7
 GAP_EPS = 5e-4
+
+
+def geometry_dtype(dtype) -> jnp.dtype:
+    """float32 for bfloat16/float16/float32, float64 for float64."""
+    return jnp.promote_types(dtype, jnp.float32)
 
 
 def normalize_rgb(rgb_0_255: jnp.ndarray) -> jnp.ndarray:
@@ -80,7 +86,7 @@ def support_mask_on_grid(support_masks: jnp.ndarray, size: tuple[int, int]) -> j
 
 def masked_average_pool(feat: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
     """`Weighted_GAP`: (N, h, w, C), (N, h, w) -> (N, C) = sum(f * m) / (sum(m) + 0.0005)."""
-    feat = feat.astype(jnp.float32)
+    feat = feat.astype(geometry_dtype(feat.dtype))
     num = jnp.einsum("nhwc,nhw->nc", feat, mask, precision="highest")
     return num / (jnp.sum(mask, axis=(1, 2))[:, None] + GAP_EPS)
 
@@ -155,7 +161,7 @@ class FEM(nn.Module):
 
 def upsample_logits(logits: jnp.ndarray, size: tuple[int, int]) -> jnp.ndarray:
     """Logits to the query size (align_corners=True, zoom 8: h = (H - 1) / 8 * 8 + 1 = H), float32."""
-    return resize_bilinear(logits.astype(jnp.float32), size, align_corners=True)
+    return resize_bilinear(logits.astype(geometry_dtype(logits.dtype)), size, align_corners=True)
 
 
 def down_project(module: nn.Module, dropout: nn.Module, l2: jnp.ndarray, l3: jnp.ndarray, *, relu: bool,

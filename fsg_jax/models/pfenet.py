@@ -22,7 +22,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from fsg_jax.models.fewshot_common import (COSINE_EPS, FEM, check_episode, down_project, masked_average_pool,
+from fsg_jax.models.fewshot_common import (COSINE_EPS, FEM, check_episode, down_project, geometry_dtype, masked_average_pool,
                                            support_mask_on_grid, upsample_logits)
 from fsg_jax.models.resnet import ResNet, conv
 
@@ -31,8 +31,9 @@ def prior_mask(query_l4: jnp.ndarray, support_l4: jnp.ndarray) -> jnp.ndarray:
     """Training-free prior of one shot: (B, h, w, C) query layer4, (B, h, w, C) masked support layer4
     -> (B, h, w, 1) in [0, 1]: max_s <s, q> / (|s| |q| + 1e-7), then (p - min) / (max - min + 1e-7)."""
     b, h, w, c = query_l4.shape
-    q = query_l4.reshape(b, h * w, c).astype(jnp.float32)
-    s = support_l4.reshape(b, -1, c).astype(jnp.float32)
+    gd = geometry_dtype(query_l4.dtype)
+    q = query_l4.reshape(b, h * w, c).astype(gd)
+    s = support_l4.reshape(b, -1, c).astype(gd)
     qn = jnp.sqrt(jnp.sum(q * q, -1))
     sn = jnp.sqrt(jnp.sum(s * s, -1))
     sim = jnp.einsum("bsc,bqc->bsq", s, q, precision="highest") / (sn[:, :, None] * qn[:, None, :] + COSINE_EPS)

@@ -33,7 +33,7 @@ from fsg_jax.models.pfenet import PFENet, shot_priors
 def split_prototypes(feat: jnp.ndarray, mask: jnp.ndarray, pred: jnp.ndarray):
     """SA_Weighted_GAP: (N, h, w, C), grid mask (N, h, w), prediction (N, h, w) in {0, 1} ->
     (covered, missed) vectors (N, C); only pixels with mask != 0 count (pred + mask == 2 / == 1)."""
-    s = pred.astype(jnp.float32) + mask
+    s = pred.astype(mask.dtype) + mask
     inside = mask != 0
     covered = ((s == 2) & inside).astype(jnp.float32)
     missed = ((s == 1) & inside).astype(jnp.float32)
@@ -50,8 +50,8 @@ def two_class_iou(pred: jnp.ndarray, label: jnp.ndarray) -> jnp.ndarray:
     for c in (0, 1):
         p = (pred == c) & keep
         t = (label == c) & keep
-        inter = jnp.sum(p & t, axis=(1, 2)).astype(jnp.float32)
-        union = jnp.sum(p | t, axis=(1, 2)).astype(jnp.float32)
+        inter = jnp.sum(p & t, axis=(1, 2)).astype(jnp.result_type(float))
+        union = jnp.sum(p | t, axis=(1, 2)).astype(jnp.result_type(float))
         present.append(union > 0)
         ious.append(jnp.where(union > 0, inter / jnp.maximum(union, 1.0), 0.0))
     n = jnp.maximum(present[0].astype(jnp.float32) + present[1].astype(jnp.float32), 1.0)
@@ -89,7 +89,7 @@ class SCLPFENet(PFENet):
                 "support_layer4": l4.reshape((b, k) + l4.shape[1:])}
         size = (hh, ww)
         if k == 1:
-            code["weights"] = jnp.ones((b, 1), jnp.float32)
+            code["weights"] = jnp.ones((b, 1), v.dtype)
         else:
             code["weights"] = self._cross_guided_weights(fs, pyr1, code["v_pri"], code["v_aux"],
                                                          support_masks, size, train)
