@@ -1,0 +1,71 @@
+"""Exact PyTorch-semantics resampling helpers (fsg_jax/models/layers.py)."""
+
+import numpy as np
+import pytest
+
+from fsg_jax.models.layers import (adaptive_avg_pool, adaptive_pool_matrix, bilinear_matrix, resize_bilinear,
+                                   resize_nearest)
+
+
+def test_bilinear_matrix_hand_values():
+    # align_corners=True, 2 -> 3: src = 0, 0.5, 1
+    np.testing.assert_allclose(bilinear_matrix(2, 3, True), [[1, 0], [0.5, 0.5], [0, 1]])
+    # align_corners=False, 2 -> 4: src = (i + 0.5) / 2 - 0.5 = -0.25 (clamped to 0), 0.25, 0.75, 1.25 (edge)
+    np.testing.assert_allclose(bilinear_matrix(2, 4, False), [[1, 0], [0.75, 0.25], [0.25, 0.75], [0, 1]])
+    # 473 -> 60 with align_corners=True is exactly every 8th pixel (what makes ASGNet's mask binary)
+    m = bilinear_matrix(473, 60, True)
+    assert np.array_equal(np.argmax(m, 1), np.arange(60) * 8) and np.array_equal(m.max(1), np.ones(60))
+    assert bilinear_matrix(5, 1, True).tolist() == [[1, 0, 0, 0, 0]]
+
+
+def test_adaptive_pool_hand_values():
+    # 5 -> 3 bins [0, 2), [1, 4), [3, 5): overlapping, like PyTorch
+    np.testing.assert_allclose(adaptive_pool_matrix(5, 3), [[.5, .5, 0, 0, 0], [0, 1 / 3, 1 / 3, 1 / 3, 0],
+                                                            [0, 0, 0, .5, .5]], rtol=1e-6)
+    # 60 -> 8: windows of 8 with stride 7.5
+    m = adaptive_pool_matrix(60, 8)
+    assert [(r > 0).sum() for r in m] == [8] * 8 and np.nonzero(m[1])[0][0] == 7
+
+
+def test_against_torch():
+    torch = pytest.importorskip("torch")
+    F = torch.nn.functional
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2, 13, 11, 3)).astype(np.float32)
+    xt = torch.from_numpy(x).permute(0, 3, 1, 2)
+    to_nhwc = lambda t: t.permute(0, 2, 3, 1).numpy()
+    for size in [(25, 21), (4, 3), (13, 11), (1, 1), (7, 30)]:
+        for ac in (True, False):
+            want = to_nhwc(F.interpolate(xt, size=size, mode="bilinear", align_corners=ac))
+            np.testing.assert_allclose(np.asarray(resize_bilinear(x, size, ac)), want, atol=2e-6, rtol=1e-5)
+        want = to_nhwc(F.interpolate(xt, size=size, mode="nearest"))
+        np.testing.assert_array_equal(np.asarray(resize_nearest(x, size)), want)
+    for size in [(1, 1), (6, 5), (4, 8), (13, 11), (2, 3)]:
+        want = to_nhwc(torch.nn.AdaptiveAvgPool2d(size)(xt))
+        np.testing.assert_allclose(np.asarray(adaptive_avg_pool(x, size)), want, atol=2e-6, rtol=1e-5)
+    # The FEM's bins at FSG-Net's 91 x 91 features. PyTorch computes source coordinates in float32
+    # (scale = float32((in - 1) / (out - 1)), src = float32(scale * i)); `bilinear_matrix` uses float64,
+    # so its weights differ from torch's by up to ~6e-6 here (measured), hence the looser tolerance.
+    y = rng.normal(size=(1, 91, 91, 2)).astype(np.float32)
+    yt = torch.from_numpy(y).permute(0, 3, 1, 2)
+    for b in (45, 22, 11):
+        np.testing.assert_allclose(np.asarray(adaptive_avg_pool(y, (b, b))),
+                                   to_nhwc(torch.nn.AdaptiveAvgPool2d(b)(yt)), atol=2e-6)
+        np.testing.assert_allclose(np.asarray(resize_bilinear(y[..., :1], (b, b), True)),
+                                   to_nhwc(F.interpolate(yt[:, :1], size=(b, b), mode="bilinear", align_corners=True)),
+                                   atol=5e-5)
+
+
+def test_bilinear_weights_close_to_torch_float32_coordinates():
+    torch = pytest.importorskip("torch")
+    for n_in, n_out in [(91, 45), (91, 22), (45, 91), (60, 8), (721, 91)]:
+        eye = torch.eye(n_in).reshape(n_in, 1, n_in, 1).expand(n_in, 1, n_in, 2).contiguous()
+        got = torch.nn.functional.interpolate(eye, size=(n_out, 2), mode="bilinear", align_corners=True)
+        np.testing.assert_allclose(bilinear_matrix(n_in, n_out, True), got[:, 0, :, 0].T.numpy(), atol=1e-5)
+
+
+def test_size_errors():
+    with pytest.raises(ValueError, match="sizes must be >= 1"):
+        bilinear_matrix(0, 3, True)
+    with pytest.raises(ValueError, match="sizes must be >= 1"):
+        adaptive_pool_matrix(4, 0)
