@@ -14,6 +14,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "convert": ("fsg_jax.data.convert", "convert a GraspNet-format root into the offline array_record dataset"),
     "inspect": ("fsg_jax.data.inspect", "print an offline dataset's splits and classes and draw one frame"),
+    "synth": ("fsg_jax.data.synthetic", "write a synthetic GraspNet-format dataset (pybullet clutter, rendered RGB-D, grasp labels)"),
 }
 
 
