@@ -48,7 +48,6 @@ MU_GRID = np.round(np.arange(1, 11) / 10.0, 1).astype(np.float32)
 # probe lines of the collision test (gripper frame): x levels cover palm and fingers, z levels the jaw height
 PROBE_X = np.round(np.arange(-DEPTH_BASE - FINGER_WIDTH, DEPTHS[-1] + 1e-9, 0.01), 4)
 PROBE_Z = np.array([-FINGER_HEIGHT / 2, 0.0, FINGER_HEIGHT / 2])
-_PARALLEL_EPS = 1e-7
 # a box (gripper frame) holding the whole gripper at any width and depth: centre and half extents
 _GRIPPER_BOX_CENTRE = np.array([(DEPTHS[-1] - DEPTH_BASE - FINGER_WIDTH) / 2, 0.0, 0.0])
 _GRIPPER_BOX_HALF = np.array([(DEPTHS[-1] + DEPTH_BASE + FINGER_WIDTH) / 2, MAX_WIDTH_M / 2 + FINGER_WIDTH, FINGER_HEIGHT / 2])
@@ -127,26 +126,24 @@ def grasp_frames() -> np.ndarray:
     return viewpoint_params_to_matrix(approach, angles).reshape(NUM_VIEWS, NUM_ANGLES, 3, 3)
 
 
-def chord_bounds(n_dot_origin: np.ndarray, n_dot_dir: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def chord_bounds(n_dot_origin: np.ndarray, n_dot_dir: np.ndarray, faces: bool = True):
     """Interval [lo, hi] of line parameters s inside a polytope, lines ``o + s u``; arrays broadcast, last axis = faces.
 
-    ``n_dot_origin`` = n_f . o - b_f, ``n_dot_dir`` = n_f . u. Returns lo, hi and the faces that bound them
-    (the entry / exit faces); the line misses where lo >= hi.
+    ``n_dot_origin`` = n_f . o - b_f, ``n_dot_dir`` = n_f . u. Returns lo, hi and, with `faces`, the faces
+    that bound them (entry / exit); the line misses where lo >= hi. A line parallel to a face plane is
+    handled by IEEE arithmetic: outside that plane its bound is -inf (upper) and the chord is empty.
     """
-    nd = np.broadcast_to(n_dot_dir, np.broadcast_shapes(n_dot_origin.shape, n_dot_dir.shape))
-    no = np.broadcast_to(n_dot_origin, nd.shape)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = -no / nd
-    parallel = np.abs(nd) < _PARALLEL_EPS
-    lower = np.where(nd < -_PARALLEL_EPS, s, -np.inf)
-    upper = np.where(nd > _PARALLEL_EPS, s, np.inf)
-    # a line parallel to a face plane and outside it misses the polytope entirely
-    outside = (parallel & (no > 0)).any(axis=-1)
+    nd = np.where(n_dot_dir == 0, np.asarray(1e-30, n_dot_dir.dtype), n_dot_dir)
+    s = -n_dot_origin / nd
+    positive = np.broadcast_to(nd > 0, s.shape)
+    upper = np.where(positive, s, np.inf)
+    lower = np.where(positive, -np.inf, s)
+    if not faces:
+        return lower.max(axis=-1), upper.min(axis=-1)
     f_lo = lower.argmax(axis=-1)
     f_hi = upper.argmin(axis=-1)
     lo = np.take_along_axis(lower, f_lo[..., None], -1)[..., 0]
     hi = np.take_along_axis(upper, f_hi[..., None], -1)[..., 0]
-    lo = np.where(outside, np.inf, lo)
     return lo, hi, f_lo, f_hi
 
 
@@ -200,7 +197,7 @@ def gripper_hits_polytope(poly: ConvexPolytope, point: np.ndarray, rot: np.ndarr
     origins, direction = _probe_lines(point.astype(np.float32), rot.astype(np.float32))
     no = origins @ normals.T - offsets  # (G, X, Z, F)
     nd = (direction @ normals.T)[:, None, None, :]
-    lo, hi, _, _ = chord_bounds(no, nd)  # (G, X, Z)
+    lo, hi = chord_bounds(no, nd, faces=False)  # (G, X, Z)
     hit_any = lo < hi
     half = widths[:, None, None, :].astype(np.float32) / 2  # (G, 1, 1, D)
     lo_, hi_, hit = lo[..., None], hi[..., None], hit_any[..., None]
