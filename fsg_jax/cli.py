@@ -16,6 +16,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("fsg_jax.data.inspect", "print an offline dataset's splits and classes and draw one frame"),
     "import-weights": ("fsg_jax.models.import_cli", "convert an upstream PyTorch checkpoint into an orbax checkpoint"),
     "synth": ("fsg_jax.data.synthetic", "write a synthetic GraspNet-format dataset (pybullet clutter, rendered RGB-D, grasp labels)"),
+    "train": ("fsg_jax.train.cli", "train one stage of FSG-Net from an experiments/*.py config"),
+    "plot": ("fsg_jax.train.plot", "draw a work dir's training curves (metrics.jsonl) to a PNG"),
 }
 
 
@@ -32,11 +34,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
     module = importlib.import_module(args._module)
+    # `fsg-jax train` takes ml_collections-style `--config.key=value` overrides; nothing else takes extras.
+    if extra and not (getattr(module, "ACCEPTS_CONFIG_OVERRIDES", False)
+                      and all(e.startswith("--config.") for e in extra)):
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    args.overrides = extra
     try:
         return int(module.run(args) or 0)
-    except (FileNotFoundError, ValueError) as err:  # our documented input errors: one clear line, no trace
+    except (FileNotFoundError, ValueError, FloatingPointError) as err:  # our documented input errors: one clear line, no trace
         print(f"fsg-jax {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -1,0 +1,31 @@
+"""Quality module (stage 4): smooth L1 vs the blurred 1/0.25/0 target; backbone and FSS (fold 3) frozen.
+
+Trains on the classes the fold-3 FSS fine-tune never saw (everything but folds 0-2).
+
+Launch (paper setting, GraspNet offline dataset at data.path)::
+
+    fsg-jax train --config experiments/quality.py --workdir runs/quality --config.data.path=/data/graspnet_offline
+
+Quick (synthetic dataset, CPU, minutes)::
+
+    fsg-jax train --config experiments/quality.py:quick --workdir runs/quality_quick
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import parse_arg  # noqa: E402
+
+from fsg_jax.train.config import base_config  # noqa: E402
+
+
+def get_config(arg=None):
+    variant, _ = parse_arg(arg)
+    config = base_config("quality", variant)
+    suffix = '_quick' if variant == 'quick' else ''
+    config.init.backbone = 'runs/backbone' + suffix
+    config.init.fss = 'runs/fss_fold3' + suffix
+    return config

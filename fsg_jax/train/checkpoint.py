@@ -1,0 +1,130 @@
+"""Orbax checkpoints of a stage's work dir: ``params`` / ``opt_state`` / ``meta`` items.
+
+Work-dir layout::
+
+    W/config.json          the resolved config
+    W/metrics.jsonl        one JSON object per logged step / validation
+    W/ckpt/<step>/{params,opt_state,meta}   the latest `max_to_keep` checkpoints (resume)
+    W/best/<step>/{params,meta}             the best checkpoint on validation (what later stages load)
+
+``params`` holds every variable of the stage's modules, trainable and frozen, as
+``{module: {'params': ..., 'batch_stats': ...}}`` (empty sub-trees dropped: orbax cannot store them), so a
+checkpoint is self-contained. ``opt_state`` holds the optimizer state's leaves as {'000000': leaf, ...}
+(rebuilt on restore with the treedef of a fresh `tx.init`). ``meta`` is JSON: step, stage, model config,
+best validation value.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import numpy as np
+
+ITEMS = ("params", "opt_state", "meta")
+
+
+def prune_empty(tree):
+    if isinstance(tree, dict):
+        out = {k: prune_empty(v) for k, v in tree.items()}
+        return {k: v for k, v in out.items() if not (isinstance(v, dict) and not v)}
+    return tree
+
+
+def manager(directory: str, max_to_keep: int | None, items=ITEMS):
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(os.path.abspath(directory), options=options, item_names=items)
+
+
+def opt_leaves(opt_state) -> dict:
+    return {f"{i:06d}": leaf for i, leaf in enumerate(jax.tree.leaves(opt_state))}
+
+
+def save(mngr, step: int, variables: dict, meta: dict, opt_state=None) -> None:
+    import orbax.checkpoint as ocp
+
+    args = {"params": ocp.args.StandardSave(prune_empty(variables)), "meta": ocp.args.JsonSave(meta)}
+    if opt_state is not None:
+        args["opt_state"] = ocp.args.StandardSave(opt_leaves(opt_state))
+    mngr.save(int(step), args=ocp.args.Composite(**args), force=True)
+    mngr.wait_until_finished()
+
+
+def restore(mngr, step: int | None = None, with_opt: bool = True) -> dict:
+    """{'step', 'params', 'meta'[, 'opt_state' leaves dict]} of `step` (default: the latest), as saved."""
+    import orbax.checkpoint as ocp
+
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"{mngr.directory} holds no checkpoint")
+    args = {"params": ocp.args.StandardRestore(), "meta": ocp.args.JsonRestore()}
+    if with_opt:
+        args["opt_state"] = ocp.args.StandardRestore()
+    r = mngr.restore(step, args=ocp.args.Composite(**args))
+    out = {"step": int(step), "params": jax.tree.map(np.asarray, dict(r["params"])), "meta": dict(r["meta"])}
+    if with_opt:
+        out["opt_state"] = dict(r["opt_state"])
+    return out
+
+
+def rebuild_opt_state(template, leaves: dict):
+    flat, treedef = jax.tree.flatten(template)
+    if len(flat) != len(leaves):
+        raise ValueError(f"optimizer state in the checkpoint has {len(leaves)} leaves, this config's optimizer "
+                         f"{len(flat)} - was it written with another optimizer or stage?")
+    new = [np.asarray(leaves[f"{i:06d}"]) for i in range(len(flat))]
+    for i, (a, b) in enumerate(zip(flat, new)):
+        if np.shape(a) != np.shape(b):
+            raise ValueError(f"optimizer state leaf {i}: checkpoint shape {np.shape(b)} != {np.shape(a)}")
+    return jax.tree.unflatten(treedef, new)
+
+
+def find_module_checkpoint(path: str) -> tuple[str, Any]:
+    """Where a stage work dir (best/ then ckpt/) or a bare orbax variables directory keeps its params."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path} (init checkpoint / work dir) does not exist - train that stage first or "
+                                f"fix config.init")
+    for sub in ("best", "ckpt"):
+        d = os.path.join(path, sub)
+        if os.path.isdir(d):
+            m = manager(d, None)
+            if m.latest_step() is not None:
+                return "workdir", m
+    return "variables", path
+
+
+def load_module_variables(path: str, module: str) -> tuple[dict, dict]:
+    """(variables of `module`, meta) from an earlier stage's work dir or an `import-weights` directory."""
+    kind, where = find_module_checkpoint(path)
+    if kind == "workdir":
+        r = restore(where, with_opt=False)
+        if module not in r["params"]:
+            raise ValueError(f"{path}: its checkpoint holds modules {sorted(r['params'])}, not {module!r} "
+                             f"(stage {r['meta'].get('stage')!r})")
+        return r["params"][module], r["meta"]
+    import orbax.checkpoint as ocp
+
+    try:
+        tree = dict(ocp.StandardCheckpointer().restore(os.path.abspath(where)))
+    except Exception as err:  # noqa: BLE001 - orbax raises many types; say what was expected
+        raise FileNotFoundError(f"{path} is neither a stage work dir (with best/ or ckpt/) nor an orbax variables "
+                                f"checkpoint: {err}") from err
+    return jax.tree.map(np.asarray, tree), {}
+
+
+def check_same_tree(expected: dict, got: dict, what: str) -> None:
+    """Raise a clear error when `got` (restored) does not have `expected`'s paths and shapes."""
+    from flax import traverse_util
+
+    fe = {"/".join(p): np.shape(v) for p, v in traverse_util.flatten_dict(prune_empty(expected)).items()}
+    fg = {"/".join(p): np.shape(v) for p, v in traverse_util.flatten_dict(prune_empty(got)).items()}
+    missing, extra = sorted(set(fe) - set(fg)), sorted(set(fg) - set(fe))
+    shapes = [f"{k}: {fg[k]} != {fe[k]}" for k in sorted(set(fe) & set(fg)) if fe[k] != fg[k]]
+    if missing or extra or shapes:
+        detail = "; ".join(filter(None, [f"missing {missing[:3]}" if missing else "",
+                                         f"unexpected {extra[:3]}" if extra else "",
+                                         f"shapes {shapes[:3]}" if shapes else ""]))
+        raise ValueError(f"{what} does not match this config's model (a checkpoint of another model?): {detail}")

@@ -1,0 +1,30 @@
+"""`fsg-jax train --config experiments/X.py[:arg] --workdir W [--config.key=value ...]`.
+
+Runs one stage (the config's `stage`). Running the same command again resumes from W/ckpt; a stage's
+earlier-stage weights come from `config.init.<module>` (work dirs of those stages).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+ACCEPTS_CONFIG_OVERRIDES = True  # fsg_jax.cli passes the --config.key=value items as args.overrides
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="experiment config file, optionally with :arg (e.g. :quick)")
+    parser.add_argument("--workdir", required=True, help="work dir: checkpoints, metrics.jsonl, config.json")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from fsg_jax.train.config import load_config
+
+    config = load_config(args.config, getattr(args, "overrides", []))
+    from fsg_jax.train.trainer import train
+
+    out = train(config, args.workdir, progress=not args.no_progress)
+    last = ", ".join(f"{k} {v:.4g}" for k, v in out["last_metrics"].items())
+    val = ", ".join(f"{k} {v:.4g}" for k, v in out["val"].items())
+    print(f"{config.stage}: step {out['step']}: train {last}" + (f"; val {val}" if val else ""))
+    return 0

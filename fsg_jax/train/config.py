@@ -1,0 +1,112 @@
+"""Experiment configs: the shared defaults `base_config(stage, variant)` and `load_config('file.py:arg')`.
+
+Keys (all overridable with ``--config.key=value``):
+
+  stage                          fss | backbone | angle | width | quality | joint
+  seed                           data order, augmentation, init and dropout all derive from it
+  data.path                      offline dataset folder (`fsg-jax convert --out`)
+  data.train_split / val_split   'train' / 'test_seen' (SPEC §3.5)
+  data.image_size / crop_size    model input side / query crop side before the resize (None = min(H, W))
+  data.shots, data.max_sp        5 supports, 5 ASGNet seeds per support
+  data.folds, data.fold          few-shot folds (Table I by default) and the held-out fold of the fss stage
+  data.classes / exclude_classes extra class rules on top of the stage's (None / [])
+  data.min_support_frames        None = `shots` distinct frames; smaller allows repeats on tiny datasets
+  data.augment, depth_span_mm    training augmentation on/off, depth translation span
+  data.workers, data.prefetch    loader threads and batches in flight
+  model.fss_name                 asgnet | pfenet | scl | prototype_fss
+  model.<module>                 overrides of `fsg_jax.models.build(module, **overrides)`
+  optimizer.name/lr/weight_decay/momentum/schedule/power/decoupled
+  loss.aux_weight, loss.angle_weights, loss.width_weights, loss.background_bins
+  train.num_steps, batch_size, log_every, val_every, val_steps, ckpt_every, max_to_keep
+  train.trainable                modules to train (default: the stage's), train.freeze (extra regexes)
+  train.data_parallel            shard the batch over the local devices
+  init.<module>                  an earlier stage's work dir (or an import-weights dir) to load that module from
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import os
+
+import ml_collections
+
+from fsg_jax.data.episodes import TABLE_I_FOLDS
+
+# Quick (synthetic, CPU) defaults: `fsg-jax synth --classes 12` has seen classes 0..8; four small folds.
+QUICK_FOLDS = ((0, 1), (2, 3), (4, 5), (6, 7, 8))
+QUICK_DATA = "synthetic_out"  # the offline dataset of `make quick-data` (fsg-jax synth + convert)
+
+
+def base_config(stage: str, variant: str | None = None) -> ml_collections.ConfigDict:
+    quick = variant == "quick"
+    c = ml_collections.ConfigDict(type_safe=False)
+    c.stage = stage
+    c.seed = 0
+    c.data = dict(path=QUICK_DATA if quick else "graspnet_offline", train_split="train", val_split="test_seen",
+                  image_size=65 if quick else 721, crop_size=None if quick else 721, shots=5, max_sp=5,
+                  folds=[list(f) for f in (QUICK_FOLDS if quick else TABLE_I_FOLDS)], fold=3 if stage == "quality" else 0,
+                  classes=None, exclude_classes=[], min_support_frames=None, augment=True,
+                  depth_span_mm=50 if quick else 400, workers=2 if quick else 4, prefetch=2, toy=False,
+                  toy_shape=[48, 64])
+    c.model = dict(fss_name="asgnet",
+                   fss=dict(layers=[1, 1, 1, 1], width=8, stem_width=8, reduce_dim=16, build_layer4=False) if quick else {},
+                   backbone=dict(filters=[4, 8, 8, 16, 16], internal_size=64) if quick else {},
+                   angle=dict(filters=[8, 8, 16, 16, 16]) if quick else {},
+                   width=dict(filters=[8, 8, 16, 16, 16]) if quick else {},
+                   quality=dict(filters=[4, 4, 4], internal_size=64) if quick else {})
+    if stage == "fss":  # ASGNet recipe: SGD momentum 0.9, wd 1e-4, poly 0.9, effective lr 10 x 0.005
+        c.optimizer = dict(name="sgd", lr=0.05 if not quick else 0.01, momentum=0.9, weight_decay=1e-4,
+                           schedule="poly", power=0.9, decoupled=False)
+    else:  # upstream grasp stages: Adam lr 1e-4, weight decay 1e-5 (coupled L2, as torch.optim.Adam)
+        c.optimizer = dict(name="adam", lr=1e-3 if quick else 1e-4, momentum=0.0, weight_decay=1e-5,
+                           schedule="constant", power=0.9, decoupled=False)
+    c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False)
+    c.train = dict(num_steps=30 if quick else 200_000, batch_size=4 if not (quick and stage == "fss") else 4,
+                   log_every=1 if quick else 50, val_every=10 if quick else 2000, val_steps=2 if quick else 200,
+                   ckpt_every=10 if quick else 2000, max_to_keep=2, trainable=None, freeze=[], data_parallel=True)
+    c.init = {}
+    return c
+
+
+def parse_value(text: str):
+    """A Python literal if it parses as one ('3', '1e-4', '[1, 2]', 'None', 'True'), else the string."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def apply_override(config: ml_collections.ConfigDict, key: str, value) -> None:
+    parts = key.split(".")
+    node = config
+    for p in parts[:-1]:
+        if p not in node:
+            raise ValueError(f"--config.{key}: no key {p!r} (known: {sorted(node.keys())})")
+        node = node[p]
+    leaf = parts[-1]
+    if leaf not in node and not (parts[0] == "init" or parts[:2] == ["model", parts[1]] and len(parts) > 2):
+        raise ValueError(f"--config.{key}: no key {leaf!r} (known: {sorted(node.keys())})")
+    node[leaf] = value
+
+
+def load_config(spec: str, overrides: list[str] = ()) -> ml_collections.ConfigDict:
+    """`path/to/file.py[:arg]` -> the file's get_config(arg), then `--config.key=value` overrides."""
+    path, _, arg = spec.partition(":")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} (experiment config) does not exist")
+    mod_spec = importlib.util.spec_from_file_location(f"_fsg_config_{abs(hash(path))}", path)
+    module = importlib.util.module_from_spec(mod_spec)
+    mod_spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise ValueError(f"{path} has no get_config(arg)")
+    config = module.get_config(arg or None)
+    for item in overrides:
+        if not item.startswith("--config.") or "=" not in item:
+            raise ValueError(f"override {item!r} must look like --config.key=value")
+        key, _, value = item[len("--config."):].partition("=")
+        apply_override(config, key, parse_value(value))
+    from fsg_jax.train.stages import get_stage
+
+    get_stage(config.stage)  # unknown stage -> clear error before anything is built
+    return config

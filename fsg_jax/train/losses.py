@@ -1,0 +1,85 @@
+"""Training losses of the five FSG-Net stages (JAX). Logits are channels-last (..., C).
+
+* few-shot fine-tune: CE with ignore label 255 (mean over non-ignored pixels) + `aux_weight` x the mean
+  of the auxiliary classifiers' CE (ASGNet / PFENet recipe);
+* backbone: unweighted 2-class CE on the "any grasp patch" target (owner > 0), mean over pixels;
+* angle / width: weighted CE with PyTorch's normalisation, sum_i w[y_i] nll_i / sum_i w[y_i]
+  (`F.cross_entropy(weight=w)`), on grasp pixels only by default. Upstream computes it over every pixel,
+  background labelled as angle bin 9 / width bin 0 and down-weighted by w[9] = 0.2 / w[0] = 0.1: that mixes
+  "no grasp" with real grasps in those bins. `background_bin` reproduces it;
+* quality: smooth L1 (beta 1) = `optax.huber_loss(delta=1)`, mean over pixels, on the blurred 1 / 0.25 / 0
+  target.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import optax
+
+IGNORE_LABEL = 255
+# upstream train.py weights (angle: 1 everywhere but the background bin 9; width: its 16-class list)
+UPSTREAM_ANGLE_WEIGHTS = tuple(0.2 if b == 9 else 1.0 for b in range(18))
+UPSTREAM_WIDTH_WEIGHTS_16 = (0.1, 2, 2, 2, 2, 2, 2, 1.5, 1, 1, 1, 1, 0.8, 0.8, 0.8, 0.3)
+
+
+def _nll(logits: jnp.ndarray, labels: jnp.ndarray) -> jnp.ndarray:
+    logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
+    safe = jnp.clip(labels, 0, logits.shape[-1] - 1).astype(jnp.int32)
+    return -jnp.take_along_axis(logp, safe[..., None], axis=-1)[..., 0]
+
+
+def weighted_cross_entropy(logits: jnp.ndarray, labels: jnp.ndarray, weights: Sequence[float] | jnp.ndarray | None = None,
+                           mask: jnp.ndarray | None = None, ignore_label: int | None = IGNORE_LABEL) -> jnp.ndarray:
+    """PyTorch `F.cross_entropy(logits, labels, weight, ignore_index)`: sum w[y] nll / sum w[y] over counted pixels.
+
+    `mask` (same shape as labels, bool) restricts the pixels counted; labels == `ignore_label` never count.
+    With no weights this is the mean nll over counted pixels. No counted pixel gives 0 (not NaN).
+    """
+    counted = jnp.ones(labels.shape, bool) if mask is None else mask.astype(bool)
+    if ignore_label is not None:
+        counted = counted & (labels != ignore_label)
+    if weights is None:
+        w = jnp.ones(labels.shape, jnp.float32)
+    else:
+        wv = jnp.asarray(weights, jnp.float32)
+        w = wv[jnp.clip(labels, 0, wv.shape[0] - 1).astype(jnp.int32)]
+    w = jnp.where(counted, w, 0.0)
+    return jnp.sum(w * _nll(logits, labels)) / jnp.maximum(jnp.sum(w), 1e-12)
+
+
+def fss_loss(logits: jnp.ndarray, labels: jnp.ndarray, aux_logits: Sequence[jnp.ndarray] = (),
+             aux_weight: float = 1.0) -> tuple[jnp.ndarray, dict]:
+    """Main CE (ignore 255) + aux_weight x mean of the auxiliary CEs. labels (B,H,W) in {0, 1, 255}."""
+    main = weighted_cross_entropy(logits, labels)
+    metrics = {"ce": main}
+    total = main
+    if aux_logits:
+        aux = sum(weighted_cross_entropy(a, labels) for a in aux_logits) / len(aux_logits)
+        metrics["aux_ce"] = aux
+        total = main + aux_weight * aux
+    return total, metrics
+
+
+def backbone_loss(logits: jnp.ndarray, grasp: jnp.ndarray) -> jnp.ndarray:
+    """2-class CE on the union of grasp patches (grasp = owner > 0), mean over every pixel."""
+    return weighted_cross_entropy(logits, (grasp > 0).astype(jnp.int32), ignore_label=None)
+
+
+def bins_loss(logits: jnp.ndarray, bins: jnp.ndarray, grasp: jnp.ndarray, weights=None,
+              background_bin: int | None = None) -> jnp.ndarray:
+    """Angle / width CE. Default: grasp pixels only. `background_bin=b`: upstream, every pixel counts and
+    background pixels are labelled bin b (angle 9, width 0) — pass upstream's weights with it."""
+    if background_bin is None:
+        return weighted_cross_entropy(logits, bins.astype(jnp.int32), weights, mask=grasp > 0, ignore_label=None)
+    labels = jnp.where(grasp > 0, bins.astype(jnp.int32), background_bin)
+    return weighted_cross_entropy(logits, labels, weights, ignore_label=None)
+
+
+def quality_loss(pred: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:
+    """Smooth L1 with beta 1 (`F.smooth_l1_loss`), mean. pred (B,H,W,1) or (B,H,W); target (B,H,W)."""
+    if pred.ndim == target.ndim + 1:
+        pred = pred[..., 0]
+    return jnp.mean(optax.huber_loss(pred.astype(jnp.float32), target.astype(jnp.float32), delta=1.0))

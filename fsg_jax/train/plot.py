@@ -1,0 +1,51 @@
+"""`fsg-jax plot W [--out PNG]`: training curves of a work dir (its metrics.jsonl) drawn to a PNG."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("workdir", nargs="+", help="work dir(s) with a metrics.jsonl")
+    parser.add_argument("--out", default=None, help="PNG path (default: W/curves.png of the first work dir)")
+
+
+def read_metrics(workdir: str) -> list[dict]:
+    path = os.path.join(workdir, "metrics.jsonl")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} (training metrics) does not exist - has `fsg-jax train` run in {workdir}?")
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def plot_curves(workdirs: list[str], out: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for w in workdirs:
+        rows = read_metrics(w)
+        name = os.path.basename(os.path.normpath(w))
+        for split, style in (("train", "-"), ("val", "o--")):
+            pts = [(r["step"], r["loss"]) for r in rows if r["split"] == split and "loss" in r]
+            if pts:
+                ax.plot(*zip(*pts), style, label=f"{name} {split}", markersize=4)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    out = args.out or os.path.join(args.workdir[0], "curves.png")
+    print(plot_curves(args.workdir, out))
+    return 0

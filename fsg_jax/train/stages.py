@@ -1,0 +1,142 @@
+"""The training stages of FSG-Net (SPEC §5), each a forward pass + loss over the sub-trees it needs.
+
+| stage    | sub-trees                    | trains (default) | frozen (inference mode)       | loss                          |
+|----------|------------------------------|------------------|-------------------------------|-------------------------------|
+| fss      | fss                          | fss head         | fss trunk (`layer0`-`layer4`) | CE + aux CE, ignore 255       |
+| backbone | backbone                     | backbone         | -                             | CE on owner > 0               |
+| angle    | backbone, angle              | angle            | backbone                      | weighted CE (grasp pixels)    |
+| width    | backbone, width              | width            | backbone                      | weighted CE (grasp pixels)    |
+| quality  | fss, backbone, quality       | quality          | fss, backbone                 | smooth L1 vs blurred target   |
+| joint    | fss, backbone, angle, width, quality | backbone, angle, width, quality | fss   | sum of the grasp losses       |
+
+A module with any trainable leaf runs in training mode (batch statistics, dropout) and its *trainable*
+batch_stats are updated; a fully frozen module runs with `train=False` (running averages, no dropout),
+which fixes upstream's frozen-but-train-mode modules. Partially frozen ASGNet (the fss stage) has one
+`train` flag for the whole module, so its frozen trunk normalises with batch statistics during the
+fine-tune (as upstream ASGNet does); its running averages are not updated (they are frozen leaves).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+
+import jax
+import jax.numpy as jnp
+
+from fsg_jax.train import losses
+
+MODULE_ORDER = ("fss", "backbone", "angle", "width", "quality")
+IMAGENET_MEAN_255 = jnp.array([0.485, 0.456, 0.406]) * 255.0
+IMAGENET_STD_255 = jnp.array([0.229, 0.224, 0.225]) * 255.0
+DEPTH_SCALE_MM = 256.0  # upstream NormalizeGrasp (fsg_jax.models.fsgnet.normalize_depth)
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    name: str
+    modules: tuple[str, ...]
+    trainable: tuple[str, ...]
+    freeze_patterns: tuple[str, ...] = ()  # regexes over 'module/path/to/leaf', frozen inside trainable modules
+    needs_supports: bool = False
+
+    @property
+    def frozen(self) -> tuple[str, ...]:
+        return tuple(m for m in self.modules if m not in self.trainable)
+
+
+STAGES: dict[str, Stage] = {
+    "fss": Stage("fss", ("fss",), ("fss",), (r"^fss/layer[0-4][./]",), needs_supports=True),
+    "backbone": Stage("backbone", ("backbone",), ("backbone",)),
+    "angle": Stage("angle", ("backbone", "angle"), ("angle",)),
+    "width": Stage("width", ("backbone", "width"), ("width",)),
+    "quality": Stage("quality", ("fss", "backbone", "quality"), ("quality",), needs_supports=True),
+    "joint": Stage("joint", MODULE_ORDER, ("backbone", "angle", "width", "quality"), needs_supports=True),
+}
+
+
+def get_stage(name: str) -> Stage:
+    if name not in STAGES:
+        raise ValueError(f"unknown stage {name!r}; known stages: {', '.join(STAGES)}")
+    return STAGES[name]
+
+
+def normalize_rgb(rgb_255: jnp.ndarray) -> jnp.ndarray:
+    return (rgb_255.astype(jnp.float32) - IMAGENET_MEAN_255) / IMAGENET_STD_255
+
+
+def normalize_depth(depth_mm: jnp.ndarray) -> jnp.ndarray:
+    return (depth_mm.astype(jnp.float32) / DEPTH_SCALE_MM)[..., None]
+
+
+def supports_aux(model) -> bool:
+    return "return_aux" in inspect.signature(type(model).__call__).parameters
+
+
+class Runner:
+    """Applies the stage's modules, in train mode where they are trainable, collecting new batch stats."""
+
+    def __init__(self, models: dict, variables: dict, train_modules: set, rng):
+        self.models, self.variables, self.train_modules, self.rng = models, variables, train_modules, rng
+        self.batch_stats: dict = {}
+
+    def __call__(self, name: str, *inputs, **kwargs):
+        model, v = self.models[name], self.variables[name]
+        if name not in self.train_modules:
+            return model.apply(v, *inputs, train=False, **kwargs)
+        rng = jax.random.fold_in(self.rng, MODULE_ORDER.index(name))
+        out, updates = model.apply(v, *inputs, train=True, rngs={"dropout": rng}, mutable=["batch_stats"], **kwargs)
+        if updates.get("batch_stats"):
+            self.batch_stats[name] = updates["batch_stats"]
+        return out
+
+
+def _fss_logits(run: Runner, batch: dict, with_aux: bool):
+    args = (normalize_rgb(batch["query_rgb"]), normalize_rgb(batch["supports"]), batch["support_masks"],
+            batch["seeds"])
+    if with_aux and supports_aux(run.models["fss"]):
+        return run("fss", *args, return_aux=True)
+    return run("fss", *args), {}
+
+
+def stage_loss(stage: str, models: dict, variables: dict, batch: dict, rng, train_modules: set,
+               loss_cfg: dict) -> tuple[jnp.ndarray, dict, dict]:
+    """(loss, metrics, new batch stats per trained module) of one batch."""
+    run = Runner(models, variables, train_modules, rng)
+    m: dict = {}
+    if stage == "fss":
+        logits, aux = _fss_logits(run, batch, with_aux="fss" in train_modules)
+        loss, m = losses.fss_loss(logits, batch["fss_label"], aux.get("query_aux", ()), loss_cfg["aux_weight"])
+        pred = jnp.argmax(logits, -1)
+        valid = batch["fss_label"] != losses.IGNORE_LABEL
+        m["inter"] = jnp.sum((pred == 1) & (batch["fss_label"] == 1) & valid)
+        m["union"] = jnp.sum(((pred == 1) | (batch["fss_label"] == 1)) & valid)
+        return loss, m, run.batch_stats
+    depth = normalize_depth(batch["query_depth_mm"])
+    back = run("backbone", depth)
+    grasp = batch["grasp"]
+    if stage == "backbone":
+        loss = losses.backbone_loss(back, grasp)
+        m["acc"] = jnp.mean((jnp.argmax(back, -1) == (grasp > 0)).astype(jnp.float32))
+        return loss, m, run.batch_stats
+    bg = loss_cfg.get("background_bins", False)
+    total = jnp.float32(0.0)
+    for head, bg_bin, w_key in (("angle", 9, "angle_weights"), ("width", 0, "width_weights")):
+        if head not in models or stage not in (head, "joint"):
+            continue
+        logits = run(head, depth, back)
+        loss = losses.bins_loss(logits, batch[head], grasp, loss_cfg.get(w_key), bg_bin if bg else None)
+        on = grasp > 0
+        hit = (jnp.argmax(logits, -1) == batch[head]) & on
+        m[f"{head}_ce"] = loss
+        m[f"{head}_acc"] = jnp.sum(hit) / jnp.maximum(jnp.sum(on), 1)
+        total = total + loss
+    if stage in ("quality", "joint"):
+        fss_logits, _ = _fss_logits(run, batch, with_aux=False)
+        q = run("quality", jax.lax.stop_gradient(back), jax.lax.stop_gradient(fss_logits))
+        loss = losses.quality_loss(q, batch["quality"])
+        m["quality_l1"] = loss
+        total = total + loss
+    if stage == "joint":
+        total = total + losses.backbone_loss(back, grasp)
+    return total, m, run.batch_stats

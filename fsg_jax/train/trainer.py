@@ -1,0 +1,390 @@
+"""The staged trainer: one jitted step per stage, frozen sub-trees as a separate argument, orbax checkpoints.
+
+    fsg-jax train --config experiments/backbone.py:quick --workdir W [--config.key=value ...]
+
+`train(config, workdir)` is the whole process, in banner sections: data, models and variables (init order
+resume > config.init paths > random), partition (trainable / frozen, asserted to cover every leaf),
+optimizer (trainable leaves only), jitted train / eval steps, the loop with logging, validation,
+checkpoints and the NaN guard.
+
+The jitted step is ``step(state, frozen, batch) -> (state, metrics)``: `state` = {'vars': trainable
+variables, 'opt': optimizer state, 'step'} is donated; `frozen` (frozen variables) is an ordinary,
+non-differentiated argument; the step's rng is ``fold_in(PRNGKey(seed), step)``.
+
+Data parallel. With ``config.train.data_parallel`` (default on) and more than one local device, the batch is
+sharded over a 1-D mesh of `jax.local_devices()` (axis 'data') and the state is replicated; XLA's SPMD
+partitioner inserts the gradient all-reduce (the global-batch semantics are those of one device, so
+BatchNorm sees the global batch). Multi-host: call ``jax.distributed.initialize()`` (coordinator address,
+process count and id from the environment or arguments) before `train`, give each host its slice of the
+global batch (`EpisodeSpec` with a per-process ``seed`` offset is *not* enough: build the global batch
+order once and take ``jax.process_index()``'s rows), make the mesh over ``jax.devices()`` and assemble
+the global array with ``jax.make_array_from_process_local_data``; orbax then writes one checkpoint from all
+hosts. Only the single-host path is exercised by the tests.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from fsg_jax.train import checkpoint as ckpt
+from fsg_jax.train import partition
+from fsg_jax.train.stages import MODULE_ORDER, Stage, get_stage, stage_loss
+
+# ----------------------------------------------------------------------------------------------------
+# models
+
+
+def build_models(config, stage: Stage) -> dict:
+    from fsg_jax.models import build
+
+    mc = config.model
+    out = {}
+    for name in stage.modules:
+        overrides = dict(mc.get(name) or {})
+        out[name] = build(mc.fss_name, **overrides) if name == "fss" else build(name, **overrides)
+    return out
+
+
+def dummy_inputs(name: str, size: int, shots: int, max_sp: int) -> tuple:
+    z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
+    if name == "fss":
+        return (z(1, size, size, 3), z(1, shots, size, size, 3), jnp.zeros((1, shots, size, size), jnp.int32),
+                jnp.zeros((1, shots, max_sp, 2), jnp.int32))
+    if name == "backbone":
+        return (z(1, size, size, 1),)
+    if name in ("angle", "width"):
+        return (z(1, size, size, 1), z(1, size, size, 2))
+    return (z(1, size, size, 2), z(1, size, size, 2))
+
+
+def init_variables(models: dict, config) -> dict:
+    """Random variables of every module, from fold_in(PRNGKey(seed), module index)."""
+    key = jax.random.PRNGKey(config.seed)
+    d = config.data
+    out = {}
+    for name, model in models.items():
+        k = jax.random.fold_in(key, MODULE_ORDER.index(name))
+        v = jax.jit(lambda k, *x, model=model: model.init(k, *x, train=False))(
+            k, *dummy_inputs(name, d.image_size, d.shots, d.max_sp))
+        out[name] = jax.tree.map(np.asarray, {c: dict(t) for c, t in v.items()})
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# optimizer
+
+
+def poly_schedule(lr: float, total_steps: int, power: float):
+    """ASGNet's poly: lr * (1 - it / max_it) ** power with it = step + 1 (upstream counts from 1)."""
+    def schedule(step):
+        frac = jnp.minimum((step + 1.0) / max(1, total_steps), 1.0)
+        return lr * (1.0 - frac) ** power
+    return schedule
+
+
+def make_optimizer(oc, total_steps: int) -> optax.GradientTransformation:
+    """Adam (grasp stages) or SGD + momentum (fss). Weight decay is PyTorch's coupled L2 by default
+    (`torch.optim.Adam(weight_decay=...)` / `SGD(weight_decay=...)` add wd * param to the gradient before
+    the moments), which is what upstream trained with; ``decoupled=True`` gives AdamW instead."""
+    lr = poly_schedule(oc.lr, total_steps, oc.power) if oc.schedule == "poly" else optax.constant_schedule(oc.lr)
+    if oc.name == "adam":
+        if oc.get("decoupled", False):
+            return optax.adamw(lr, weight_decay=oc.weight_decay)
+        return optax.chain(optax.add_decayed_weights(oc.weight_decay), optax.scale_by_adam(),
+                           optax.scale_by_learning_rate(lr))
+    if oc.name == "sgd":
+        return optax.chain(optax.add_decayed_weights(oc.weight_decay),
+                           optax.sgd(lr, momentum=oc.momentum or None))
+    raise ValueError(f"config.optimizer.name must be 'adam' or 'sgd', got {oc.name!r}")
+
+
+# ----------------------------------------------------------------------------------------------------
+# jitted steps
+
+
+def loss_config(config) -> dict:
+    lc = config.loss
+    return {"aux_weight": float(lc.aux_weight), "background_bins": bool(lc.background_bins),
+            "angle_weights": None if lc.angle_weights is None else tuple(lc.angle_weights),
+            "width_weights": None if lc.width_weights is None else tuple(lc.width_weights)}
+
+
+def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, seed: int):
+    """(train_step, eval_step), both jitted; train_step donates its state."""
+    base = jax.random.PRNGKey(seed)
+
+    def train_step(state, frozen, batch):
+        rng = jax.random.fold_in(base, state["step"])
+
+        def loss_fn(params):
+            variables = partition.merge(partition.with_params(state["vars"], params), frozen)
+            loss, metrics, stats = stage_loss(stage.name, models, variables, batch, rng, train_modules, lcfg)
+            return loss, (metrics, stats)
+
+        params = partition.params_of(state["vars"])
+        (loss, (metrics, stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt = tx.update(grads, state["opt"], params)
+        new_vars = partition.with_params(state["vars"], optax.apply_updates(params, updates))
+        if stats:  # updated running averages of the trainable modules' trainable BN leaves
+            new_vars = partition.restrict_like(
+                partition.merge(*[{m: {"batch_stats": s}} for m, s in stats.items()],
+                                {m: {k: v for k, v in t.items() if k != "batch_stats"} for m, t in new_vars.items()}),
+                new_vars)
+        metrics = {**metrics, "loss": loss, "grad_norm": optax.global_norm(grads)}
+        return {"vars": new_vars, "opt": opt, "step": state["step"] + 1}, metrics
+
+    def eval_step(state_vars, frozen, batch):
+        variables = partition.merge(state_vars, frozen)
+        loss, metrics, _ = stage_loss(stage.name, models, variables, batch, base, set(), lcfg)
+        return {**metrics, "loss": loss}
+
+    return jax.jit(train_step, donate_argnums=(0,)), jax.jit(eval_step)
+
+
+# ----------------------------------------------------------------------------------------------------
+# data
+
+
+def make_sampler(ds, config, stage: Stage, split: str, train: bool):
+    from fsg_jax.data.episodes import CLASS_AGNOSTIC_STAGES, EpisodeSampler, EpisodeSpec, stage_classes
+
+    d = config.data
+    rules = stage_classes(stage.name, [tuple(f) for f in d.folds], d.fold)["train" if train else "val"]
+    classes, exclude = rules
+    if d.get("classes") is not None and train:
+        classes = tuple(d.classes)
+    exclude = tuple(exclude) + tuple(d.get("exclude_classes") or ())
+    agnostic = stage.name in CLASS_AGNOSTIC_STAGES
+    fss_name = config.model.fss_name
+    spec = EpisodeSpec(
+        split=split, batch_size=config.train.batch_size, image_size=d.image_size, crop_size=d.crop_size,
+        shots=d.shots, classes=None if classes is None else tuple(classes), exclude_classes=exclude,
+        class_agnostic=agnostic, with_supports=stage.needs_supports, seeds=fss_name == "asgnet", max_sp=d.max_sp,
+        augment=train and d.augment, depth_span_mm=d.depth_span_mm, seed=config.seed + (0 if train else 1),
+        min_support_frames=d.min_support_frames)
+    return EpisodeSampler(ds, spec)
+
+
+def open_dataset(config):
+    if config.data.get("toy", False):
+        from fsg_jax.data.episodes import toy_dataset
+
+        return toy_dataset(seed=config.data.get("toy_seed", 0), shape=tuple(config.data.toy_shape))
+    from fsg_jax.data.dataset import OfflineDataset
+
+    if not config.data.path:
+        raise ValueError("config.data.path is empty: point it at an offline dataset (fsg-jax convert --out ...)")
+    return OfflineDataset(config.data.path)
+
+
+DEVICE_KEYS = ("query_rgb", "query_depth_mm", "fss_label", "grasp", "angle", "width", "quality", "supports",
+               "support_masks", "seeds")
+
+
+def device_batch(batch: dict, sharding=None) -> dict:
+    b = {k: v for k, v in batch.items() if k in DEVICE_KEYS}
+    return jax.device_put(b, sharding) if sharding is not None else b
+
+
+# ----------------------------------------------------------------------------------------------------
+# logging
+
+
+class MetricsWriter:
+    """JSONL lines {'step', 'split', ...scalars} in W/metrics.jsonl (appends; a resumed run drops the lines
+    past its restored step first, so the file describes one uninterrupted run)."""
+
+    def __init__(self, workdir: str, resume_step: int):
+        self.path = os.path.join(workdir, "metrics.jsonl")
+        if os.path.exists(self.path):
+            keep = [ln for ln in open(self.path) if ln.strip() and json.loads(ln)["step"] <= resume_step]
+            with open(self.path, "w") as f:
+                f.writelines(keep)
+        self.f = open(self.path, "a")
+
+    def write(self, step: int, split: str, metrics: dict) -> None:
+        row = {"step": int(step), "split": split, **{k: float(v) for k, v in metrics.items()}}
+        self.f.write(json.dumps(row) + "\n")
+        self.f.flush()
+
+    def close(self):
+        self.f.close()
+
+
+def parameter_overview(variables: dict, mask: dict) -> str:
+    from flax import traverse_util
+
+    rows = ["module      trainable      frozen   (parameters incl. batch stats)"]
+    flat = traverse_util.flatten_dict(variables)
+    for m in variables:
+        t = sum(int(np.size(v)) for p, v in flat.items() if p[0] == m and not mask[p])
+        f = sum(int(np.size(v)) for p, v in flat.items() if p[0] == m and mask[p])
+        rows.append(f"{m:<10} {t:>10,} {f:>11,}")
+    return "\n".join(rows)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the process
+
+
+def _validate(eval_step, state_vars, frozen, sampler, steps: int, sharding) -> dict:
+    acc: dict = {}
+    for s in range(min(steps, sampler.steps_per_epoch)):
+        m = jax.device_get(eval_step(state_vars, frozen, device_batch(sampler.batch(0, s), sharding)))
+        for k, v in m.items():
+            acc.setdefault(k, []).append(float(v))
+    out = {k: float(np.mean(v)) for k, v in acc.items() if k not in ("inter", "union")}
+    if "inter" in acc:
+        out["iou"] = float(np.sum(acc["inter"]) / max(1.0, np.sum(acc["union"])))
+    return out
+
+
+def train(config, workdir: str, stop_after: int | None = None, progress: bool = True) -> dict:
+    """Train `config.stage` in `workdir`; returns {'step', 'vars' (all modules), 'last_metrics', 'val'}.
+
+    `stop_after` ends the run after that many steps of *this* invocation (a simulated kill, for tests).
+    """
+    # ---- config and work dir ----
+    stage = get_stage(config.stage)
+    tc = config.train
+    os.makedirs(workdir, exist_ok=True)
+    with open(os.path.join(workdir, "config.json"), "w") as f:
+        f.write(config.to_json_best_effort(indent=2, sort_keys=True))
+
+    # ---- models, variables (resume > init paths > random) ----
+    models = build_models(config, stage)
+    variables = init_variables(models, config)
+    trainable = tuple(tc.trainable) if tc.get("trainable") else stage.trainable
+    frozen_modules = [m for m in stage.modules if m not in trainable]
+    unknown = sorted(set(trainable) - set(stage.modules))
+    if unknown:
+        raise ValueError(f"config.train.trainable {unknown} are not modules of stage {stage.name!r} ({stage.modules})")
+    mask = partition.frozen_mask(variables, frozen_modules, tuple(stage.freeze_patterns) + tuple(tc.freeze or ()))
+    train_modules = {p[0] for p, fz in mask.items() if not fz}
+    missing_train = sorted(set(trainable) - train_modules)
+    if missing_train:
+        raise ValueError(f"modules {missing_train} are declared trainable but every leaf is frozen")
+    assert train_modules | set(frozen_modules) == set(stage.modules), "partition does not cover the stage"
+
+    total_steps = int(tc.num_steps)
+    tx = make_optimizer(config.optimizer, total_steps)
+    mngr = ckpt.manager(os.path.join(workdir, "ckpt"), tc.max_to_keep)
+    best_mngr = ckpt.manager(os.path.join(workdir, "best"), 1, items=("params", "meta"))
+    meta_model = json.loads(config.model.to_json_best_effort())
+    start_step, best = 0, math.inf
+    opt_leaves = None
+    if mngr.latest_step() is not None:
+        r = ckpt.restore(mngr)
+        if r["meta"].get("stage") != stage.name:
+            raise ValueError(f"{workdir} holds a checkpoint of stage {r['meta'].get('stage')!r}, not {stage.name!r}: "
+                             "use another --workdir")
+        ckpt.check_same_tree(variables, r["params"], f"{workdir}/ckpt/{r['step']}")
+        variables = jax.tree.map(np.asarray, r["params"])
+        start_step, best, opt_leaves = r["step"], r["meta"].get("best", math.inf), r["opt_state"]
+        print(f"resumed {stage.name} from {workdir}/ckpt at step {start_step}", file=sys.stderr)
+    else:
+        for name, path in (config.get("init") or {}).items():
+            if not path:
+                continue
+            if name not in variables:
+                raise ValueError(f"config.init.{name}: stage {stage.name!r} has no module {name!r} ({stage.modules})")
+            loaded, meta = ckpt.load_module_variables(path, name)
+            ckpt.check_same_tree(variables[name], loaded, f"config.init.{name}={path}")
+            variables[name] = {**variables[name], **loaded}
+            print(f"initialised {name} from {path} (stage {meta.get('stage', '?')}, step {meta.get('step', '?')})",
+                  file=sys.stderr)
+    print(parameter_overview(variables, mask), file=sys.stderr)
+
+    train_vars, frozen = partition.split(variables, mask)
+    opt_state = tx.init(partition.params_of(train_vars))
+    if opt_leaves is not None:
+        opt_state = ckpt.rebuild_opt_state(opt_state, opt_leaves)
+    state = {"vars": train_vars, "opt": opt_state, "step": jnp.asarray(start_step, jnp.int32)}
+
+    # ---- devices ----
+    sharding = None
+    devices = jax.local_devices()
+    if tc.data_parallel and len(devices) > 1:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+        if tc.batch_size % len(devices):
+            raise ValueError(f"config.train.batch_size {tc.batch_size} is not divisible by {len(devices)} devices")
+        mesh = Mesh(np.array(devices), ("data",))
+        sharding = NamedSharding(mesh, P("data"))
+        replicated = NamedSharding(mesh, P())
+        state, frozen = jax.device_put((state, frozen), replicated)
+    else:
+        state, frozen = jax.device_put((state, frozen))
+
+    # ---- data ----
+    ds = open_dataset(config)
+    sampler = make_sampler(ds, config, stage, config.data.train_split, train=True)
+    val_sampler = make_sampler(ds, config, stage, config.data.val_split, train=False) if tc.val_every else None
+    from fsg_jax.data.episodes import BatchLoader
+
+    loader = BatchLoader(sampler, start_step, workers=config.data.workers, prefetch=config.data.prefetch)
+    train_step, eval_step = make_steps(stage, models, tx, train_modules, loss_config(config), config.seed)
+    writer = MetricsWriter(workdir, start_step)
+
+    def meta(step, extra=None):
+        return {"step": int(step), "stage": stage.name, "model": meta_model, "best": best, **(extra or {})}
+
+    def save(step):
+        ckpt.save(mngr, step, partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen)), meta(step),
+                  jax.device_get(state["opt"]))
+
+    # ---- loop ----
+    from tqdm import tqdm
+
+    bar = tqdm(total=total_steps, initial=start_step, disable=not progress, desc=stage.name, dynamic_ncols=True)
+    last, val = {}, {}
+    step, ran, t0 = start_step, 0, time.perf_counter()
+    try:
+        while step < total_steps:
+            batch = device_batch(next(loader), sharding)
+            state, metrics = train_step(state, frozen, batch)
+            metrics = jax.device_get(metrics)
+            step += 1
+            ran += 1
+            if ran == 1:  # the first step compiles; throughput counts from the second
+                t0 = time.perf_counter()
+            if not np.isfinite(metrics["loss"]):
+                raise FloatingPointError(
+                    f"non-finite loss {metrics['loss']} at step {step} of stage {stage.name}; the state was not "
+                    f"saved - the last good checkpoint in {workdir}/ckpt (step {mngr.latest_step()}) is kept")
+            last = {k: float(v) for k, v in metrics.items() if k not in ("inter", "union")}
+            rate = (ran - 1) / max(1e-9, time.perf_counter() - t0)
+            if step % tc.log_every == 0 or step == total_steps:
+                writer.write(step, "train", {**last, "steps_per_s": rate})
+            bar.set_postfix(loss=f"{last['loss']:.4f}", it_s=f"{rate:.2f}")
+            bar.update(1)
+            if val_sampler is not None and (step % tc.val_every == 0 or step == total_steps):
+                val = _validate(eval_step, state["vars"], frozen, val_sampler, tc.val_steps, sharding)
+                writer.write(step, "val", val)
+                if val["loss"] < best:
+                    best = val["loss"]
+                    ckpt.save(best_mngr, step, partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen)),
+                              meta(step, {"val": val}))
+            if step % tc.ckpt_every == 0 or step == total_steps:
+                save(step)
+            if stop_after is not None and ran >= stop_after:
+                break
+    finally:
+        bar.close()
+        loader.close()
+        writer.close()
+        mngr.close()
+        best_mngr.close()
+    all_vars = partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen))
+    return {"step": step, "vars": all_vars, "last_metrics": last, "val": val}
+
