@@ -20,6 +20,7 @@ Keys (all overridable with ``--config.key=value``):
   train.num_steps, batch_size, log_every, val_every, val_steps, ckpt_every, max_to_keep
   train.trainable                modules to train (default: the stage's), train.freeze (extra regexes)
   train.data_parallel            shard the batch over the local devices
+  train.fast_compile             XLA -O0 for the steps (compile 5x faster, run slower: tests / tiny runs)
   init.<module>                  an earlier stage's work dir (or an import-weights dir) to load that module from
 """
 
@@ -48,7 +49,7 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
                   folds=[list(f) for f in (QUICK_FOLDS if quick else TABLE_I_FOLDS)], fold=3 if stage == "quality" else 0,
                   classes=None, exclude_classes=[], min_support_frames=None, augment=True,
                   depth_span_mm=50 if quick else 400, workers=2 if quick else 4, prefetch=2, toy=False,
-                  toy_shape=[48, 64])
+                  toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
     c.model = dict(fss_name="asgnet",
                    fss=dict(layers=[1, 1, 1, 1], width=8, stem_width=8, reduce_dim=16, build_layer4=False) if quick else {},
                    backbone=dict(filters=[4, 8, 8, 16, 16], internal_size=64) if quick else {},
@@ -64,7 +65,8 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
     c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False)
     c.train = dict(num_steps=30 if quick else 200_000, batch_size=4 if not (quick and stage == "fss") else 4,
                    log_every=1 if quick else 50, val_every=10 if quick else 2000, val_steps=2 if quick else 200,
-                   ckpt_every=10 if quick else 2000, max_to_keep=2, trainable=None, freeze=[], data_parallel=True)
+                   ckpt_every=10 if quick else 2000, max_to_keep=2, trainable=None, freeze=[], data_parallel=True,
+                   fast_compile=False)
     c.init = {}
     return c
 

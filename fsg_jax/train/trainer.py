@@ -67,6 +67,20 @@ def dummy_inputs(name: str, size: int, shots: int, max_sp: int) -> tuple:
     return (z(1, size, size, 2), z(1, size, size, 2))
 
 
+# Compiled functions shared by every `train` call of a process with the same settings (tests and
+# benchmarks run several short trainings; JAX compile time dominates them on a CPU).
+_CACHE: dict = {}
+# XLA CPU options for programs where compile time matters more than run time: init runs once (20 s -> 3 s
+# for a small UNet on a busy CPU); `config.train.fast_compile` applies them to the steps too (tests).
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def _cached(key, make):
+    if key not in _CACHE:
+        _CACHE[key] = make()
+    return _CACHE[key]
+
+
 def init_variables(models: dict, config) -> dict:
     """Random variables of every module, from fold_in(PRNGKey(seed), module index)."""
     key = jax.random.PRNGKey(config.seed)
@@ -74,8 +88,9 @@ def init_variables(models: dict, config) -> dict:
     out = {}
     for name, model in models.items():
         k = jax.random.fold_in(key, MODULE_ORDER.index(name))
-        v = jax.jit(lambda k, *x, model=model: model.init(k, *x, train=False))(
-            k, *dummy_inputs(name, d.image_size, d.shots, d.max_sp))
+        init = _cached(("init", repr(model)), lambda model=model: jax.jit(
+            lambda k, *x: model.init(k, *x, train=False), compiler_options=FAST_COMPILE))
+        v = init(k, *dummy_inputs(name, d.image_size, d.shots, d.max_sp))
         out[name] = jax.tree.map(np.asarray, {c: dict(t) for c, t in v.items()})
     return out
 
@@ -119,7 +134,12 @@ def loss_config(config) -> dict:
             "width_weights": None if lc.width_weights is None else tuple(lc.width_weights)}
 
 
-def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, seed: int):
+def params_of_new(tree):
+    return partition.params_of(tree)
+
+
+def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, seed: int,
+               fast_compile: bool = False):
     """(train_step, eval_step), both jitted; train_step donates its state."""
     base = jax.random.PRNGKey(seed)
 
@@ -140,7 +160,9 @@ def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, s
                 partition.merge(*[{m: {"batch_stats": s}} for m, s in stats.items()],
                                 {m: {k: v for k, v in t.items() if k != "batch_stats"} for m, t in new_vars.items()}),
                 new_vars)
-        metrics = {**metrics, "loss": loss, "grad_norm": optax.global_norm(grads)}
+        gnorm = optax.global_norm(grads)
+        finite = jnp.isfinite(loss) & jnp.isfinite(gnorm) & jnp.isfinite(optax.global_norm(params_of_new(new_vars)))
+        metrics = {**metrics, "loss": loss, "grad_norm": gnorm, "finite": finite}
         return {"vars": new_vars, "opt": opt, "step": state["step"] + 1}, metrics
 
     def eval_step(state_vars, frozen, batch):
@@ -148,7 +170,9 @@ def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, s
         loss, metrics, _ = stage_loss(stage.name, models, variables, batch, base, set(), lcfg)
         return {**metrics, "loss": loss}
 
-    return jax.jit(train_step, donate_argnums=(0,)), jax.jit(eval_step)
+    opts = FAST_COMPILE if fast_compile else None
+    return (jax.jit(train_step, donate_argnums=(0,), compiler_options=opts),
+            jax.jit(eval_step, compiler_options=opts))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -179,7 +203,8 @@ def open_dataset(config):
     if config.data.get("toy", False):
         from fsg_jax.data.episodes import toy_dataset
 
-        return toy_dataset(seed=config.data.get("toy_seed", 0), shape=tuple(config.data.toy_shape))
+        return toy_dataset(seed=config.data.get("toy_seed", 0), shape=tuple(config.data.toy_shape),
+                           frames=dict(config.data.toy_frames))
     from fsg_jax.data.dataset import OfflineDataset
 
     if not config.data.path:
@@ -333,7 +358,12 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     from fsg_jax.data.episodes import BatchLoader
 
     loader = BatchLoader(sampler, start_step, workers=config.data.workers, prefetch=config.data.prefetch)
-    train_step, eval_step = make_steps(stage, models, tx, train_modules, loss_config(config), config.seed)
+    step_key = ("steps", stage.name, config.model.to_json_best_effort(), config.optimizer.to_json_best_effort(),
+                total_steps, json.dumps(loss_config(config)), config.seed, tuple(sorted(train_modules)),
+                tuple(sorted(p for p, fz in mask.items() if fz)), repr(sharding), bool(tc.fast_compile))
+    train_step, eval_step = _cached(step_key, lambda: make_steps(stage, models, tx, train_modules,
+                                                                 loss_config(config), config.seed,
+                                                                 bool(tc.fast_compile)))
     writer = MetricsWriter(workdir, start_step)
 
     def meta(step, extra=None):
@@ -358,11 +388,12 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
             ran += 1
             if ran == 1:  # the first step compiles; throughput counts from the second
                 t0 = time.perf_counter()
-            if not np.isfinite(metrics["loss"]):
+            if not bool(metrics["finite"]):
                 raise FloatingPointError(
-                    f"non-finite loss {metrics['loss']} at step {step} of stage {stage.name}; the state was not "
+                    f"non-finite loss / gradient / parameters at step {step} of stage {stage.name} (loss "
+                    f"{metrics['loss']}, grad norm {metrics['grad_norm']}); the state was not "
                     f"saved - the last good checkpoint in {workdir}/ckpt (step {mngr.latest_step()}) is kept")
-            last = {k: float(v) for k, v in metrics.items() if k not in ("inter", "union")}
+            last = {k: float(v) for k, v in metrics.items() if k not in ("inter", "union", "finite")}
             rate = (ran - 1) / max(1e-9, time.perf_counter() - t0)
             if step % tc.log_every == 0 or step == total_steps:
                 writer.write(step, "train", {**last, "steps_per_s": rate})

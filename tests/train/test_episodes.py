@@ -1,0 +1,139 @@
+"""Episode sampler and augmentation: determinism, class rules (no leaks), supports, flips that remap angles."""
+
+import numpy as np
+import pytest
+
+from fsg_jax.data import augment
+from fsg_jax.data.episodes import (TABLE_I_FOLDS, BatchLoader, EpisodeSampler, EpisodeSpec, stage_classes,
+                                   toy_dataset)
+from fsg_jax.data.heatmaps import grasp_maps
+
+
+@pytest.fixture(scope="module")
+def ds():
+    return toy_dataset(seed=0, classes=tuple(range(8)), frames={"train": 24, "test_seen": 8})
+
+
+def test_batch_is_pure_function_of_seed_epoch_step(ds):
+    spec = EpisodeSpec("train", 4, 33, seed=3)
+    a, b = EpisodeSampler(ds, spec), EpisodeSampler(ds, spec)
+    x, y = a.batch(1, 2), b.batch(1, 2)
+    assert x.keys() == y.keys()
+    for k in x:
+        np.testing.assert_array_equal(x[k], y[k])
+    z = a.batch(2, 2)
+    assert not all(np.array_equal(x[k], z[k]) for k in ("frame", "query_rgb"))
+    # the threaded loader, resumed mid-epoch, gives the same batches as the sampler
+    loader = BatchLoader(a, start_step=a.steps_per_epoch + 2, workers=2, prefetch=2)
+    got = next(loader)
+    loader.close()
+    for k in x:
+        np.testing.assert_array_equal(got[k], x[k])
+
+
+def test_fixed_shapes_and_supports(ds):
+    sp = EpisodeSampler(ds, EpisodeSpec("train", 3, 33, shots=5))
+    for step in range(sp.steps_per_epoch):
+        b = sp.batch(0, step)
+        assert b["query_rgb"].shape == (3, 33, 33, 3) and b["supports"].shape == (3, 5, 33, 33, 3)
+        assert b["support_masks"].shape == (3, 5, 33, 33) and b["seeds"].shape == (3, 5, 5, 2)
+        for i in range(3):
+            frames = b["support_frames"][i]
+            assert len(set(frames.tolist())) == 5, "supports must be distinct"
+            assert b["frame"][i] not in frames, "a support must never be the query frame"
+            t = int(b["target_id"][i])
+            for f in frames:
+                assert f in ds.class_frames("train")[t]
+            assert t in ds.example("train", int(b["frame"][i]))["object_ids"]
+
+
+@pytest.mark.parametrize("fold", range(4))
+def test_fss_train_never_draws_the_held_out_fold(fold):
+    folds = ((0, 1), (2, 3), (4, 5), (6, 7))
+    ds = toy_dataset(seed=1, classes=tuple(range(8)), frames={"train": 40}, per_frame=4)
+    classes, exclude = stage_classes("fss", folds, fold)["train"]
+    sp = EpisodeSampler(ds, EpisodeSpec("train", 4, 17, classes=tuple(classes), exclude_classes=tuple(exclude),
+                                        seeds=False))
+    held = set(folds[fold])
+    assert not held & set(sp.target_classes)
+    drawn = {int(t) for e in range(3) for s in range(sp.steps_per_epoch) for t in sp.batch(e, s)["target_id"]}
+    assert drawn and not drawn & held
+
+
+def test_stage_class_rules_table_i():
+    train, val = stage_classes("fss", TABLE_I_FOLDS, 1).values()
+    assert set(val[0]) == set(TABLE_I_FOLDS[1]) and not set(train[0]) & set(TABLE_I_FOLDS[1])
+    q_train = stage_classes("quality", TABLE_I_FOLDS)["train"]
+    assert q_train[0] is None and set(q_train[1]) == set(TABLE_I_FOLDS[0] + TABLE_I_FOLDS[1] + TABLE_I_FOLDS[2])
+    with pytest.raises(ValueError, match="unknown stage"):
+        stage_classes("nope")
+
+
+def test_quality_sampler_excludes_fss_training_classes():
+    folds = ((0,), (1,), (2,), (3, 4))
+    ds = toy_dataset(seed=2, classes=tuple(range(6)), frames={"train": 30}, per_frame=3)
+    classes, exclude = stage_classes("quality", folds)["train"]
+    sp = EpisodeSampler(ds, EpisodeSpec("train", 2, 17, classes=classes, exclude_classes=tuple(exclude), seeds=False))
+    assert set(sp.target_classes) <= {3, 4, 5}
+
+
+def test_eval_views_are_deterministic(ds):
+    sp = EpisodeSampler(ds, EpisodeSpec("test_seen", 2, 33, augment=False, min_support_frames=2))
+    a = sp.make_item(0, [int(ds.example("test_seen", 0)["object_ids"][0])], np.random.default_rng(0))
+    b = sp.make_item(0, [int(ds.example("test_seen", 0)["object_ids"][0])], np.random.default_rng(99))
+    for k in ("query_rgb", "query_depth_mm", "grasp", "angle", "fss_label"):
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def _flip_rects(rects, shape, axis):
+    r = rects.copy()
+    h, w = shape
+    if axis == 1:
+        r[:, [0, 2]] = (w - 1) - r[:, [0, 2]]
+    else:
+        r[:, [1, 3]] = (h - 1) - r[:, [1, 3]]
+    return r
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_flipped_sample_decodes_to_flipped_grasps(axis):
+    rng = np.random.default_rng(5)
+    shape = (60, 80)
+    n = 12
+    c = np.stack([rng.uniform(10, 70, n), rng.uniform(10, 50, n)], 1)
+    theta = rng.uniform(-np.pi / 2, np.pi / 2, n)
+    half = rng.uniform(12, 30, n)
+    o = c + half[:, None] * np.stack([np.cos(theta), -np.sin(theta)], 1)
+    rects = np.concatenate([c, o, rng.uniform(8, 14, (n, 1)), rng.uniform(0.1, 1, (n, 1)),
+                            rng.integers(0, 3, (n, 1))], 1)
+    widths = rng.uniform(0.01, 0.14, n)
+    maps = grasp_maps(rects, widths, shape)
+    flipped = augment.flip_sample({"rgb": np.zeros(shape + (3,), np.uint8), **maps}, axis)
+    expected = grasp_maps(_flip_rects(rects, shape, axis), widths, shape)
+    same_owner = (flipped["owner"] == expected["owner"])
+    assert same_owner.mean() > 0.995
+    on = same_owner & (expected["owner"] > 0)
+    assert on.sum() > 100
+    assert (flipped["angle"][on] == expected["angle"][on]).mean() > 0.99
+    np.testing.assert_array_equal(flipped["width"][on], expected["width"][on])
+    # background stays angle 0 (upstream's bin-9 background would have become 8)
+    assert np.all(flipped["angle"][flipped["owner"] == 0] == 0)
+    # without the remap (upstream's bug) most grasp pixels would carry the mirrored angle
+    raw = np.flip(maps["angle"], axis)
+    assert (raw[on] == expected["angle"][on]).mean() < 0.5
+
+
+def test_real_offline_dataset_episode(fixture_root, tmp_path):
+    from fsg_jax.data.convert import ConvertParams, convert
+    from fsg_jax.data.dataset import OfflineDataset
+
+    root, _ = fixture_root
+    out = str(tmp_path / "offline")
+    convert(root, out, params=ConvertParams(min_class_pixels=1), progress=False)
+    ds = OfflineDataset(out)
+    spec = EpisodeSpec("train", 1, 33, shots=5, min_support_frames=1, depth_span_mm=20)
+    sp = EpisodeSampler(ds, spec)
+    b = sp.batch(0, 0)
+    assert b["supports"].shape == (1, 5, 33, 33, 3)
+    assert b["target_id"][0] in (3, 7)
+    assert b["query_depth_mm"].max() > 0

@@ -1,0 +1,68 @@
+"""Losses against hand-computed values and PyTorch (when installed)."""
+
+import numpy as np
+import pytest
+
+jnp = pytest.importorskip("jax.numpy")
+
+from fsg_jax.train import losses  # noqa: E402
+
+
+def _rand(seed, *shape):
+    return np.random.default_rng(seed).normal(size=shape).astype(np.float32)
+
+
+def test_weighted_ce_hand_computed():
+    logits = np.log(np.array([[[0.5, 0.25, 0.25], [0.1, 0.8, 0.1]]], np.float32))  # (1, 2, 3)
+    labels = np.array([[0, 1]])
+    w = (2.0, 1.0, 1.0)
+    expected = (2 * -np.log(0.5) + 1 * -np.log(0.8)) / 3.0  # sum w_y nll / sum w_y
+    assert np.isclose(losses.weighted_cross_entropy(logits, labels, w), expected, rtol=1e-6)
+    # ignore 255 and an explicit mask
+    assert np.isclose(losses.weighted_cross_entropy(logits, np.array([[0, 255]]), w), -np.log(0.5), rtol=1e-6)
+    assert np.isclose(losses.weighted_cross_entropy(logits, labels, w, mask=np.array([[False, True]])),
+                      -np.log(0.8), rtol=1e-6)
+    # nothing counted -> 0, not NaN
+    assert losses.weighted_cross_entropy(logits, labels, w, mask=np.zeros((1, 2), bool)) == 0.0
+
+
+def test_against_torch():
+    torch = pytest.importorskip("torch")
+    F = torch.nn.functional
+    logits = _rand(0, 2, 5, 6, 18)
+    labels = np.random.default_rng(1).integers(0, 18, (2, 5, 6))
+    grasp = np.random.default_rng(2).random((2, 5, 6)) < 0.4
+    w = losses.UPSTREAM_ANGLE_WEIGHTS
+    t_logits = torch.from_numpy(logits).permute(0, 3, 1, 2)
+    # upstream: every pixel, background = bin 9
+    up_labels = np.where(grasp, labels, 9)
+    ref = F.cross_entropy(t_logits, torch.from_numpy(up_labels), weight=torch.tensor(w))
+    got = losses.bins_loss(logits, labels, grasp, w, background_bin=9)
+    assert np.isclose(got, ref.item(), rtol=1e-5)
+    # default: grasp pixels only == torch with ignore_index on the background
+    ign = np.where(grasp, labels, -100)
+    ref = F.cross_entropy(t_logits, torch.from_numpy(ign), weight=torch.tensor(w), ignore_index=-100)
+    assert np.isclose(losses.bins_loss(logits, labels, grasp, w), ref.item(), rtol=1e-5)
+    # fss: ignore 255, aux mean
+    l2 = _rand(3, 2, 5, 6, 2)
+    aux = [_rand(4 + i, 2, 5, 6, 2) for i in range(4)]
+    lab = np.random.default_rng(9).choice([0, 1, 255], (2, 5, 6))
+    tl = lambda a: torch.from_numpy(a).permute(0, 3, 1, 2)  # noqa: E731
+    tlab = torch.from_numpy(lab)
+    ref = F.cross_entropy(tl(l2), tlab, ignore_index=255) + 0.5 * sum(
+        F.cross_entropy(tl(a), tlab, ignore_index=255) for a in aux) / 4
+    got, _ = losses.fss_loss(l2, lab, aux, aux_weight=0.5)
+    assert np.isclose(got, ref.item(), rtol=1e-5)
+    # backbone: unweighted 2-class CE on owner > 0
+    ref = F.cross_entropy(tl(l2), torch.from_numpy(grasp.astype(np.int64)))
+    assert np.isclose(losses.backbone_loss(l2, grasp.astype(np.uint8)), ref.item(), rtol=1e-5)
+    # quality: smooth L1 beta 1
+    q, t = _rand(5, 2, 5, 6, 1) * 2, np.random.default_rng(6).random((2, 5, 6)).astype(np.float32)
+    ref = F.smooth_l1_loss(torch.from_numpy(q[..., 0]), torch.from_numpy(t), beta=1.0)
+    assert np.isclose(losses.quality_loss(q, t), ref.item(), rtol=1e-5)
+
+
+def test_quality_hand_computed():
+    pred = np.array([0.0, 0.5, 3.0], np.float32)
+    target = np.zeros(3, np.float32)
+    assert np.isclose(losses.quality_loss(pred, target), (0 + 0.125 + 2.5) / 3)

@@ -1,0 +1,156 @@
+"""Every stage trains on the toy dataset in order (module-scoped: compiled once), frozen trees stay put,
+optimizer state holds only trainable leaves, kill-and-resume is bit-identical, bad configs fail clearly."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+jax = pytest.importorskip("jax")
+
+from flax import traverse_util  # noqa: E402
+
+from fsg_jax.train import checkpoint as ckpt  # noqa: E402
+from fsg_jax.train.config import load_config  # noqa: E402
+from fsg_jax.train.trainer import train  # noqa: E402
+
+TINY = os.path.join(os.path.dirname(__file__), "tiny_experiment.py")
+ORDER = ("backbone", "angle", "width", "fss", "quality")
+
+
+def tiny(stage, *overrides):
+    return load_config(f"{TINY}:{stage}", list(overrides))
+
+
+def _flat(tree):
+    return {"/".join(p): np.asarray(v) for p, v in traverse_util.flatten_dict(tree).items()}
+
+
+def assert_trees_equal(a, b):
+    fa, fb = _flat(a), _flat(b)
+    assert fa.keys() == fb.keys()
+    for k in fa:
+        assert fa[k].dtype == fb[k].dtype and np.array_equal(fa[k], fb[k]), k
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("stages")
+    w = {s: str(root / s) for s in ORDER}
+    inits = {"angle": ["backbone"], "width": ["backbone"], "quality": ["backbone", "fss"]}
+    out = {}
+    for s in ORDER:
+        overrides = [f"--config.init.{m}={w[m]}" for m in inits.get(s, [])]
+        if s == "backbone":
+            overrides += ["--config.train.val_every=3"]
+        out[s] = train(tiny(s, *overrides), w[s], progress=False)
+    return w, out
+
+
+def _losses(workdir):
+    rows = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
+    return [r["loss"] for r in rows if r["split"] == "train"]
+
+
+@pytest.mark.parametrize("stage", ORDER)
+def test_loss_falls(runs, stage):
+    w, _ = runs
+    losses = _losses(w[stage])
+    assert len(losses) == 6 and all(np.isfinite(losses))
+    assert np.mean(losses[-2:]) < np.mean(losses[:2]), losses
+
+
+def test_frozen_subtrees_bit_identical(runs):
+    w, out = runs
+    backbone = ckpt.load_module_variables(w["backbone"], "backbone")[0]
+    for s in ("angle", "width", "quality"):
+        assert_trees_equal(out[s]["vars"]["backbone"], backbone)
+    fss = ckpt.load_module_variables(w["fss"], "fss")[0]
+    assert_trees_equal(out["quality"]["vars"]["fss"], fss)
+    # the fss stage froze the trunk (layer0.*) of a randomly initialised module: still the init values
+    from fsg_jax.train.trainer import build_models, init_variables
+    from fsg_jax.train.stages import get_stage
+
+    cfg = tiny("fss")
+    init = init_variables(build_models(cfg, get_stage("fss")), cfg)
+    trunk = {k: v for k, v in _flat(init["fss"]).items() if "layer0" in k}
+    got = _flat(out["fss"]["vars"]["fss"])
+    assert trunk and all(np.array_equal(got[k], v) for k, v in trunk.items())
+    assert not np.array_equal(got["params/cls/kernel"], _flat(init["fss"])["params/cls/kernel"])
+    # the trained module did move
+    assert not np.array_equal(_flat(out["angle"]["vars"]["angle"])["params/outc/conv/kernel"],
+                              _flat(init_variables(build_models(tiny("angle"), get_stage("angle")),
+                                                   tiny("angle"))["angle"])["params/outc/conv/kernel"])
+
+
+def test_optimizer_state_holds_no_frozen_leaves(runs):
+    w, out = runs
+    mngr = ckpt.manager(os.path.join(w["angle"], "ckpt"), None)
+    r = ckpt.restore(mngr)
+    mngr.close()
+    sizes = sorted(int(np.size(v)) for v in r["opt_state"].values())
+    angle_params = sum(int(np.size(v)) for v in jax.tree.leaves(out["angle"]["vars"]["angle"]["params"]))
+    backbone_params = sum(int(np.size(v)) for v in jax.tree.leaves(out["angle"]["vars"]["backbone"]["params"]))
+    # Adam: mu and nu per trainable leaf + scalar step counts; nothing of the frozen backbone
+    assert 2 * angle_params <= sum(sizes) <= 2 * angle_params + 4 < 2 * angle_params + backbone_params
+
+
+def test_best_checkpoint_and_layout(runs):
+    w, _ = runs
+    assert sorted(os.listdir(w["backbone"])) == ["best", "ckpt", "config.json", "metrics.jsonl"]
+    assert sorted(os.listdir(os.path.join(w["backbone"], "ckpt"))) == ["3", "6"]
+    assert len(os.listdir(os.path.join(w["backbone"], "best"))) == 1
+    rows = [json.loads(line) for line in open(os.path.join(w["backbone"], "metrics.jsonl"))]
+    assert [r["step"] for r in rows if r["split"] == "val"] == [3, 6]
+
+
+def test_kill_and_resume_is_bit_identical(tmp_path):
+    cfg = tiny("backbone")
+    full = train(cfg, str(tmp_path / "full"), progress=False)
+    part = train(cfg, str(tmp_path / "killed"), stop_after=4, progress=False)  # killed after step 4, ckpt at 3
+    assert part["step"] == 4
+    resumed = train(cfg, str(tmp_path / "killed"), progress=False)
+    assert resumed["step"] == 6
+    assert_trees_equal(full["vars"], resumed["vars"])
+    m = [ckpt.manager(str(tmp_path / d / "ckpt"), None) for d in ("full", "killed")]
+    a, b = (ckpt.restore(x) for x in m)
+    for x in m:
+        x.close()
+    assert_trees_equal(a["opt_state"], b["opt_state"])
+    assert _losses(str(tmp_path / "full")) == _losses(str(tmp_path / "killed"))
+
+
+def test_bad_configs_fail_clearly(runs, tmp_path):
+    w, _ = runs
+    with pytest.raises(ValueError, match="unknown stage 'nope'"):
+        tiny("backbone", "--config.stage=nope")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        train(tiny("angle", f"--config.init.backbone={tmp_path / 'missing'}"), str(tmp_path / "a"), progress=False)
+    with pytest.raises(ValueError, match="another model"):
+        train(tiny("angle", f"--config.init.backbone={w['backbone']}", "--config.model.backbone.filters=[4, 4, 4, 4, 8]"),
+              str(tmp_path / "b"), progress=False)
+    with pytest.raises(ValueError, match="stage 'backbone', not 'angle'"):
+        train(tiny("angle"), w["backbone"], progress=False)
+    with pytest.raises(ValueError, match="no key"):
+        tiny("backbone", "--config.train.nmu_steps=3")
+
+
+def test_nan_stops_without_saving(tmp_path):
+    cfg = tiny("backbone", "--config.optimizer.lr=float('nan')".replace("float('nan')", "1e39"))
+    cfg.optimizer.lr = float("nan")
+    with pytest.raises(FloatingPointError, match="last good checkpoint"):
+        train(cfg, str(tmp_path / "nan"), progress=False)
+    assert not os.listdir(tmp_path / "nan" / "ckpt")
+
+
+def test_cli_train_and_plot(runs, tmp_path):
+    from fsg_jax.cli import main
+
+    w = str(tmp_path / "cli")
+    assert main(["train", "--config", f"{TINY}:backbone", "--workdir", w, "--no-progress"]) == 0
+    assert main(["plot", w]) == 0
+    assert os.path.getsize(os.path.join(w, "curves.png")) > 1000
+    assert main(["train", "--config", f"{TINY}:backbone", "--workdir", w, "--config.stage=nope"]) == 2
+    with pytest.raises(SystemExit):
+        main(["train", "--config", f"{TINY}:backbone", "--workdir", w, "--bogus"])
