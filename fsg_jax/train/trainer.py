@@ -417,5 +417,6 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
         mngr.close()
         best_mngr.close()
     all_vars = partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen))
-    return {"step": step, "vars": all_vars, "last_metrics": last, "val": val}
+    return {"step": step, "vars": all_vars, "last_metrics": last, "val": val,
+            "devices": len(devices) if sharding is not None else 1}
 
