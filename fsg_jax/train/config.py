@@ -52,9 +52,11 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
                   toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
     c.model = dict(fss_name="asgnet",
                    fss=dict(layers=[1, 1, 1, 1], width=8, stem_width=8, reduce_dim=16, build_layer4=False) if quick else {},
-                   backbone=dict(filters=[4, 8, 8, 16, 16], internal_size=64) if quick else {},
-                   angle=dict(filters=[8, 8, 16, 16, 16]) if quick else {},
-                   width=dict(filters=[8, 8, 16, 16, 16]) if quick else {},
+                   # quick UNets keep upstream's doubling (f, 2f, 4f, 8f, 16f) so the PyTorch reference
+                   # of benchmarks/train_step.py can build the same network
+                   backbone=dict(filters=[4, 8, 16, 32, 64], internal_size=64) if quick else {},
+                   angle=dict(filters=[4, 8, 16, 32, 64]) if quick else {},
+                   width=dict(filters=[4, 8, 16, 32, 64]) if quick else {},
                    quality=dict(filters=[4, 4, 4], internal_size=64) if quick else {})
     if stage == "fss":  # ASGNet recipe: SGD momentum 0.9, wd 1e-4, poly 0.9, effective lr 10 x 0.005
         c.optimizer = dict(name="sgd", lr=0.05 if not quick else 0.01, momentum=0.9, weight_decay=1e-4,

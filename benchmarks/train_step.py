@@ -1,0 +1,203 @@
+"""Steps/s and peak memory of each stage's jitted train step, vs the equivalent PyTorch step (if installed).
+
+    python benchmarks/train_step.py [--paper] [--stages backbone,angle,width,quality,fss] [--steps 10]
+                                    [--batch 4] [--json out.json]
+
+Quick size (default): the `:quick` configs (65 px, small UNets, tiny ASGNet). `--paper`: the paper
+setting (721 px crops, batch 4, upstream filters; very slow on a CPU). The batch is random data of the
+right shapes, so the numbers measure the step, not the loader.
+
+The PyTorch step is what upstream's train.py does per batch for the same module and batch, but with the
+frozen modules in eval mode (as ours): frozen forward under no_grad, trainable forward + loss + backward +
+Adam(lr, weight_decay) step. fss has no PyTorch counterpart here (ASGNet's torch reference lives in the
+tests) and is reported for JAX only.
+
+Memory: device `memory_stats()['peak_bytes_in_use']` where the backend has it (GPU); on a CPU the
+process's peak RSS (`ru_maxrss`), which includes everything loaded so far (so it only grows over a run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+GRASP_STAGES = ("backbone", "angle", "width", "quality")
+
+
+def peak_memory_mb(device) -> float:
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    if stats and "peak_bytes_in_use" in stats:
+        return stats["peak_bytes_in_use"] / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def random_batch(size: int, batch: int, shots: int, max_sp: int, rng) -> dict:
+    return {
+        "query_rgb": rng.integers(0, 255, (batch, size, size, 3)).astype(np.uint8),
+        "query_depth_mm": rng.uniform(300, 700, (batch, size, size)).astype(np.float32),
+        "fss_label": rng.integers(0, 2, (batch, size, size)).astype(np.uint8),
+        "grasp": (rng.random((batch, size, size)) < 0.2).astype(np.uint8),
+        "angle": rng.integers(0, 18, (batch, size, size)).astype(np.uint8),
+        "width": rng.integers(0, 15, (batch, size, size)).astype(np.uint8),
+        "quality": rng.random((batch, size, size)).astype(np.float32),
+        "supports": rng.integers(0, 255, (batch, shots, size, size, 3)).astype(np.uint8),
+        "support_masks": rng.integers(0, 2, (batch, shots, size, size)).astype(np.uint8),
+        "seeds": np.zeros((batch, shots, max_sp, 2), np.int32),
+    }
+
+
+def stage_config(stage: str, paper: bool, batch: int):
+    from fsg_jax.train.config import base_config
+
+    c = base_config("fss" if stage == "fss" else stage, None if paper else "quick")
+    c.train.batch_size = batch
+    return c
+
+
+def bench_jax(stage_name: str, config, steps: int, seed: int = 0) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from fsg_jax.train import partition, trainer
+    from fsg_jax.train.stages import get_stage
+
+    stage = get_stage(stage_name)
+    models = trainer.build_models(config, stage)
+    variables = trainer.init_variables(models, config)
+    mask = partition.frozen_mask(variables, stage.frozen, stage.freeze_patterns)
+    train_modules = {p[0] for p, fz in mask.items() if not fz}
+    tv, frozen = partition.split(variables, mask)
+    tx = trainer.make_optimizer(config.optimizer, 10_000)
+    state = {"vars": tv, "opt": tx.init(partition.params_of(tv)), "step": jnp.int32(0)}
+    step, _ = trainer.make_steps(stage, models, tx, train_modules, trainer.loss_config(config), seed)
+    d = config.data
+    batch = jax.device_put(random_batch(d.image_size, config.train.batch_size, d.shots, d.max_sp,
+                                        np.random.default_rng(seed)))
+    state, frozen = jax.device_put((state, frozen))
+    t0 = time.perf_counter()
+    state, m = step(state, frozen, batch)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    state, m = step(state, frozen, batch)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state, m = step(state, frozen, batch)
+    jax.block_until_ready((state, m))
+    dt = time.perf_counter() - t0
+    return {"steps_per_s": steps / dt, "first_step_s": compile_s, "loss": float(m["loss"]),
+            "peak_mb": peak_memory_mb(jax.devices()[0])}
+
+
+def bench_torch(stage: str, config, steps: int, seed: int = 0) -> dict | None:
+    try:
+        import torch
+    except ImportError:
+        return None
+    import torch.nn.functional as F
+
+    from fsg_jax.testing import torch_reference as tr
+
+    torch.manual_seed(seed)
+    mc, d, b = config.model, config.data, config.train.batch_size
+    size = d.image_size
+
+    def unet(name, cin, n):
+        f = tuple(mc[name].get("filters") or (dict(backbone=(8, 16, 32, 64, 128), angle=(32, 64, 128, 256, 512),
+                                                   width=(16, 32, 64, 128, 256))[name]))
+        return (cin, *f, n)
+
+    internal = mc.backbone.get("internal_size", 512)
+    backbone = tr.TorchBackbone(unet("backbone", 1, 2), internal_size=internal)
+    heads = {"angle": lambda: tr.TorchDepthLogitsHead(unet("angle", 3, 18)),
+             "width": lambda: tr.TorchDepthLogitsHead(unet("width", 3, 15))}
+    rng = np.random.default_rng(seed)
+    batch = random_batch(size, b, d.shots, d.max_sp, rng)
+    depth = torch.from_numpy(batch["query_depth_mm"] / 256.0)[:, None]
+    grasp = torch.from_numpy(batch["grasp"].astype(np.int64))
+    if stage == "backbone":
+        trainable, frozen = backbone, []
+    elif stage in heads:
+        trainable, frozen = heads[stage](), [backbone]
+    else:
+        qf = tuple(mc.quality.get("filters") or (8, 10, 12))
+        trainable = tr.TorchQuality((4, *qf), internal_size=mc.quality.get("internal_size", 512))
+        frozen = [backbone]
+    for m in frozen:
+        m.eval()
+    trainable.train()
+    opt = torch.optim.Adam(trainable.parameters(), lr=config.optimizer.lr, weight_decay=config.optimizer.weight_decay)
+    target = torch.from_numpy(batch[stage].astype(np.int64)) if stage in heads else None
+    fss_logits = torch.randn(b, 2, size, size)
+    quality = torch.from_numpy(batch["quality"])
+
+    def one_step():
+        opt.zero_grad()
+        if stage == "backbone":
+            loss = F.cross_entropy(trainable(depth), grasp)
+        else:
+            with torch.no_grad():
+                back = backbone(depth)
+            if stage in heads:
+                logits = trainable(torch.cat([depth, back], 1))
+                loss = F.cross_entropy(logits, torch.where(grasp > 0, target, -100), ignore_index=-100)
+            else:
+                loss = F.smooth_l1_loss(trainable(back, fss_logits)[:, 0], quality)
+        loss.backward()
+        opt.step()
+        return float(loss)
+
+    t0 = time.perf_counter()
+    one_step()
+    first = time.perf_counter() - t0
+    one_step()  # oneDNN picks its kernels on the first calls of a shape
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        loss = one_step()
+    dt = time.perf_counter() - t0
+    return {"steps_per_s": steps / dt, "first_step_s": first, "loss": loss, "threads": torch.get_num_threads(),
+            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--paper", action="store_true", help="paper sizes (721 px, upstream filters)")
+    p.add_argument("--stages", default="backbone,angle,width,quality,fss")
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--no-torch", action="store_true")
+    p.add_argument("--json", default=None, help="write the results here")
+    args = p.parse_args(argv)
+    import jax
+
+    rows = []
+    for stage in args.stages.split(","):
+        cfg = stage_config(stage, args.paper, args.batch)
+        row = {"stage": stage, "size": cfg.data.image_size, "batch": args.batch, "device": str(jax.devices()[0]),
+               "jax": bench_jax(stage, cfg, args.steps)}
+        row["torch"] = None if (args.no_torch or stage not in GRASP_STAGES) else bench_torch(stage, cfg, args.steps)
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    print(f"{'stage':<9} {'size':>5} {'batch':>5} {'jax steps/s':>12} {'torch steps/s':>14} {'speed-up':>9} "
+          f"{'jax 1st step s':>15} {'peak MB':>8}")
+    for r in rows:
+        t = r["torch"]
+        ratio = f"{r['jax']['steps_per_s'] / t['steps_per_s']:.2f}x" if t else "-"
+        print(f"{r['stage']:<9} {r['size']:>5} {r['batch']:>5} {r['jax']['steps_per_s']:>12.2f} "
+              f"{(t['steps_per_s'] if t else float('nan')):>14.2f} {ratio:>9} {r['jax']['first_step_s']:>15.1f} "
+              f"{r['jax']['peak_mb']:>8.0f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
