@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO_DIR ?= demo_out
 
-.PHONY: demo test venv clean bench
+.PHONY: demo test venv clean bench quick-data quick-train bench-train
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,6 +24,25 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/convert.py
+
+# The staged training of FSG-Net on a small synthetic dataset (CPU, minutes): every stage's :quick config,
+# in the paper's order, each stage loading the earlier stages' weights from their work dirs (runs/*_quick).
+QUICK_DATA ?= synthetic_out
+quick-data: $(STAMP)
+	test -d $(QUICK_DATA) || ( $(PY) -m fsg_jax.cli synth --out synthetic_root --scene-ids 0,1,2,3,4,5,100,101,130,160 --frames 6 --objects 4 \
+	    --classes 12 --points 16 --resolution 320x180 --no-progress && \
+	  $(PY) -c "from fsg_jax.data.convert import convert, ConvertParams; \
+	    convert('synthetic_root', '$(QUICK_DATA)', params=ConvertParams(min_class_pixels=256), progress=False)" )
+
+quick-train: quick-data
+	for s in backbone angle width fss_fold3 quality; do \
+	  $(VENV)/bin/fsg-jax train --config experiments/$$s.py:quick --workdir runs/$${s}_quick \
+	    --config.data.path=$(QUICK_DATA) || exit 1; done
+	$(VENV)/bin/fsg-jax plot runs/backbone_quick runs/angle_quick runs/width_quick runs/fss_fold3_quick \
+	  runs/quality_quick --out runs/quick_curves.png
+
+bench-train: $(STAMP)
+	$(PY) benchmarks/train_step.py --json benchmarks/train_step.json
 
 clean:
 	rm -rf $(DEMO_DIR) .pytest_cache
