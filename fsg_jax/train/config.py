@@ -19,6 +19,7 @@ Keys (all overridable with ``--config.key=value``):
   loss.aux_weight, loss.angle_weights, loss.width_weights, loss.background_bins
   train.num_steps, batch_size, log_every, val_every, val_steps, ckpt_every, max_to_keep
   train.trainable                modules to train (default: the stage's), train.freeze (extra regexes)
+  train.freeze_trunk             the fss stage's frozen ResNet trunk (stage regex); False trains all of it
   train.data_parallel            shard the batch over the local devices
   train.fast_compile             XLA -O0 for the steps (compile 5x faster, run slower: tests / tiny runs)
   init.<module>                  an earlier stage's work dir (or an import-weights dir) to load that module from
@@ -62,12 +63,14 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
         c.optimizer = dict(name="sgd", lr=0.05 if not quick else 0.01, momentum=0.9, weight_decay=1e-4,
                            schedule="poly", power=0.9, decoupled=False)
     else:  # upstream grasp stages: Adam lr 1e-4, weight decay 1e-5 (coupled L2, as torch.optim.Adam)
-        c.optimizer = dict(name="adam", lr=1e-3 if quick else 1e-4, momentum=0.0, weight_decay=1e-5,
+        c.optimizer = dict(name="adam", lr=3e-3 if quick else 1e-4, momentum=0.0, weight_decay=1e-5,
                            schedule="constant", power=0.9, decoupled=False)
     c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False)
-    c.train = dict(num_steps=30 if quick else 200_000, batch_size=4 if not (quick and stage == "fss") else 4,
-                   log_every=1 if quick else 50, val_every=10 if quick else 2000, val_steps=2 if quick else 200,
-                   ckpt_every=10 if quick else 2000, max_to_keep=2, trainable=None, freeze=[], data_parallel=True,
+    c.train = dict(num_steps=150 if quick else 200_000, batch_size=4,
+                   log_every=5 if quick else 50, val_every=50 if quick else 2000, val_steps=3 if quick else 200,
+                   ckpt_every=50 if quick else 2000, max_to_keep=2, trainable=None, freeze=[],
+                   # the fss stage freezes the (pretrained) ResNet trunk; the quick trunk is random, so train it
+                   freeze_trunk=not quick, data_parallel=True,
                    fast_compile=False)
     c.init = {}
     return c

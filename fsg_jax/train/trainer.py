@@ -294,7 +294,8 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     unknown = sorted(set(trainable) - set(stage.modules))
     if unknown:
         raise ValueError(f"config.train.trainable {unknown} are not modules of stage {stage.name!r} ({stage.modules})")
-    mask = partition.frozen_mask(variables, frozen_modules, tuple(stage.freeze_patterns) + tuple(tc.freeze or ()))
+    patterns = (tuple(stage.freeze_patterns) if tc.get("freeze_trunk", True) else ()) + tuple(tc.freeze or ())
+    mask = partition.frozen_mask(variables, frozen_modules, patterns)
     train_modules = {p[0] for p, fz in mask.items() if not fz}
     missing_train = sorted(set(trainable) - train_modules)
     if missing_train:

@@ -31,4 +31,5 @@ def get_config(arg=None):
     c.train.ckpt_every = 3
     c.train.log_every = 1
     c.train.fast_compile = True
+    c.train.freeze_trunk = True  # the fss stage keeps its trunk frozen (tested)
     return c
