@@ -16,7 +16,7 @@ from fsg_jax.train.config import load_config  # noqa: E402
 from fsg_jax.train.trainer import train  # noqa: E402
 
 TINY = os.path.join(os.path.dirname(__file__), "tiny_experiment.py")
-ORDER = ("backbone", "angle", "width", "fss", "quality")
+ORDER = ("backbone", "angle", "width", "fss", "quality", "joint")
 
 
 def tiny(stage, *overrides):
