@@ -9,7 +9,7 @@ ids: `EpisodeSpec.classes` (the target classes a stage may draw; None = every in
 minus `exclude_classes`. `stage_classes` derives them from the Table I folds for each stage:
 
   fss fold f    train: the folds' classes except fold f          val (test_seen): fold f
-  quality       train: every class except folds 0-2 (those the fold-3 FSS fine-tune trained on)
+  quality, joint  train: every class except folds 0-2 (those the fold-3 FSS fine-tune trained on)
   backbone / angle / width: class-agnostic (any frame; targets are all grasp patches)
 
 Determinism and resumption. The epoch's query order is a permutation drawn from (seed, epoch); item i of
@@ -57,10 +57,10 @@ def stage_classes(stage: str, folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fo
             raise ValueError(f"fold must be in 0..{len(folds) - 1}, got {fold}")
         held = folds[fold]
         return {"train": ([c for c in every if c not in held], held), "val": (held, [])}
-    if stage == "quality":
+    if stage in ("quality", "joint"):  # joint trains the quality module too
         used = sorted({c for f in folds[:3] for c in f})
         return {"train": (None, used), "val": (None, used)}
-    if stage in CLASS_AGNOSTIC_STAGES or stage == "joint":
+    if stage in CLASS_AGNOSTIC_STAGES:
         return {"train": (None, []), "val": (None, [])}
     raise ValueError(f"unknown stage {stage!r}")
 

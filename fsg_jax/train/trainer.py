@@ -14,11 +14,12 @@ non-differentiated argument; the step's rng is ``fold_in(PRNGKey(seed), step)``.
 Data parallel. With ``config.train.data_parallel`` (default on) and more than one local device, the batch is
 sharded over a 1-D mesh of `jax.local_devices()` (axis 'data') and the state is replicated; XLA's SPMD
 partitioner inserts the gradient all-reduce (the global-batch semantics are those of one device, so
-BatchNorm sees the global batch). Multi-host: call ``jax.distributed.initialize()`` (coordinator address,
-process count and id from the environment or arguments) before `train`, give each host its slice of the
-global batch (`EpisodeSpec` with a per-process ``seed`` offset is *not* enough: build the global batch
-order once and take ``jax.process_index()``'s rows), make the mesh over ``jax.devices()`` and assemble
-the global array with ``jax.make_array_from_process_local_data``; orbax then writes one checkpoint from all
+BatchNorm sees the global batch). Multi-host (documented, not tested): on every host call
+``jax.distributed.initialize(coordinator_address, num_processes, process_id)`` (or with no arguments on a
+managed cluster) before `train`; build the mesh over ``jax.devices()`` instead of the local ones; let every
+host build the same global batch order (the sampler is a pure function of seed, epoch and step) and load
+only its rows ``[process_index * B / P, (process_index + 1) * B / P)``; assemble the global array with
+``jax.make_array_from_process_local_data(sharding, local_rows)``. Orbax then writes one checkpoint from all
 hosts. Only the single-host path is exercised by the tests.
 """
 
