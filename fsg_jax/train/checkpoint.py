@@ -128,3 +128,16 @@ def check_same_tree(expected: dict, got: dict, what: str) -> None:
                                          f"unexpected {extra[:3]}" if extra else "",
                                          f"shapes {shapes[:3]}" if shapes else ""]))
         raise ValueError(f"{what} does not match this config's model (a checkpoint of another model?): {detail}")
+
+
+def fsgnet_variables(sources: dict[str, str]) -> dict:
+    """`FSGNet` / `Predictor` variables ``{'params': {module: ...}, 'batch_stats': {module: ...}}`` assembled
+    from the stage work dirs (or import-weights dirs) in `sources` = {module: path}, e.g.
+    ``{'fss': 'runs/fss_fold3', 'backbone': 'runs/backbone', 'angle': 'runs/angle', 'width': 'runs/width',
+    'quality': 'runs/quality'}``."""
+    out: dict = {"params": {}, "batch_stats": {}}
+    for module, path in sources.items():
+        v, _ = load_module_variables(path, module)
+        for collection, tree in v.items():
+            out.setdefault(collection, {})[module] = tree
+    return {c: t for c, t in out.items() if t}

@@ -154,3 +154,12 @@ def test_cli_train_and_plot(runs, tmp_path):
     assert main(["train", "--config", f"{TINY}:backbone", "--workdir", w, "--config.stage=nope"]) == 2
     with pytest.raises(SystemExit):
         main(["train", "--config", f"{TINY}:backbone", "--workdir", w, "--bogus"])
+
+
+def test_fsgnet_variables_from_stage_workdirs(runs):
+    w, out = runs
+    v = ckpt.fsgnet_variables({"fss": w["fss"], "backbone": w["backbone"], "angle": w["angle"],
+                               "width": w["width"], "quality": w["quality"]})
+    assert sorted(v["params"]) == ["angle", "backbone", "fss", "quality", "width"]
+    assert sorted(v["batch_stats"]) == ["angle", "backbone", "quality", "width"]  # prototype_fss has no BN
+    assert_trees_equal(v["params"]["angle"], out["angle"]["vars"]["angle"]["params"])
