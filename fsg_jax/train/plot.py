@@ -30,10 +30,12 @@ def plot_curves(workdirs: list[str], out: str) -> str:
     for w in workdirs:
         rows = read_metrics(w)
         name = os.path.basename(os.path.normpath(w))
+        colour = None
         for split, style in (("train", "-"), ("val", "o--")):
             pts = [(r["step"], r["loss"]) for r in rows if r["split"] == split and "loss" in r]
             if pts:
-                ax.plot(*zip(*pts), style, label=f"{name} {split}", markersize=4)
+                (line,) = ax.plot(*zip(*pts), style, label=f"{name} {split}", markersize=4, color=colour)
+                colour = line.get_color()  # a run's validation points take its training curve's colour
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     ax.set_yscale("log")
