@@ -173,10 +173,20 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--no-torch", action="store_true")
+    p.add_argument("--torch-threads", type=int, default=None,
+                   help="torch.set_num_threads (default: torch's own; on a busy machine OpenMP spinning makes "
+                        "the default erratic, 1 is steadier)")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
     import jax
 
+    if args.torch_threads and not args.no_torch:
+        try:
+            import torch
+
+            torch.set_num_threads(args.torch_threads)
+        except ImportError:
+            pass
     rows = []
     for stage in args.stages.split(","):
         cfg = stage_config(stage, args.paper, args.batch)
