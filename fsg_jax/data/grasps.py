@@ -97,7 +97,12 @@ def frame_objects(gn: GraspNetRoot, scene_id: int, ann_id: int, camera_poses: np
 
 
 def _valid_mask(scores: np.ndarray, collision: np.ndarray | None, fric_coef_thresh: float) -> np.ndarray:
-    mask = (scores <= fric_coef_thresh) & (scores > 0)
+    # graspnetAPI compares its float32 mu with the threshold under numpy 1.x value-based casting, i.e. in
+    # float32, whatever the threshold's type. Under numpy 2 a np.float64 threshold would promote the
+    # comparison to float64 and drop the mu == float32(t) entries for t in {0.1, 0.2, 0.3, 0.4, 0.6, 0.8}
+    # (float32(0.4) > 0.4), so pin the float32 comparison explicitly.
+    thresh = np.float32(fric_coef_thresh)
+    mask = (scores <= thresh) & (scores > 0)
     if collision is not None:
         mask &= ~collision
     return mask

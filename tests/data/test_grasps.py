@@ -140,3 +140,19 @@ def test_bad_arguments(fixture_root):
         grasps.load_rects(root, 0, 9)
     with pytest.raises(ValueError, match="intrinsics"):
         grasps.load_rects(root, 0, 0, intrinsics="pinhole")
+
+
+@pytest.mark.parametrize("thresh", [0.1, 0.4, 0.6, 0.8, 1.0])
+def test_threshold_scalar_type_does_not_matter(fixture_root, thresh):
+    """graspnetAPI (numpy 1.x) compares float32 mu with the threshold in float32 whatever its type; under
+    numpy 2 a np.float64 threshold would promote to float64 and drop mu == float32(t) (float32(0.4) > 0.4)."""
+    root, _ = fixture_root
+    gn = GraspNetRoot(root)
+    labels = gn.grasp_labels(3)
+    assert np.any(labels.scores == np.float32(thresh))  # the fixture has entries exactly at the threshold
+    ref = grasps.load_grasps_6d(gn, 0, 0, fric_coef_thresh=thresh)
+    for t in (np.float64(thresh), np.float32(thresh), np.array(thresh)):
+        assert np.array_equal(grasps.load_grasps_6d(gn, 0, 0, fric_coef_thresh=t), ref)
+        assert np.array_equal(grasps.load_rects(gn, 0, 0, fric_coef_thresh=t, approach_cos_min=0.99),
+                              grasps.load_rects(gn, 0, 0, fric_coef_thresh=thresh, approach_cos_min=0.99))
+    assert ref[:, 0].min() == np.float32(1.1) - np.float32(thresh)  # the rows at mu == t are kept
