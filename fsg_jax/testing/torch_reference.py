@@ -217,7 +217,7 @@ class TorchPrototypeFSS(nn.Module):
     def encode_support(self, supports, masks):  # (B,K,3,H,W), (B,K,H,W)
         b, k = supports.shape[:2]
         f = self.layer0(supports.flatten(0, 1))
-        m = _interp((masks.flatten(0, 1)[:, None] == 1).float(), f.shape[2:], True)
+        m = _interp((masks.flatten(0, 1)[:, None] == 1).to(f.dtype), f.shape[2:], True)
         proto = (f * m).sum((2, 3)) / (m.sum((2, 3)) + 5e-4)
         return proto.view(b, k, -1).mean(1)
 

@@ -1,0 +1,175 @@
+"""FSG-Net inference throughput and memory: full episode vs cached-support query, float32 / bfloat16, JAX
+against the same-size PyTorch forward pass of equivalent modules, measured in the same run.
+
+    PYTHONPATH=. python benchmarks/inference.py                 # CPU quick size (< 2 min)
+    PYTHONPATH=. python benchmarks/inference.py --paper         # 721 x 721 query, internal 512, K = 5
+    PYTHONPATH=. python benchmarks/inference.py --fss asgnet    # once fsg_jax.models.asgnet exists
+
+The heads always have upstream's filters. The few-shot module defaults to `prototype_fss` (the tiny
+stand-in: ASGNet is not on this branch) so the numbers measure the heads plus a cheap FSS; its PyTorch twin
+is `fsg_jax.testing.torch_reference.TorchPrototypeFSS`. With --fss asgnet/pfenet/scl there is no PyTorch
+column (no upstream-equivalent torch module here). Memory: JAX = XLA's buffer estimate of the compiled
+program (arguments + outputs + temporaries, `memory_analysis()`); PyTorch = growth of the process max-RSS
+while running it (coarse, includes allocator caching).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from fsg_jax import models  # noqa: E402
+from fsg_jax.models import torch_import  # noqa: E402
+from fsg_jax.testing.random_variables import random_like  # noqa: E402
+
+
+def timed(fn, min_runs=3, min_seconds=2.0) -> float:
+    """Median seconds per call after one warm-up call."""
+    fn()
+    times = []
+    start = time.perf_counter()
+    while len(times) < min_runs or time.perf_counter() - start < min_seconds:
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+        if len(times) >= 50:
+            break
+    return float(np.median(times))
+
+
+def jax_memory_mb(compiled) -> float | None:
+    try:
+        m = compiled.memory_analysis()
+        return (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes) / 2**20
+    except Exception:  # not every backend reports it
+        return None
+
+
+def max_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def make_inputs(batch, size, shots, seed=0):
+    r = np.random.default_rng(seed)
+    return dict(
+        rgb=r.normal(size=(batch, size, size, 3)).astype(np.float32),
+        depth=r.uniform(1.5, 4.5, size=(batch, size, size, 1)).astype(np.float32),
+        supports=r.normal(size=(batch, shots, size, size, 3)).astype(np.float32),
+        masks=(r.random((batch, shots, size, size)) > 0.5).astype(np.float32),
+        seeds=np.zeros((batch, shots, 5, 2), np.int32))
+
+
+def bench_jax(args, dtype: str, x: dict) -> dict:
+    model = models.build("fsgnet", fss=args.fss, dtype=dtype, internal_size=args.internal_size,
+                         width_classes=args.width_classes)
+    template, _ = torch_import.template("fsgnet", model, inputs=(
+        x["rgb"][:1], x["depth"][:1], x["supports"][:1], x["masks"][:1], x["seeds"][:1]))
+    variables = jax.device_put(random_like(template))
+    full = jax.jit(lambda v, *a: model.apply(v, *a, train=False))
+    encode = jax.jit(lambda v, *a: model.apply(v, *a, method=model.encode_support))
+    query = jax.jit(lambda v, *a: model.apply(v, *a, method=model.predict_with_support))
+    ep_args = (x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"])
+    t0 = time.perf_counter()
+    full_c = full.lower(variables, *ep_args).compile()
+    code = encode(variables, x["supports"], x["masks"], x["seeds"])
+    query_c = query.lower(variables, x["rgb"], x["depth"], code).compile()
+    compile_s = time.perf_counter() - t0
+    t_full = timed(lambda: jax.block_until_ready(full_c(variables, *ep_args)), args.min_runs, args.min_seconds)
+    t_query = timed(lambda: jax.block_until_ready(query_c(variables, x["rgb"], x["depth"], code)),
+                    args.min_runs, args.min_seconds)
+    b = x["rgb"].shape[0]
+    return {"framework": "jax", "dtype": dtype, "compile_s": compile_s,
+            "episode_per_s": b / t_full, "cached_query_per_s": b / t_query, "cached_over_full": t_query / t_full,
+            "episode_mem_mb": jax_memory_mb(full_c), "cached_query_mem_mb": jax_memory_mb(query_c)}
+
+
+def bench_torch(args, dtype: str, x: dict) -> dict | None:
+    if args.fss != "prototype_fss":
+        return None
+    try:
+        import torch
+    except ImportError:
+        return None
+    from fsg_jax.testing import torch_reference as tr
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    tdtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype]
+    m = tr.TorchFSGNet(tr.TorchPrototypeFSS(16), tr.TorchBackbone(internal_size=args.internal_size),
+                       tr.TorchDepthLogitsHead((3, 32, 64, 128, 256, 512, 18)),
+                       tr.TorchDepthLogitsHead((3, 16, 32, 64, 128, 256, args.width_classes)),
+                       tr.TorchQuality(internal_size=args.internal_size)).eval().to(tdtype)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(tdtype)  # noqa: E731
+    rgb, depth = t(np.moveaxis(x["rgb"], -1, 1)), t(np.moveaxis(x["depth"], -1, 1))
+    sup, masks = t(np.moveaxis(x["supports"], -1, 2)), t(x["masks"])
+    rss0 = max_rss_mb()
+    with torch.inference_mode():
+        t_full = timed(lambda: m(rgb, depth, sup, masks), args.min_runs, args.min_seconds)
+        rss1 = max_rss_mb()
+        proto = m.fss.encode_support(sup, masks)
+        t_query = timed(lambda: m.predict_with_support(rgb, depth, proto), args.min_runs, args.min_seconds)
+    b = x["rgb"].shape[0]
+    return {"framework": "torch", "dtype": dtype, "compile_s": 0.0,
+            "episode_per_s": b / t_full, "cached_query_per_s": b / t_query, "cached_over_full": t_query / t_full,
+            "episode_mem_mb": rss1 - rss0, "cached_query_mem_mb": None}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--paper", action="store_true", help="721 x 721 query, internal size 512, 5 shots")
+    p.add_argument("--size", type=int, default=65, help="query size of the quick run")
+    p.add_argument("--internal-size", type=int, default=48, help="Backbone/Quality internal size (quick run)")
+    p.add_argument("--shots", type=int, default=5)
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--width-classes", type=int, default=15)
+    p.add_argument("--fss", default="prototype_fss", choices=list(models.FEW_SHOT_NAMES))
+    p.add_argument("--dtypes", default="float32,bfloat16")
+    p.add_argument("--no-torch", action="store_true")
+    p.add_argument("--min-runs", type=int, default=3)
+    p.add_argument("--min-seconds", type=float, default=1.0)
+    p.add_argument("--out", default="benchmarks/results/inference.json")
+    args = p.parse_args(argv)
+    if args.paper:
+        args.size, args.internal_size = 721, 512
+    x = make_inputs(args.batch, args.size, args.shots)
+    rows = []
+    for dtype in args.dtypes.split(","):
+        rows.append(bench_jax(args, dtype, x))
+        if not args.no_torch:
+            r = bench_torch(args, dtype, x)
+            if r is not None:
+                rows.append(r)
+    device = f"{jax.devices()[0].platform} x{len(jax.devices())}, {os.cpu_count()} cpus"
+    print(f"FSG-Net inference, query {args.size}x{args.size}, internal {args.internal_size}, K={args.shots}, "
+          f"batch {args.batch}, fss={args.fss}, {device}")
+    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+    print(f"{'framework':9} {'dtype':9} {'episodes/s':>10} {'cached q/s':>10} {'cached/full':>11} "
+          f"{'ep MB':>8} {'q MB':>8} {'compile s':>9}")
+    for r in rows:
+        print(f"{r['framework']:9} {r['dtype']:9} {r['episode_per_s']:10.2f} {r['cached_query_per_s']:10.2f} "
+              f"{r['cached_over_full']:11.2f} {fmt(r['episode_mem_mb'], '8.1f')} "
+              f"{fmt(r['cached_query_mem_mb'], '8.1f')} {r['compile_s']:9.1f}")
+    for dtype in args.dtypes.split(","):
+        j = [r for r in rows if r["framework"] == "jax" and r["dtype"] == dtype]
+        t = [r for r in rows if r["framework"] == "torch" and r["dtype"] == dtype]
+        if j and t:
+            print(f"jax/torch speed-up ({dtype}): episode {j[0]['episode_per_s'] / t[0]['episode_per_s']:.2f}x, "
+                  f"cached query {j[0]['cached_query_per_s'] / t[0]['cached_query_per_s']:.2f}x")
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump({"config": vars(args), "device": device, "rows": rows}, f, indent=2)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
