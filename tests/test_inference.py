@@ -99,6 +99,8 @@ def test_partial_batches_match_full_batch_and_never_recompile(predictor, data):
     predictor.encode_support(data["supports"], data["masks"])
     assert predictor.trace_counts["predict"] == 1
     assert predictor.trace_counts["encode_support"] == 1
+    if hasattr(predictor._predict, "_cache_size"):  # jax's own compilation cache agrees
+        assert predictor._predict._cache_size() == 1
     # The grasp is the argmax of the returned Q over pixels with depth.
     for i in range(5):
         q = np.where(data["depth"][i] > 0, many["maps"]["quality"][i], -np.inf)
