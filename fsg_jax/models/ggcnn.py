@@ -18,6 +18,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from fsg_jax.models.conv_transpose import ConvTranspose2d
+from fsg_jax.models.layers import resize_bilinear
 
 _XAVIER = nn.initializers.xavier_uniform()  # upstream initialises every conv with xavier_uniform_
 HEAD_NAMES = ("pos", "cos", "sin", "width")
@@ -71,17 +72,21 @@ class GGCNN(nn.Module):
 
 
 class GGCNN2(nn.Module):
-    """GG-CNN2: 2 x (conv, conv, maxpool), 2 dilated convs, 2 transposed convs 3/2 (p 1, op 1), 1x1 heads.
+    """GG-CNN2: 2 x (conv, conv, maxpool), 2 dilated convs, a 2-stage x2 decoder, 1x1 heads; 66,676 params.
 
-    The decoder is ``ConvTranspose2d(3, stride 2, padding 1, output_padding 1)`` twice, as in the code
-    (a bilinear-upsample description of it would give a different parameter count); 66,676 parameters.
-    Layer names are the indices of upstream's ``features`` Sequential.
+    `decoder='upsample'` (default) is dougsm/ggcnn HEAD (8104fd4, July 2020, "use upsampling instead of
+    inverse convolutions"; the released GG-CNN2 weights came after it): ``UpsamplingBilinear2d(2)``
+    (align_corners=True) -> Conv3x3 (p 1) + ReLU, twice; Sequential indices 15 and 18.
+    `decoder='transpose'` is the 2019 version: ``ConvTranspose2d(3, stride 2, padding 1, output_padding 1)``
+    + ReLU twice; indices 14 and 16. Both have the same parameter count. Layer names are the indices of
+    upstream's ``features`` Sequential. The input size should be divisible by 4.
     """
 
     in_channels: int = 1
     filters: tuple[int, ...] = (16, 16, 32, 16)
     l3_kernel: int = 5
     dilations: tuple[int, int] = (2, 4)
+    decoder: str = "upsample"
     dtype: Any = jnp.float32
 
     @nn.compact
@@ -98,6 +103,13 @@ class GGCNN2(nn.Module):
         d0, d1 = self.dilations
         x = nn.relu(_conv(f[2], k3, 1, k3 // 2 * d0, d0, dtype=d, name="features.10")(x))
         x = nn.relu(_conv(f[2], k3, 1, k3 // 2 * d1, d1, dtype=d, name="features.12")(x))
-        x = nn.relu(ConvTranspose2d(f[3], 3, 2, 1, 1, kernel_init=_XAVIER, dtype=d, name="features.14")(x))
-        x = nn.relu(ConvTranspose2d(f[3], 3, 2, 1, 1, kernel_init=_XAVIER, dtype=d, name="features.16")(x))
+        if self.decoder == "upsample":
+            for idx in (15, 18):
+                x = resize_bilinear(x, (2 * x.shape[1], 2 * x.shape[2]), align_corners=True)
+                x = nn.relu(_conv(f[3], 3, 1, 1, dtype=d, name=f"features.{idx}")(x))
+        elif self.decoder == "transpose":
+            for idx in (14, 16):
+                x = nn.relu(ConvTranspose2d(f[3], 3, 2, 1, 1, kernel_init=_XAVIER, dtype=d, name=f"features.{idx}")(x))
+        else:
+            raise ValueError(f"GGCNN2: decoder must be 'upsample' or 'transpose', got {self.decoder!r}")
         return grasp_heads(x, 1, d)

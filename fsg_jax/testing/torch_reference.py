@@ -150,15 +150,22 @@ class TorchGGCNN(nn.Module):
 
 
 class TorchGGCNN2(nn.Module):
-    def __init__(self, cin=1):
+    """decoder 'upsample' (dougsm/ggcnn HEAD) or 'transpose' (the 2019 version)."""
+
+    def __init__(self, cin=1, decoder="upsample"):
         super().__init__()
         a, b, c, d = 16, 16, 32, 16
+        if decoder == "upsample":
+            dec = [nn.UpsamplingBilinear2d(scale_factor=2), nn.Conv2d(c, d, 3, padding=1), nn.ReLU(),
+                   nn.UpsamplingBilinear2d(scale_factor=2), nn.Conv2d(d, d, 3, padding=1), nn.ReLU()]
+        else:
+            dec = [nn.ConvTranspose2d(c, d, 3, stride=2, padding=1, output_padding=1), nn.ReLU(),
+                   nn.ConvTranspose2d(d, d, 3, stride=2, padding=1, output_padding=1), nn.ReLU()]
         self.features = nn.Sequential(
             nn.Conv2d(cin, a, 11, padding=5), nn.ReLU(), nn.Conv2d(a, a, 5, padding=2), nn.ReLU(), nn.MaxPool2d(2),
             nn.Conv2d(a, b, 5, padding=2), nn.ReLU(), nn.Conv2d(b, b, 5, padding=2), nn.ReLU(), nn.MaxPool2d(2),
             nn.Conv2d(b, c, 5, dilation=2, padding=4), nn.ReLU(), nn.Conv2d(c, c, 5, dilation=4, padding=8), nn.ReLU(),
-            nn.ConvTranspose2d(c, d, 3, stride=2, padding=1, output_padding=1), nn.ReLU(),
-            nn.ConvTranspose2d(d, d, 3, stride=2, padding=1, output_padding=1), nn.ReLU())
+            *dec)
         for h in ("pos", "cos", "sin", "width"):
             setattr(self, f"{h}_output", nn.Conv2d(d, 1, 1))
 

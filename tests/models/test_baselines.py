@@ -14,9 +14,11 @@ torch = pytest.importorskip("torch")
 from fsg_jax.testing import torch_reference as tr  # noqa: E402
 
 
-@pytest.mark.parametrize("name,expected", [("ggcnn", 62_420), ("ggcnn2", 66_676), ("grconvnet", 1_900_900)])
-def test_parameter_counts_match_upstream(name, expected):
-    variables, _ = torch_import.template(name, models.build(name))
+@pytest.mark.parametrize("name,expected,overrides", [
+    ("ggcnn", 62_420, {}), ("ggcnn2", 66_676, {}), ("ggcnn2", 66_676, {"decoder": "transpose"}),
+    ("grconvnet", 1_900_900, {})])
+def test_parameter_counts_match_upstream(name, expected, overrides):
+    variables, _ = torch_import.template(name, models.build(name, **overrides))
     assert sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"])) == expected
 
 
@@ -35,16 +37,17 @@ def test_conv_transpose_output_size_formula():
     assert conv_transpose_output_size(56, 4, 2, 1, 1) == 113
 
 
-@pytest.mark.parametrize("name,tmodule,size", [
-    ("ggcnn", lambda: tr.TorchGGCNN(1), 61),
-    ("ggcnn2", lambda: tr.TorchGGCNN2(1), 38),       # not divisible by 4: floor pooling, output 36
-    ("grconvnet", lambda: tr.TorchGRConvNet(4), 33),
+@pytest.mark.parametrize("name,tmodule,size,overrides", [
+    ("ggcnn", lambda: tr.TorchGGCNN(1), 61, {}),
+    ("ggcnn2", lambda: tr.TorchGGCNN2(1), 38, {}),   # not divisible by 4: floor pooling, output 36
+    ("ggcnn2", lambda: tr.TorchGGCNN2(1, "transpose"), 36, {"decoder": "transpose"}),
+    ("grconvnet", lambda: tr.TorchGRConvNet(4), 33, {}),
 ])
-def test_pytorch_parity(name, tmodule, size):
+def test_pytorch_parity(name, tmodule, size, overrides):
     tm = tr.randomize_(tmodule(), seed=7)
-    module = models.build(name)
+    module = models.build(name, **overrides)
     x = np.random.default_rng(0).normal(size=(2, size, size, module.in_channels)).astype(np.float32)
-    variables = torch_import.convert(name, tr.state_dict_numpy(tm))
+    variables = torch_import.convert(name, tr.state_dict_numpy(tm), **overrides)
     got = jax.jit(lambda v, a: module.apply(v, a, train=False))(variables, x)
     with torch.no_grad():
         want = tm(tr.nchw(x))

@@ -102,12 +102,13 @@ def test_unknown_name_and_override_are_clear_errors():
 
 
 def test_import_weights_command_writes_orbax_checkpoint(tmp_path):
-    tm = tr.randomize_(tr.TorchGGCNN2(1), seed=9)
+    tm = tr.randomize_(tr.TorchGGCNN2(1, "transpose"), seed=9)
     pth = tmp_path / "ggcnn2.pt"
     torch.save(tm.state_dict(), pth)
     parser = argparse.ArgumentParser()
     import_cli.add_arguments(parser)
-    args = parser.parse_args(["--name", "ggcnn2", "--pth", str(pth), "--out", str(tmp_path / "ck")])
+    args = parser.parse_args(["--name", "ggcnn2", "--pth", str(pth), "--out", str(tmp_path / "ck"),
+                              "--override", "decoder=transpose"])
     assert import_cli.run(args) == 0
     restored = import_cli.load_variables(str(tmp_path / "ck"))
     np.testing.assert_array_equal(restored["params"]["features.14"]["kernel"],
