@@ -33,7 +33,8 @@ from fsg_jax.testing.random_variables import random_like  # noqa: E402
 
 
 def timed(fn, min_runs=3, min_seconds=2.0) -> float:
-    """Median seconds per call after one warm-up call."""
+    """Best (minimum) seconds per call after one warm-up call: on a shared CPU the minimum is the least
+    contended run, which makes the JAX/PyTorch comparison fairer than a median."""
     fn()
     times = []
     start = time.perf_counter()
@@ -43,7 +44,7 @@ def timed(fn, min_runs=3, min_seconds=2.0) -> float:
         times.append(time.perf_counter() - t)
         if len(times) >= 50:
             break
-    return float(np.median(times))
+    return float(np.min(times))
 
 
 def jax_memory_mb(compiled) -> float | None:
