@@ -42,6 +42,16 @@ def model_surface(root: str, obj_id: int) -> np.ndarray:
     return pts[-syn.SURFACE_SAMPLES:]
 
 
+def model_polytope(root: str, obj_id: int) -> ap.ConvexPolytope:
+    """The convex model: the PLY's first vertices are the hull's (those its faces use)."""
+    path = os.path.join(root, "models", f"{obj_id:03d}", "nontextured.ply")
+    header = open(path, "rb").read(600).split(b"end_header")[0].decode("ascii").splitlines()
+    n_faces = int(next(line for line in header if line.startswith("element face")).split()[-1])
+    n_hull = len(read_ply_vertices(path)) - syn.SURFACE_SAMPLES
+    assert n_faces > 0
+    return ap.ConvexPolytope.from_points(read_ply_vertices(path)[:n_hull])
+
+
 def project(points_cam: np.ndarray, camk: np.ndarray) -> np.ndarray:
     return points_cam[:, :2] / points_cam[:, 2:] * camk[[0, 1], [0, 1]] + camk[:2, 2]
 
@@ -138,6 +148,61 @@ def test_projected_models_land_on_their_labels_and_depths(tiny):
                     continue  # an object at the image border
                 assert visible.mean() > 0.2, (scene, ann, obj_id)
                 assert (label[v[visible], u[visible]] == obj_id + 1).mean() >= 0.9, (scene, ann, obj_id)
+
+
+def test_depth_never_sees_through_an_object(tiny):
+    """Front-facing model points: the depth image is never farther than them (nothing shows through), and
+    where it is at their depth the label is theirs."""
+    root, _, gn = tiny
+    for scene in TINY_SCENES:
+        camk = gn.camK(scene)
+        for ann in gn.ann_ids(scene):
+            label, depth_m = gn.label(scene, ann), gn.depth(scene, ann) / 1000.0
+            meta = gn.meta(scene, ann)
+            for obj_id, pose in zip(meta.object_ids, meta.poses):
+                poly = model_polytope(root, int(obj_id))
+                pts = model_surface(root, int(obj_id)).astype(np.float64)
+                normals = poly.normals[(pts @ poly.normals.T - poly.offsets).argmax(axis=1)]
+                cam = pts @ pose[:3, :3].T + pose[:3, 3]
+                facing = np.einsum("ij,ij->i", normals @ pose[:3, :3].T, -cam) > 0.3 * np.linalg.norm(cam, axis=1)
+                uv = np.round(project(cam, camk)).astype(int)
+                ok = facing & (uv[:, 0] >= 0) & (uv[:, 0] < 1280) & (uv[:, 1] >= 0) & (uv[:, 1] < 720)
+                if ok.sum() < 20:
+                    continue
+                d, z = depth_m[uv[ok, 1], uv[ok, 0]], cam[ok, 2]
+                assert (d <= z + 0.004).mean() >= 0.95, (scene, ann, obj_id)
+                seen = np.abs(d - z) < 0.004
+                assert (label[uv[ok, 1], uv[ok, 0]][seen] == obj_id + 1).mean() >= 0.9
+
+
+def test_reduced_resolution_scales_camk(tmp_path):
+    root = str(tmp_path / "small")
+    syn.generate(root, [0], frames=1, objects=2, num_classes=4, points=2, resolution=(320, 180), progress=False)
+    gn = GraspNetRoot(root)
+    camk = gn.camK(0)
+    np.testing.assert_allclose(camk[0], syn.KINECT_K[0] / 4)
+    np.testing.assert_allclose(camk[1], syn.KINECT_K[1] / 4)
+    label, depth_m = gn.label(0, 0, shape=(180, 320)), gn.depth(0, 0, shape=(180, 320)) / 1000.0
+    for obj_id, pose in zip(gn.meta(0, 0).object_ids, gn.meta(0, 0).poses):
+        cam = model_surface(root, int(obj_id)) @ pose[:3, :3].T + pose[:3, 3]
+        uv = np.round(project(cam, camk)).astype(int)
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < 320) & (uv[:, 1] >= 0) & (uv[:, 1] < 180)
+        seen = ok.copy()
+        seen[ok] = np.abs(depth_m[uv[ok, 1], uv[ok, 0]] - cam[ok, 2]) < 0.006
+        assert seen.sum() > 20 and (label[uv[seen, 1], uv[seen, 0]] == obj_id + 1).mean() >= 0.85
+
+
+def test_kinect_noise_is_small_and_drops_edges():
+    rng = np.random.default_rng(0)
+    depth = np.full((60, 80), 0.45)
+    depth[20:40, 30:50] = 0.40  # a box in front of the table
+    noisy = syn.kinect_noise(depth, rng)
+    kept = noisy > 0
+    assert 0.9 < kept.mean() < 1.0
+    assert np.abs(noisy[kept] - depth[kept]).max() < 0.02 and np.abs(noisy[kept] - depth[kept]).std() < 0.004
+    edge = np.zeros_like(kept)
+    edge[19:21, 30:50] = True
+    assert (~kept[edge]).mean() > 0.3  # dropout concentrates on depth edges
 
 
 def test_rects_are_centred_on_their_objects(tiny):
