@@ -385,8 +385,12 @@ def look_at_cameras(rng: np.random.Generator, frames: int, target: np.ndarray) -
 
 
 def gl_projection(camk: np.ndarray, width: int, height: int, near: float = NEAR, far: float = FAR) -> list[float]:
-    """Column-major OpenGL projection reproducing the pinhole camK (pixel centres at integers)."""
-    fx, fy, cx, cy = camk[0, 0], camk[1, 1], camk[0, 2] + 0.5, camk[1, 2] + 0.5
+    """Column-major OpenGL projection reproducing the pinhole camK (pixel centres at integers).
+
+    TinyRenderer samples a pixel at integer window coordinates and flips rows (row = H - 1 - y_window), so
+    OpenCV pixel (u, v) is sampled at window (u, H - 1 - v): hence cx as is and cy + 1 (checked to
+    +-0.05 px by rendering a box edge-on, see tests/data/test_synthetic.py)."""
+    fx, fy, cx, cy = camk[0, 0], camk[1, 1], camk[0, 2], camk[1, 2] + 1.0
     proj = np.array([
         [2 * fx / width, 0, 1 - 2 * cx / width, 0],
         [0, 2 * fy / height, 2 * cy / height - 1, 0],

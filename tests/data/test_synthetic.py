@@ -409,3 +409,30 @@ def test_cli_refuses_a_non_empty_out(tmp_path, capsys):
 def test_data_layer_does_not_import_jax():
     code = "import sys, fsg_jax.data.synthetic, fsg_jax.data.antipodal; assert 'jax' not in sys.modules, 'jax imported'"
     subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
+
+
+def test_projection_matrix_reproduces_camk_to_the_pixel():
+    """A box rendered straight down covers exactly the pixels whose centres its projected top face holds."""
+    import pybullet as pb
+
+    s = syn.Settings("/nonexistent", 4, 1, 1, 1, 0, False, *syn.KINECT_SIZE)
+    client = pb.connect(pb.DIRECT)
+    try:
+        half = [0.05, 0.03, 0.01]
+        body = pb.createMultiBody(0, pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client),
+                                  pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client), physicsClientId=client)
+        cam = np.eye(4)
+        cam[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        cam[:3, 3] = [0.0, 0.0, 0.4]
+        for shift in ([0.0, 0.0], [0.0003, 0.0002], [0.0123, -0.0071]):
+            pb.resetBasePositionAndOrientation(body, [*shift, 0.0], [0, 0, 0, 1], physicsClientId=client)
+            _, depth, seg = syn.render(pb, client, cam, s)
+            rows, cols = np.nonzero(seg == body)
+            corners = np.array([[x, y, 0.01] for x in (-0.05, 0.05) for y in (-0.03, 0.03)]) + [*shift, 0.0]
+            in_cam = corners @ cam[:3, :3] - cam[:3, :3].T @ cam[:3, 3]
+            uv = project(in_cam, s.camk)
+            assert (cols.min(), cols.max()) == (int(np.ceil(uv[:, 0].min())), int(np.floor(uv[:, 0].max())))
+            assert (rows.min(), rows.max()) == (int(np.ceil(uv[:, 1].min())), int(np.floor(uv[:, 1].max())))
+            np.testing.assert_allclose(depth[rows, cols], 0.39, atol=1e-4)  # metric z of the top face
+    finally:
+        pb.disconnect(client)
