@@ -436,3 +436,57 @@ def test_projection_matrix_reproduces_camk_to_the_pixel():
             np.testing.assert_allclose(depth[rows, cols], 0.39, atol=1e-4)  # metric z of the top face
     finally:
         pb.disconnect(client)
+
+
+# graspnetAPI itself (opt-in: it needs numpy < 2, so it lives in another environment). Point
+# FSG_GRASPNETAPI_PYTHON at a Python with `pip install --no-deps graspnetapi` + numpy<2, transforms3d, scipy,
+# opencv-python-headless, tqdm, Pillow, trimesh. open3d and the dex-net evaluator are stubbed out: the loaders
+# used here do not need them (only get_camera_intrinsic touches open3d, for a 3x3 matrix).
+GRASPNETAPI_SCRIPT = r'''
+import os, sys, types
+import numpy as np
+o3d = types.ModuleType("open3d")
+class _Intr:
+    def set_intrinsics(self, w, h, fx, fy, cx, cy):
+        self.intrinsic_matrix = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+class _Params:
+    def __init__(self):
+        self.intrinsic = _Intr()
+o3d.camera = types.SimpleNamespace(PinholeCameraParameters=_Params)
+sys.modules["open3d"] = o3d
+import importlib.util
+spec = importlib.util.find_spec("graspnetAPI")
+pkg = types.ModuleType("graspnetAPI"); pkg.__path__ = list(spec.submodule_search_locations)
+sys.modules["graspnetAPI"] = pkg  # skip graspnetAPI/__init__ (it imports the dex-net evaluator)
+from graspnetAPI.graspnet import GraspNet
+root, out, scenes, frames = sys.argv[1], sys.argv[2], [int(s) for s in sys.argv[3].split(",")], int(sys.argv[4])
+g = GraspNet(root, camera="kinect", split="custom", sceneIds=scenes)
+labels = g.loadGraspLabels()
+for scene in scenes:
+    coll = g.loadCollisionLabels(scene)
+    for ann in range(frames):
+        assert g.loadRGB(scene, "kinect", ann).shape == (720, 1280, 3)
+        assert g.loadDepth(scene, "kinect", ann).dtype == np.uint16
+        assert g.loadMask(scene, "kinect", ann).max() > 0
+        g.loadWorkSpace(scene, "kinect", ann)
+        gg = g.loadGrasp(scene, ann, format="6d", camera="kinect", grasp_labels=labels, collision_labels=coll, fric_coef_thresh=1.0)
+        rg = gg.to_rect_grasp_group("kinect")
+        np.save(os.path.join(out, f"{scene}_{ann}.npy"), np.zeros((0, 7)) if rg is None else rg.rect_grasp_group_array)
+'''
+
+
+@pytest.mark.skipif(not os.environ.get("FSG_GRASPNETAPI_PYTHON"), reason="set FSG_GRASPNETAPI_PYTHON to a Python with graspnetAPI")
+def test_graspnetapi_loads_what_we_write_and_agrees_on_rects(tiny, tmp_path):
+    root, _, _ = tiny
+    script = tmp_path / "check.py"
+    script.write_text(GRASPNETAPI_SCRIPT)
+    subprocess.run([os.environ["FSG_GRASPNETAPI_PYTHON"], str(script), root, str(tmp_path),
+                    ",".join(map(str, TINY_SCENES)), str(TINY["frames"])], check=True)
+    for scene in TINY_SCENES:
+        for ann in range(TINY["frames"]):
+            api = np.load(tmp_path / f"{scene}_{ann}.npy")
+            ours = load_rects(root, scene, ann, approach_cos_min=0.99)
+            api_u = np.unique(api.astype(np.float32).round(3), axis=0)
+            ours_u = np.unique(ours.round(3), axis=0)
+            assert api_u.shape == ours_u.shape
+            np.testing.assert_allclose(api_u, ours_u, atol=2e-3)
