@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import argparse
 import colorsys
+import functools
 import glob
 import io
 import json
@@ -447,9 +448,7 @@ def settle_objects(pb, client: int, polys: list[antipodal.ConvexPolytope], textu
     pb.setPhysicsEngineParameter(fixedTimeStep=1 / 240, numSolverIterations=50, deterministicOverlappingPairs=1, physicsClientId=client)
     half = [1.0, 1.0, 0.025]
     table_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
-    shade = rng.uniform(0.55, 0.8)
-    table_vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[shade, shade * 0.9, shade * 0.8, 1], physicsClientId=client)
-    table = pb.createMultiBody(0, table_col, table_vis, basePosition=[0, 0, -0.025], physicsClientId=client)
+    table = pb.createMultiBody(0, table_col, -1, basePosition=[0, 0, -0.025], physicsClientId=client)
     pb.changeDynamics(table, -1, lateralFriction=0.8, physicsClientId=client)
     bodies = []
     for i, (poly, tex) in enumerate(zip(polys, textures)):
@@ -474,6 +473,9 @@ def settle_objects(pb, client: int, polys: list[antipodal.ConvexPolytope], textu
             speed = max(np.linalg.norm(pb.getBaseVelocity(b, physicsClientId=client)[0]) for b in bodies)
             if speed < 2e-3:
                 break
+    # the table leaves once the objects rest (nothing is simulated afterwards): `render` paints it
+    # analytically, TinyRenderer would spend ~3/4 of each frame shading this one screen-filling box
+    pb.removeBody(table, physicsClientId=client)
     poses = np.zeros((len(bodies), 4, 4))
     for k, b in enumerate(bodies):
         pos, orn = pb.getBasePositionAndOrientation(b, physicsClientId=client)
@@ -483,17 +485,62 @@ def settle_objects(pb, client: int, polys: list[antipodal.ConvexPolytope], textu
     return poses, bodies
 
 
-def render(pb, client: int, table_from_cam: np.ndarray, s: Settings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """RGB (H, W, 3) uint8, metric depth (H, W) float64 (0 where nothing), segmentation body ids (-1 none)."""
+LIGHT_DIRECTION = np.array([0.4, -0.3, 1.0])
+AMBIENT, DIFFUSE = 0.55, 0.45
+TABLE_HALF_SIZE_M = 1.0
+
+
+def table_colour(rng: np.random.Generator) -> np.ndarray:
+    """A scene's table colour (RGB in [0, 1]): light wood / grey tones."""
+    shade = rng.uniform(0.55, 0.8)
+    return np.array([shade, shade * rng.uniform(0.85, 0.95), shade * rng.uniform(0.7, 0.85)])
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_rays(width: int, height: int, camk_key: tuple) -> np.ndarray:
+    """(H, W, 3) float32 camera rays with unit z through every pixel centre."""
+    fx, fy, cx, cy = camk_key
+    u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    return np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)
+
+
+def paint_table(rgb: np.ndarray, depth: np.ndarray, background: np.ndarray, table_from_cam: np.ndarray,
+                camk: np.ndarray, colour: np.ndarray) -> None:
+    """Fill `background` pixels with the table top (z = 0 of the table frame, |x|, |y| <= 1 m): exact metric
+    depth by ray-plane intersection, flat Lambert shading under the renderer's light. In place; pixels off
+    the table stay depth 0 (missing)."""
+    h, w = background.shape
+    rays = _pixel_rays(w, h, (float(camk[0, 0]), float(camk[1, 1]), float(camk[0, 2]), float(camk[1, 2])))
+    rot, origin = table_from_cam[:3, :3].astype(np.float32), table_from_cam[:3, 3].astype(np.float32)
+    dirs = rays @ rot.T  # (H, W, 3) in the table frame
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = -origin[2] / dirs[..., 2]  # camera z of the hit (the rays have unit camera z)
+    hx = origin[0] + z * dirs[..., 0]
+    hy = origin[1] + z * dirs[..., 1]
+    paint = background & (dirs[..., 2] < 0) & (np.abs(hx) <= TABLE_HALF_SIZE_M) & (np.abs(hy) <= TABLE_HALF_SIZE_M)
+    light = LIGHT_DIRECTION / np.linalg.norm(LIGHT_DIRECTION)
+    shade = AMBIENT + DIFFUSE * max(float(light[2]), 0.0)  # a flat top under a directional light
+    table = np.clip(colour * shade * 255, 0, 255).round().astype(np.uint8)
+    rgb[paint] = table
+    np.copyto(depth, z.astype(depth.dtype), where=paint)
+
+
+def render(pb, client: int, table_from_cam: np.ndarray, s: Settings, table_rgb: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RGB (H, W, 3) uint8, metric depth (H, W) float64 (0 where nothing), segmentation body ids (-1 = none).
+
+    With `table_rgb` the table top is painted where no object is (see `paint_table`)."""
     _, _, rgba, zbuf, seg = pb.getCameraImage(
         s.width, s.height, gl_view(table_from_cam), gl_projection(s.camk, s.width, s.height),
-        renderer=pb.ER_TINY_RENDERER, lightDirection=[0.4, -0.3, 1.0], lightColor=[1, 1, 1], lightDistance=2.0,
-        shadow=0, lightAmbientCoeff=0.55, lightDiffuseCoeff=0.45, lightSpecularCoeff=0.05, physicsClientId=client,
+        renderer=pb.ER_TINY_RENDERER, lightDirection=LIGHT_DIRECTION.tolist(), lightColor=[1, 1, 1], lightDistance=2.0,
+        shadow=0, lightAmbientCoeff=AMBIENT, lightDiffuseCoeff=DIFFUSE, lightSpecularCoeff=0.05, physicsClientId=client,
     )
-    rgb = np.asarray(rgba, np.uint8).reshape(s.height, s.width, 4)[..., :3]
+    rgb = np.array(np.asarray(rgba, np.uint8).reshape(s.height, s.width, 4)[..., :3])
     seg = np.asarray(seg).reshape(s.height, s.width)
     depth = zbuffer_to_metres(np.asarray(zbuf, np.float64).reshape(s.height, s.width))
-    depth[seg < 0] = 0.0
+    background = seg < 0
+    depth[background] = 0.0
+    if table_rgb is not None:
+        paint_table(rgb, depth, background, table_from_cam, s.camk, table_rgb)
     return rgb, depth, seg
 
 
@@ -548,6 +595,7 @@ def generate_scene(scene_id: int, object_ids: list[int], specs: list[ClassSpec],
 
     client = pb.connect(pb.DIRECT)
     try:
+        table_rgb = table_colour(rng)
         obj_poses, bodies = settle_objects(pb, client, polys, textures, rng)
         target = np.array([*obj_poses[:, :2, 3].mean(axis=0), 0.0])
         cams = look_at_cameras(rng, s.frames, target)
@@ -556,7 +604,7 @@ def generate_scene(scene_id: int, object_ids: list[int], specs: list[ClassSpec],
         for b, v in label_of_body.items():
             lut[b + 1] = v
         for k in range(s.frames):
-            rgb, depth, seg = render(pb, client, cams[k], s)
+            rgb, depth, seg = render(pb, client, cams[k], s, table_rgb)
             if s.depth_noise:
                 depth = kinect_noise(depth, rng)
             frame_objects = [(c, np.linalg.inv(cams[k]) @ obj_poses[i]) for i, c in enumerate(object_ids)]
