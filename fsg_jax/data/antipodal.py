@@ -182,8 +182,7 @@ def point_labels(poly: ConvexPolytope, point: np.ndarray, frames: np.ndarray) ->
 
 def _probe_lines(point: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Origins (G, X, Z, 3) of the probe lines through the gripper boxes and their direction (G, 3) = y."""
-    ax, ay, az = rot[:, :, 0], rot[:, :, 1], rot[:, :, 2]
-    del ay
+    ax, az = rot[:, :, 0], rot[:, :, 2]
     px, pz = PROBE_X.astype(rot.dtype), PROBE_Z.astype(rot.dtype)
     origins = (point[None, None, None, :] + ax[:, None, None, :] * px[None, :, None, None]
                + az[:, None, None, :] * pz[None, None, :, None])
@@ -247,7 +246,10 @@ def sample_grasp_points(poly: ConvexPolytope, num_points: int, rng: np.random.Ge
 
 
 def object_labels(poly: ConvexPolytope, num_points: int, rng: np.random.Generator, frames: np.ndarray | None = None) -> ObjectLabels:
-    """Grasp points, force-closure scores, widths and self-collision of one convex object model."""
+    """Grasp points, force-closure scores, widths and self-collision of one convex object model.
+
+    Self-collision is evaluated where the force-closure label is valid (mu > 0); elsewhere it is False,
+    as those entries are masked by their score anyway."""
     frames = grasp_frames() if frames is None else frames
     points = sample_grasp_points(poly, num_points, rng)
     p = len(points)

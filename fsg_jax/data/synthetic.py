@@ -748,7 +748,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="number of scenes, spread 50/10/20/20%% over train/test_seen/test_similar/test_novel (default 20)")
     parser.add_argument("--scene-ids", type=_parse_ids, default=None, help="explicit comma-separated scene ids (overrides --scenes)")
     parser.add_argument("--frames", type=int, default=8, help="camera views per scene (default 8)")
-    parser.add_argument("--objects", type=int, default=6, help="objects per scene (default 6)")
+    parser.add_argument("--objects", type=int, default=6,
+                        help="objects per scene (default 6; fewer where a split has fewer classes, e.g. small --classes)")
     parser.add_argument("--classes", type=int, default=88, help="object classes / models (default 88, like GraspNet)")
     parser.add_argument("--points", type=int, default=32, help="grasp points per object model (default 32)")
     parser.add_argument("--seed", type=int, default=0, help="random seed; the same seed writes the same bytes (default 0)")
