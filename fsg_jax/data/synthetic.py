@@ -41,10 +41,11 @@ Default demo dataset (the CLI defaults): 20 scenes (train 0-9, test_seen 100-101
 test_novel 160-163) x 8 frames = 160 frames, 6 objects per scene, 88 classes, 32 grasp points per model.
 That gives the four training stages their data (every few-shot fold class appears in train scenes, 3 per
 fold in test_seen for validation, non-fold seen classes for the Quality stage) and each test_similar /
-test_novel class 16-24 frames for query + 5-shot support episodes. It takes about 2 CPU-minutes
-(~1 minute on 2 idle cores; under 5 minutes on 2 cores shared with other jobs) and ~52 MB.
-For denser grasp labels raise ``--points`` (cost grows linearly); ``--frames 256`` gives real GraspNet's
-frame count (graspnetAPI's checkDataCompleteness loops over 256 frames and all 88 models).
+test_novel class 16-24 frames for query + 5-shot support episodes. Measured: 91 CPU-seconds (so roughly
+50 s on 2 idle cores), 2 min 43 s wall on 2 cores shared with other jobs (load ~7.5), 52 MB, ~220 MB RSS
+per process. For denser grasp labels raise ``--points`` (cost grows linearly: 48 points took 127
+CPU-seconds and 64 MB); ``--frames 256`` gives real GraspNet's frame count (graspnetAPI's
+checkDataCompleteness loops over 256 frames and all 88 models).
 
 Cameras. F views per scene on a hemisphere around the clutter, 0.32-0.40 m away, tilted 5-35 deg from the
 table normal, azimuth stepping 360/F deg (like GraspNet's arcs); Azure Kinect intrinsics at 1280 x 720
