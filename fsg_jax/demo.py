@@ -1,8 +1,8 @@
 """`make demo`: the synthetic end-to-end demo.
 
-Today it runs the data pipeline end to end: generate a small GraspNet-format dataset (the synthetic
-generator when available, else the built-in fixture), convert it to the offline array_record dataset and
-inspect it (summary + a picture). Training and evaluation stages join as they land.
+Today it runs the data pipeline end to end: generate a small synthetic GraspNet-format dataset (pybullet
+clutter, 20 scenes x 8 frames), convert it to the offline array_record dataset and inspect it (summary +
+a picture). Training and evaluation stages join as they land.
 
     python -m fsg_jax.demo --out demo_out
 """
@@ -10,7 +10,6 @@ inspect it (summary + a picture). Training and evaluation stages join as they la
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 import time
@@ -21,18 +20,13 @@ def _step(name: str):
     return time.perf_counter()
 
 
-def generate(root: str, seed: int) -> str:
-    if importlib.util.find_spec("fsg_jax.data.synthetic") is not None:
-        from fsg_jax.data import synthetic
+def generate(root: str, seed: int, workers: int) -> str:
+    """The synthetic GraspNet-format dataset (20 scenes x 8 frames; kept if already complete)."""
+    from fsg_jax.data import synthetic
 
-        if not os.path.isdir(os.path.join(root, "scenes")):
-            synthetic.generate(root, seed=seed, **synthetic.DEMO_SIZES) if hasattr(synthetic, "DEMO_SIZES") else synthetic.generate(root, seed=seed)
-        return "synthetic"
-    from fsg_jax.data.fixture import write_fixture
-
-    if not os.path.isdir(os.path.join(root, "scenes")):
-        write_fixture(root, seed=seed)
-    return "fixture"
+    if not os.path.isfile(os.path.join(root, "synthetic.json")):
+        synthetic.generate(root, synthetic.default_scene_ids(20), seed=seed, workers=workers, force=True)
+    return "synthetic"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     root, data = os.path.join(args.out, "graspnet"), os.path.join(args.out, "dataset")
     t = _step("1. GraspNet-format data")
-    kind = generate(root, args.seed)
+    kind = generate(root, args.seed, args.workers)
     print(f"{kind} dataset at {root} ({time.perf_counter() - t:.1f} s)")
 
     t = _step("2. convert: 6-DoF labels -> rects and owner/angle/width maps")
