@@ -1,0 +1,405 @@
+"""Few-shot modules: ASGNet, PFENet, SCL-PFENet and their ResNet trunk.
+
+Sizes are tiny (57 x 57 inputs -> 8 x 8 features, the smallest side where the FEM's 1/8 bin is non-empty;
+one block per stage, width 8) and compiled functions are shared through module-scoped fixtures.
+PyTorch parity uses `torch_ref_fewshot.py` (re-implementations written from the reference notes, with
+upstream's state_dict names), random weights AND random BatchNorm statistics, eval mode.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fsg_jax.data.seeds import place_seed_points_batch
+from fsg_jax.models import asgnet as asgnet_mod
+from fsg_jax.models.asgnet import ASGNet, allocate_prototypes, cluster_shot, seed_count
+from fsg_jax.models.fewshot_common import normalize_rgb
+from fsg_jax.models.pfenet import PFENet
+from fsg_jax.models.resnet import ResNet, pspnet_to_sequential_keys, resnet50_v2
+from fsg_jax.models.scl import SCLPFENet, two_class_iou
+from fsg_jax.models.torch_import import convert_state_dict
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+TINY = dict(layers=(1, 1, 1, 1), width=8, stem_width=8)
+RD = 16
+B, K, H = 2, 3, 57
+MODELS = {"asgnet": ASGNet, "pfenet": PFENet, "scl": SCLPFENet}
+
+
+def rel_l2(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def n_params(tree) -> int:
+    return int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))
+
+
+# ------------------------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def episode():
+    """B = 2 episodes of K = 3 shots: big, small (MAP) and wide masks; random, full and empty masks."""
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(B, H, H, 3)).astype(np.float32)
+    s = rng.normal(size=(B, K, H, H, 3)).astype(np.float32)
+    sm = np.zeros((B, K, H, H), np.float32)
+    sm[0, 0, 5:50, 8:52] = 1
+    sm[0, 0, 10:15, 10:15] = 255  # ignore label inside the target
+    sm[0, 1, 20:30, 20:30] = 1
+    sm[0, 2, 3:40, 10:57] = 1
+    sm[1, 0] = rng.random((H, H)) < 0.5
+    sm[1, 1] = 1
+    # (the 8 x 8 grid only holds 64 cells: avg_sp_area 8 instead of 100 to get 2..5 seeds)
+    seeds = place_seed_points_batch(sm, 8, avg_sp_area=8)
+    assert {int(n) for n in seed_count(jnp.asarray(seeds)).reshape(-1)} >= {0, 4, 5}
+    return {"q": q, "s": s, "sm": sm, "seeds": seeds}
+
+
+def args_of(name, ep, k=K, dtype=np.float32):
+    q, s, sm = ep["q"].astype(dtype), ep["s"][:, :k].astype(dtype), ep["sm"][:, :k]
+    return (q, s, sm, ep["seeds"][:, :k]) if name == "asgnet" else (q, s, sm)
+
+
+def zeros_like_template(model, *args):
+    shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0), *args)
+    return jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), shapes)
+
+
+@functools.lru_cache(maxsize=None)
+def jitted(name, dtype=jnp.float32, combined=False):
+    """One compiled function per (model, dtype[, combined]); shapes fix the rest.
+
+    combined=True returns (__call__, decode(encode_support)) from one program, so that the torch parity
+    and the cached-support tests share a single compilation.
+    """
+    model = MODELS[name](**TINY, reduce_dim=RD, dtype=dtype)
+    if not combined:
+        return model, jax.jit(model.apply)
+
+    def both(v, *args):
+        code = model.apply(v, *args[1:], method=MODELS[name].encode_support)
+        return model.apply(v, *args), model.apply(v, args[0], code, method=MODELS[name].decode), code
+
+    return model, jax.jit(both)
+
+
+def random_variables(model, args, seed):
+    """Random Flax variables (random BatchNorm statistics too), made in numpy: nothing to compile."""
+    rng = np.random.default_rng(seed)
+    template = zeros_like_template(model, *args)
+
+    def leaf(path, x):
+        name = path[-1].key
+        if name == "var":
+            return rng.uniform(0.5, 2.0, x.shape).astype(np.float32)
+        if name == "scale":
+            return rng.uniform(0.5, 1.5, x.shape).astype(np.float32)
+        if name in ("mean", "bias"):
+            return (0.2 * rng.normal(size=x.shape)).astype(np.float32)
+        fan_in = int(np.prod(x.shape[:-1]))
+        return rng.uniform(-1, 1, x.shape).astype(np.float32) / np.sqrt(fan_in)  # PyTorch's default scale
+
+    return jax.tree_util.tree_map_with_path(leaf, template)
+
+
+@pytest.fixture(scope="module")
+def flax_variables(episode):
+    return {name: random_variables(jitted(name)[0], args_of(name, episode), i) for i, name in enumerate(MODELS)}
+
+
+@pytest.fixture(scope="module")
+def torch_refs():
+    torch = pytest.importorskip("torch")
+    import torch_ref_fewshot as R
+
+    torch.manual_seed(0)
+    refs = {"asgnet": R.ASGNetRef(TINY["layers"], 8, 8, rd=RD), "pfenet": R.PFENetRef(TINY["layers"], 8, 8, rd=RD),
+            "scl": R.SCLRef(TINY["layers"], 8, 8, rd=RD)}
+    for ref in refs.values():
+        for mod in ref.modules():
+            if isinstance(mod, torch.nn.BatchNorm2d):
+                mod.running_mean.normal_(0, 0.2)
+                mod.running_var.uniform_(0.5, 2.0)
+                mod.weight.data.uniform_(0.5, 1.5)
+                mod.bias.data.normal_(0, 0.2)
+        ref.eval()
+    return refs
+
+
+def torch_forward(ref, name, ep, k, double=False):
+    import torch
+
+    cast = (lambda t: t.double()) if double else (lambda t: t)
+    q = cast(torch.from_numpy(ep["q"]).permute(0, 3, 1, 2))
+    s = cast(torch.from_numpy(ep["s"][:, :k]).permute(0, 1, 4, 2, 3))
+    sm = cast(torch.from_numpy(ep["sm"][:, :k]))
+    args = (q, s, sm, torch.from_numpy(ep["seeds"][:, :k]).long()) if name == "asgnet" else (q, s, sm)
+    with torch.no_grad():
+        model = ref.double() if double else ref.float()
+        out = model(*args).permute(0, 2, 3, 1).numpy()
+    ref.float()
+    return out
+
+
+# --------------------------------------------------------------------------------- parameter counts
+def test_parameter_counts_match_upstream():
+    sds = jax.ShapeDtypeStruct
+    counts = {}
+    for name, cls, k in [("asgnet", ASGNet, 5), ("pfenet", PFENet, 5), ("scl", SCLPFENet, 1)]:
+        # full-size modules, shapes only (no compute); the counts do not depend on the input size
+        args = [sds((1, H, H, 3), jnp.float32), sds((1, k, H, H, 3), jnp.float32), sds((1, k, H, H), jnp.float32)]
+        args += [sds((1, k, 5, 2), jnp.int32)] if name == "asgnet" else []
+        p = jax.eval_shape(cls().init, jax.random.PRNGKey(0), *args)["params"]
+        trunk = {key: v for key, v in p.items() if key.startswith("layer")}
+        counts[name] = (n_params(p) - n_params(trunk), n_params(trunk))
+        if name == "asgnet":
+            counts["asgnet_l0_3"] = n_params({k_: v for k_, v in trunk.items() if not k_.startswith("layer4")})
+    # "heads" = every learnable parameter outside the (frozen) ResNet layer0..4 (reference notes §7)
+    assert counts["asgnet"] == (10_423_818, 23_631_808)
+    assert counts["pfenet"] == (10_817_034, 23_631_808)
+    assert counts["scl"] == (11_865_610, 23_631_808)
+    assert counts["asgnet_l0_3"] == 8_667_072
+    r = jax.eval_shape(resnet50_v2().init, jax.random.PRNGKey(0), jax.ShapeDtypeStruct((1, H, H, 3), jnp.float32))
+    assert n_params(r["params"]) == 23_631_808
+    assert {"conv1", "bn1", "conv2", "bn2", "conv3", "bn3", "layer1", "layer2", "layer3", "layer4"} == set(r["params"])
+    assert set(r["params"]["layer1"]["0"]) == {"conv1", "bn1", "conv2", "bn2", "conv3", "bn3", "downsample.0",
+                                              "downsample.1"}
+
+
+# ------------------------------------------------------------------------------- clustering and GPA
+def loop_prototypes(feat, mask, seeds, n_iter):
+    """Straightforward upstream-style SGC / MAP of one shot (ROI gather, Python branches), numpy float64."""
+    feat, mask = np.asarray(feat, np.float64), np.asarray(mask, np.float64)
+    num_sp = max(np.count_nonzero(seeds[:, 0]), np.count_nonzero(seeds[:, 1]))
+    if num_sp <= 1:
+        return [(feat * mask[..., None]).sum((0, 1)) / (mask.sum() + 0.0005)]
+    h, w, _ = feat.shape
+    rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    full = np.concatenate([feat, rows[..., None], cols[..., None]], -1)
+    roi = full[mask == 1]  # (N, C + 2)
+    centres = [np.concatenate([feat[r, c], [r, c]]) for r, c in seeds[:num_sp]]
+    for _ in range(n_iter):
+        new = []
+        for cen in centres:
+            d = (roi - cen) ** 2
+            q = np.exp(-np.sqrt(d[:, :-2].sum(1) + d[:, -2:].sum(1) / 100))
+            new.append((roi * (q / q.sum())[:, None]).sum(0) if len(roi) else np.zeros_like(cen))
+        centres = new
+    return [c[:-2] for c in centres]
+
+
+def test_static_clustering_equals_loop():
+    rng = np.random.default_rng(1)
+    h = w = 9
+    cases = []
+    for n in range(8):
+        mask = (rng.random((h, w)) < 0.6).astype(np.float32)
+        seeds = np.zeros((5, 2), np.int32)
+        n_seeds = [0, 1, 5, 3, 2, 4, 5, 5][n]
+        for i in range(n_seeds):
+            seeds[i] = rng.integers(1, h, 2)
+        if n == 6:
+            seeds[1] = (0, 3)  # (0, 3) and (3, 0) -> counted as 4 of 5 (upstream's rule), last seed dropped
+            seeds[2] = (3, 0)
+        if n == 7:
+            mask[:] = 0  # seeds but an empty ROI -> zero prototypes, like upstream's empty sums
+        cases.append((rng.normal(size=(h, w, 6)).astype(np.float32) * 2, mask, seeds))
+    feats, masks, seeds = (np.stack(x) for x in zip(*cases))
+    for n_iter in (5, 10):
+        protos, valid = jax.jit(jax.vmap(lambda f, m, s: cluster_shot(f, m, s, n_iter)))(feats, masks, seeds)
+        for i, (f, m, s) in enumerate(cases):
+            want = loop_prototypes(f, m, s, n_iter)
+            assert np.asarray(valid[i]).sum() == len(want) and np.asarray(valid[i])[:len(want)].all()
+            np.testing.assert_allclose(np.asarray(protos[i])[:len(want)], np.stack(want), rtol=2e-5, atol=2e-5)
+            assert not np.asarray(protos[i])[len(want):].any()
+    assert [int(n) for n in seed_count(jnp.asarray(seeds))] == [0, 1, 5, 3, 2, 4, 4, 5]
+
+
+def test_guided_prototype_allocation_equals_loop():
+    rng = np.random.default_rng(2)
+    fq = rng.normal(size=(2, 5, 4, 6)).astype(np.float32)
+    protos = rng.normal(size=(2, 7, 6)).astype(np.float32)
+    valid = rng.random((2, 7)) < 0.5
+    valid[:, 0] = True
+    protos[~valid] = 0
+    guide, prob = jax.jit(allocate_prototypes)(fq, protos, valid)
+    for b in range(2):
+        p = protos[b][valid[b]]
+        for y in range(5):
+            for x in range(4):
+                f = fq[b, y, x]
+                cos = p @ f / (np.maximum(np.linalg.norm(p, axis=1), 1e-7) * max(np.linalg.norm(f), 1e-7))
+                np.testing.assert_allclose(prob[b, y, x, 0], cos.sum(), rtol=1e-5, atol=1e-6)
+                np.testing.assert_array_equal(np.asarray(guide[b, y, x]), np.concatenate([f, p[np.argmax(cos)]]))
+
+
+def test_two_class_iou():
+    pred = jnp.array([[[0, 1], [1, 1]], [[1, 1], [1, 1]]])
+    label = jnp.array([[[0, 1], [0, 255]], [[1, 1], [1, 1]]])
+    # episode 0: bg IoU 1/2, fg IoU 1/2 (pixel (1,1) ignored); episode 1: only fg present -> 1
+    np.testing.assert_allclose(np.asarray(two_class_iou(pred, label)), [0.5, 1.0])
+
+
+# ------------------------------------------------------------------------------------- torch parity
+PARITY_CASES = [("asgnet", K), ("pfenet", K), ("scl", 1), ("scl", K)]
+
+
+@pytest.mark.parametrize("name,k", PARITY_CASES)
+def test_torch_parity_float32(name, k, episode, torch_refs):
+    ref = torch_refs[name]
+    want32 = torch_forward(ref, name, episode, k)
+    want64 = torch_forward(ref, name, episode, k, double=True)
+    model, fn = jitted(name, combined=True)
+    args = args_of(name, episode, k)
+    variables = convert_state_dict(zeros_like_template(model, *args), ref.state_dict())
+    got = np.asarray(fn(variables, *args)[0])
+    assert got.shape == (B, H, H, 2) and got.dtype == np.float32
+    err, torch_own = rel_l2(got, want32), rel_l2(want32, want64)
+    print(f"{name} K={k}: rel L2 vs torch f32 {err:.2e}, torch f32 vs f64 {torch_own:.2e}, "
+          f"ours vs torch f64 {rel_l2(got, want64):.2e}")
+    # The prior's min-max normalisation makes PFENet/SCL ill-conditioned at this toy size: torch float32
+    # itself is ~1e-5..1e-4 away from float64. Hold ours to 1e-4 or to torch's own float32 error.
+    assert err < max(1e-4, 3 * torch_own)
+    assert rel_l2(got, want64) < max(1e-4, 3 * torch_own)
+
+
+@pytest.mark.parametrize("name,k", [("asgnet", K), ("scl", K)])  # SCL covers PFENet's prior and FEM
+def test_torch_parity_float64_pins_semantics(name, k, episode, torch_refs):
+    """Both sides in float64: equal to ~1e-9 (float32 interpolation matrices), i.e. the same function."""
+    ref = torch_refs[name]
+    want = torch_forward(ref, name, episode, k, double=True)
+    with jax.enable_x64(True):
+        model, fn = jitted(name, jnp.float64)
+        args = args_of(name, episode, k, np.float64)
+        variables = convert_state_dict(zeros_like_template(model, *args), ref.state_dict())
+        got = np.asarray(fn(variables, *args))
+    assert got.dtype == np.float64
+    # ASGNet: near-tied prototypes (soft k-means centres that converge together) can swap in the argmax
+    # at ~1e-7; the others are limited by the float32 interpolation matrices of layers.py.
+    assert rel_l2(got, want) < (1e-6 if name == "asgnet" else 1e-7)
+
+
+def test_resnet_trunk_parity_and_pspnet_names(torch_refs, episode):
+    torch = pytest.importorskip("torch")
+    ref = torch_refs["pfenet"]
+    sd = {k: v for k, v in ref.state_dict().items() if k.startswith("layer")}
+    # resnet50_v2.pth layout: stem at the top level (conv1, bn1, ...), plus an fc head
+    seq_to_psp = {"layer0.0": "conv1", "layer0.1": "bn1", "layer0.3": "conv2", "layer0.4": "bn2",
+                  "layer0.6": "conv3", "layer0.7": "bn3"}
+    psp = {}
+    for key, v in sd.items():
+        head = key.rsplit(".", 1)[0]
+        psp[key.replace(head, seq_to_psp[head], 1) if head in seq_to_psp else key] = v
+    psp["fc.weight"], psp["fc.bias"] = torch.zeros(10, 256), torch.zeros(10)
+    assert pspnet_to_sequential_keys(psp).keys() == sd.keys()
+    model = ResNet(**TINY, stem_layout="pspnet")
+    x = episode["q"]
+    variables = convert_state_dict(zeros_like_template(model, x), {k: v for k, v in psp.items() if "fc" not in k})
+    got = jax.jit(model.apply)(variables, x)
+    with torch.no_grad():
+        xt = torch.from_numpy(x).permute(0, 3, 1, 2)
+        f0 = ref.layer0(xt)
+        f1 = ref.layer1(f0)
+        f2 = ref.layer2(f1)
+        f4 = ref.layer4(ref.layer3(f2))
+    assert got["layer0"].shape == (B, 15, 15, 16) and got["layer4"].shape == (B, 8, 8, 256)
+    assert rel_l2(got["layer2"], f2.permute(0, 2, 3, 1).numpy()) < 1e-5
+    assert rel_l2(got["layer4"], f4.permute(0, 2, 3, 1).numpy()) < 1e-5
+
+
+# ------------------------------------------------------------------- cached support, jit, dtypes, train
+@pytest.mark.parametrize("name,k", PARITY_CASES)
+def test_encode_support_then_decode_equals_call(name, k, episode, flax_variables):
+    v = flax_variables[name]
+    args = args_of(name, episode, k)
+    full, cached, code = jitted(name, combined=True)[1](v, *args)
+    full, cached = np.asarray(full), np.asarray(cached)
+    np.testing.assert_allclose(cached, full, rtol=1e-6, atol=1e-6)
+    assert np.isfinite(full).all() and full.std() > 0
+    assert all(isinstance(x, jax.Array) for x in jax.tree_util.tree_leaves(code))  # a plain pytree
+    if name == "asgnet":
+        assert code["prototypes"].shape == (B, k * 5, RD) and code["valid"].shape == (B, k * 5)
+        # shots with 0 / 1 seed use one MAP prototype, the others as many as seeds
+        counts = np.asarray(seed_count(jnp.asarray(episode["seeds"][:, :k])))
+        want = np.where(counts >= 2, counts, 1)
+        np.testing.assert_array_equal(np.asarray(code["valid"]).reshape(B, k, 5).sum(-1), want)
+    if name == "scl" and k > 1:
+        w = np.asarray(code["weights"])
+        assert w.shape == (B, k) and ((w >= 0) & (w <= 1)).all() and w.std() > 0
+    if name == "scl" and k == 1:
+        np.testing.assert_array_equal(np.asarray(code["weights"]), np.ones((B, 1)))
+
+
+def test_bfloat16_close_to_float32(episode, flax_variables):
+    v = flax_variables["asgnet"]
+    args = args_of("asgnet", episode)
+    f32 = np.asarray(jitted("asgnet", combined=True)[1](v, *args)[0])
+    bf16 = jitted("asgnet", jnp.bfloat16)[1](v, *args)
+    assert bf16.dtype == jnp.float32  # logits are returned in float32 whatever the compute dtype
+    bf16 = np.asarray(bf16)
+    assert rel_l2(bf16, f32) < 0.05
+    assert (bf16.argmax(-1) == f32.argmax(-1)).mean() > 0.95
+
+
+def test_train_mode_aux_outputs_and_batch_stats(episode, flax_variables):
+    v = flax_variables["asgnet"]
+    args = args_of("asgnet", episode)
+    model = ASGNet(**TINY, reduce_dim=RD)
+
+    @jax.jit
+    def train_apply(v, key):
+        return model.apply(v, *args, train=True, return_aux=True, rngs={"dropout": key}, mutable=["batch_stats"])
+
+    (logits, aux), new_state = train_apply(v, jax.random.PRNGKey(0))
+    (logits2, _), _ = train_apply(v, jax.random.PRNGKey(1))
+    assert len(aux["query_aux"]) == 4 and all(a.shape == (B, H, H, 2) for a in aux["query_aux"])
+    assert np.isfinite(np.asarray(logits)).all() and not np.allclose(logits, logits2)  # dropout active
+    old = np.asarray(v["batch_stats"]["layer1"]["0"]["bn1"]["mean"])
+    new = np.asarray(new_state["batch_stats"]["layer1"]["0"]["bn1"]["mean"])
+    assert not np.allclose(old, new)  # BatchNorm with batch statistics, running averages updated
+
+
+def test_scl_train_outputs_structure(episode, flax_variables):
+    # Traced only (compiling SCL's three FEM passes in train mode costs ~20 s); values of the shared
+    # pieces are covered by the parity tests and by ASGNet's train-mode test.
+    v = flax_variables["scl"]
+    model = SCLPFENet(**TINY, reduce_dim=RD)
+    train = lambda k: (lambda v: model.apply(v, *args_of("scl", episode, k), train=True, return_aux=True,
+                                             rngs={"dropout": jax.random.PRNGKey(0)}, mutable=["batch_stats"]))
+    (logits, aux), _ = jax.eval_shape(train(1), v)
+    assert logits.shape == (B, H, H, 2)
+    assert len(aux["query_aux"]) == 4 and len(aux["support_main"]) == 2 and len(aux["support_aux"]) == 8
+    assert {a.shape for a in aux["support_main"] + aux["support_aux"]} == {(B, H, H, 2)}
+    with pytest.raises(ValueError, match="1-shot only"):
+        jax.eval_shape(train(K), v)
+
+
+def test_argument_errors_name_the_argument(episode, flax_variables):
+    v = flax_variables["asgnet"]
+    q, s, sm, seeds = args_of("asgnet", episode)
+    model = ASGNet(**TINY, reduce_dim=RD)
+    check = lambda *a: jax.eval_shape(lambda v: model.apply(v, *a), v)
+    with pytest.raises(ValueError, match="seeds must be"):
+        check(q, s, sm, seeds[:, :, :3])
+    with pytest.raises(ValueError, match="support_masks must be"):
+        check(q, s, sm[:, :2], seeds)
+    with pytest.raises(ValueError, match=r"query height and width must satisfy \(size - 1\) % 8 == 0"):
+        check(q[:, :56, :56], s, sm, seeds)
+    with pytest.raises(ValueError, match="empty bin"):
+        small = ASGNet(**TINY, reduce_dim=RD)
+        jax.eval_shape(small.init, jax.random.PRNGKey(0), q[:, :41, :41], s[:, :, :41, :41], sm[:, :, :41, :41],
+                       seeds)
+
+
+def test_normalize_rgb():
+    x = np.array([[0.485, 0.456, 0.406], [0.714, 0.68, 0.631]], np.float32) * 255
+    np.testing.assert_allclose(np.asarray(normalize_rgb(x)), [[0, 0, 0], [1, 1, 1]], atol=1e-5)
+    assert asgnet_mod.torch_overrides() == {}
