@@ -124,7 +124,12 @@ def torch_refs():
     refs = {"asgnet": R.ASGNetRef(TINY["layers"], 8, 8, rd=RD), "pfenet": R.PFENetRef(TINY["layers"], 8, 8, rd=RD),
             "scl": R.SCLRef(TINY["layers"], 8, 8, rd=RD)}
     for ref in refs.values():
-        for mod in ref.modules():
+        for path, mod in ref.named_modules():
+            if isinstance(mod, torch.nn.Conv2d) and path.startswith("layer"):
+                # upstream ResNet's own init; PyTorch's default (3x smaller) leaves the toy trunk's layer4
+                # features nearly parallel, and the prior's min-max normalisation then amplifies float32
+                # rounding to ~1e-4 in torch itself (measured: torch f32 vs f64 up to 2e-4)
+                torch.nn.init.kaiming_normal_(mod.weight, mode="fan_out", nonlinearity="relu")
             if isinstance(mod, torch.nn.BatchNorm2d):
                 mod.running_mean.normal_(0, 0.2)
                 mod.running_var.uniform_(0.5, 2.0)
@@ -265,10 +270,7 @@ def test_torch_parity_float32(name, k, episode, torch_refs):
     err, torch_own = rel_l2(got, want32), rel_l2(want32, want64)
     print(f"{name} K={k}: rel L2 vs torch f32 {err:.2e}, torch f32 vs f64 {torch_own:.2e}, "
           f"ours vs torch f64 {rel_l2(got, want64):.2e}")
-    # The prior's min-max normalisation makes PFENet/SCL ill-conditioned at this toy size: torch float32
-    # itself is ~1e-5..1e-4 away from float64. Hold ours to 1e-4 or to torch's own float32 error.
-    assert err < max(1e-4, 3 * torch_own)
-    assert rel_l2(got, want64) < max(1e-4, 3 * torch_own)
+    assert err < 1e-4 and rel_l2(got, want64) < 1e-4
 
 
 @pytest.mark.parametrize("name,k", [("asgnet", K), ("scl", K)])  # SCL covers PFENet's prior and FEM
