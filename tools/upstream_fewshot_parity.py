@@ -24,7 +24,7 @@ import model.resnet as models
 _orig = models.resnet50
 models.resnet50 = lambda pretrained=True, **kw: _orig(pretrained=False, **kw)
 sys.path.insert(1, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import jax, jax.numpy as jnp
+import jax
 from fsg_jax.models.asgnet import ASGNet
 from fsg_jax.models.pfenet import PFENet
 from fsg_jax.models.scl import SCLPFENet

@@ -36,7 +36,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from fsg_jax.models.fewshot_common import (FEM, check_episode, down_project, geometry_dtype, feature_size, masked_average_pool,
+from fsg_jax.models.fewshot_common import (FEM, check_episode, down_project, geometry_dtype, masked_average_pool,
                                            support_mask_on_grid, unit, upsample_logits)
 from fsg_jax.models.resnet import ResNet, conv
 
@@ -188,8 +188,3 @@ class ASGNet(nn.Module):
 def torch_overrides() -> dict:
     """No leaf of ASGNet needs a non-default transform: `convert_state_dict(template, sd)` suffices."""
     return {}
-
-
-def feature_grid(size: int) -> int:
-    """Seed-grid side for an input side `size` (pass it to `place_seed_points` as down_size)."""
-    return feature_size(size)

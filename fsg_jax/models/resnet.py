@@ -43,10 +43,10 @@ def conv(features: int, kernel: int, *, stride: int = 1, dilation: int = 1, padd
                    param_dtype=jnp.float32, name=name)
 
 
-def batch_norm(train: bool, dtype: Any, name: str) -> nn.BatchNorm:
-    """`nn.BatchNorm2d` defaults (eps 1e-5, momentum 0.1 in PyTorch's convention)."""
-    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, dtype=dtype,
-                        param_dtype=jnp.float32, name=name)
+def batch_norm(train: bool | None, dtype: Any, name: str | None = None) -> nn.BatchNorm:
+    """`nn.BatchNorm2d` defaults (eps 1e-5, momentum 0.1 in PyTorch's convention == 0.9 in Flax's)."""
+    return nn.BatchNorm(use_running_average=None if train is None else not train, momentum=0.9, epsilon=1e-5,
+                        dtype=dtype, param_dtype=jnp.float32, name=name)
 
 
 class Bottleneck(nn.Module):
@@ -127,11 +127,11 @@ class ResNet(nn.Module):
         for conv_name, bn_name, out in zip(names[0::2], names[1::2], (sw, sw, 2 * sw)):
             stride = 2 if conv_name == names[0] else 1
             setattr(self, conv_name, conv(out, 3, stride=stride, padding=1, dtype=d))
-            setattr(self, bn_name, nn.BatchNorm(momentum=0.9, epsilon=1e-5, dtype=d, param_dtype=jnp.float32))
+            setattr(self, bn_name, batch_norm(None, d))  # mode given at call time
         in_ch = 2 * sw
-        strides = (1, 2, 1, 1)
+        strides = (1, 2, 1, 1)  # layer3/4: stride 1 and dilation 2/4 instead of stride 2 (output stride 8)
         dilations = (1, 1, 2, 4)
-        for i in range(min(self.last_layer, 4)):
+        for i in range(self.last_layer):
             planes = self.width * 2 ** i
             setattr(self, f"layer{i + 1}", ResLayer(planes, self.layers[i], stride=strides[i],
                                                     dilation=dilations[i], in_channels=in_ch, dtype=d))
@@ -178,3 +178,10 @@ def pspnet_to_sequential_keys(state_dict: Mapping[str, Any], drop_fc: bool = Tru
             continue
         out[f"{rename[head]}.{rest}" if head in rename else key] = value
     return out
+
+
+def trunk_only(variables: Mapping[str, Mapping]) -> dict:
+    """The trunk's part ('layer0..4' entries) of a few-shot model's variables, e.g. as a template for
+    `convert_state_dict(trunk_only(template), pspnet_to_sequential_keys(resnet50_v2_sd))`, which
+    initialises ASGNet/PFENet/SCL's trunk from PSPNet's ImageNet checkpoint (merge the result back)."""
+    return {col: {k: v for k, v in tree.items() if k.startswith("layer")} for col, tree in variables.items()}

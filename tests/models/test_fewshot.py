@@ -22,7 +22,7 @@ from fsg_jax.models import asgnet as asgnet_mod
 from fsg_jax.models.asgnet import ASGNet, allocate_prototypes, cluster_shot, seed_count
 from fsg_jax.models.fewshot_common import normalize_rgb
 from fsg_jax.models.pfenet import PFENet
-from fsg_jax.models.resnet import ResNet, pspnet_to_sequential_keys, resnet50_v2
+from fsg_jax.models.resnet import ResNet, pspnet_to_sequential_keys, resnet50_v2, trunk_only
 from fsg_jax.models.scl import SCLPFENet, two_class_iou
 from fsg_jax.models.torch_import import convert_state_dict
 
@@ -302,6 +302,13 @@ def test_resnet_trunk_parity_and_pspnet_names(torch_refs, episode):
         psp[key.replace(head, seq_to_psp[head], 1) if head in seq_to_psp else key] = v
     psp["fc.weight"], psp["fc.bias"] = torch.zeros(10, 256), torch.zeros(10)
     assert pspnet_to_sequential_keys(psp).keys() == sd.keys()
+    # initialising a few-shot model's trunk from a resnet50_v2.pth-style file
+    template = zeros_like_template(ASGNet(**TINY, reduce_dim=RD), *args_of("asgnet", episode))
+    trunk = convert_state_dict(trunk_only(template), pspnet_to_sequential_keys(psp))
+    np.testing.assert_array_equal(trunk["params"]["layer0.0"]["kernel"],
+                                  psp["conv1.weight"].numpy().transpose(2, 3, 1, 0))
+    assert set(trunk["params"]) == {"layer0.0", "layer0.1", "layer0.3", "layer0.4", "layer0.6", "layer0.7",
+                                    "layer1", "layer2", "layer3", "layer4"}
     model = ResNet(**TINY, stem_layout="pspnet")
     x = episode["q"]
     variables = convert_state_dict(zeros_like_template(model, x), {k: v for k, v in psp.items() if "fc" not in k})
@@ -347,7 +354,8 @@ def test_bfloat16_close_to_float32(episode, flax_variables):
     bf16 = jitted("asgnet", jnp.bfloat16)[1](v, *args)
     assert bf16.dtype == jnp.float32  # logits are returned in float32 whatever the compute dtype
     bf16 = np.asarray(bf16)
-    assert rel_l2(bf16, f32) < 0.05
+    print(f"bf16 vs f32: rel L2 {rel_l2(bf16, f32):.2e}, argmax agreement {(bf16.argmax(-1) == f32.argmax(-1)).mean():.4f}")
+    assert 1e-5 < rel_l2(bf16, f32) < 0.02  # measured 1.7e-3; > 0 shows bfloat16 compute is in effect
     assert (bf16.argmax(-1) == f32.argmax(-1)).mean() > 0.95
 
 
