@@ -441,49 +441,70 @@ class Settings:
         return k
 
 
-def settle_objects(pb, client: int, polys: list[antipodal.ConvexPolytope], textures: list[str], rng: np.random.Generator) -> tuple[np.ndarray, list[int]]:
-    """Drop the objects on a table (top face z = 0) and let them come to rest. Returns (K, 4, 4) T_table<-obj
-    and the pybullet body ids."""
-    pb.resetSimulation(physicsClientId=client)
-    pb.setGravity(0, 0, -9.81, physicsClientId=client)
-    pb.setPhysicsEngineParameter(fixedTimeStep=1 / 240, numSolverIterations=50, deterministicOverlappingPairs=1, physicsClientId=client)
-    half = [1.0, 1.0, 0.025]
-    table_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
-    table = pb.createMultiBody(0, table_col, -1, basePosition=[0, 0, -0.025], physicsClientId=client)
-    pb.changeDynamics(table, -1, lateralFriction=0.8, physicsClientId=client)
-    bodies = []
-    for i, (poly, tex) in enumerate(zip(polys, textures)):
-        tri = poly.vertices[poly.faces].reshape(-1, 3)
-        uvs = face_uvs(poly).reshape(-1, 2)
-        normals = np.repeat(poly.normals, 3, axis=0)
-        vis = pb.createVisualShape(pb.GEOM_MESH, vertices=tri.tolist(), indices=list(range(len(tri))), normals=normals.tolist(),
-                                   uvs=uvs.tolist(), rgbaColor=[1, 1, 1, 1], physicsClientId=client)
-        col = pb.createCollisionShape(pb.GEOM_MESH, vertices=poly.vertices.tolist(), physicsClientId=client)
-        radius = np.sqrt(rng.random()) * 0.08
-        phi = rng.uniform(0, 2 * np.pi)
-        quat = rng.standard_normal(4)
-        quat /= np.linalg.norm(quat)
-        body = pb.createMultiBody(0.1, col, vis, basePosition=[radius * np.cos(phi), radius * np.sin(phi), 0.06 + 0.07 * i],
-                                  baseOrientation=quat.tolist(), physicsClientId=client)
-        pb.changeDynamics(body, -1, lateralFriction=0.7, rollingFriction=0.001, spinningFriction=0.001, physicsClientId=client)
-        pb.changeVisualShape(body, -1, textureUniqueId=pb.loadTexture(tex, physicsClientId=client), physicsClientId=client)
-        bodies.append(body)
-    for step in range(2400):
-        pb.stepSimulation(physicsClientId=client)
-        if step >= 240 and step % 60 == 0:
-            speed = max(np.linalg.norm(pb.getBaseVelocity(b, physicsClientId=client)[0]) for b in bodies)
-            if speed < 2e-3:
-                break
-    # the table leaves once the objects rest (nothing is simulated afterwards): `render` paints it
-    # analytically, TinyRenderer would spend ~3/4 of each frame shading this one screen-filling box
-    pb.removeBody(table, physicsClientId=client)
+def create_object_body(pb, client: int, poly: antipodal.ConvexPolytope, texture: str, position, orientation,
+                       mass_kg: float = 0.1, lateral_friction: float = 0.7) -> int:
+    """One textured convex object as a pybullet body (collision = the exact hull, visual = its triangles)."""
+    tri = poly.vertices[poly.faces].reshape(-1, 3)
+    uvs = face_uvs(poly).reshape(-1, 2)
+    normals = np.repeat(poly.normals, 3, axis=0)
+    vis = pb.createVisualShape(pb.GEOM_MESH, vertices=tri.tolist(), indices=list(range(len(tri))), normals=normals.tolist(),
+                               uvs=uvs.tolist(), rgbaColor=[1, 1, 1, 1], physicsClientId=client)
+    col = pb.createCollisionShape(pb.GEOM_MESH, vertices=poly.vertices.tolist(), physicsClientId=client)
+    body = pb.createMultiBody(mass_kg, col, vis, basePosition=list(position), baseOrientation=list(orientation),
+                              physicsClientId=client)
+    pb.changeDynamics(body, -1, lateralFriction=lateral_friction, rollingFriction=0.001, spinningFriction=0.001,
+                      physicsClientId=client)
+    pb.changeVisualShape(body, -1, textureUniqueId=pb.loadTexture(texture, physicsClientId=client), physicsClientId=client)
+    return body
+
+
+def body_poses(pb, client: int, bodies: list[int]) -> np.ndarray:
+    """(K, 4, 4) world poses of pybullet bodies."""
     poses = np.zeros((len(bodies), 4, 4))
     for k, b in enumerate(bodies):
         pos, orn = pb.getBasePositionAndOrientation(b, physicsClientId=client)
         poses[k, :3, :3] = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
         poses[k, :3, 3] = pos
         poses[k, 3, 3] = 1
-    return poses, bodies
+    return poses
+
+
+def settle_objects(pb, client: int, polys: list[antipodal.ConvexPolytope], textures: list[str], rng: np.random.Generator,
+                   spread_m: float = 0.08, keep_table: bool = False, mass_kg: float = 0.1,
+                   lateral_friction: float = 0.7, table_friction: float = 0.8,
+                   solver_iterations: int = 50) -> tuple[np.ndarray, list[int]]:
+    """Drop the objects on a table (top face z = 0) and let them come to rest. Returns (K, 4, 4) T_table<-obj
+    and the pybullet body ids.
+
+    Objects fall from staggered heights onto a disc of radius `spread_m` around the origin. With
+    `keep_table` the table body stays (for later physics, e.g. `fsg_jax.sim`); it is the first body created."""
+    pb.resetSimulation(physicsClientId=client)
+    pb.setGravity(0, 0, -9.81, physicsClientId=client)
+    pb.setPhysicsEngineParameter(fixedTimeStep=1 / 240, numSolverIterations=solver_iterations, deterministicOverlappingPairs=1,
+                                 physicsClientId=client)
+    half = [1.0, 1.0, 0.025]
+    table_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
+    table = pb.createMultiBody(0, table_col, -1, basePosition=[0, 0, -0.025], physicsClientId=client)
+    pb.changeDynamics(table, -1, lateralFriction=table_friction, physicsClientId=client)
+    bodies = []
+    for i, (poly, tex) in enumerate(zip(polys, textures)):
+        radius = np.sqrt(rng.random()) * spread_m
+        phi = rng.uniform(0, 2 * np.pi)
+        quat = rng.standard_normal(4)
+        quat /= np.linalg.norm(quat)
+        bodies.append(create_object_body(pb, client, poly, tex, [radius * np.cos(phi), radius * np.sin(phi), 0.06 + 0.07 * i],
+                                         quat, mass_kg, lateral_friction))
+    for step in range(2400):
+        pb.stepSimulation(physicsClientId=client)
+        if step >= 240 and step % 60 == 0:
+            speed = max(np.linalg.norm(pb.getBaseVelocity(b, physicsClientId=client)[0]) for b in bodies)
+            if speed < 2e-3:
+                break
+    if not keep_table:
+        # the table leaves once the objects rest (nothing is simulated afterwards): `render` paints it
+        # analytically, TinyRenderer would spend ~3/4 of each frame shading this one screen-filling box
+        pb.removeBody(table, physicsClientId=client)
+    return body_poses(pb, client, bodies), bodies
 
 
 LIGHT_DIRECTION = np.array([0.4, -0.3, 1.0])
