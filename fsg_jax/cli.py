@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("fsg_jax.data.inspect", "print an offline dataset's splits and classes and draw one frame"),
     "import-weights": ("fsg_jax.models.import_cli", "convert an upstream PyTorch checkpoint into an orbax checkpoint"),
     "synth": ("fsg_jax.data.synthetic", "write a synthetic GraspNet-format dataset (pybullet clutter, rendered RGB-D, grasp labels)"),
+    "sim-trials": ("fsg_jax.sim.trials", "simulated robot trials (paper §VI-C): grasp novel objects with a parallel-jaw gripper in pybullet"),
 }
 
 

@@ -1,0 +1,7 @@
+"""Simulated robot trials (paper §VI-C in pybullet): execute planar grasps with a parallel-jaw gripper.
+
+Layout: `geometry` (pixel grasp <-> 3-D grasp pose, the overhead camera), `gripper` (the GraspNet-sized
+parallel-jaw gripper, the physics config and one grasp attempt with its outcome), `policies` (model,
+oracle and random-object policies), `trials` (the 10 x 10 protocol, the report, `fsg-jax sim-trials`).
+Importing this package imports neither JAX nor pybullet.
+"""

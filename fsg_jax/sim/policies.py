@@ -1,0 +1,229 @@
+"""Grasp policies for the simulated trials: a trained model, a ground-truth oracle and a random-object policy.
+
+A policy is a callable
+
+    policy(query_rgb (H,W,3) uint8, query_depth_mm (H,W) float, camk (3,3), supports (K,H,W,3) uint8,
+           masks (K,H,W) {0,1}) -> PixelGrasp | None
+
+(None = no grasp: the attempt counts as a miss). Policies with ``uses_truth = True`` also get
+``truth=QueryTruth(...)`` (the query's instance masks; only the oracle and the random-object policy, which
+are references, look at it). ``needs_supports = False`` lets the protocol skip rendering support sets.
+
+* `OraclePolicy`: the target's ground-truth visible mask + `mask_antipodal_grasp` (an upper bound for
+  "the right object, a sensible grasp"; it also exercises the physics in the tests).
+* `RandomObjectPolicy`: the same rule on a uniformly random object of the scene (lower bound: A_SemGR
+  ~ 1/N, A_AgnGR like the oracle's).
+* `ModelPolicy`: a checkpoint through `fsg_jax.inference.Predictor` (JAX is imported only when built).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from fsg_jax.data.antipodal import FINGER_HEIGHT, FINGER_WIDTH, MAX_WIDTH_M
+from fsg_jax.sim.geometry import PixelGrasp
+
+ORACLE_ANGLES = np.arange(18) * np.pi / 18 - np.pi / 2  # candidate closing directions, 10 deg apart
+
+
+@dataclass
+class QueryTruth:
+    """Ground truth of a query image: instance label image (0 = none, i + 1 = object i) and the target index."""
+
+    labels: np.ndarray  # (H, W) int
+    target: int  # index into the scene's objects
+
+
+def chord_half_lengths(mask: np.ndarray, u: int, v: int, d: np.ndarray, step: float = 0.5) -> tuple[float, float]:
+    """Distances (px) from (u, v) to the mask's boundary along +d and -d."""
+    h, w = mask.shape
+    out = []
+    for sign in (1.0, -1.0):
+        s = 0.0
+        while True:
+            s_next = s + step
+            uu, vv = int(round(u + sign * s_next * d[0])), int(round(v + sign * s_next * d[1]))
+            if not (0 <= uu < w and 0 <= vv < h) or not mask[vv, uu]:
+                break
+            s = s_next
+        out.append(s)
+    return out[0], out[1]
+
+
+def finger_spot_free(depth_mm: np.ndarray, fu: float, fv: float, d: np.ndarray, finger_px: float, height_px: float,
+                     min_depth_m: float) -> bool:
+    """Whether a finger's footprint (finger_px along d, height_px across it, centred at (fu, fv)) lies inside
+    the image and everywhere deeper than `min_depth_m` (nothing there the fingertip would land on)."""
+    h, w = depth_mm.shape
+    n = np.array([d[1], -d[0]])
+    a = np.linspace(-finger_px / 2, finger_px / 2, 3)
+    b = np.linspace(-height_px / 2, height_px / 2, 5)
+    pts = np.array([fu, fv]) + a[:, None, None] * d + b[None, :, None] * n
+    cols, rows = np.round(pts[..., 0]).astype(int).ravel(), np.round(pts[..., 1]).astype(int).ravel()
+    if cols.min() < 0 or rows.min() < 0 or cols.max() >= w or rows.max() >= h:
+        return False
+    z = depth_mm[rows, cols] / 1000.0
+    return bool(np.all((z <= 0) | (z >= min_depth_m)))
+
+
+def mask_antipodal_grasp(mask: np.ndarray, depth_mm: np.ndarray, camk: np.ndarray, margin_m: float = 0.005,
+                         reach_m: float = 0.02) -> PixelGrasp | None:
+    """A top-down grasp of one object from its visible mask: centre at the mask's most interior pixel (the
+    distance-transform maximum), closing direction the narrowest chord through it (18 directions) whose
+    width fits the gripper and whose two finger spots are free — their depth at least `reach_m` beyond the
+    centre's, i.e. not on top of this or another object. Width = 2·(longer half-chord) + 2·margin."""
+    import cv2
+
+    mask = np.asarray(mask, bool) & (depth_mm > 0)
+    if mask.sum() < 4:
+        return None
+    dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+    v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    z_m = float(depth_mm[v, u]) / 1000.0
+    px_per_m = camk[0, 0] / z_m
+    finger_px = FINGER_WIDTH * px_per_m
+    height_px = FINGER_HEIGHT * px_per_m
+    best = None
+    for theta in ORACLE_ANGLES:
+        d = np.array([np.cos(theta), -np.sin(theta)])
+        pos, neg = chord_half_lengths(mask, u, v, d)
+        half_px = max(pos, neg) + 1.0 + margin_m * px_per_m
+        width_m = 2 * half_px / px_per_m
+        if width_m > MAX_WIDTH_M:
+            continue
+        free = all(finger_spot_free(depth_mm, u + sign * (half_px + finger_px / 2) * d[0],
+                                    v + sign * (half_px + finger_px / 2) * d[1], d, finger_px, height_px, z_m + reach_m)
+                   for sign in (1.0, -1.0))
+        score = width_m + (0.0 if free else 1.0)  # a free narrow chord first, else the narrowest one
+        if best is None or score < best[0]:
+            best = (score, float(theta), 2 * half_px)
+    if best is None:
+        return None
+    return PixelGrasp(float(u), float(v), best[1], width_px=best[2])
+
+
+class OraclePolicy:
+    """Ground-truth target mask + `mask_antipodal_grasp`."""
+
+    uses_truth = True
+    needs_supports = False
+    name = "oracle"
+
+    def __call__(self, query_rgb, query_depth_mm, camk, supports, masks, truth: QueryTruth) -> PixelGrasp | None:
+        return mask_antipodal_grasp(truth.labels == truth.target + 1, query_depth_mm, camk)
+
+
+class RandomObjectPolicy:
+    """`mask_antipodal_grasp` on a uniformly random visible object (ignores the support set)."""
+
+    uses_truth = True
+    needs_supports = False
+    name = "random"
+
+    def __init__(self, seed: int = 0):
+        self.rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
+
+    def __call__(self, query_rgb, query_depth_mm, camk, supports, masks, truth: QueryTruth) -> PixelGrasp | None:
+        visible = [int(i) for i in np.unique(truth.labels) if i > 0]
+        if not visible:
+            return None
+        pick = visible[int(self.rng.integers(len(visible)))]
+        return mask_antipodal_grasp(truth.labels == pick, query_depth_mm, camk)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the trained model
+
+
+def fsgnet_variables_from_modules(modules: dict) -> dict:
+    """{'fss': {'params', 'batch_stats'}, 'backbone': ...} (a train work dir's `params` item) -> FSGNet
+    variables {'params': {'fss': ..., ...}, 'batch_stats': {...}}."""
+    out = {"params": {}, "batch_stats": {}}
+    for name, tree in modules.items():
+        for collection in ("params", "batch_stats"):
+            if collection in tree and tree[collection]:
+                out[collection][name] = tree[collection]
+    return out
+
+
+def load_fsgnet_checkpoint(path: str) -> tuple[dict, dict]:
+    """(FSGNet variables, model config) from a checkpoint directory. Accepted layouts:
+
+    * a `fsg-jax train` work dir of the quality or joint stage: `W/best/<step>/` (else `W/ckpt/<step>/`)
+      with items params = {module: {'params', 'batch_stats'}} and meta (its 'model' entry, if any, is the
+      build config); `W/config.json`'s 'model' entry is used otherwise;
+    * an orbax variables directory of the whole FSG-Net, {'params', 'batch_stats'} as written by
+      `fsg_jax.models.import_cli.save_variables` (no config: pass `model_config`).
+    """
+    import json
+
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path} (--checkpoint) does not exist — a `fsg-jax train` work dir or an "
+                                "orbax variables directory is expected")
+    config = {}
+    cfg_file = os.path.join(path, "config.json")
+    if os.path.isfile(cfg_file):
+        with open(cfg_file) as f:
+            config = dict(json.load(f).get("model", {}) or {})
+    for sub in ("best", "ckpt"):
+        d = os.path.join(path, sub)
+        if os.path.isdir(d):
+            from fsg_jax.train import checkpoint as ckpt  # the train branch's layout
+
+            m = ckpt.manager(d, None)
+            if m.latest_step() is None:
+                continue
+            r = ckpt.restore(m, with_opt=False)
+            missing = {"fss", "backbone", "angle", "width", "quality"} - set(r["params"])
+            if missing:
+                raise ValueError(f"{path}: checkpoint of stage {r['meta'].get('stage')!r} lacks modules {sorted(missing)}; "
+                                 "the simulated trials need the quality or joint stage's work dir")
+            model = r["meta"].get("model") or config
+            return fsgnet_variables_from_modules(r["params"]), dict(model)
+    from fsg_jax.models.import_cli import load_variables
+
+    return load_variables(path), config
+
+
+class ModelPolicy:
+    """FSG-Net through `Predictor`: support code per target (cached by support content), argmax-Q grasp.
+
+    `model` selects the decoding: 'fsgnet' (the Q map). The baselines 'ggcnn_fss', 'grconvnet_fss' and
+    'backbone_fss' need their own heads and are not wired here yet (see the module's report).
+    """
+
+    uses_truth = False
+    needs_supports = True
+
+    def __init__(self, checkpoint: str, model: str = "fsgnet", model_config: dict | None = None, variables=None):
+        if model != "fsgnet":
+            raise ValueError(f"--model {model}: only 'fsgnet' is wired into the simulated trials so far; "
+                             "ggcnn_fss / grconvnet_fss / backbone_fss need the evaluation branch's baseline decoders")
+        from fsg_jax.inference import Predictor
+
+        if variables is None:
+            variables, found = load_fsgnet_checkpoint(checkpoint)
+            model_config = {**found, **(model_config or {})}
+        cfg = {k: v for k, v in dict(model_config or {}).items() if k != "name"}
+        self.predictor = Predictor.from_config({"name": "fsgnet", **cfg}, variables, batch_size=1)
+        self.name = model
+        self._codes: dict = {}
+
+    def _code(self, supports, masks):
+        from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
+
+        key = (supports.shape, hash(supports.tobytes()), hash(np.asarray(masks, np.uint8).tobytes()))
+        if key not in self._codes:
+            h, w = masks.shape[1:]
+            seeds = place_seed_points_batch(np.asarray(masks), (feature_grid_size(h), feature_grid_size(w)))
+            self._codes = {key: self.predictor.encode_support(supports, masks, seeds)}  # keep one: the current target
+        return self._codes[key]
+
+    def __call__(self, query_rgb, query_depth_mm, camk, supports, masks) -> PixelGrasp | None:
+        code = self._code(np.asarray(supports), np.asarray(masks))
+        out = self.predictor.predict(np.asarray(query_rgb)[None], np.asarray(query_depth_mm, np.float32)[None], code, camk)
+        g = {k: np.asarray(v)[0] for k, v in out["grasp"].items()}
+        return PixelGrasp(float(g["u"]), float(g["v"]), float(g["angle_rad"]), width_m=float(g["width_mm"]) / 1000.0)

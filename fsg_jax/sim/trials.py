@@ -1,0 +1,548 @@
+"""The paper's real-robot protocol (§VI-C) in simulation, its report, and `fsg-jax sim-trials`.
+
+    fsg-jax sim-trials --checkpoint W [--model fsgnet] [--trials 10] [--objects 10] [--seed S] --out DIR
+    fsg-jax sim-trials --model oracle --out DIR          # ground-truth mask + antipodal rule (upper bound)
+    fsg-jax sim-trials --model random --out DIR          # a random object of the scene (lower bound)
+
+Protocol. Each trial drops `objects` objects of distinct NOVEL classes (the synthetic library's novel group,
+never in training scenes; `--classes` / `--library-seed` must match the synthetic dataset the model was
+trained on, default 88 / 0 like `fsg-jax synth`) on a disc of radius `spread_m` and lets them settle. An
+overhead camera `camera_height_m` above the table (Azure Kinect intrinsics scaled to `--resolution`, as
+`fsg-jax synth --resolution` does) renders the query RGB-D once per trial: every attempt starts from the
+same scene, because the objects are put back where they were (all of them, exactly) after each attempt.
+Targets are visited in a random order; each target's support set is `shots` rendered views of its class
+(the object with `support_distractors` other novel objects, in a separate settled mini-scene, from a
+random tilted camera as in the dataset) with its ground-truth mask, made once per class and reused, as the
+paper collected 5 support images per object once. The policy returns a pixel grasp, it is re-projected
+with the depth of its centre pixel (`fsg_jax.sim.geometry`) and executed (`fsg_jax.sim.gripper`).
+
+Report (per model): A_Sem = fingers closed on the target, A_SemGR = target lifted and held, A_AgnGR = any
+object lifted and held, each with counts and 95 % Wilson intervals; outcome counts; table.md, table.csv,
+results.json (config, physics, timings, every attempt), attempts.csv and strip.png (query with the grasp,
+then before / at closure / after lift from an oblique camera, for the first `strip_attempts` attempts).
+
+Determinism: every random draw comes from SeedSequence([seed, ...]); pybullet runs in DIRECT mode with
+deterministic overlapping pairs, so the same seed gives the same outcomes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from fsg_jax.sim import geometry
+from fsg_jax.sim.gripper import OUTCOMES, AttemptResult, PhysicsConfig, create_gripper, execute_grasp, place_gripper, down_rotation
+
+PARK_POSITION = (1.5, 1.5, 1.0)  # out of every camera's view
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    """The protocol's knobs (see the module doc); `physics` holds the simulation parameters."""
+
+    trials: int = 10
+    objects: int = 10
+    seed: int = 0
+    num_classes: int = 88
+    library_seed: int = 0
+    resolution: tuple[int, int] = (640, 360)
+    camera_height_m: float = 0.40
+    spread_m: float = 0.15
+    shots: int = 5
+    support_distractors: int = 2
+    depth_noise: bool = False
+    strip_attempts: int = 4
+    strip_resolution: tuple[int, int] = (256, 160)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+
+    @property
+    def camk(self) -> np.ndarray:
+        from fsg_jax.data.synthetic import KINECT_K, KINECT_SIZE
+
+        return geometry.scaled_camk(KINECT_K, KINECT_SIZE, self.resolution)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# object library and rendering
+
+
+class Library:
+    """The synthetic generator's classes (specs, convex models, textures written under `texture_dir`)."""
+
+    def __init__(self, num_classes: int, library_seed: int, texture_dir: str):
+        from fsg_jax.data import synthetic
+
+        self.specs = synthetic.build_class_specs(num_classes, library_seed)
+        self.novel = synthetic.class_groups(num_classes)["novel"]
+        self.texture_dir = texture_dir
+        self._polys: dict = {}
+
+    def poly(self, c: int):
+        from fsg_jax.data import synthetic
+
+        if c not in self._polys:
+            self._polys[c] = synthetic.class_polytope(self.specs[c])
+        return self._polys[c]
+
+    def texture(self, c: int) -> str:
+        import cv2
+
+        from fsg_jax.data import synthetic
+
+        path = os.path.join(self.texture_dir, f"{c:03d}.png")
+        if not os.path.isfile(path):
+            os.makedirs(self.texture_dir, exist_ok=True)
+            synthetic.write_png(path, cv2.cvtColor(synthetic.texture_image(self.specs[c]), cv2.COLOR_RGB2BGR))
+        return path
+
+
+def render_view(pb, client: int, world_from_cam: np.ndarray, size: tuple[int, int], camk: np.ndarray, table_rgb: np.ndarray,
+                table: int | None = None):
+    """RGB, metric depth, segmentation (-1 = none) of a camera; the table body (if any) counts as background
+    and is painted analytically like the synthetic dataset's (`fsg_jax.data.synthetic.paint_table`)."""
+    from fsg_jax.data import synthetic
+
+    s = synthetic.Settings("", 0, 1, 1, 1, 0, False, *size)
+    s = _SizedSettings(s, camk)
+    rgb, depth, seg = synthetic.render(pb, client, world_from_cam, s, None)
+    if table is not None:
+        seg = np.where(seg == table, -1, seg)
+    background = seg < 0
+    depth[background] = 0.0
+    synthetic.paint_table(rgb, depth, background, world_from_cam, camk, table_rgb)
+    return rgb, depth, seg
+
+
+class _SizedSettings:
+    """`synthetic.render` reads width, height and camk; this gives it an arbitrary camk."""
+
+    def __init__(self, s, camk):
+        self.width, self.height, self.camk = s.width, s.height, np.asarray(camk, np.float64)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """T_world<-cam (OpenCV axes) of a camera at `eye` looking at `target`, image rows pointing down-slope."""
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-9 else np.array([1.0, 0, 0])
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+# ---------------------------------------------------------------------------------------------------------
+# scenes
+
+
+@dataclass
+class Scene:
+    client: int
+    table: int
+    bodies: list[int]
+    classes: list[int]
+    poses: np.ndarray  # (K, 4, 4) settled world poses
+    gripper: tuple[int, int]
+    table_rgb: np.ndarray
+
+
+def build_scene(pb, client: int, library: Library, classes: list[int], rng: np.random.Generator, cfg: TrialConfig) -> Scene:
+    from fsg_jax.data import synthetic
+
+    ph = cfg.physics
+    polys = [library.poly(c) for c in classes]
+    textures = [library.texture(c) for c in classes]
+    table_rgb = synthetic.table_colour(rng)
+    poses, bodies = synthetic.settle_objects(pb, client, polys, textures, rng, spread_m=cfg.spread_m, keep_table=True,
+                                             mass_kg=ph.object_mass_kg, lateral_friction=ph.object_friction,
+                                             table_friction=ph.table_friction, solver_iterations=ph.solver_iterations)
+    pb.setPhysicsEngineParameter(fixedTimeStep=ph.timestep_s, numSolverIterations=ph.solver_iterations, physicsClientId=client)
+    table = pb.getBodyUniqueId(0, physicsClientId=client)  # settle_objects creates the table first
+    gripper = create_gripper(pb, client, ph, PARK_POSITION)
+    return Scene(client, table, bodies, list(classes), poses, gripper, table_rgb)
+
+
+def reset_scene(pb, scene: Scene, cfg: TrialConfig) -> None:
+    """Put every object back at its settled pose (at rest) and park the gripper."""
+    from scipy.spatial.transform import Rotation
+
+    for b, pose in zip(scene.bodies, scene.poses):
+        pb.resetBasePositionAndOrientation(b, pose[:3, 3].tolist(), Rotation.from_matrix(pose[:3, :3]).as_quat().tolist(),
+                                           physicsClientId=scene.client)
+        pb.resetBaseVelocity(b, [0, 0, 0], [0, 0, 0], physicsClientId=scene.client)
+    place_gripper(pb, scene.client, *scene.gripper, PARK_POSITION, down_rotation(), 0.1, cfg.physics)
+
+
+def support_set(pb, library: Library, c: int, cfg: TrialConfig) -> tuple[np.ndarray, np.ndarray]:
+    """`shots` views (K,H,W,3) uint8 of class `c` with its masks (K,H,W) uint8, from other scenes."""
+    from fsg_jax.data import synthetic
+
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 21, c]))
+    others = [k for k in library.novel if k != c]
+    w, h = cfg.resolution
+    images, masks = [], []
+    client = pb.connect(pb.DIRECT)
+    tries = 0
+    try:
+        while len(images) < cfg.shots:
+            tries += 1
+            n_other = min(cfg.support_distractors, len(others))
+            classes = [c] + [int(k) for k in rng.choice(others, n_other, replace=False)] if n_other else [c]
+            polys = [library.poly(k) for k in classes]
+            poses, bodies = synthetic.settle_objects(pb, client, polys, [library.texture(k) for k in classes], rng, spread_m=0.06)
+            cam = synthetic.look_at_cameras(rng, 1, poses[0, :3, 3] * [1, 1, 0])[0]
+            rgb, _, seg = render_view(pb, client, cam, (w, h), cfg.camk, synthetic.table_colour(rng))
+            mask = (seg == bodies[0]).astype(np.uint8)
+            if mask.sum() >= 30 or tries > 4 * cfg.shots:  # (nearly) hidden target: draw another view
+                images.append(rgb)
+                masks.append(mask)
+    finally:
+        pb.disconnect(client)
+    return np.stack(images), np.stack(masks)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the protocol
+
+
+def call_policy(policy, rgb, depth_mm, camk, supports, masks, truth):
+    if getattr(policy, "uses_truth", False):
+        return policy(rgb, depth_mm, camk, supports, masks, truth=truth)
+    return policy(rgb, depth_mm, camk, supports, masks)
+
+
+def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress: bool = True) -> dict:
+    """All trials of one policy: {'config', 'attempts', 'summary', 'timing_s', 'strip'} (strip = frames)."""
+    import tempfile
+
+    import pybullet as pb
+
+    from fsg_jax.data import synthetic
+    from fsg_jax.sim.policies import QueryTruth
+
+    t_start = time.perf_counter()
+    timing = {"settle": 0.0, "supports": 0.0, "render": 0.0, "policy": 0.0, "physics": 0.0}
+    texture_dir = os.path.join(out_dir, "textures") if out_dir else tempfile.mkdtemp(prefix="fsg_sim_textures_")
+    library = Library(cfg.num_classes, cfg.library_seed, texture_dir)
+    if cfg.objects > len(library.novel):
+        raise ValueError(f"--objects {cfg.objects} > the {len(library.novel)} novel classes of a {cfg.num_classes}-class "
+                         "library (each object of a trial has its own class)")
+    needs_supports = getattr(policy, "needs_supports", True)
+    supports_of: dict = {}
+    attempts, strip = [], []
+    camk = cfg.camk
+    query_cam = geometry.overhead_camera(cfg.camera_height_m)
+    client = pb.connect(pb.DIRECT)
+    try:
+        for trial in range(cfg.trials):
+            rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 7, trial]))
+            classes = [int(c) for c in rng.choice(library.novel, cfg.objects, replace=False)]
+            t0 = time.perf_counter()
+            scene = build_scene(pb, client, library, classes, rng, cfg)
+            t1 = time.perf_counter()
+            rgb, depth_m, seg = render_view(pb, client, query_cam, cfg.resolution, camk, scene.table_rgb, scene.table)
+            if cfg.depth_noise:
+                depth_m = synthetic.kinect_noise(depth_m, rng)
+            labels = np.zeros(seg.shape, np.int32)
+            for i, b in enumerate(scene.bodies):
+                labels[seg == b] = i + 1
+            depth_mm = (depth_m * 1000.0).astype(np.float32)
+            timing["settle"] += t1 - t0
+            timing["render"] += time.perf_counter() - t1
+            for target in (int(i) for i in rng.permutation(cfg.objects)):
+                c = classes[target]
+                t0 = time.perf_counter()
+                if needs_supports and c not in supports_of:
+                    supports_of[c] = support_set(pb, library, c, cfg)
+                supports, masks = supports_of.get(c, (None, None))
+                t1 = time.perf_counter()
+                grasp = call_policy(policy, rgb, depth_mm, camk, supports, masks, QueryTruth(labels, target))
+                t2 = time.perf_counter()
+                record = {"trial": trial, "target_index": target, "target_class": c, "classes": classes,
+                          "visible_px": int((labels == target + 1).sum())}
+                want_strip = len(strip) < cfg.strip_attempts
+                frames = {}
+                snapshot = (lambda name: frames.__setitem__(name, strip_frame(pb, scene, target, cfg))) if want_strip else None
+                result, pixel = attempt(pb, scene, grasp, depth_m, camk, query_cam, target, cfg, snapshot)
+                record.update(result.as_dict())
+                record["pixel_grasp"] = pixel
+                record["lifted_classes"] = [classes[scene.bodies.index(b)] for b in result.lifted_bodies]
+                attempts.append(record)
+                reset_scene(pb, scene, cfg)
+                t3 = time.perf_counter()
+                timing["supports"] += t1 - t0
+                timing["policy"] += t2 - t1
+                timing["physics"] += t3 - t2
+                if want_strip:
+                    strip.append({"query": draw_grasp(rgb, grasp, camk, depth_m), **frames, "title": f"trial {trial} target {c}: {result.outcome}"})
+            if progress:
+                done = [a for a in attempts if a["trial"] == trial]
+                print(f"sim-trials: trial {trial + 1}/{cfg.trials}: " + " ".join(a["outcome"][0] for a in done)
+                      + f"  ({time.perf_counter() - t_start:.0f} s)", file=sys.stderr, flush=True)
+    finally:
+        pb.disconnect(client)
+    timing["total"] = time.perf_counter() - t_start
+    return {"config": config_dict(cfg), "attempts": attempts, "summary": summarize(attempts),
+            "timing_s": {k: round(v, 2) for k, v in timing.items()}, "strip": strip}
+
+
+def attempt(pb, scene: Scene, grasp, depth_m, camk, query_cam, target: int, cfg: TrialConfig, snapshot):
+    """Re-project a pixel grasp and execute it; a missing grasp or a centre without depth is a miss."""
+    h, w = depth_m.shape
+    if grasp is None:
+        return _no_attempt("no grasp"), None
+    u, v = int(round(grasp.u)), int(round(grasp.v))
+    pixel = {"u": float(grasp.u), "v": float(grasp.v), "theta": float(grasp.theta),
+             "width_px": None if grasp.width_px is None else float(grasp.width_px),
+             "width_m": None if grasp.width_m is None else float(grasp.width_m)}
+    if not (0 <= u < w and 0 <= v < h) or not depth_m[v, u] > 0:
+        return _no_attempt("no depth at the grasp centre"), pixel
+    pose_cam = geometry.grasp_pose_from_pixel(grasp, float(depth_m[v, u]), camk)
+    pose_world = geometry.transform_pose(query_cam, pose_cam)
+    result = execute_grasp(pb, scene.client, scene.gripper, pose_world, scene.bodies[target], scene.bodies, cfg.physics,
+                           snapshot=snapshot)
+    return result, pixel
+
+
+def _no_attempt(reason: str) -> AttemptResult:
+    return AttemptResult("miss", False, False, [], False, [], 0.0, 0.0, 0, {"skipped": reason})
+
+
+# ---------------------------------------------------------------------------------------------------------
+# summary and report
+
+METRIC_KEYS = (("A_Sem", "closed_on_target"), ("A_SemGR", "target_lifted"), ("A_AgnGR", None))
+
+
+def summarize(attempts: list[dict]) -> dict:
+    """The three physical accuracies (counts, fraction, 95 % Wilson interval) and the outcome counts."""
+    from fsg_jax.eval.metrics import accuracy_cell
+
+    n = len(attempts)
+    out = {}
+    for name, key in METRIC_KEYS:
+        ok = sum(bool(a["lifted_bodies"]) if key is None else bool(a[key]) for a in attempts)
+        out[name] = accuracy_cell(ok, n)
+    out["outcomes"] = {o: sum(a["outcome"] == o for a in attempts) for o in OUTCOMES}
+    return out
+
+
+def config_dict(cfg: TrialConfig) -> dict:
+    d = asdict(cfg)
+    d["resolution"] = list(cfg.resolution)
+    d["strip_resolution"] = list(cfg.strip_resolution)
+    d["camk"] = cfg.camk.round(6).tolist()
+    return d
+
+
+def table_rows(results_by_model: dict) -> list[dict]:
+    rows = []
+    for model, res in results_by_model.items():
+        s = res["summary"]
+        row = {"model": model, "attempts": s["A_Sem"]["n"]}
+        for name, _ in METRIC_KEYS:
+            cell = s[name]
+            row[name] = cell["correct"]
+            row[f"{name}_pct"] = round(100 * cell["accuracy"], 2) if cell["n"] else math.nan
+            row[f"{name}_ci95"] = [round(100 * cell["ci_low"], 1), round(100 * cell["ci_high"], 1)]
+        row.update(s["outcomes"])
+        row["wall_s"] = res["timing_s"]["total"]
+        rows.append(row)
+    return rows
+
+
+def table_markdown(results_by_model: dict) -> str:
+    lines = ["| model | attempts | A_Sem | A_SemGR | A_AgnGR | semantic / agnostic / dropped / miss | wall s |",
+             "|---|---|---|---|---|---|---|"]
+    for r in table_rows(results_by_model):
+        cells = [f"{r[f'{m}_pct']:.1f} % ({r[m]}/{r['attempts']}) [{r[f'{m}_ci95'][0]:.1f}, {r[f'{m}_ci95'][1]:.1f}]"
+                 for m, _ in METRIC_KEYS]
+        lines.append(f"| {r['model']} | {r['attempts']} | " + " | ".join(cells)
+                     + f" | {r['semantic']} / {r['agnostic']} / {r['dropped']} / {r['miss']} | {r['wall_s']:.0f} |")
+    lines.append("")
+    lines.append("A_Sem: fingers closed on the target; A_SemGR: target lifted 0.2 m and held; A_AgnGR: any object "
+                 "lifted and held. Percent (count/attempts) [95 % Wilson interval]. Paper, real robot (FSG-Net): "
+                 "38.38 / 32.32 / 69.70 %.")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(results: dict, model: str, out_dir: str) -> dict:
+    """table.md / table.csv / results.json / attempts.csv / strip.png under `out_dir`; returns the paths."""
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {k: os.path.join(out_dir, f) for k, f in (("markdown", "table.md"), ("csv", "table.csv"),
+                                                        ("json", "results.json"), ("attempts", "attempts.csv"),
+                                                        ("strip", "strip.png"))}
+    by_model = {model: results}
+    with open(paths["markdown"], "w") as f:
+        f.write(table_markdown(by_model))
+    rows = table_rows(by_model)
+    with open(paths["csv"], "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    with open(paths["json"], "w") as f:
+        json.dump({"model": model, **{k: v for k, v in results.items() if k != "strip"}}, f, indent=1, default=_json_default)
+    fields = ["trial", "target_index", "target_class", "visible_px", "outcome", "closed_on_target", "target_lifted",
+              "lifted_classes", "approach_blocked", "opening_commanded_m", "opening_after_close_m", "sim_steps"]
+    with open(paths["attempts"], "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(results["attempts"])
+    if results.get("strip"):
+        write_strip(results["strip"], paths["strip"])
+    else:
+        paths.pop("strip")
+    return paths
+
+
+def _json_default(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.integer, np.floating)):
+        return obj.item()
+    raise TypeError(f"not JSON serialisable: {type(obj)}")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# frames
+
+
+def strip_frame(pb, scene: Scene, target: int, cfg: TrialConfig) -> np.ndarray:
+    """An oblique view (0.55 m away, 50 deg from vertical) of the target's surroundings, gripper included."""
+    from fsg_jax.data.synthetic import KINECT_K, KINECT_SIZE
+
+    centre = scene.poses[target, :3, 3] * [1, 1, 0] + [0, 0, 0.08]
+    eye = centre + 0.55 * np.array([0.0, -np.sin(np.deg2rad(50)), np.cos(np.deg2rad(50))])
+    k = geometry.scaled_camk(KINECT_K, KINECT_SIZE, cfg.strip_resolution)
+    rgb, _, _ = render_view(pb, scene.client, look_at(eye, centre), cfg.strip_resolution, k, scene.table_rgb, scene.table)
+    return rgb
+
+
+def draw_grasp(rgb: np.ndarray, grasp, camk: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+    """The query with the grasp drawn: closing line (red) and the two jaws (blue), GraspNet-rect style."""
+    import cv2
+
+    img = np.ascontiguousarray(rgb.copy())
+    if grasp is None:
+        return img
+    d = np.array([np.cos(grasp.theta), -np.sin(grasp.theta)])
+    n = np.array([d[1], -d[0]])
+    if grasp.width_px is not None:
+        half = grasp.width_px / 2
+    else:
+        v, u = int(np.clip(round(grasp.v), 0, depth_m.shape[0] - 1)), int(np.clip(round(grasp.u), 0, depth_m.shape[1] - 1))
+        half = (grasp.width_m or 0.0) / 2 * camk[0, 0] / max(float(depth_m[v, u]), 1e-3)
+    c = np.array([grasp.u, grasp.v])
+    jaw = 0.01 * camk[0, 0] / max(float(depth_m.max()), 1e-3)
+    p = lambda x: tuple(int(round(t)) for t in x)  # noqa: E731
+    cv2.line(img, p(c - half * d), p(c + half * d), (255, 0, 0), 1)
+    for s in (-1, 1):
+        cv2.line(img, p(c + s * half * d - jaw * n), p(c + s * half * d + jaw * n), (0, 0, 255), 2)
+    return img
+
+
+def write_strip(strip: list[dict], path: str) -> None:
+    """One row per attempt: query + grasp | before | at closure | after lift, with a title line."""
+    import cv2
+
+    from fsg_jax.data.synthetic import write_png
+
+    rows = []
+    for item in strip:
+        panels = [item.get(k) for k in ("before", "closure", "lift")]
+        h = next((p.shape[0] for p in panels if p is not None), 160)
+        query = cv2.resize(item["query"], (int(round(item["query"].shape[1] * h / item["query"].shape[0])), h))
+        panels = [query] + [p if p is not None else np.zeros((h, h, 3), np.uint8) for p in panels]
+        row = np.concatenate(panels, axis=1)
+        title = np.full((18, row.shape[1], 3), 255, np.uint8)
+        cv2.putText(title, item["title"] + "   (query+grasp | before | closure | lift)", (4, 13), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        rows.append(np.concatenate([title, row], axis=0))
+    width = max(r.shape[1] for r in rows)
+    rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+    write_png(path, cv2.cvtColor(np.concatenate(rows, axis=0), cv2.COLOR_RGB2BGR))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# entry points
+
+BUILTIN_POLICIES = ("oracle", "random")
+MODELS = ("fsgnet", "ggcnn_fss", "grconvnet_fss", "backbone_fss")
+
+
+def make_policy(policy_or_checkpoint, model_name: str, seed: int = 0):
+    """A policy from a callable (returned as is), a built-in name ('oracle' / 'random') or a checkpoint path."""
+    from fsg_jax.sim import policies
+
+    if callable(policy_or_checkpoint):
+        return policy_or_checkpoint
+    if model_name == "oracle" or policy_or_checkpoint == "oracle":
+        return policies.OraclePolicy()
+    if model_name == "random" or policy_or_checkpoint == "random":
+        return policies.RandomObjectPolicy(seed)
+    if not policy_or_checkpoint:
+        raise ValueError(f"--model {model_name} needs --checkpoint (a `fsg-jax train` work dir or an orbax variables dir)")
+    return policies.ModelPolicy(os.fspath(policy_or_checkpoint), model_name)
+
+
+def run_trials(policy_or_checkpoint, model_name: str = "fsgnet", trials: int = 10, objects: int = 10, seed: int = 0,
+               out_dir: str | None = None, progress: bool = True, **config) -> dict:
+    """The demo's entry point: run the protocol for one policy / checkpoint and write its report to `out_dir`.
+
+    `policy_or_checkpoint`: a policy callable, 'oracle' / 'random', or a checkpoint directory (see
+    `fsg_jax.sim.policies.load_fsgnet_checkpoint`). Extra keywords override `TrialConfig` fields
+    (`physics=PhysicsConfig(...)`, `resolution=(W, H)`, ...). Returns the results dict (summary, attempts,
+    timings, config) with 'paths' of the written files when `out_dir` is given."""
+    cfg = TrialConfig(trials=trials, objects=objects, seed=seed, **config)
+    policy = make_policy(policy_or_checkpoint, model_name, seed)
+    results = run_protocol(policy, cfg, out_dir, progress)
+    if out_dir:
+        results["paths"] = write_report(results, model_name, out_dir)
+    return results
+
+
+def _parse_resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--resolution expects WxH such as 640x360, got {text!r}") from None
+    return w, h
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", default=None, help="model checkpoint: a `fsg-jax train` work dir (quality/joint "
+                        "stage) or an orbax FSG-Net variables dir; not needed for --model oracle/random")
+    parser.add_argument("--model", default="fsgnet", choices=MODELS + BUILTIN_POLICIES,
+                        help="policy: a model (fsgnet; the baselines are not wired yet) or oracle / random (default fsgnet)")
+    parser.add_argument("--trials", type=int, default=10, help="trials (scenes), default 10")
+    parser.add_argument("--objects", type=int, default=10, help="novel objects per trial, each grasped once (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed; same seed, same outcomes (default 0)")
+    parser.add_argument("--classes", type=int, default=88, help="class library size, as `fsg-jax synth --classes` (default 88)")
+    parser.add_argument("--library-seed", type=int, default=0, help="the synthetic dataset's --seed (its class library; default 0)")
+    parser.add_argument("--resolution", type=_parse_resolution, default=(640, 360),
+                        help="query / support image size WxH, Kinect camK scaled to it (default 640x360)")
+    parser.add_argument("--depth-noise", action="store_true", help="Azure-Kinect-like depth noise on the query")
+    parser.add_argument("--strip-attempts", type=int, default=4, help="attempts drawn in strip.png (default 4)")
+    parser.add_argument("--out", required=True, help="report directory (table.md/.csv, results.json, attempts.csv, strip.png)")
+    parser.add_argument("--no-progress", action="store_true", help="no per-trial progress lines")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.trials < 1 or args.objects < 1:
+        raise ValueError(f"--trials and --objects must be >= 1, got {args.trials}, {args.objects}")
+    results = run_trials(args.checkpoint, args.model, args.trials, args.objects, args.seed, args.out,
+                         progress=not args.no_progress, num_classes=args.classes, library_seed=args.library_seed,
+                         resolution=tuple(args.resolution), depth_noise=args.depth_noise, strip_attempts=args.strip_attempts)
+    print(table_markdown({args.model: results}), end="")
+    t = results["timing_s"]
+    print(f"wall {t['total']:.1f} s (settle {t['settle']:.1f}, supports {t['supports']:.1f}, render {t['render']:.1f}, "
+          f"policy {t['policy']:.1f}, physics {t['physics']:.1f}); wrote {args.out}")
+    return 0
