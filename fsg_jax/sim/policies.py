@@ -202,11 +202,11 @@ class ModelPolicy:
         if model != "fsgnet":
             raise ValueError(f"--model {model}: only 'fsgnet' is wired into the simulated trials so far; "
                              "ggcnn_fss / grconvnet_fss / backbone_fss need the evaluation branch's baseline decoders")
-        from fsg_jax.inference import Predictor
-
         if variables is None:
             variables, found = load_fsgnet_checkpoint(checkpoint)
             model_config = {**found, **(model_config or {})}
+        from fsg_jax.inference import Predictor
+
         cfg = {k: v for k, v in dict(model_config or {}).items() if k != "name"}
         self.predictor = Predictor.from_config({"name": "fsgnet", **cfg}, variables, batch_size=1)
         self.name = model

@@ -59,6 +59,8 @@ class TrialConfig:
     shots: int = 5
     support_distractors: int = 2
     depth_noise: bool = False
+    min_visible_fraction: float = 0.001
+    layout_tries: int = 8
     strip_attempts: int = 4
     strip_resolution: tuple[int, int] = (256, 160)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
@@ -229,7 +231,7 @@ def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress:
     from fsg_jax.sim.policies import QueryTruth
 
     t_start = time.perf_counter()
-    timing = {"settle": 0.0, "supports": 0.0, "render": 0.0, "policy": 0.0, "physics": 0.0}
+    timing = {"settle": 0.0, "supports": 0.0, "policy": 0.0, "physics": 0.0}
     texture_dir = os.path.join(out_dir, "textures") if out_dir else tempfile.mkdtemp(prefix="fsg_sim_textures_")
     library = Library(cfg.num_classes, cfg.library_seed, texture_dir)
     if cfg.objects > len(library.novel):
@@ -246,17 +248,20 @@ def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress:
             rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 7, trial]))
             classes = [int(c) for c in rng.choice(library.novel, cfg.objects, replace=False)]
             t0 = time.perf_counter()
-            scene = build_scene(pb, client, library, classes, rng, cfg)
+            for _ in range(cfg.layout_tries):  # like an operator, re-place the objects until each one shows
+                scene = build_scene(pb, client, library, classes, rng, cfg)
+                rgb, depth_m, seg = render_view(pb, client, query_cam, cfg.resolution, camk, scene.table_rgb, scene.table)
+                labels = np.zeros(seg.shape, np.int32)
+                for i, b in enumerate(scene.bodies):
+                    labels[seg == b] = i + 1
+                visible = np.bincount(labels.ravel(), minlength=cfg.objects + 1)[1:]
+                if visible.min() >= cfg.min_visible_fraction * labels.size:
+                    break
             t1 = time.perf_counter()
-            rgb, depth_m, seg = render_view(pb, client, query_cam, cfg.resolution, camk, scene.table_rgb, scene.table)
             if cfg.depth_noise:
                 depth_m = synthetic.kinect_noise(depth_m, rng)
-            labels = np.zeros(seg.shape, np.int32)
-            for i, b in enumerate(scene.bodies):
-                labels[seg == b] = i + 1
             depth_mm = (depth_m * 1000.0).astype(np.float32)
-            timing["settle"] += t1 - t0
-            timing["render"] += time.perf_counter() - t1
+            timing["settle"] += t1 - t0  # scene layout, including the query renders of re-placed layouts
             for target in (int(i) for i in rng.permutation(cfg.objects)):
                 c = classes[target]
                 t0 = time.perf_counter()
@@ -416,11 +421,11 @@ def _json_default(obj):
 
 
 def strip_frame(pb, scene: Scene, target: int, cfg: TrialConfig) -> np.ndarray:
-    """An oblique view (0.55 m away, 50 deg from vertical) of the target's surroundings, gripper included."""
+    """An oblique view (0.4 m away, 55 deg from vertical) of the target's surroundings, gripper included."""
     from fsg_jax.data.synthetic import KINECT_K, KINECT_SIZE
 
-    centre = scene.poses[target, :3, 3] * [1, 1, 0] + [0, 0, 0.08]
-    eye = centre + 0.55 * np.array([0.0, -np.sin(np.deg2rad(50)), np.cos(np.deg2rad(50))])
+    centre = scene.poses[target, :3, 3] * [1, 1, 0] + [0, 0, 0.1]
+    eye = centre + 0.4 * np.array([0.0, -np.sin(np.deg2rad(55)), np.cos(np.deg2rad(55))])
     k = geometry.scaled_camk(KINECT_K, KINECT_SIZE, cfg.strip_resolution)
     rgb, _, _ = render_view(pb, scene.client, look_at(eye, centre), cfg.strip_resolution, k, scene.table_rgb, scene.table)
     return rgb
@@ -543,6 +548,6 @@ def run(args: argparse.Namespace) -> int:
                          resolution=tuple(args.resolution), depth_noise=args.depth_noise, strip_attempts=args.strip_attempts)
     print(table_markdown({args.model: results}), end="")
     t = results["timing_s"]
-    print(f"wall {t['total']:.1f} s (settle {t['settle']:.1f}, supports {t['supports']:.1f}, render {t['render']:.1f}, "
+    print(f"wall {t['total']:.1f} s (scene layout + query render {t['settle']:.1f}, supports {t['supports']:.1f}, "
           f"policy {t['policy']:.1f}, physics {t['physics']:.1f}); wrote {args.out}")
     return 0
