@@ -57,7 +57,10 @@ class PhysicsConfig:
     approach_distance_m: 0.12 m pre-grasp stand-off above the grasp along the approach.
     approach_speed_mps: 0.25 m/s; approach_stop_force_n: 10 N contact force ends the approach early
         (the gripper landed on something: fingers on top of an object, or the table).
-    grasp_depth_m: 0.02 m fingertip depth past the grasp point (graspnetAPI's rect -> 6-D conversion).
+    grasp_depth_m: 0.03 m fingertip depth past the grasp point (the visible top surface). graspnetAPI's
+        rect -> 6-D conversion fixes 0.02 m; in a 3 x 10 oracle sweep 0.02 m dropped 7/30 targets after
+        closing on them (the pads only overlap the top 2 cm, where the convex hulls slope) against 3/30 at
+        0.03 m (25/30 vs 21/30 lifted); 0.03 m is on GraspNet's depth grid (0.01-0.04 m).
     fingertip_clearance_m: 3 mm, the lowest the fingertips may go above the table.
     opening_margin_m: 0.01 m added to the policy's width before closing (5 mm each side; GraspNet's
         labels already include 5 mm clearance per side, a real controller adds a little more);
@@ -80,7 +83,7 @@ class PhysicsConfig:
     approach_distance_m: float = 0.12
     approach_speed_mps: float = 0.25
     approach_stop_force_n: float = 10.0
-    grasp_depth_m: float = 0.02
+    grasp_depth_m: float = 0.03
     fingertip_clearance_m: float = 0.003
     opening_margin_m: float = 0.01
     lift_height_m: float = 0.2
