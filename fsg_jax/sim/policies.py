@@ -188,30 +188,92 @@ def load_fsgnet_checkpoint(path: str) -> tuple[dict, dict]:
     return load_variables(path), config
 
 
-class ModelPolicy:
-    """FSG-Net through `Predictor`: support code per target (cached by support content), argmax-Q grasp.
+FULL_FRAME_WIDTH = 1280  # the dataset frames' width: a config's crop_size is in these pixels
 
-    `model` selects the decoding: 'fsgnet' (the Q map). The baselines 'ggcnn_fss', 'grconvnet_fss' and
-    'backbone_fss' need their own heads and are not wired here yet (see the module's report).
+
+class ModelPolicy:
+    """A trained model as a policy. Two back ends, chosen by what this checkout has:
+
+    * the evaluation runners (`fsg_jax.eval.evaluate.make_runner`, on the evalrun branch): every `--model`
+      (fsgnet, backbone_fss, ggcnn_fss, grconvnet_fss) exactly as the rectangle evaluation decodes it, on
+      the evaluation's model view — the centred square crop (`data.crop_size` frame pixels, scaled from
+      the 1280-wide dataset frames to the rendered width; None = min(H, W)) resized to `data.image_size`,
+      supports by `augment_support`, ASGNet seeds by `place_seed_points`. `checkpoint` is one work dir or
+      several, comma-separated (e.g. the joint stage's, or a baseline's plus the fss stage's), loaded by
+      `evaluate.load_modules`;
+    * otherwise `fsg_jax.inference.Predictor` (fsgnet only) on the full rendered image, from
+      `load_fsgnet_checkpoint`'s layouts (a quality/joint work dir, or an orbax FSG-Net variables dir).
     """
 
     uses_truth = False
     needs_supports = True
 
-    def __init__(self, checkpoint: str, model: str = "fsgnet", model_config: dict | None = None, variables=None):
+    def __init__(self, checkpoint: str, model: str = "fsgnet", model_config: dict | None = None, variables=None,
+                 backend: str | None = None):
+        paths = [p for p in os.fspath(checkpoint).split(",") if p]
+        for p in paths:
+            if not os.path.exists(p):
+                raise FileNotFoundError(f"{p} (--checkpoint) does not exist — a `fsg-jax train` work dir or an "
+                                        "orbax variables directory is expected")
+        self.name = model
+        self._codes: dict = {}
+        self.backend = backend or ("runner" if variables is None and _evaluate_module() is not None else "predictor")
+        if self.backend == "runner":
+            self._init_runner(paths, model)
+            return
         if model != "fsgnet":
-            raise ValueError(f"--model {model}: only 'fsgnet' is wired into the simulated trials so far; "
-                             "ggcnn_fss / grconvnet_fss / backbone_fss need the evaluation branch's baseline decoders")
+            raise ValueError(f"--model {model} needs the evaluation runners (fsg_jax.eval.evaluate.make_runner, evalrun "
+                             "branch); this checkout only has the Predictor, which runs fsgnet")
         if variables is None:
-            variables, found = load_fsgnet_checkpoint(checkpoint)
+            if len(paths) != 1:
+                raise ValueError(f"the Predictor back end takes one checkpoint directory, got {paths}")
+            variables, found = load_fsgnet_checkpoint(paths[0])
             model_config = {**found, **(model_config or {})}
         from fsg_jax.inference import Predictor
 
         cfg = {k: v for k, v in dict(model_config or {}).items() if k != "name"}
         self.predictor = Predictor.from_config({"name": "fsgnet", **cfg}, variables, batch_size=1)
-        self.name = model
-        self._codes: dict = {}
 
+    # ---- evaluation-runner back end ----
+    def _init_runner(self, paths, model):
+        evaluate = _evaluate_module()
+        needed = {"fsgnet": ("fss", "backbone", "angle", "width", "quality"), "backbone_fss": ("fss", "backbone", "angle", "width"),
+                  "ggcnn_fss": ("fss", "ggcnn"), "grconvnet_fss": ("fss", "grconvnet")}[model]
+        models, variables, meta = evaluate.load_modules(paths, needed)
+        self.runner = evaluate.make_runner(model, models, variables)
+        data = meta.get("data", {}) or {}
+        self.image_size = int(data.get("image_size") or 0) or None
+        if self.image_size is None:
+            raise ValueError(f"{paths}: the work dirs' config.json has no data.image_size (the model's input side)")
+        self.crop_size = data.get("crop_size")
+        self.max_sp = int(data.get("max_sp", 5))
+
+    def _view(self, shape):
+        evaluate = _evaluate_module()
+        h, w = shape
+        crop = None if self.crop_size is None else max(1, int(round(self.crop_size * w / FULL_FRAME_WIDTH)))
+        return evaluate.ViewGeometry.of_frame((h, w), self.image_size, crop)
+
+    def _runner_grasp(self, query_rgb, query_depth_mm, camk, supports, masks) -> PixelGrasp:
+        from fsg_jax.data import augment
+        from fsg_jax.data.seeds import feature_grid_size, place_seed_points
+
+        evaluate = _evaluate_module()
+        geom = self._view(query_depth_mm.shape)
+        q = augment.augment_query({"rgb": np.asarray(query_rgb), "depth": np.asarray(query_depth_mm, np.float32)}, None,
+                                  geom.crop, self.image_size, None, 0)
+        views = [augment.augment_support(r, m, self.image_size, None) for r, m in zip(supports, masks)]
+        s_rgb = np.stack([v[0] for v in views])
+        s_mask = np.stack([v[1] for v in views])
+        grid = feature_grid_size(self.image_size)
+        seeds = np.stack([place_seed_points(m, grid, self.max_sp) for m in s_mask]).astype(np.int32)
+        batch = {"query_rgb": q["rgb"][None], "query_depth_mm": q["depth"][None].astype(np.float32), "supports": s_rgb[None],
+                 "support_masks": s_mask[None], "seeds": seeds[None]}
+        maps = {k: np.asarray(v)[0] for k, v in self.runner(batch).items()}
+        g = evaluate.decode_grasp(maps, geom, np.asarray(query_depth_mm, np.float32), camk, q["depth"])
+        return PixelGrasp(float(g["x"]), float(g["y"]), float(g["theta"]), width_px=float(g["width_px"]))
+
+    # ---- Predictor back end ----
     def _code(self, supports, masks):
         from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
 
@@ -223,7 +285,21 @@ class ModelPolicy:
         return self._codes[key]
 
     def __call__(self, query_rgb, query_depth_mm, camk, supports, masks) -> PixelGrasp | None:
+        if self.backend == "runner":
+            return self._runner_grasp(query_rgb, query_depth_mm, camk, np.asarray(supports), np.asarray(masks))
         code = self._code(np.asarray(supports), np.asarray(masks))
         out = self.predictor.predict(np.asarray(query_rgb)[None], np.asarray(query_depth_mm, np.float32)[None], code, camk)
         g = {k: np.asarray(v)[0] for k, v in out["grasp"].items()}
         return PixelGrasp(float(g["u"]), float(g["v"]), float(g["angle_rad"]), width_m=float(g["width_mm"]) / 1000.0)
+
+
+def _evaluate_module():
+    """`fsg_jax.eval.evaluate` when this checkout has the evaluation runners (imports JAX lazily), else None."""
+    import importlib.util
+
+    if importlib.util.find_spec("fsg_jax.eval.evaluate") is None:
+        return None
+    import importlib
+
+    mod = importlib.import_module("fsg_jax.eval.evaluate")
+    return mod if hasattr(mod, "make_runner") else None
