@@ -310,6 +310,8 @@ def attempt(pb, scene: Scene, grasp, depth_m, camk, query_cam, target: int, cfg:
              "width_m": None if grasp.width_m is None else float(grasp.width_m)}
     if not (0 <= u < w and 0 <= v < h) or not depth_m[v, u] > 0:
         return _no_attempt("no depth at the grasp centre"), pixel
+    if (grasp.width_px is not None and not grasp.width_px >= 0) or (grasp.width_m is not None and not grasp.width_m >= 0):
+        grasp = geometry.PixelGrasp(grasp.u, grasp.v, grasp.theta, width_px=0.0)  # a negative / NaN width: closed jaws
     pose_cam = geometry.grasp_pose_from_pixel(grasp, float(depth_m[v, u]), camk)
     pose_world = geometry.transform_pose(query_cam, pose_cam)
     result = execute_grasp(pb, scene.client, scene.gripper, pose_world, scene.bodies[target], scene.bodies, cfg.physics,
