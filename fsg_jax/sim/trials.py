@@ -6,7 +6,9 @@
 
 Protocol. Each trial drops `objects` objects of distinct NOVEL classes (the synthetic library's novel group,
 never in training scenes; `--classes` / `--library-seed` must match the synthetic dataset the model was
-trained on, default 88 / 0 like `fsg-jax synth`) on a disc of radius `spread_m` and lets them settle. An
+trained on, default 88 / 0 like `fsg-jax synth`) on a disc of radius `spread_m` and lets them settle; like
+an operator arranging the table, a layout is drawn again (up to `layout_tries` times) while some object shows
+fewer than `min_visible_fraction` of the query's pixels. An
 overhead camera `camera_height_m` above the table (Azure Kinect intrinsics scaled to `--resolution`, as
 `fsg-jax synth --resolution` does) renders the query RGB-D once per trial: every attempt starts from the
 same scene, because the objects are put back where they were (all of them, exactly) after each attempt.
