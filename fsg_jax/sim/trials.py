@@ -412,6 +412,24 @@ def write_report(results: dict, model: str, out_dir: str) -> dict:
     return paths
 
 
+def write_tables(results_by_model: dict, out_dir: str) -> dict:
+    """One physical table over several models ({name: run_trials results}): sim_table.md / .csv / .json."""
+    os.makedirs(out_dir, exist_ok=True)
+    rows = table_rows(results_by_model)
+    paths = {"markdown": os.path.join(out_dir, "sim_table.md"), "csv": os.path.join(out_dir, "sim_table.csv"),
+             "json": os.path.join(out_dir, "sim_table.json")}
+    with open(paths["markdown"], "w") as f:
+        f.write(table_markdown(results_by_model))
+    with open(paths["csv"], "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    with open(paths["json"], "w") as f:
+        json.dump({name: {"summary": r["summary"], "timing_s": r["timing_s"], "config": r["config"]}
+                   for name, r in results_by_model.items()}, f, indent=1, default=_json_default)
+    return paths
+
+
 def _json_default(obj):
     if isinstance(obj, np.ndarray):
         return obj.tolist()

@@ -171,3 +171,18 @@ def test_model_policy_runs_a_tiny_fsgnet(tmp_path):
     assert len(r["attempts"]) == 2 and all(a["pixel_grasp"] is not None for a in r["attempts"])
     g = r["attempts"][0]["pixel_grasp"]
     assert 0 <= g["u"] < 160 and 0 <= g["v"] < 96 and -np.pi / 2 <= g["theta"] < np.pi / 2 and g["width_m"] > 0
+
+
+def test_combined_table(tmp_path):
+    fake = {"summary": trials.summarize([
+        {"closed_on_target": True, "target_lifted": True, "lifted_bodies": [3], "outcome": "semantic"},
+        {"closed_on_target": True, "target_lifted": False, "lifted_bodies": [], "outcome": "dropped"},
+        {"closed_on_target": False, "target_lifted": False, "lifted_bodies": [4], "outcome": "agnostic"},
+        {"closed_on_target": False, "target_lifted": False, "lifted_bodies": [], "outcome": "miss"}]),
+        "timing_s": {"total": 1.0}, "config": {}}
+    s = fake["summary"]
+    assert (s["A_Sem"]["correct"], s["A_SemGR"]["correct"], s["A_AgnGR"]["correct"]) == (2, 1, 2)
+    paths = trials.write_tables({"fsgnet": fake, "ggcnn_fss": fake}, str(tmp_path))
+    md = open(paths["markdown"]).read()
+    assert "| fsgnet | 4 | 50.0 % (2/4)" in md and "| ggcnn_fss |" in md
+    assert open(paths["csv"]).read().count("\n") == 3
