@@ -558,15 +558,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="query / support image size WxH, Kinect camK scaled to it (default 640x360)")
     parser.add_argument("--depth-noise", action="store_true", help="Azure-Kinect-like depth noise on the query")
     parser.add_argument("--strip-attempts", type=int, default=4, help="attempts drawn in strip.png (default 4)")
+    parser.add_argument("--physics", action="append", default=[], metavar="KEY=VALUE",
+                        help="a PhysicsConfig override, e.g. grip_force_n=20 or object_mass_kg=0.3; repeatable")
     parser.add_argument("--out", required=True, help="report directory (table.md/.csv, results.json, attempts.csv, strip.png)")
     parser.add_argument("--no-progress", action="store_true", help="no per-trial progress lines")
+
+
+def physics_config(overrides: list[str]) -> PhysicsConfig:
+    """PhysicsConfig with 'key=value' overrides (values as Python literals)."""
+    import ast
+    import dataclasses
+
+    known = {f.name: f.type for f in dataclasses.fields(PhysicsConfig)}
+    values = {}
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or key not in known:
+            raise ValueError(f"--physics {item!r}: expected KEY=VALUE with KEY one of {', '.join(known)}")
+        try:
+            values[key] = type(getattr(PhysicsConfig(), key))(ast.literal_eval(value))
+        except (ValueError, SyntaxError):
+            raise ValueError(f"--physics {item!r}: {value!r} is not a number") from None
+    return dataclasses.replace(PhysicsConfig(), **values)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.trials < 1 or args.objects < 1:
         raise ValueError(f"--trials and --objects must be >= 1, got {args.trials}, {args.objects}")
     results = run_trials(args.checkpoint, args.model, args.trials, args.objects, args.seed, args.out,
-                         progress=not args.no_progress, num_classes=args.classes, library_seed=args.library_seed,
+                         progress=not args.no_progress, physics=physics_config(args.physics),
+                         num_classes=args.classes, library_seed=args.library_seed,
                          resolution=tuple(args.resolution), depth_noise=args.depth_noise, strip_attempts=args.strip_attempts)
     print(table_markdown({args.model: results}), end="")
     t = results["timing_s"]

@@ -186,3 +186,10 @@ def test_combined_table(tmp_path):
     md = open(paths["markdown"]).read()
     assert "| fsgnet | 4 | 50.0 % (2/4)" in md and "| ggcnn_fss |" in md
     assert open(paths["csv"]).read().count("\n") == 3
+
+
+def test_physics_overrides():
+    cfg = trials.physics_config(["grip_force_n=20", "solver_iterations=30"])
+    assert cfg.grip_force_n == 20.0 and cfg.solver_iterations == 30 and isinstance(cfg.solver_iterations, int)
+    with pytest.raises(ValueError, match="KEY one of"):
+        trials.physics_config(["gripforce=1"])
