@@ -149,43 +149,77 @@ def fsgnet_variables_from_modules(modules: dict) -> dict:
     return out
 
 
-def load_fsgnet_checkpoint(path: str) -> tuple[dict, dict]:
-    """(FSGNet variables, model config) from a checkpoint directory. Accepted layouts:
+FSGNET_MODULES = ("fss", "backbone", "angle", "width", "quality")
 
-    * a `fsg-jax train` work dir of the quality or joint stage: `W/best/<step>/` (else `W/ckpt/<step>/`)
-      with items params = {module: {'params', 'batch_stats'}} and meta (its 'model' entry, if any, is the
-      build config); `W/config.json`'s 'model' entry is used otherwise;
-    * an orbax variables directory of the whole FSG-Net, {'params', 'batch_stats'} as written by
-      `fsg_jax.models.import_cli.save_variables` (no config: pass `model_config`).
-    """
-    import json
 
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{path} (--checkpoint) does not exist — a `fsg-jax train` work dir or an "
-                                "orbax variables directory is expected")
-    config = {}
-    cfg_file = os.path.join(path, "config.json")
-    if os.path.isfile(cfg_file):
-        with open(cfg_file) as f:
-            config = dict(json.load(f).get("model", {}) or {})
+def fsgnet_build_config(model_meta: dict) -> dict:
+    """`models.build('fsgnet', **cfg)` overrides from a train work dir's meta['model'] (the stage config's model
+    section: {'fss_name', 'fss': {...}, 'backbone': {...}, ...}); a dict already in build form passes through."""
+    model_meta = dict(model_meta or {})
+    if "fss_name" not in model_meta and not isinstance(model_meta.get("fss"), dict):
+        return model_meta
+    cfg = {"fss": model_meta.get("fss_name", "asgnet"), "fss_overrides": dict(model_meta.get("fss") or {})}
+    for part in ("backbone", "angle", "width", "quality"):
+        if model_meta.get(part):
+            cfg[part] = dict(model_meta[part])
+    return cfg
+
+
+def _workdir_modules(path: str) -> tuple[dict, dict] | None:
+    """({module: variables}, meta) of a `fsg-jax train` work dir (best/ then ckpt/), None if `path` is not one."""
     for sub in ("best", "ckpt"):
         d = os.path.join(path, sub)
         if os.path.isdir(d):
-            from fsg_jax.train import checkpoint as ckpt  # the train branch's layout
+            try:
+                from fsg_jax.train import checkpoint as ckpt  # the train branch's layout
+            except ImportError as err:
+                raise ValueError(f"{path} is a train work dir, reading it needs fsg_jax.train (the train branch): {err}") from err
 
             m = ckpt.manager(d, None)
-            if m.latest_step() is None:
-                continue
-            r = ckpt.restore(m, with_opt=False)
-            missing = {"fss", "backbone", "angle", "width", "quality"} - set(r["params"])
-            if missing:
-                raise ValueError(f"{path}: checkpoint of stage {r['meta'].get('stage')!r} lacks modules {sorted(missing)}; "
-                                 "the simulated trials need the quality or joint stage's work dir")
-            model = r["meta"].get("model") or config
-            return fsgnet_variables_from_modules(r["params"]), dict(model)
-    from fsg_jax.models.import_cli import load_variables
+            if m.latest_step() is not None:
+                r = ckpt.restore(m, with_opt=False)
+                return dict(r["params"]), dict(r["meta"])
+    return None
 
-    return load_variables(path), config
+
+def load_fsgnet_checkpoint(paths) -> tuple[dict, dict]:
+    """(FSGNet variables, build config) from one checkpoint directory or several (a list or a comma-separated
+    string; later ones override earlier ones module by module). Accepted layouts:
+
+    * `fsg-jax train` work dirs (`W/best/<step>/`, else `W/ckpt/<step>/`; items params = {module:
+      {'params', 'batch_stats'}} and meta['model'] = the build config): the joint stage's alone, or e.g. the
+      quality stage's plus the angle and width stages' (`runs/quality,runs/angle,runs/width`);
+    * an orbax variables directory of the whole FSG-Net, {'params', 'batch_stats'} as written by
+      `fsg_jax.models.import_cli.save_variables` (no config inside: give `model_config`).
+    """
+    import json
+
+    if isinstance(paths, str):
+        paths = [p for p in paths.split(",") if p]
+    modules, config = {}, {}
+    for path in paths:
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"{path} (--checkpoint) does not exist — a `fsg-jax train` work dir or an "
+                                    "orbax variables directory is expected")
+        cfg_file = os.path.join(path, "config.json")
+        if os.path.isfile(cfg_file):
+            with open(cfg_file) as f:
+                config = {**config, **fsgnet_build_config(json.load(f).get("model", {}))}
+        found = _workdir_modules(path)
+        if found is None:
+            if len(paths) != 1:
+                raise ValueError(f"{path} is not a train work dir; an orbax FSG-Net variables dir must come alone")
+            from fsg_jax.models.import_cli import load_variables
+
+            return load_variables(path), config
+        params, meta = found
+        modules.update(params)
+        config = {**config, **fsgnet_build_config(meta.get("model", {}))}
+    missing = [m for m in FSGNET_MODULES if m not in modules]
+    if missing:
+        raise ValueError(f"{','.join(paths)}: the checkpoints hold modules {sorted(modules)}, FSG-Net also needs {missing} "
+                         "(give the joint stage's work dir, or several work dirs separated by commas)")
+    return fsgnet_variables_from_modules({m: modules[m] for m in FSGNET_MODULES}), config
 
 
 FULL_FRAME_WIDTH = 1280  # the dataset frames' width: a config's crop_size is in these pixels
@@ -225,9 +259,7 @@ class ModelPolicy:
             raise ValueError(f"--model {model} needs the evaluation runners (fsg_jax.eval.evaluate.make_runner, evalrun "
                              "branch); this checkout only has the Predictor, which runs fsgnet")
         if variables is None:
-            if len(paths) != 1:
-                raise ValueError(f"the Predictor back end takes one checkpoint directory, got {paths}")
-            variables, found = load_fsgnet_checkpoint(paths[0])
+            variables, found = load_fsgnet_checkpoint(paths)
             model_config = {**found, **(model_config or {})}
         from fsg_jax.inference import Predictor
 

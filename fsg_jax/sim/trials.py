@@ -23,6 +23,12 @@ object lifted and held, each with counts and 95 % Wilson intervals; outcome coun
 results.json (config, physics, timings, every attempt), attempts.csv and strip.png (query with the grasp,
 then before / at closure / after lift from an oblique camera, for the first `strip_attempts` attempts).
 
+Measured (benchmarks/sim_trials.py, 2 shared cores at load ~5-7, 640x360 query): the 10 x 10 protocol
+takes 72 s wall / 31 CPU-s for the oracle and 71 s / 30 CPU-s for the random-object policy (physics ~0.6 s
+wall per attempt, layouts and query renders ~1 s per trial); a model policy adds the 11 classes' support
+sets (4.8 s) and its own inference. Oracle: A_Sem 95 %, A_SemGR 79 %, A_AgnGR 79 %; random object: 11 %,
+9 %, 79 % (seed 0).
+
 Determinism: every random draw comes from SeedSequence([seed, ...]); pybullet runs in DIRECT mode with
 deterministic overlapping pairs, so the same seed gives the same outcomes.
 """
@@ -545,8 +551,9 @@ def _parse_resolution(text: str) -> tuple[int, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", default=None, help="model checkpoint: a `fsg-jax train` work dir (quality/joint "
-                        "stage) or an orbax FSG-Net variables dir; not needed for --model oracle/random")
+    parser.add_argument("--checkpoint", default=None, help="model checkpoint: `fsg-jax train` work dir(s), comma-separated "
+                        "(e.g. the joint stage's, or runs/fss,runs/ggcnn for ggcnn_fss), or an orbax FSG-Net variables "
+                        "dir (fsgnet); not needed for --model oracle/random")
     parser.add_argument("--model", default="fsgnet", choices=MODELS + BUILTIN_POLICIES,
                         help="policy: a model (fsgnet; the baselines are not wired yet) or oracle / random (default fsgnet)")
     parser.add_argument("--trials", type=int, default=10, help="trials (scenes), default 10")
