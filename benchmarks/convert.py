@@ -37,7 +37,7 @@ from fsg_jax.data.rects import polygon_pixels  # noqa: E402
 SHAPE = (720, 1280)
 
 
-def write_frame(root: str, num_objects: int, num_points: int, seed: int = 0) -> None:
+def write_frame(root: str, num_objects: int, num_points: int, seed: int = 0, invalid_frac: float = 0.8) -> None:
     rng = np.random.default_rng(seed)
     cdir = os.path.join(root, "scenes", "scene_0000", "kinect")
     os.makedirs(os.path.join(cdir, "annotations"), exist_ok=True)
@@ -46,7 +46,7 @@ def write_frame(root: str, num_objects: int, num_points: int, seed: int = 0) -> 
     ids = list(range(num_objects))
     coll, objs = [], []
     for k in ids:
-        lab = random_labels(rng, num_points, 0.04)
+        lab = random_labels(rng, num_points, 0.04, invalid_frac)
         coll.append(lab.pop("collision"))
         np.savez(os.path.join(root, "grasp_label", f"{k:03d}_labels.npz"), **lab)
         pose = np.eye(4)
@@ -105,11 +105,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=3000, help="label points per object (GraspNet: ~3,000)")
     ap.add_argument("--objects", type=int, default=10)
+    ap.add_argument("--invalid-frac", type=float, default=0.8, help="fraction of label entries with mu = -1")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "convert.json"))
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as root:
         print(f"writing a frame: {args.objects} objects x {args.points} points x 300 x 12 x 4 ...", flush=True)
-        write_frame(root, args.objects, args.points)
+        write_frame(root, args.objects, args.points, invalid_frac=args.invalid_frac)
         rows = []
         results = {}
         for name, fn in (("ours", ours), ("baseline", baseline)):
@@ -139,7 +140,7 @@ def main() -> int:
           f"({len(r_ours)} ours vs {len(r_base)} baseline rows incl. depth copies), maps identical: {identical_maps}")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
-        json.dump({"points": args.points, "objects": args.objects, "rows": rows, "speedup_with_io": speed_io,
+        json.dump({"points": args.points, "objects": args.objects, "invalid_frac": args.invalid_frac, "rows": rows, "speedup_with_io": speed_io,
                    "speedup_compute": speed_c, "one_object_labels_mib": label_mib, "identical_rects": bool(identical_rects),
                    "identical_maps": bool(identical_maps), "rects_ours": int(len(r_ours)), "rects_baseline": int(len(r_base))}, f, indent=1)
     print(f"wrote {args.out}")

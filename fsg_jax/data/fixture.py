@@ -76,7 +76,7 @@ def write_meta(path: str, objects: list[tuple[int, np.ndarray]], camk: np.ndarra
     })
 
 
-def random_labels(rng: np.random.Generator, num_points: int, radius: float) -> dict[str, np.ndarray]:
+def random_labels(rng: np.random.Generator, num_points: int, radius: float, invalid_frac: float = 0.3) -> dict[str, np.ndarray]:
     """Label arrays with GraspNet's shapes: angles a*pi/12, depths (d+1)*0.01, random widths and mu."""
     points = rng.uniform(-radius, radius, (num_points, 3)).astype(np.float32)
     offsets = np.zeros((num_points, 300, 12, 4, 3), np.float32)
@@ -87,7 +87,7 @@ def random_labels(rng: np.random.Generator, num_points: int, radius: float) -> d
     per_depth = rng.uniform(0.01, 0.14, (num_points, 300, 12, 4))
     offsets[..., 2] = np.where(rng.random((num_points, 300, 12, 4)) < 0.2, per_depth, base)
     scores = rng.choice(MU_GRID, size=(num_points, 300, 12, 4))
-    scores[rng.random(scores.shape) < 0.3] = -1.0
+    scores[rng.random(scores.shape) < invalid_frac] = -1.0
     collision = rng.random(scores.shape) < 0.1
     return {"points": points, "offsets": offsets, "scores": scores.astype(np.float32), "collision": collision}
 
