@@ -377,7 +377,7 @@ class GraspNetRoot:
             return self._labels[obj_id]
         path = self.grasp_label_path(obj_id)
         m = _npz_members(path, f"grasp labels of object {obj_id}", ("points", "offsets", "scores"))
-        points, offsets, scores = (m[k].astype(np.float32) for k in ("points", "offsets", "scores"))
+        points, offsets, scores = (m[k].astype(np.float32, copy=False) for k in ("points", "offsets", "scores"))
         p = points.shape[0]
         if points.ndim != 2 or points.shape[1] != 3 or offsets.shape[:1] + offsets.shape[4:] != (p, 3) \
                 or offsets.ndim != 5 or scores.shape != offsets.shape[:4]:

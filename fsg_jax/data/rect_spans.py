@@ -134,52 +134,56 @@ def is_degenerate(corners_xy: np.ndarray, min_edge: float = 1e-6) -> np.ndarray:
     return ~(edges.min(axis=1) >= min_edge)  # nan counts as degenerate too
 
 
-def quad_pixels(corners_xy: np.ndarray, shape: tuple[int, int] | None, max_cells: int = 1 << 23, sort: bool = True):
-    """``(poly_index, rows, cols)`` of convex quads (N, 4, 2), the same pixel sets as
-    ``fsg_jax.data.rects.rasterize_polygons`` (hence ``skimage.draw.polygon``), from row spans.
+def iter_quad_pixels(corners_xy: np.ndarray, shape: tuple[int, int] | None, max_cells: int = 1 << 20):
+    """Chunks ``(poly_index, rows, cols)`` of the pixels of convex quads (N, 4, 2), clipped to `shape`.
 
-    Degenerate quads go to ``rasterize_polygons``; work is chunked to about `max_cells` span cells.
-    With `sort`, the output is sorted by (polygon, row, column).
+    Together the chunks hold exactly the pixels of ``fsg_jax.data.rects.rasterize_polygons`` (hence of
+    ``skimage.draw.polygon``), unordered. Degenerate quads go to ``rasterize_polygons``. Each chunk's span
+    arrays hold about `max_cells` cells, which bounds the temporary memory.
     """
     from fsg_jax.data.rects import rasterize_polygons
 
     corners_xy = np.asarray(corners_xy, np.float64)
     n = corners_xy.shape[0]
-    parts = []
+
+    def clip(p, r, c):
+        if shape is None:
+            return p, r, c
+        keep = (r < shape[0]) & (c < shape[1])
+        return p[keep], r[keep], c[keep]
+
     degenerate = is_degenerate(corners_xy) if n else np.zeros(0, bool)
     if degenerate.any():
         idx = np.nonzero(degenerate)[0]
         p, r, c = rasterize_polygons(corners_xy[idx], shape)
-        parts.append((idx[p], r, c))
+        yield idx[p], r, c
     good = np.nonzero(~degenerate)[0]
-    if good.size:
-        heights = np.ceil(corners_xy[good, :, 1].max(1)) - np.maximum(0, corners_xy[good, :, 1].min(1)) + 1
-        order = good[np.argsort(heights, kind="stable")]
-        hs = np.sort(heights)
-        # chunks of consecutive (height-sorted) quads whose padded span arrays hold <= max_cells cells
-        bounds, start = [], 0
-        while start < order.size:
-            stop = start + max(1, int(np.searchsorted((np.arange(start, order.size) - start + 1) * hs[start:], max_cells, side="right")))
-            bounds.append((start, stop))
-            start = stop
-        for start, stop in bounds:
-            sel = order[start:stop]
-            row0, lo, hi, (ep, er, ec) = row_spans(corners_xy[sel])
-            counts = np.maximum(hi - lo + 1, 0)
-            k, j = np.nonzero(counts)
-            reps = counts[k, j]
-            total = int(reps.sum())
-            offs = np.arange(total) - np.repeat(np.cumsum(reps) - reps, reps)
-            parts.append((sel[np.repeat(k, reps)], np.repeat(row0[k] + j, reps), np.repeat(lo[k, j], reps) + offs))
-            if ep.size:
-                parts.append((sel[ep], er, ec))
+    if good.size == 0:
+        return
+    heights = np.ceil(corners_xy[good, :, 1].max(1)) - np.maximum(0, corners_xy[good, :, 1].min(1)) + 1
+    order = good[np.argsort(heights, kind="stable")]
+    hs = np.sort(heights)
+    # chunks of consecutive (height-sorted) quads whose padded span arrays hold <= max_cells cells
+    start = 0
+    while start < order.size:
+        stop = start + max(1, int(np.searchsorted((np.arange(start, order.size) - start + 1) * hs[start:], max_cells, side="right")))
+        sel = order[start:stop]
+        start = stop
+        row0, lo, hi, (ep, er, ec) = row_spans(corners_xy[sel])
+        counts = np.maximum(hi - lo + 1, 0)
+        k, j = np.nonzero(counts)
+        reps = counts[k, j]
+        offs = np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps)
+        yield clip(sel[np.repeat(k, reps)], np.repeat(row0[k] + j, reps), np.repeat(lo[k, j], reps) + offs)
+        if ep.size:
+            yield clip(sel[ep], er, ec)
+
+
+def quad_pixels(corners_xy: np.ndarray, shape: tuple[int, int] | None, max_cells: int = 1 << 20):
+    """All of `iter_quad_pixels` at once, sorted by (polygon, row, column) like ``rasterize_polygons``."""
+    parts = list(iter_quad_pixels(corners_xy, shape, max_cells))
     if not parts:
         return (np.zeros(0, np.int64),) * 3
     p, r, c = (np.concatenate([part[i] for part in parts]).astype(np.int64) for i in range(3))
-    if shape is not None:
-        keep = (r < shape[0]) & (c < shape[1])
-        p, r, c = p[keep], r[keep], c[keep]
-    if not sort:
-        return p, r, c
     srt = np.lexsort((c, r, p))
     return p[srt], r[srt], c[srt]

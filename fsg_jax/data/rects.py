@@ -166,12 +166,13 @@ def paint_winner(corners_xy: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     unspecified order for repeated fancy-index assignment.
     """
     corners_xy = np.asarray(corners_xy, np.float64)
-    if corners_xy.shape[1] == 4:  # quads: the fast row-span rasteriser (same pixels)
-        from fsg_jax.data.rect_spans import quad_pixels
-
-        p, r, c = quad_pixels(corners_xy, shape, sort=False)
-    else:
-        p, r, c = rasterize_polygons(corners_xy, shape)
     winner = np.full(shape[0] * shape[1], -1, np.int64)
-    np.maximum.at(winner, r * shape[1] + c, p)
+    if corners_xy.shape[1] == 4:  # quads: the fast row-span rasteriser (same pixels), chunk by chunk
+        from fsg_jax.data.rect_spans import iter_quad_pixels
+
+        chunks = iter_quad_pixels(corners_xy, shape)
+    else:
+        chunks = [rasterize_polygons(corners_xy, shape)]
+    for p, r, c in chunks:
+        np.maximum.at(winner, r * shape[1] + c, p)
     return winner.reshape(shape)
