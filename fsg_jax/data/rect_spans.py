@@ -134,49 +134,63 @@ def is_degenerate(corners_xy: np.ndarray, min_edge: float = 1e-6) -> np.ndarray:
     return ~(edges.min(axis=1) >= min_edge)  # nan counts as degenerate too
 
 
-def iter_quad_pixels(corners_xy: np.ndarray, shape: tuple[int, int] | None, max_cells: int = 1 << 20):
-    """Chunks ``(poly_index, rows, cols)`` of the pixels of convex quads (N, 4, 2), clipped to `shape`.
-
-    Together the chunks hold exactly the pixels of ``fsg_jax.data.rects.rasterize_polygons`` (hence of
-    ``skimage.draw.polygon``), unordered. Degenerate quads go to ``rasterize_polygons``. Each chunk's span
-    arrays hold about `max_cells` cells, which bounds the temporary memory.
-    """
-    from fsg_jax.data.rects import rasterize_polygons
-
-    corners_xy = np.asarray(corners_xy, np.float64)
-    n = corners_xy.shape[0]
-
-    def clip(p, r, c):
-        if shape is None:
-            return p, r, c
-        keep = (r < shape[0]) & (c < shape[1])
-        return p[keep], r[keep], c[keep]
-
-    degenerate = is_degenerate(corners_xy) if n else np.zeros(0, bool)
-    if degenerate.any():
-        idx = np.nonzero(degenerate)[0]
-        p, r, c = rasterize_polygons(corners_xy[idx], shape)
-        yield idx[p], r, c
-    good = np.nonzero(~degenerate)[0]
+def _span_chunks(corners_xy: np.ndarray, max_cells: int):
+    """Yield (sel, row0, lo, hi, extra) for height-sorted chunks of non-degenerate quads."""
+    good = np.nonzero(~is_degenerate(corners_xy))[0]
     if good.size == 0:
         return
     heights = np.ceil(corners_xy[good, :, 1].max(1)) - np.maximum(0, corners_xy[good, :, 1].min(1)) + 1
     order = good[np.argsort(heights, kind="stable")]
     hs = np.sort(heights)
-    # chunks of consecutive (height-sorted) quads whose padded span arrays hold <= max_cells cells
     start = 0
-    while start < order.size:
+    while start < order.size:  # consecutive quads whose padded span arrays hold <= max_cells cells
         stop = start + max(1, int(np.searchsorted((np.arange(start, order.size) - start + 1) * hs[start:], max_cells, side="right")))
         sel = order[start:stop]
         start = stop
-        row0, lo, hi, (ep, er, ec) = row_spans(corners_xy[sel])
-        counts = np.maximum(hi - lo + 1, 0)
+        yield (sel, *row_spans(corners_xy[sel]))
+
+
+def iter_quad_flat(corners_xy: np.ndarray, shape: tuple[int, int], max_cells: int = 1 << 20):
+    """Chunks ``(poly_index, flat_pixel_index)`` (int64, flat = row * W + col) of the pixels of convex quads
+    (N, 4, 2) inside `shape`. Together they are exactly the pixels of
+    ``fsg_jax.data.rects.rasterize_polygons(corners, shape)`` (hence ``skimage.draw.polygon``), unordered.
+
+    Spans are clipped to the image before they are expanded, and each chunk's span arrays hold about
+    `max_cells` cells, which bounds the temporary memory. Degenerate quads go to ``rasterize_polygons``.
+    """
+    from fsg_jax.data.rects import rasterize_polygons
+
+    corners_xy = np.asarray(corners_xy, np.float64)
+    h, w = int(shape[0]), int(shape[1])
+    degenerate = is_degenerate(corners_xy) if corners_xy.shape[0] else np.zeros(0, bool)
+    if degenerate.any():
+        idx = np.nonzero(degenerate)[0]
+        p, r, c = rasterize_polygons(corners_xy[idx], shape)
+        yield idx[p], r * w + c
+    for sel, row0, lo, hi, (ep, er, ec) in _span_chunks(corners_xy, max_cells):
+        rows = row0[:, None] + np.arange(lo.shape[1])[None, :]
+        counts = np.where(rows < h, np.maximum(np.minimum(hi, w - 1) - lo + 1, 0), 0)
         k, j = np.nonzero(counts)
         reps = counts[k, j]
-        offs = np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps)
-        yield clip(sel[np.repeat(k, reps)], np.repeat(row0[k] + j, reps), np.repeat(lo[k, j], reps) + offs)
+        first = rows[k, j] * w + lo[k, j]
+        starts = np.cumsum(reps) - reps
+        flat = np.arange(int(reps.sum()), dtype=np.int64) + np.repeat(first - starts, reps)
+        yield np.repeat(sel[k], reps), flat
         if ep.size:
-            yield clip(sel[ep], er, ec)
+            keep = (er < h) & (ec < w)
+            yield sel[ep[keep]], er[keep] * w + ec[keep]
+
+
+def iter_quad_pixels(corners_xy: np.ndarray, shape: tuple[int, int] | None, max_cells: int = 1 << 20):
+    """Like `iter_quad_flat` but ``(poly_index, rows, cols)``; `shape` None means no clipping (negative
+    coordinates are still dropped, as ``skimage.draw.polygon`` does)."""
+    corners_xy = np.asarray(corners_xy, np.float64)
+    if shape is None:
+        top = int(np.ceil(np.nanmax(corners_xy[..., 1], initial=0))) + 1
+        right = int(np.ceil(np.nanmax(corners_xy[..., 0], initial=0))) + 1
+        shape = (max(top, 1), max(right, 1))
+    for p, flat in iter_quad_flat(corners_xy, shape, max_cells):
+        yield p, flat // shape[1], flat % shape[1]
 
 
 def quad_pixels(corners_xy: np.ndarray, shape: tuple[int, int] | None, max_cells: int = 1 << 20):

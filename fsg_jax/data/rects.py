@@ -168,11 +168,11 @@ def paint_winner(corners_xy: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     corners_xy = np.asarray(corners_xy, np.float64)
     winner = np.full(shape[0] * shape[1], -1, np.int64)
     if corners_xy.shape[1] == 4:  # quads: the fast row-span rasteriser (same pixels), chunk by chunk
-        from fsg_jax.data.rect_spans import iter_quad_pixels
+        from fsg_jax.data.rect_spans import iter_quad_flat
 
-        chunks = iter_quad_pixels(corners_xy, shape)
+        for p, flat in iter_quad_flat(corners_xy, shape):
+            np.maximum.at(winner, flat, p)
     else:
-        chunks = [rasterize_polygons(corners_xy, shape)]
-    for p, r, c in chunks:
+        p, r, c = rasterize_polygons(corners_xy, shape)
         np.maximum.at(winner, r * shape[1] + c, p)
     return winner.reshape(shape)
