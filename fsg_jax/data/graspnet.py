@@ -392,5 +392,11 @@ class GraspNetRoot:
                 self._labels.popitem(last=False)
         return labels
 
+    def is_cached(self, obj_id: int) -> bool:
+        return int(obj_id) in self._labels
+
+    def evict(self, obj_id: int) -> None:
+        self._labels.pop(int(obj_id), None)
+
     def clear_cache(self) -> None:
         self._labels.clear()

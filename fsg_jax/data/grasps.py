@@ -305,16 +305,8 @@ def load_frame_rects(
 ) -> FrameRects:
     """Rects of one frame with widths and label indices (see `load_rects`)."""
     gn = root if isinstance(root, GraspNetRoot) else GraspNetRoot(root, camera)
-    cos_min, strict = _cone(max_approach_angle, approach_cos_min)
-    k = resolve_intrinsics(gn, scene_id, intrinsics, approach_cos_min)
-    collision = gn.collision_labels(scene_id)
-    views = generate_views()
-    parts = []
-    for obj in frame_objects(gn, scene_id, ann_id):
-        labels = gn.grasp_labels(obj.obj_id)
-        coll = _check_collision(collision, obj, labels, gn, scene_id)
-        parts.append(object_rects(labels, coll, obj, k, fric_coef_thresh=fric_coef_thresh, cos_min=cos_min, strict=strict, views=views))
-    return FrameRects.concat(parts)
+    [(_, rects)] = scene_rects(gn, scene_id, [ann_id], fric_coef_thresh, max_approach_angle, approach_cos_min, intrinsics)
+    return rects
 
 
 def load_rects(
@@ -369,6 +361,7 @@ def scene_rects(
         in_frames = [(ann, o) for ann in ann_ids for o in objects[ann] if o.index == index]
         if not in_frames:
             continue
+        was_cached = gn.is_cached(obj_id)
         labels = gn.grasp_labels(obj_id)
         for ann, obj in in_frames:
             if obj.obj_id != obj_id:
@@ -379,6 +372,7 @@ def scene_rects(
             coll = _check_collision(collision, obj, labels, gn, scene_id)
             parts[ann].append(object_rects(labels, coll, obj, k, fric_coef_thresh=fric_coef_thresh, cos_min=cos_min, strict=strict, views=views))
         del labels
-        gn.clear_cache()
+        if not was_cached:  # drop what we loaded: peak memory stays one object's labels
+            gn.evict(obj_id)
     for ann in ann_ids:
         yield ann, FrameRects.concat(parts[ann])
