@@ -100,6 +100,20 @@ def overhead_camera(height_m: float, centre_xy=(0.0, 0.0)) -> np.ndarray:
     return pose
 
 
+def tilted_camera(distance_m: float, tilt_deg: float, centre_xy=(0.0, 0.0)) -> np.ndarray:
+    """T_world<-cam of a camera `distance_m` from the table point `centre_xy`, its optical axis `tilt_deg` from
+    the vertical (leaning back along -y, as a wrist camera looking forward-down); 0 = `overhead_camera`."""
+    if tilt_deg == 0:
+        return overhead_camera(distance_m, centre_xy)
+    t = np.deg2rad(tilt_deg)
+    z = np.array([0.0, np.sin(t), -np.cos(t)])  # optical axis: down and towards +y
+    x = np.array([1.0, 0.0, 0.0])  # image right = world +x, as overhead
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    pose[:3, 3] = np.array([centre_xy[0], centre_xy[1], 0.0]) - distance_m * z
+    return pose
+
+
 def scaled_camk(camk: np.ndarray, full_size: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
     """Intrinsics of a (W, H) = `size` image resampled from `full_size` (the synthetic generator's rule)."""
     k = np.array(camk, np.float64)

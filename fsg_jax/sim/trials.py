@@ -8,8 +8,8 @@ Protocol. Each trial drops `objects` objects of distinct NOVEL classes (the synt
 never in training scenes; `--classes` / `--library-seed` must match the synthetic dataset the model was
 trained on, default 88 / 0 like `fsg-jax synth`) on a disc of radius `spread_m` and lets them settle; like
 an operator arranging the table, a layout is drawn again (up to `layout_tries` times) while some object shows
-fewer than `min_visible_fraction` of the query's pixels. An
-overhead camera `camera_height_m` above the table (Azure Kinect intrinsics scaled to `--resolution`, as
+fewer than `min_visible_fraction` of the query's pixels. An overhead camera `camera_height_m` above the
+table (optionally tilted by `camera_tilt_deg`; Azure Kinect intrinsics scaled to `--resolution`, as
 `fsg-jax synth --resolution` does) renders the query RGB-D once per trial: every attempt starts from the
 same scene, because the objects are put back where they were (all of them, exactly) after each attempt.
 Targets are visited in a random order; each target's support set is `shots` rendered views of its class
@@ -62,7 +62,8 @@ class TrialConfig:
     num_classes: int = 88
     library_seed: int = 0
     resolution: tuple[int, int] = (640, 360)
-    camera_height_m: float = 0.40
+    camera_height_m: float = 0.40  # distance from the table centre along the optical axis
+    camera_tilt_deg: float = 0.0  # optical axis from the vertical (the dataset's views: 5-35 deg)
     spread_m: float = 0.15
     shots: int = 5
     support_distractors: int = 2
@@ -249,7 +250,7 @@ def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress:
     supports_of: dict = {}
     attempts, strip = [], []
     camk = cfg.camk
-    query_cam = geometry.overhead_camera(cfg.camera_height_m)
+    query_cam = geometry.tilted_camera(cfg.camera_height_m, cfg.camera_tilt_deg)
     client = pb.connect(pb.DIRECT)
     try:
         for trial in range(cfg.trials):
@@ -295,7 +296,8 @@ def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress:
                 timing["policy"] += t2 - t1
                 timing["physics"] += t3 - t2
                 if want_strip:
-                    strip.append({"query": draw_grasp(rgb, grasp, camk, depth_m), **frames, "title": f"trial {trial} target {c}: {result.outcome}"})
+                    strip.append({"query": draw_grasp(rgb, grasp, camk, depth_m), **frames,
+                                  "title": f"trial {trial} target {c}: {result.outcome}"})
             if progress:
                 done = [a for a in attempts if a["trial"] == trial]
                 print(f"sim-trials: trial {trial + 1}/{cfg.trials}: " + " ".join(a["outcome"][0] for a in done)
@@ -563,6 +565,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--library-seed", type=int, default=0, help="the synthetic dataset's --seed (its class library; default 0)")
     parser.add_argument("--resolution", type=_parse_resolution, default=(640, 360),
                         help="query / support image size WxH, Kinect camK scaled to it (default 640x360)")
+    parser.add_argument("--camera-tilt", type=float, default=0.0,
+                        help="query camera tilt from the vertical in degrees (default 0 = overhead; the grasp still "
+                        "approaches along the camera axis)")
     parser.add_argument("--depth-noise", action="store_true", help="Azure-Kinect-like depth noise on the query")
     parser.add_argument("--strip-attempts", type=int, default=4, help="attempts drawn in strip.png (default 4)")
     parser.add_argument("--physics", action="append", default=[], metavar="KEY=VALUE",
@@ -595,7 +600,8 @@ def run(args: argparse.Namespace) -> int:
     results = run_trials(args.checkpoint, args.model, args.trials, args.objects, args.seed, args.out,
                          progress=not args.no_progress, physics=physics_config(args.physics),
                          num_classes=args.classes, library_seed=args.library_seed,
-                         resolution=tuple(args.resolution), depth_noise=args.depth_noise, strip_attempts=args.strip_attempts)
+                         resolution=tuple(args.resolution), depth_noise=args.depth_noise,
+                         camera_tilt_deg=args.camera_tilt, strip_attempts=args.strip_attempts)
     print(table_markdown({args.model: results}), end="")
     t = results["timing_s"]
     print(f"wall {t['total']:.1f} s (scene layout + query render {t['settle']:.1f}, supports {t['supports']:.1f}, "

@@ -193,3 +193,13 @@ def test_physics_overrides():
     assert cfg.grip_force_n == 20.0 and cfg.solver_iterations == 30 and isinstance(cfg.solver_iterations, int)
     with pytest.raises(ValueError, match="KEY one of"):
         trials.physics_config(["gripforce=1"])
+
+
+def test_tilted_camera_is_a_rotation_looking_at_the_table_centre():
+    pose = geometry.tilted_camera(0.4, 30.0)
+    np.testing.assert_allclose(pose[:3, :3].T @ pose[:3, :3], np.eye(3), atol=1e-12)
+    assert np.linalg.det(pose[:3, :3]) == pytest.approx(1.0)
+    hit = pose[:3, 3] + 0.4 * pose[:3, 2]  # 0.4 m along the optical axis
+    np.testing.assert_allclose(hit, [0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(geometry.tilted_camera(0.4, 0.0), geometry.overhead_camera(0.4))
+    np.testing.assert_allclose(geometry.tilted_camera(0.4, 1e-9)[:3, :3], geometry.overhead_camera(0.4)[:3, :3], atol=1e-9)
