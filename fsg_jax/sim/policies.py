@@ -13,7 +13,9 @@ are references, look at it). ``needs_supports = False`` lets the protocol skip r
   "the right object, a sensible grasp"; it also exercises the physics in the tests).
 * `RandomObjectPolicy`: the same rule on a uniformly random object of the scene (lower bound: A_SemGR
   ~ 1/N, A_AgnGR like the oracle's).
-* `ModelPolicy`: a checkpoint through `fsg_jax.inference.Predictor` (JAX is imported only when built).
+* `ModelPolicy`: a checkpoint, through the evaluation runners (`fsg_jax.eval.evaluate`, all four model
+  kinds) where this checkout has them, else `fsg_jax.inference.Predictor` (fsgnet); JAX is imported only
+  when one is built.
 """
 
 from __future__ import annotations

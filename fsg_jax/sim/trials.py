@@ -71,7 +71,7 @@ class TrialConfig:
     min_visible_fraction: float = 0.001
     layout_tries: int = 8
     strip_attempts: int = 4
-    strip_resolution: tuple[int, int] = (256, 160)
+    strip_resolution: tuple[int, int] = (256, 144)  # 16:9 like the Kinect, so the scaled camK stays isotropic
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
 
     @property
@@ -557,7 +557,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(e.g. the joint stage's, or runs/fss,runs/ggcnn for ggcnn_fss), or an orbax FSG-Net variables "
                         "dir (fsgnet); not needed for --model oracle/random")
     parser.add_argument("--model", default="fsgnet", choices=MODELS + BUILTIN_POLICIES,
-                        help="policy: a model (fsgnet; the baselines are not wired yet) or oracle / random (default fsgnet)")
+                        help="policy: a model (fsgnet; the baselines need fsg_jax.eval.evaluate from the evalrun branch) or "
+                        "oracle / random (default fsgnet)")
     parser.add_argument("--trials", type=int, default=10, help="trials (scenes), default 10")
     parser.add_argument("--objects", type=int, default=10, help="novel objects per trial, each grasped once (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="random seed; same seed, same outcomes (default 0)")
