@@ -241,8 +241,8 @@ def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress:
 
     t_start = time.perf_counter()
     timing = {"settle": 0.0, "supports": 0.0, "policy": 0.0, "physics": 0.0}
-    texture_dir = os.path.join(out_dir, "textures") if out_dir else tempfile.mkdtemp(prefix="fsg_sim_textures_")
-    library = Library(cfg.num_classes, cfg.library_seed, texture_dir)
+    texture_dir = tempfile.TemporaryDirectory(prefix="fsg_sim_textures_")  # pybullet reads them at body creation
+    library = Library(cfg.num_classes, cfg.library_seed, texture_dir.name)
     if cfg.objects > len(library.novel):
         raise ValueError(f"--objects {cfg.objects} > the {len(library.novel)} novel classes of a {cfg.num_classes}-class "
                          "library (each object of a trial has its own class)")
@@ -304,6 +304,7 @@ def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress:
                       + f"  ({time.perf_counter() - t_start:.0f} s)", file=sys.stderr, flush=True)
     finally:
         pb.disconnect(client)
+        texture_dir.cleanup()
     timing["total"] = time.perf_counter() - t_start
     return {"config": config_dict(cfg), "attempts": attempts, "summary": summarize(attempts),
             "timing_s": {k: round(v, 2) for k, v in timing.items()}, "strip": strip}
