@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("fsg_jax.data.synthetic", "write a synthetic GraspNet-format dataset (pybullet clutter, rendered RGB-D, grasp labels)"),
     "train": ("fsg_jax.train.cli", "train one stage of FSG-Net from an experiments/*.py config"),
     "plot": ("fsg_jax.train.plot", "draw a work dir's training curves (metrics.jsonl) to a PNG"),
+    "sim-trials": ("fsg_jax.sim.trials", "simulated robot trials (paper §VI-C): grasp novel objects with a parallel-jaw gripper in pybullet"),
 }
 
 

@@ -97,7 +97,12 @@ def frame_objects(gn: GraspNetRoot, scene_id: int, ann_id: int, camera_poses: np
 
 
 def _valid_mask(scores: np.ndarray, collision: np.ndarray | None, fric_coef_thresh: float) -> np.ndarray:
-    mask = (scores <= fric_coef_thresh) & (scores > 0)
+    # graspnetAPI compares its float32 mu with the threshold under numpy 1.x value-based casting, i.e. in
+    # float32, whatever the threshold's type. Under numpy 2 a np.float64 threshold would promote the
+    # comparison to float64 and drop the mu == float32(t) entries for t in {0.1, 0.2, 0.3, 0.4, 0.6, 0.8}
+    # (float32(0.4) > 0.4), so pin the float32 comparison explicitly.
+    thresh = np.float32(fric_coef_thresh)
+    mask = (scores <= thresh) & (scores > 0)
     if collision is not None:
         mask &= ~collision
     return mask
@@ -300,16 +305,8 @@ def load_frame_rects(
 ) -> FrameRects:
     """Rects of one frame with widths and label indices (see `load_rects`)."""
     gn = root if isinstance(root, GraspNetRoot) else GraspNetRoot(root, camera)
-    cos_min, strict = _cone(max_approach_angle, approach_cos_min)
-    k = resolve_intrinsics(gn, scene_id, intrinsics, approach_cos_min)
-    collision = gn.collision_labels(scene_id)
-    views = generate_views()
-    parts = []
-    for obj in frame_objects(gn, scene_id, ann_id):
-        labels = gn.grasp_labels(obj.obj_id)
-        coll = _check_collision(collision, obj, labels, gn, scene_id)
-        parts.append(object_rects(labels, coll, obj, k, fric_coef_thresh=fric_coef_thresh, cos_min=cos_min, strict=strict, views=views))
-    return FrameRects.concat(parts)
+    [(_, rects)] = scene_rects(gn, scene_id, [ann_id], fric_coef_thresh, max_approach_angle, approach_cos_min, intrinsics)
+    return rects
 
 
 def load_rects(
@@ -364,6 +361,7 @@ def scene_rects(
         in_frames = [(ann, o) for ann in ann_ids for o in objects[ann] if o.index == index]
         if not in_frames:
             continue
+        was_cached = gn.is_cached(obj_id)
         labels = gn.grasp_labels(obj_id)
         for ann, obj in in_frames:
             if obj.obj_id != obj_id:
@@ -374,6 +372,7 @@ def scene_rects(
             coll = _check_collision(collision, obj, labels, gn, scene_id)
             parts[ann].append(object_rects(labels, coll, obj, k, fric_coef_thresh=fric_coef_thresh, cos_min=cos_min, strict=strict, views=views))
         del labels
-        gn.clear_cache()
+        if not was_cached:  # drop what we loaded: peak memory stays one object's labels
+            gn.evict(obj_id)
     for ann in ann_ids:
         yield ann, FrameRects.concat(parts[ann])

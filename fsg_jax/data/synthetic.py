@@ -37,6 +37,16 @@ test_similar, 20 % test_novel (at least one each when N >= 4): N = 20 -> 0-9, 10
 ``--scene-ids`` picks them explicitly. Scene k's content depends only on (seed, k, C, K, F, P), not on N or
 on the number of workers; the same seed gives byte-identical files.
 
+Default demo dataset (the CLI defaults): 20 scenes (train 0-9, test_seen 100-101, test_similar 130-133,
+test_novel 160-163) x 8 frames = 160 frames, 6 objects per scene, 88 classes, 32 grasp points per model.
+That gives the four training stages their data (every few-shot fold class appears in train scenes, 3 per
+fold in test_seen for validation, non-fold seen classes for the Quality stage) and each test_similar /
+test_novel class 16-24 frames for query + 5-shot support episodes. Measured: 91 CPU-seconds (so roughly
+50 s on 2 idle cores), 2 min 43 s wall on 2 cores shared with other jobs (load ~7.5), 52 MB, ~220 MB RSS
+per process. For denser grasp labels raise ``--points`` (cost grows linearly: 48 points took 127
+CPU-seconds and 64 MB); ``--frames 256`` gives real GraspNet's frame count (graspnetAPI's
+checkDataCompleteness loops over 256 frames and all 88 models).
+
 Cameras. F views per scene on a hemisphere around the clutter, 0.32-0.40 m away, tilted 5-35 deg from the
 table normal, azimuth stepping 360/F deg (like GraspNet's arcs); Azure Kinect intrinsics at 1280 x 720
 (``--resolution`` scales them). The pybullet (TinyRenderer, CPU) projection matrix is built from camK so
@@ -47,6 +57,7 @@ from __future__ import annotations
 
 import argparse
 import colorsys
+import functools
 import glob
 import io
 import json
@@ -376,8 +387,12 @@ def look_at_cameras(rng: np.random.Generator, frames: int, target: np.ndarray) -
 
 
 def gl_projection(camk: np.ndarray, width: int, height: int, near: float = NEAR, far: float = FAR) -> list[float]:
-    """Column-major OpenGL projection reproducing the pinhole camK (pixel centres at integers)."""
-    fx, fy, cx, cy = camk[0, 0], camk[1, 1], camk[0, 2] + 0.5, camk[1, 2] + 0.5
+    """Column-major OpenGL projection reproducing the pinhole camK (pixel centres at integers).
+
+    TinyRenderer samples a pixel at integer window coordinates and flips rows (row = H - 1 - y_window), so
+    OpenCV pixel (u, v) is sampled at window (u, H - 1 - v): hence cx as is and cy + 1 (checked to
+    +-0.05 px by rendering a box edge-on, see tests/data/test_synthetic.py)."""
+    fx, fy, cx, cy = camk[0, 0], camk[1, 1], camk[0, 2], camk[1, 2] + 1.0
     proj = np.array([
         [2 * fx / width, 0, 1 - 2 * cx / width, 0],
         [0, 2 * fy / height, 2 * cy / height - 1, 0],
@@ -426,61 +441,128 @@ class Settings:
         return k
 
 
-def settle_objects(pb, client: int, polys: list[antipodal.ConvexPolytope], textures: list[str], rng: np.random.Generator) -> tuple[np.ndarray, list[int]]:
-    """Drop the objects on a table (top face z = 0) and let them come to rest. Returns (K, 4, 4) T_table<-obj
-    and the pybullet body ids."""
-    pb.resetSimulation(physicsClientId=client)
-    pb.setGravity(0, 0, -9.81, physicsClientId=client)
-    pb.setPhysicsEngineParameter(fixedTimeStep=1 / 240, numSolverIterations=50, deterministicOverlappingPairs=1, physicsClientId=client)
-    half = [1.0, 1.0, 0.025]
-    table_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
-    shade = rng.uniform(0.55, 0.8)
-    table_vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[shade, shade * 0.9, shade * 0.8, 1], physicsClientId=client)
-    table = pb.createMultiBody(0, table_col, table_vis, basePosition=[0, 0, -0.025], physicsClientId=client)
-    pb.changeDynamics(table, -1, lateralFriction=0.8, physicsClientId=client)
-    bodies = []
-    for i, (poly, tex) in enumerate(zip(polys, textures)):
-        tri = poly.vertices[poly.faces].reshape(-1, 3)
-        uvs = face_uvs(poly).reshape(-1, 2)
-        normals = np.repeat(poly.normals, 3, axis=0)
-        vis = pb.createVisualShape(pb.GEOM_MESH, vertices=tri.tolist(), indices=list(range(len(tri))), normals=normals.tolist(),
-                                   uvs=uvs.tolist(), rgbaColor=[1, 1, 1, 1], physicsClientId=client)
-        col = pb.createCollisionShape(pb.GEOM_MESH, vertices=poly.vertices.tolist(), physicsClientId=client)
-        radius = np.sqrt(rng.random()) * 0.08
-        phi = rng.uniform(0, 2 * np.pi)
-        quat = rng.standard_normal(4)
-        quat /= np.linalg.norm(quat)
-        body = pb.createMultiBody(0.1, col, vis, basePosition=[radius * np.cos(phi), radius * np.sin(phi), 0.06 + 0.07 * i],
-                                  baseOrientation=quat.tolist(), physicsClientId=client)
-        pb.changeDynamics(body, -1, lateralFriction=0.7, rollingFriction=0.001, spinningFriction=0.001, physicsClientId=client)
-        pb.changeVisualShape(body, -1, textureUniqueId=pb.loadTexture(tex, physicsClientId=client), physicsClientId=client)
-        bodies.append(body)
-    for step in range(2400):
-        pb.stepSimulation(physicsClientId=client)
-        if step >= 240 and step % 60 == 0:
-            speed = max(np.linalg.norm(pb.getBaseVelocity(b, physicsClientId=client)[0]) for b in bodies)
-            if speed < 2e-3:
-                break
+def create_object_body(pb, client: int, poly: antipodal.ConvexPolytope, texture: str, position, orientation,
+                       mass_kg: float = 0.1, lateral_friction: float = 0.7) -> int:
+    """One textured convex object as a pybullet body (collision = the exact hull, visual = its triangles)."""
+    tri = poly.vertices[poly.faces].reshape(-1, 3)
+    uvs = face_uvs(poly).reshape(-1, 2)
+    normals = np.repeat(poly.normals, 3, axis=0)
+    vis = pb.createVisualShape(pb.GEOM_MESH, vertices=tri.tolist(), indices=list(range(len(tri))), normals=normals.tolist(),
+                               uvs=uvs.tolist(), rgbaColor=[1, 1, 1, 1], physicsClientId=client)
+    col = pb.createCollisionShape(pb.GEOM_MESH, vertices=poly.vertices.tolist(), physicsClientId=client)
+    body = pb.createMultiBody(mass_kg, col, vis, basePosition=list(position), baseOrientation=list(orientation),
+                              physicsClientId=client)
+    pb.changeDynamics(body, -1, lateralFriction=lateral_friction, rollingFriction=0.001, spinningFriction=0.001,
+                      physicsClientId=client)
+    pb.changeVisualShape(body, -1, textureUniqueId=pb.loadTexture(texture, physicsClientId=client), physicsClientId=client)
+    return body
+
+
+def body_poses(pb, client: int, bodies: list[int]) -> np.ndarray:
+    """(K, 4, 4) world poses of pybullet bodies."""
     poses = np.zeros((len(bodies), 4, 4))
     for k, b in enumerate(bodies):
         pos, orn = pb.getBasePositionAndOrientation(b, physicsClientId=client)
         poses[k, :3, :3] = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
         poses[k, :3, 3] = pos
         poses[k, 3, 3] = 1
-    return poses, bodies
+    return poses
 
 
-def render(pb, client: int, table_from_cam: np.ndarray, s: Settings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """RGB (H, W, 3) uint8, metric depth (H, W) float64 (0 where nothing), segmentation body ids (-1 none)."""
+def settle_objects(pb, client: int, polys: list[antipodal.ConvexPolytope], textures: list[str], rng: np.random.Generator,
+                   spread_m: float = 0.08, keep_table: bool = False, mass_kg: float = 0.1,
+                   lateral_friction: float = 0.7, table_friction: float = 0.8,
+                   solver_iterations: int = 50) -> tuple[np.ndarray, list[int]]:
+    """Drop the objects on a table (top face z = 0) and let them come to rest. Returns (K, 4, 4) T_table<-obj
+    and the pybullet body ids.
+
+    Objects fall from staggered heights onto a disc of radius `spread_m` around the origin. With
+    `keep_table` the table body stays (for later physics, e.g. `fsg_jax.sim`); it is the first body created."""
+    pb.resetSimulation(physicsClientId=client)
+    pb.setGravity(0, 0, -9.81, physicsClientId=client)
+    pb.setPhysicsEngineParameter(fixedTimeStep=1 / 240, numSolverIterations=solver_iterations, deterministicOverlappingPairs=1,
+                                 physicsClientId=client)
+    half = [1.0, 1.0, 0.025]
+    table_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
+    table = pb.createMultiBody(0, table_col, -1, basePosition=[0, 0, -0.025], physicsClientId=client)
+    pb.changeDynamics(table, -1, lateralFriction=table_friction, physicsClientId=client)
+    bodies = []
+    for i, (poly, tex) in enumerate(zip(polys, textures)):
+        radius = np.sqrt(rng.random()) * spread_m
+        phi = rng.uniform(0, 2 * np.pi)
+        quat = rng.standard_normal(4)
+        quat /= np.linalg.norm(quat)
+        bodies.append(create_object_body(pb, client, poly, tex, [radius * np.cos(phi), radius * np.sin(phi), 0.06 + 0.07 * i],
+                                         quat, mass_kg, lateral_friction))
+    for step in range(2400):
+        pb.stepSimulation(physicsClientId=client)
+        if step >= 240 and step % 60 == 0:
+            speed = max(np.linalg.norm(pb.getBaseVelocity(b, physicsClientId=client)[0]) for b in bodies)
+            if speed < 2e-3:
+                break
+    if not keep_table:
+        # the table leaves once the objects rest (nothing is simulated afterwards): `render` paints it
+        # analytically, TinyRenderer would spend ~3/4 of each frame shading this one screen-filling box
+        pb.removeBody(table, physicsClientId=client)
+    return body_poses(pb, client, bodies), bodies
+
+
+LIGHT_DIRECTION = np.array([0.4, -0.3, 1.0])
+AMBIENT, DIFFUSE = 0.55, 0.45
+TABLE_HALF_SIZE_M = 1.0
+
+
+def table_colour(rng: np.random.Generator) -> np.ndarray:
+    """A scene's table colour (RGB in [0, 1]): light wood / grey tones."""
+    shade = rng.uniform(0.55, 0.8)
+    return np.array([shade, shade * rng.uniform(0.85, 0.95), shade * rng.uniform(0.7, 0.85)])
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_rays(width: int, height: int, camk_key: tuple) -> np.ndarray:
+    """(H, W, 3) float32 camera rays with unit z through every pixel centre."""
+    fx, fy, cx, cy = camk_key
+    u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    return np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)
+
+
+def paint_table(rgb: np.ndarray, depth: np.ndarray, background: np.ndarray, table_from_cam: np.ndarray,
+                camk: np.ndarray, colour: np.ndarray) -> None:
+    """Fill `background` pixels with the table top (z = 0 of the table frame, |x|, |y| <= 1 m): exact metric
+    depth by ray-plane intersection, flat Lambert shading under the renderer's light. In place; pixels off
+    the table stay depth 0 (missing)."""
+    h, w = background.shape
+    rays = _pixel_rays(w, h, (float(camk[0, 0]), float(camk[1, 1]), float(camk[0, 2]), float(camk[1, 2])))
+    rot, origin = table_from_cam[:3, :3].astype(np.float32), table_from_cam[:3, 3].astype(np.float32)
+    dirs = rays @ rot.T  # (H, W, 3) in the table frame
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = -origin[2] / dirs[..., 2]  # camera z of the hit (the rays have unit camera z)
+    hx = origin[0] + z * dirs[..., 0]
+    hy = origin[1] + z * dirs[..., 1]
+    paint = background & (dirs[..., 2] < 0) & (np.abs(hx) <= TABLE_HALF_SIZE_M) & (np.abs(hy) <= TABLE_HALF_SIZE_M)
+    light = LIGHT_DIRECTION / np.linalg.norm(LIGHT_DIRECTION)
+    shade = AMBIENT + DIFFUSE * max(float(light[2]), 0.0)  # a flat top under a directional light
+    table = np.clip(colour * shade * 255, 0, 255).round().astype(np.uint8)
+    rgb[paint] = table
+    np.copyto(depth, z.astype(depth.dtype), where=paint)
+
+
+def render(pb, client: int, table_from_cam: np.ndarray, s: Settings, table_rgb: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RGB (H, W, 3) uint8, metric depth (H, W) float64 (0 where nothing), segmentation body ids (-1 = none).
+
+    With `table_rgb` the table top is painted where no object is (see `paint_table`)."""
     _, _, rgba, zbuf, seg = pb.getCameraImage(
         s.width, s.height, gl_view(table_from_cam), gl_projection(s.camk, s.width, s.height),
-        renderer=pb.ER_TINY_RENDERER, lightDirection=[0.4, -0.3, 1.0], lightColor=[1, 1, 1], lightDistance=2.0,
-        shadow=0, lightAmbientCoeff=0.55, lightDiffuseCoeff=0.45, lightSpecularCoeff=0.05, physicsClientId=client,
+        renderer=pb.ER_TINY_RENDERER, lightDirection=LIGHT_DIRECTION.tolist(), lightColor=[1, 1, 1], lightDistance=2.0,
+        shadow=0, lightAmbientCoeff=AMBIENT, lightDiffuseCoeff=DIFFUSE, lightSpecularCoeff=0.05, physicsClientId=client,
     )
-    rgb = np.asarray(rgba, np.uint8).reshape(s.height, s.width, 4)[..., :3]
+    rgb = np.array(np.asarray(rgba, np.uint8).reshape(s.height, s.width, 4)[..., :3])
     seg = np.asarray(seg).reshape(s.height, s.width)
     depth = zbuffer_to_metres(np.asarray(zbuf, np.float64).reshape(s.height, s.width))
-    depth[seg < 0] = 0.0
+    background = seg < 0
+    depth[background] = 0.0
+    if table_rgb is not None:
+        paint_table(rgb, depth, background, table_from_cam, s.camk, table_rgb)
     return rgb, depth, seg
 
 
@@ -535,6 +617,7 @@ def generate_scene(scene_id: int, object_ids: list[int], specs: list[ClassSpec],
 
     client = pb.connect(pb.DIRECT)
     try:
+        table_rgb = table_colour(rng)
         obj_poses, bodies = settle_objects(pb, client, polys, textures, rng)
         target = np.array([*obj_poses[:, :2, 3].mean(axis=0), 0.0])
         cams = look_at_cameras(rng, s.frames, target)
@@ -543,7 +626,7 @@ def generate_scene(scene_id: int, object_ids: list[int], specs: list[ClassSpec],
         for b, v in label_of_body.items():
             lut[b + 1] = v
         for k in range(s.frames):
-            rgb, depth, seg = render(pb, client, cams[k], s)
+            rgb, depth, seg = render(pb, client, cams[k], s, table_rgb)
             if s.depth_noise:
                 depth = kinect_noise(depth, rng)
             frame_objects = [(c, np.linalg.inv(cams[k]) @ obj_poses[i]) for i, c in enumerate(object_ids)]
@@ -687,7 +770,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="number of scenes, spread 50/10/20/20%% over train/test_seen/test_similar/test_novel (default 20)")
     parser.add_argument("--scene-ids", type=_parse_ids, default=None, help="explicit comma-separated scene ids (overrides --scenes)")
     parser.add_argument("--frames", type=int, default=8, help="camera views per scene (default 8)")
-    parser.add_argument("--objects", type=int, default=6, help="objects per scene (default 6)")
+    parser.add_argument("--objects", type=int, default=6,
+                        help="objects per scene (default 6; fewer where a split has fewer classes, e.g. small --classes)")
     parser.add_argument("--classes", type=int, default=88, help="object classes / models (default 88, like GraspNet)")
     parser.add_argument("--points", type=int, default=32, help="grasp points per object model (default 32)")
     parser.add_argument("--seed", type=int, default=0, help="random seed; the same seed writes the same bytes (default 0)")

@@ -42,6 +42,16 @@ def model_surface(root: str, obj_id: int) -> np.ndarray:
     return pts[-syn.SURFACE_SAMPLES:]
 
 
+def model_polytope(root: str, obj_id: int) -> ap.ConvexPolytope:
+    """The convex model: the PLY's first vertices are the hull's (those its faces use)."""
+    path = os.path.join(root, "models", f"{obj_id:03d}", "nontextured.ply")
+    header = open(path, "rb").read(600).split(b"end_header")[0].decode("ascii").splitlines()
+    n_faces = int(next(line for line in header if line.startswith("element face")).split()[-1])
+    n_hull = len(read_ply_vertices(path)) - syn.SURFACE_SAMPLES
+    assert n_faces > 0
+    return ap.ConvexPolytope.from_points(read_ply_vertices(path)[:n_hull])
+
+
 def project(points_cam: np.ndarray, camk: np.ndarray) -> np.ndarray:
     return points_cam[:, :2] / points_cam[:, 2:] * camk[[0, 1], [0, 1]] + camk[:2, 2]
 
@@ -138,6 +148,61 @@ def test_projected_models_land_on_their_labels_and_depths(tiny):
                     continue  # an object at the image border
                 assert visible.mean() > 0.2, (scene, ann, obj_id)
                 assert (label[v[visible], u[visible]] == obj_id + 1).mean() >= 0.9, (scene, ann, obj_id)
+
+
+def test_depth_never_sees_through_an_object(tiny):
+    """Front-facing model points: the depth image is never farther than them (nothing shows through), and
+    where it is at their depth the label is theirs."""
+    root, _, gn = tiny
+    for scene in TINY_SCENES:
+        camk = gn.camK(scene)
+        for ann in gn.ann_ids(scene):
+            label, depth_m = gn.label(scene, ann), gn.depth(scene, ann) / 1000.0
+            meta = gn.meta(scene, ann)
+            for obj_id, pose in zip(meta.object_ids, meta.poses):
+                poly = model_polytope(root, int(obj_id))
+                pts = model_surface(root, int(obj_id)).astype(np.float64)
+                normals = poly.normals[(pts @ poly.normals.T - poly.offsets).argmax(axis=1)]
+                cam = pts @ pose[:3, :3].T + pose[:3, 3]
+                facing = np.einsum("ij,ij->i", normals @ pose[:3, :3].T, -cam) > 0.3 * np.linalg.norm(cam, axis=1)
+                uv = np.round(project(cam, camk)).astype(int)
+                ok = facing & (uv[:, 0] >= 0) & (uv[:, 0] < 1280) & (uv[:, 1] >= 0) & (uv[:, 1] < 720)
+                if ok.sum() < 20:
+                    continue
+                d, z = depth_m[uv[ok, 1], uv[ok, 0]], cam[ok, 2]
+                assert (d <= z + 0.004).mean() >= 0.95, (scene, ann, obj_id)
+                seen = np.abs(d - z) < 0.004
+                assert (label[uv[ok, 1], uv[ok, 0]][seen] == obj_id + 1).mean() >= 0.9
+
+
+def test_reduced_resolution_scales_camk(tmp_path):
+    root = str(tmp_path / "small")
+    syn.generate(root, [0], frames=1, objects=2, num_classes=4, points=2, resolution=(320, 180), progress=False)
+    gn = GraspNetRoot(root)
+    camk = gn.camK(0)
+    np.testing.assert_allclose(camk[0], syn.KINECT_K[0] / 4)
+    np.testing.assert_allclose(camk[1], syn.KINECT_K[1] / 4)
+    label, depth_m = gn.label(0, 0, shape=(180, 320)), gn.depth(0, 0, shape=(180, 320)) / 1000.0
+    for obj_id, pose in zip(gn.meta(0, 0).object_ids, gn.meta(0, 0).poses):
+        cam = model_surface(root, int(obj_id)) @ pose[:3, :3].T + pose[:3, 3]
+        uv = np.round(project(cam, camk)).astype(int)
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < 320) & (uv[:, 1] >= 0) & (uv[:, 1] < 180)
+        seen = ok.copy()
+        seen[ok] = np.abs(depth_m[uv[ok, 1], uv[ok, 0]] - cam[ok, 2]) < 0.006
+        assert seen.sum() > 20 and (label[uv[seen, 1], uv[seen, 0]] == obj_id + 1).mean() >= 0.85
+
+
+def test_kinect_noise_is_small_and_drops_edges():
+    rng = np.random.default_rng(0)
+    depth = np.full((60, 80), 0.45)
+    depth[20:40, 30:50] = 0.40  # a box in front of the table
+    noisy = syn.kinect_noise(depth, rng)
+    kept = noisy > 0
+    assert 0.9 < kept.mean() < 1.0
+    assert np.abs(noisy[kept] - depth[kept]).max() < 0.02 and np.abs(noisy[kept] - depth[kept]).std() < 0.004
+    edge = np.zeros_like(kept)
+    edge[19:21, 30:50] = True
+    assert (~kept[edge]).mean() > 0.3  # dropout concentrates on depth edges
 
 
 def test_rects_are_centred_on_their_objects(tiny):
@@ -344,3 +409,84 @@ def test_cli_refuses_a_non_empty_out(tmp_path, capsys):
 def test_data_layer_does_not_import_jax():
     code = "import sys, fsg_jax.data.synthetic, fsg_jax.data.antipodal; assert 'jax' not in sys.modules, 'jax imported'"
     subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
+
+
+def test_projection_matrix_reproduces_camk_to_the_pixel():
+    """A box rendered straight down covers exactly the pixels whose centres its projected top face holds."""
+    import pybullet as pb
+
+    s = syn.Settings("/nonexistent", 4, 1, 1, 1, 0, False, *syn.KINECT_SIZE)
+    client = pb.connect(pb.DIRECT)
+    try:
+        half = [0.05, 0.03, 0.01]
+        body = pb.createMultiBody(0, pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client),
+                                  pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client), physicsClientId=client)
+        cam = np.eye(4)
+        cam[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        cam[:3, 3] = [0.0, 0.0, 0.4]
+        for shift in ([0.0, 0.0], [0.0003, 0.0002], [0.0123, -0.0071]):
+            pb.resetBasePositionAndOrientation(body, [*shift, 0.0], [0, 0, 0, 1], physicsClientId=client)
+            _, depth, seg = syn.render(pb, client, cam, s)
+            rows, cols = np.nonzero(seg == body)
+            corners = np.array([[x, y, 0.01] for x in (-0.05, 0.05) for y in (-0.03, 0.03)]) + [*shift, 0.0]
+            in_cam = corners @ cam[:3, :3] - cam[:3, :3].T @ cam[:3, 3]
+            uv = project(in_cam, s.camk)
+            assert (cols.min(), cols.max()) == (int(np.ceil(uv[:, 0].min())), int(np.floor(uv[:, 0].max())))
+            assert (rows.min(), rows.max()) == (int(np.ceil(uv[:, 1].min())), int(np.floor(uv[:, 1].max())))
+            np.testing.assert_allclose(depth[rows, cols], 0.39, atol=1e-4)  # metric z of the top face
+    finally:
+        pb.disconnect(client)
+
+
+# graspnetAPI itself (opt-in: it needs numpy < 2, so it lives in another environment). Point
+# FSG_GRASPNETAPI_PYTHON at a Python with `pip install --no-deps graspnetapi` + numpy<2, transforms3d, scipy,
+# opencv-python-headless, tqdm, Pillow, trimesh. open3d and the dex-net evaluator are stubbed out: the loaders
+# used here do not need them (only get_camera_intrinsic touches open3d, for a 3x3 matrix).
+GRASPNETAPI_SCRIPT = r'''
+import os, sys, types
+import numpy as np
+o3d = types.ModuleType("open3d")
+class _Intr:
+    def set_intrinsics(self, w, h, fx, fy, cx, cy):
+        self.intrinsic_matrix = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+class _Params:
+    def __init__(self):
+        self.intrinsic = _Intr()
+o3d.camera = types.SimpleNamespace(PinholeCameraParameters=_Params)
+sys.modules["open3d"] = o3d
+import importlib.util
+spec = importlib.util.find_spec("graspnetAPI")
+pkg = types.ModuleType("graspnetAPI"); pkg.__path__ = list(spec.submodule_search_locations)
+sys.modules["graspnetAPI"] = pkg  # skip graspnetAPI/__init__ (it imports the dex-net evaluator)
+from graspnetAPI.graspnet import GraspNet
+root, out, scenes, frames = sys.argv[1], sys.argv[2], [int(s) for s in sys.argv[3].split(",")], int(sys.argv[4])
+g = GraspNet(root, camera="kinect", split="custom", sceneIds=scenes)
+labels = g.loadGraspLabels()
+for scene in scenes:
+    coll = g.loadCollisionLabels(scene)
+    for ann in range(frames):
+        assert g.loadRGB(scene, "kinect", ann).shape == (720, 1280, 3)
+        assert g.loadDepth(scene, "kinect", ann).dtype == np.uint16
+        assert g.loadMask(scene, "kinect", ann).max() > 0
+        g.loadWorkSpace(scene, "kinect", ann)
+        gg = g.loadGrasp(scene, ann, format="6d", camera="kinect", grasp_labels=labels, collision_labels=coll, fric_coef_thresh=1.0)
+        rg = gg.to_rect_grasp_group("kinect")
+        np.save(os.path.join(out, f"{scene}_{ann}.npy"), np.zeros((0, 7)) if rg is None else rg.rect_grasp_group_array)
+'''
+
+
+@pytest.mark.skipif(not os.environ.get("FSG_GRASPNETAPI_PYTHON"), reason="set FSG_GRASPNETAPI_PYTHON to a Python with graspnetAPI")
+def test_graspnetapi_loads_what_we_write_and_agrees_on_rects(tiny, tmp_path):
+    root, _, _ = tiny
+    script = tmp_path / "check.py"
+    script.write_text(GRASPNETAPI_SCRIPT)
+    subprocess.run([os.environ["FSG_GRASPNETAPI_PYTHON"], str(script), root, str(tmp_path),
+                    ",".join(map(str, TINY_SCENES)), str(TINY["frames"])], check=True)
+    for scene in TINY_SCENES:
+        for ann in range(TINY["frames"]):
+            api = np.load(tmp_path / f"{scene}_{ann}.npy")
+            ours = load_rects(root, scene, ann, approach_cos_min=0.99)
+            api_u = np.unique(api.astype(np.float32).round(3), axis=0)
+            ours_u = np.unique(ours.round(3), axis=0)
+            assert api_u.shape == ours_u.shape
+            np.testing.assert_allclose(api_u, ours_u, atol=2e-3)
