@@ -42,7 +42,7 @@ quick-train: quick-data
 	  runs/quality_quick --out runs/quick_curves.png
 
 bench-train: $(STAMP)
-	$(PY) benchmarks/train_step.py --json benchmarks/train_step.json
+	$(PY) benchmarks/train_step.py --torch-threads 1 --json benchmarks/results/train_step.json
 
 clean:
 	rm -rf $(DEMO_DIR) .pytest_cache
