@@ -287,6 +287,11 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     with open(os.path.join(workdir, "config.json"), "w") as f:
         f.write(config.to_json_best_effort(indent=2, sort_keys=True))
 
+    # ---- data first: a wrong path or class rule fails before anything is compiled ----
+    ds = open_dataset(config)
+    sampler = make_sampler(ds, config, stage, config.data.train_split, train=True)
+    val_sampler = make_sampler(ds, config, stage, config.data.val_split, train=False) if tc.val_every else None
+
     # ---- models, variables (resume > init paths > random) ----
     models = build_models(config, stage)
     variables = init_variables(models, config)
@@ -354,9 +359,6 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
         state, frozen = jax.device_put((state, frozen))
 
     # ---- data ----
-    ds = open_dataset(config)
-    sampler = make_sampler(ds, config, stage, config.data.train_split, train=True)
-    val_sampler = make_sampler(ds, config, stage, config.data.val_split, train=False) if tc.val_every else None
     from fsg_jax.data.episodes import BatchLoader
 
     loader = BatchLoader(sampler, start_step, workers=config.data.workers, prefetch=config.data.prefetch)
