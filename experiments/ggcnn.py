@@ -1,0 +1,30 @@
+"""GG-CNN baseline (Table II "GGCNN + FSS"): class-agnostic depth -> pos / cos 2θ / sin 2θ / width maps.
+
+Trained on the same frames as the Backbone stage (every train frame, no supports), MSE per head, Adam.
+The few-shot mask is applied at evaluation (`fsg_jax.eval.evaluate`, kind 'ggcnn_fss').
+
+    fsg-jax train-baseline --config experiments/ggcnn.py --workdir runs/ggcnn --config.data.path=/data/graspnet_offline
+    fsg-jax train-baseline --config experiments/ggcnn.py:quick --workdir runs/ggcnn_quick
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import parse_arg  # noqa: E402
+
+from fsg_jax.train.config import base_config  # noqa: E402
+
+
+def get_config(arg=None):
+    variant, _ = parse_arg(arg)
+    config = base_config("backbone", variant)  # class-agnostic data + Adam as the grasp stages
+    config.baseline = "ggcnn"
+    config.model.ggcnn = {}  # upstream GG-CNN (62k parameters) at both sizes
+    if variant == "quick":
+        config.optimizer.lr = 3e-3
+    else:
+        config.optimizer.lr = 1e-3  # GG-CNN's Adam default
+    return config

@@ -1,0 +1,426 @@
+"""Evaluation of Table II rows over deterministic few-shot episodes of a split (SPEC §6).
+
+Episodes. `EpisodeSampler` (the training sampler) with augmentation off and a fixed seed: episode ``i`` is
+item ``i mod Q`` of epoch ``i div Q`` (Q = eligible query frames), i.e. a query frame, a target class present
+in it (>= the dataset's class-index pixel count) and `shots` supports of that class from other frames. The
+query view is the deterministic one (centred square crop of side ``crop`` = min(H, W) unless given,
+resized to the model's ``image_size``); supports the same.
+
+Model kinds (one predicted grasp per episode):
+
+* ``fsgnet``: argmax of the Quality map Q; angle / width from the Angle / Width heads (bin centres).
+* ``backbone_fss``: the backbone's graspable probability softmax(B)[1] restricted to the few-shot mask
+  (argmax of the FSS logits == target); no Quality module; angle / width from the same heads.
+* ``ggcnn_fss`` / ``grconvnet_fss``: class-agnostic GG-CNN (depth) / GR-ConvNet (RGB-D) pos map restricted to
+  the few-shot mask; angle = atan2(sin, cos) / 2, width = 150 mm x width head (`fsg_jax.eval.baselines`).
+
+"Restricted to the mask": pixels outside the mask get -inf. When the few-shot mask is empty the map is
+weighted by the few-shot foreground probability instead (so the argmax still prefers the likeliest target
+pixels rather than falling back to pixel 0). The argmax runs over pixels with depth > 0.
+
+Scoring. The argmax pixel (u, v) of the model view is mapped back to the full frame (x = left + (u + 0.5) s
+- 0.5, s = crop / image_size), the grasp's depth is the frame's depth there (the model view's if 0), width
+in pixels = width_m fx / z and jaw = 0.02 m fx / z (`jaw_px_at_depth`), all with the frame's camK. The
+rect (`pred_rect`) is scored with `grasp_outcomes` against the frame's GT rects (already filtered by the
+converter with the training friction / approach thresholds). Few-shot IoU is accumulated at model
+resolution against the episode's target label (255 = padding, ignored).
+
+Random-object reference: for each episode, the chance that a uniformly random visible object of the query
+frame is the target (1 / #objects); its mean is the A_Sem a "pick a random object" policy would reach with
+perfect grasps.
+
+Resumable: one JSON line per episode in ``<out>/<row>__<split>.jsonl``; episodes already there are skipped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from fsg_jax.eval.metrics import AccuracyTable, SegmentationIoU, grasp_outcomes, jaw_px_at_depth, pred_rect
+
+KINDS = ("fsgnet", "backbone_fss", "ggcnn_fss", "grconvnet_fss")
+BASELINE_WIDTH_SCALE_MM = 150.0  # GG-CNN-style width head: width_mm / 150
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalSpec:
+    split: str
+    episodes: int = 100
+    image_size: int = 65
+    crop_size: int | None = None
+    shots: int = 5
+    max_sp: int = 5
+    seed: int = 1234
+    batch_size: int = 4
+    asgnet_seeds: bool = True
+    classes: tuple[int, ...] | None = None  # target classes (None = every indexed class of the split)
+    min_support_frames: int | None = None
+
+
+def eval_sampler(ds, spec: EvalSpec):
+    from fsg_jax.data.episodes import EpisodeSampler, EpisodeSpec
+
+    es = EpisodeSpec(split=spec.split, batch_size=1, image_size=spec.image_size, crop_size=spec.crop_size,
+                     shots=spec.shots, classes=spec.classes, class_agnostic=False, with_supports=True,
+                     seeds=spec.asgnet_seeds, max_sp=spec.max_sp, augment=False, seed=spec.seed,
+                     min_support_frames=spec.min_support_frames)
+    return EpisodeSampler(ds, es)
+
+
+def episode_item(sampler, i: int) -> dict:
+    q = len(sampler.queries)
+    return sampler.item(i // q, i % q)
+
+
+# ------------------------------------------------------------------------------------------------------
+# geometry: model view <-> frame
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewGeometry:
+    """The deterministic view: centred square crop (top, left, crop) of the (bottom/right padded) frame,
+    resized to `size`."""
+
+    top: int
+    left: int
+    crop: int
+    size: int
+
+    @classmethod
+    def of_frame(cls, shape: tuple[int, int], size: int, crop: int | None = None) -> "ViewGeometry":
+        h, w = shape[:2]
+        c = int(crop or min(h, w))
+        hp, wp = max(h, c), max(w, c)  # augment.pad_to pads at the bottom / right
+        return cls((hp - c) // 2, (wp - c) // 2, c, int(size))
+
+    @property
+    def scale(self) -> float:
+        return self.crop / self.size
+
+    def to_frame(self, u: float, v: float) -> tuple[float, float]:
+        """Model-view pixel (column u, row v) -> frame (x, y), pixel centres at integers."""
+        s = self.scale
+        return self.left + (u + 0.5) * s - 0.5, self.top + (v + 0.5) * s - 0.5
+
+
+def argmax_pixel(score: np.ndarray, valid: np.ndarray | None = None) -> tuple[int, int]:
+    """(u, v) of the max of `score` (H, W) over finite, valid pixels (falls back to finite, then all)."""
+    s = np.asarray(score, np.float64)
+    ok = np.isfinite(s)
+    if valid is not None and (ok & valid).any():
+        ok = ok & valid
+    if not ok.any():
+        ok = np.ones_like(ok)
+        s = np.nan_to_num(s, nan=-np.inf)
+    flat = int(np.argmax(np.where(ok, s, -np.inf)))
+    v, u = divmod(flat, s.shape[1])
+    return u, v
+
+
+def decode_grasp(maps: Mapping[str, np.ndarray], geom: ViewGeometry, frame_depth_mm: np.ndarray,
+                 camk: np.ndarray, view_depth_mm: np.ndarray | None = None) -> dict:
+    """The episode's grasp in frame coordinates from model-view maps 'score', 'angle_rad', 'width_mm'."""
+    valid = None if view_depth_mm is None else np.asarray(view_depth_mm) > 0
+    u, v = argmax_pixel(maps["score"], valid)
+    x, y = geom.to_frame(u, v)
+    h, w = frame_depth_mm.shape
+    r, c = int(np.clip(round(y), 0, h - 1)), int(np.clip(round(x), 0, w - 1))
+    z_mm = float(frame_depth_mm[r, c])
+    if z_mm <= 0 and view_depth_mm is not None:
+        z_mm = float(view_depth_mm[v, u])
+    if z_mm <= 0:
+        pos = frame_depth_mm[frame_depth_mm > 0]
+        z_mm = float(np.median(pos)) if pos.size else 1000.0
+    z = z_mm / 1000.0
+    fx, fy, cx, cy = float(camk[0, 0]), float(camk[1, 1]), float(camk[0, 2]), float(camk[1, 2])
+    theta = float(maps["angle_rad"][v, u])
+    width_mm = float(maps["width_mm"][v, u])
+    return {"u": int(u), "v": int(v), "x": float(x), "y": float(y), "theta": theta, "width_mm": width_mm,
+            "width_px": width_mm / 1000.0 * fx / z, "jaw_px": float(jaw_px_at_depth(z, fx)), "depth_m": z,
+            "score": float(maps["score"][v, u]) if np.isfinite(maps["score"][v, u]) else None,
+            "point_m": [(x - cx) * z / fx, (y - cy) * z / fy, z]}
+
+
+def score_episode(grasp: dict, gt_rects: np.ndarray, target_id: int) -> dict:
+    rect = pred_rect(grasp["x"], grasp["y"], grasp["theta"], grasp["width_px"], grasp["jaw_px"])
+    out = grasp_outcomes(rect, gt_rects, target_id)
+    return {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v)) for k, v in out.items()}
+
+
+def fss_counts(pred_mask: np.ndarray, label: np.ndarray, ignore: int = 255) -> dict:
+    valid = label != ignore
+    p, g = (pred_mask != 0) & valid, (label == 1) & valid
+    pb, gb = (pred_mask == 0) & valid, (label == 0) & valid
+    return {"fg_inter": int((p & g).sum()), "fg_union": int((p | g).sum()),
+            "bg_inter": int((pb & gb).sum()), "bg_union": int((pb | gb).sum())}
+
+
+def seg_from_records(records: Sequence[dict]) -> SegmentationIoU:
+    seg = SegmentationIoU()
+    for r in records:
+        if "fss" not in r:
+            continue
+        c, f = int(r["target_id"]), r["fss"]
+        seg.class_inter[c] = seg.class_inter.get(c, 0) + f["fg_inter"]
+        seg.class_union[c] = seg.class_union.get(c, 0) + f["fg_union"]
+        seg.class_episodes[c] = seg.class_episodes.get(c, 0) + 1
+        seg.fb_inter += np.array([f["bg_inter"], f["fg_inter"]], np.int64)
+        seg.fb_union += np.array([f["bg_union"], f["fg_union"]], np.int64)
+    return seg
+
+
+# ------------------------------------------------------------------------------------------------------
+# model runners: batch (numpy, model view) -> maps (numpy, B x H x W)
+
+Runner = Callable[[dict], dict]  # maps: 'score', 'angle_rad', 'width_mm' (+ 'fss_fg', 'fss_mask', 'quality')
+
+
+def _mask_score(jnp, q, fss_logits):
+    fg = jax_softmax(jnp, fss_logits)[..., 1]
+    mask = jnp.argmax(fss_logits, -1) == 1
+    has = mask.reshape(mask.shape[0], -1).any(axis=1)[:, None, None]
+    return jnp.where(has, jnp.where(mask, q, -jnp.inf), q * fg), fg, mask
+
+
+def jax_softmax(jnp, x):
+    e = jnp.exp(x - x.max(axis=-1, keepdims=True))
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def make_runner(kind: str, models: Mapping[str, Any], variables: Mapping[str, Any]) -> Runner:
+    """A jitted runner of `kind` over modules {'fss', 'backbone', 'angle', 'width', 'quality', 'ggcnn' |
+    'grconvnet'} (only those the kind needs) with their variables (per module, as the trainer saves them)."""
+    import jax
+    import jax.numpy as jnp
+
+    from fsg_jax.inference import angle_bin_centres, width_bin_centres_mm
+    from fsg_jax.models.ggcnn import normalize_depth_ggcnn
+    from fsg_jax.train.stages import normalize_depth, normalize_rgb
+
+    if kind not in KINDS:
+        raise ValueError(f"unknown model kind {kind!r}; known: {KINDS}")
+    need = {"fsgnet": ("fss", "backbone", "angle", "width", "quality"),
+            "backbone_fss": ("fss", "backbone", "angle", "width"),
+            "ggcnn_fss": ("fss", "ggcnn"), "grconvnet_fss": ("fss", "grconvnet")}[kind]
+    missing = [m for m in need if m not in models or m not in variables]
+    if missing:
+        raise ValueError(f"model kind {kind!r} needs modules {list(need)}; missing {missing}")
+    models = {m: models[m] for m in need}
+    variables = jax.device_put({m: dict(variables[m]) for m in need})
+
+    def fn(vs, batch):
+        def run(m, *x):
+            return models[m].apply(vs[m], *x, train=False)
+
+        rgb = normalize_rgb(batch["query_rgb"])
+        fss = run("fss", rgb, normalize_rgb(batch["supports"]), batch["support_masks"], batch["seeds"])
+        out = {}
+        if kind in ("fsgnet", "backbone_fss"):
+            depth = normalize_depth(batch["query_depth_mm"])
+            back = run("backbone", depth)
+            a, w = run("angle", depth, back), run("width", depth, back)
+            out["angle_rad"] = angle_bin_centres(a.shape[-1])[jnp.argmax(a, -1)]
+            out["width_mm"] = width_bin_centres_mm(w.shape[-1])[jnp.argmax(w, -1)]
+            graspable = jax_softmax(jnp, back.astype(jnp.float32))[..., 1]
+            out["graspable"] = graspable
+            if kind == "fsgnet":
+                q = run("quality", back, fss)[..., 0].astype(jnp.float32)
+                out["quality"], out["score"] = q, q
+                out["fss_fg"] = jax_softmax(jnp, fss.astype(jnp.float32))[..., 1]
+                out["fss_mask"] = jnp.argmax(fss, -1) == 1
+            else:
+                out["quality"] = graspable
+                out["score"], out["fss_fg"], out["fss_mask"] = _mask_score(jnp, graspable, fss.astype(jnp.float32))
+        else:
+            d = normalize_depth_ggcnn(batch["query_depth_mm"])[..., None]
+            if kind == "grconvnet_fss":
+                x = jnp.concatenate([d, batch["query_rgb"].astype(jnp.float32) / 255.0 - 0.5], -1)
+                g = run("grconvnet", x)
+            else:
+                g = run("ggcnn", d)
+            h, wd = batch["query_depth_mm"].shape[1:3]
+            g = {k: jax.image.resize(v.astype(jnp.float32), (v.shape[0], h, wd, v.shape[-1]), "bilinear")[..., 0]
+                 for k, v in g.items()}
+            out["quality"] = g["pos"]
+            out["angle_rad"] = 0.5 * jnp.arctan2(g["sin"], g["cos"])
+            out["width_mm"] = g["width"] * BASELINE_WIDTH_SCALE_MM
+            out["score"], out["fss_fg"], out["fss_mask"] = _mask_score(jnp, g["pos"], fss.astype(jnp.float32))
+        return out
+
+    jitted = jax.jit(fn)
+    keys = ("query_rgb", "query_depth_mm", "supports", "support_masks", "seeds")
+
+    def runner(batch: dict) -> dict:
+        b = {k: np.asarray(batch[k]) for k in keys}
+        b["query_rgb"] = b["query_rgb"].astype(np.float32)
+        b["supports"] = b["supports"].astype(np.float32)
+        b["support_masks"] = b["support_masks"].astype(np.float32)
+        return jax.tree.map(np.asarray, jitted(variables, b))
+
+    runner.kind = kind  # type: ignore[attr-defined]
+    return runner
+
+
+# ------------------------------------------------------------------------------------------------------
+# the loop
+
+
+def _records_path(out_dir: str, row: str, split: str) -> str:
+    return os.path.join(out_dir, f"{row}__{split}.jsonl")
+
+
+def load_records(path: str) -> dict[int, dict]:
+    done = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                line = line.strip()
+                if not line:
+                    continue
+                try:
+                    r = json.loads(line)
+                except json.JSONDecodeError:  # a line cut by a kill: redone
+                    continue
+                done[int(r["episode"])] = r
+    return done
+
+
+def evaluate(ds, runner: Runner, spec: EvalSpec, out_dir: str | None = None, row: str = "model",
+             progress: bool = True, keep_maps: Sequence[int] = (), maps_sink: dict | None = None) -> dict:
+    """Run (or resume) `spec.episodes` episodes of `spec.split` with `runner`; returns the summary dict
+    {'records', 'accuracy' (AccuracyTable cells), 'fss' (class IoU, mIoU, FB-IoU), 'random_object_A_Sem'}.
+
+    ``keep_maps``: episode indices whose inputs and maps are stored in ``maps_sink[i]`` (for pictures).
+    """
+    sampler = eval_sampler(ds, spec)
+    path = _records_path(out_dir, row, spec.split) if out_dir else None
+    done = load_records(path) if path else {}
+    todo = [i for i in range(spec.episodes) if i not in done or i in keep_maps]
+    f = None
+    if path:
+        os.makedirs(out_dir, exist_ok=True)
+        f = open(path, "a")
+    from tqdm import tqdm
+
+    bar = tqdm(total=spec.episodes, initial=spec.episodes - len([i for i in todo if i not in done]),
+               desc=f"{row} {spec.split}", disable=not progress, dynamic_ncols=True, file=sys.stderr)
+    try:
+        for start in range(0, len(todo), spec.batch_size):
+            idx = todo[start:start + spec.batch_size]
+            items = [episode_item(sampler, i) for i in idx]
+            pad = spec.batch_size - len(items)
+            batch = {k: np.stack([it[k] for it in items] + [items[-1][k]] * pad)
+                     for k in ("query_rgb", "query_depth_mm", "supports", "support_masks", "seeds")}
+            maps = runner(batch)
+            for j, (i, it) in enumerate(zip(idx, items)):
+                m = {k: v[j] for k, v in maps.items()}
+                if i in keep_maps and maps_sink is not None:
+                    maps_sink[i] = {"item": it, "maps": m}
+                if i in done:
+                    continue
+                ex = ds.example(spec.split, int(it["frame"]))
+                rec = episode_record(i, it, m, ex, spec)
+                done[i] = rec
+                if f:
+                    f.write(json.dumps(rec) + "\n")
+                    f.flush()
+                bar.update(1)
+    finally:
+        bar.close()
+        if f:
+            f.close()
+    return summarize([done[i] for i in sorted(done) if i < spec.episodes], row, spec.split)
+
+
+def episode_record(i: int, item: dict, maps: dict, ex: dict, spec: EvalSpec) -> dict:
+    geom = ViewGeometry.of_frame(ex["depth"].shape, spec.image_size, spec.crop_size)
+    grasp = decode_grasp(maps, geom, ex["depth"], np.asarray(ex["camK"]), item["query_depth_mm"])
+    target = int(item["target_id"])
+    rec = {"episode": int(i), "frame": int(item["frame"]), "scene_id": int(ex.get("scene_id", -1)),
+           "ann_id": int(ex.get("ann_id", -1)), "target_id": target, "grasp": grasp,
+           **score_episode(grasp, np.asarray(ex["rects"]), target)}
+    objs = [int(o) for o, n in zip(ex["object_ids"], ex["object_pixels"]) if n > 0]
+    rec["n_objects"] = len(objs)
+    rec["random_object_hit"] = (1.0 / len(objs)) if target in objs else 0.0
+    if "fss_mask" in maps:
+        rec["fss"] = fss_counts(np.asarray(maps["fss_mask"]), np.asarray(item["fss_label"]))
+    return rec
+
+
+def summarize(records: Sequence[dict], row: str, split: str) -> dict:
+    table = AccuracyTable()
+    table.add_many(row, split, records)
+    seg = seg_from_records(records)
+    ciou = seg.class_iou()
+    return {
+        "row": row, "split": split, "n": len(records), "records": list(records),
+        "accuracy": table.results().get(row, {}).get(split, {}),
+        "fss": {"class_iou": {str(c): v for c, v in ciou.items()},
+                "miou": float(np.nanmean(list(ciou.values()))) if ciou else math.nan,
+                "fb_iou": seg.fb_iou() if seg.n_episodes else math.nan, "n_episodes": seg.n_episodes},
+        "random_object_A_Sem": float(np.mean([r["random_object_hit"] for r in records])) if records else math.nan,
+    }
+
+
+# ------------------------------------------------------------------------------------------------------
+# loading modules from work dirs
+
+
+def load_modules(paths: Sequence[str], needed: Sequence[str] | None = None) -> tuple[dict, dict, dict]:
+    """(models, variables, meta) from stage work dirs (trainer layout, best/ then ckpt/) or an exported
+    FSG-Net dir; later paths override earlier ones module by module. Models are rebuilt from each
+    checkpoint's meta['model'] (the stage config's model section)."""
+    from fsg_jax.models import build
+    from fsg_jax.train import checkpoint as ckpt
+
+    models, variables, meta = {}, {}, {}
+    for path in paths:
+        kind, mngr = ckpt.find_module_checkpoint(path)
+        if kind != "workdir":
+            raise FileNotFoundError(f"{path} is not a work dir with a best/ or ckpt/ checkpoint")
+        r = ckpt.restore(mngr, with_opt=False)
+        mc = r["meta"].get("model") or {}
+        for name, v in r["params"].items():
+            over = dict(mc.get(name) or {})
+            if name == "fss":
+                models[name] = build(mc.get("fss_name", "asgnet"), **over)
+            else:
+                models[name] = build(name, **over)
+            variables[name] = v
+        meta = {**meta, **{k: v for k, v in r["meta"].items() if k != "model"}}
+        meta.setdefault("model", {}).update(mc)
+        cfg_path = os.path.join(path, "config.json")
+        if os.path.exists(cfg_path):
+            with open(cfg_path) as fh:
+                data = json.load(fh).get("data", {})
+            meta.setdefault("data", {}).update({k: data[k] for k in ("image_size", "crop_size", "shots", "max_sp")
+                                                 if k in data})
+    if needed:
+        missing = [m for m in needed if m not in models]
+        if missing:
+            raise ValueError(f"work dirs {list(paths)} hold modules {sorted(models)}; missing {missing}")
+    return models, variables, meta
+
+
+def export_modules(out: str, paths: Sequence[str], modules: Sequence[str] | None = None) -> str:
+    """One work-dir-layout checkpoint (``out/best/<step>``) holding the modules of `paths` (e.g. the full
+    FSG-Net for `fsg-jax predict --checkpoint out`)."""
+    from fsg_jax.train import checkpoint as ckpt
+
+    _, variables, meta = load_modules(paths, modules)
+    if modules:
+        variables = {m: variables[m] for m in modules}
+    mngr = ckpt.manager(os.path.join(out, "best"), 1, items=("params", "meta"))
+    ckpt.save(mngr, 0, variables, {"step": 0, "stage": "export", "model": meta.get("model", {}),
+                                   "data": meta.get("data", {}), "sources": list(paths)})
+    mngr.close()
+    with open(os.path.join(out, "config.json"), "w") as fh:
+        json.dump({"data": meta.get("data", {}), "model": meta.get("model", {}), "sources": list(paths)}, fh, indent=2)
+    return out
