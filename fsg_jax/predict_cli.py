@@ -1,8 +1,292 @@
-"""placeholder"""
+"""`fsg-jax predict`: one semantic grasp per query from K support image + mask pairs, as JSON.
 
-def add_arguments(parser):
-    pass
+    fsg-jax predict --rgb Q.png --depth D.png --support SUPPORT_DIR --checkpoint W [--camk K.npy] [--overlay out.png]
+    fsg-jax predict --rgb QUERY_RGB_DIR --depth QUERY_DEPTH_DIR --support SUPPORT_DIR --checkpoint W --overlay OUT_DIR
+
+Inputs
+- ``--rgb``: 8-bit RGB image (PNG / JPEG); ``--depth``: 16-bit PNG depth in millimetres (0 = missing), same
+  size. Batch mode: both are folders; queries are paired by file name (``--depth`` files with the same stem,
+  any image extension) and the support is encoded once.
+- ``--support DIR``: K pairs ``NAME.png`` (or .jpg) + ``NAME_mask.png`` (non-zero = the target object); K
+  is whatever the folder holds (the models were trained with 5).
+- ``--checkpoint W``: one or more work dirs holding, together, the modules fss, backbone, angle, width and
+  quality (a `fsg-jax tables` export, ``DEMO/runs/fsgnet``, or the Quality + Angle + Width stage dirs;
+  later dirs override earlier ones). The model view (square centred crop, resized) is read from their
+  config.json (``data.image_size`` / ``crop_size``).
+- ``--camk K.npy``: 3x3 intrinsics of the given image; default: Azure Kinect's scaled to the image size
+  (what the synthetic data uses; reported in the output as ``camk_source``).
+
+Output (stdout, or ``--json FILE``): for each query ``{"query", "grasp": {"x", "y", "theta_rad",
+"theta_deg", "width_px", "width_mm", "jaw_px", "score"}, "pose_camera": {"position_m", "rotation",
+"approach", "closing_axis"}, ...}``; a single query gives one object, batch mode a list. Angles: θ is
+counter-clockwise in the image from the +x (column) axis, the closing axis is (cos θ, -sin θ, 0) in the
+camera frame (x right, y down, z forward); the approach is the camera's +z (a top-down planar grasp); the
+rotation's columns are (closing axis, approach × closing axis, approach).
+
+Errors (exit status 2, one line naming the file): a mask with no foreground, images of mismatched sizes,
+a depth image that is all zero, a missing / unreadable file, no support pairs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
-def run(args):
-    raise NotImplementedError
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--rgb", required=True, help="query RGB image, or a folder of them (batch mode)")
+    parser.add_argument("--depth", required=True, help="query depth PNG (uint16 mm), or a folder (batch mode)")
+    parser.add_argument("--support", required=True, help="folder of NAME.png + NAME_mask.png support pairs")
+    parser.add_argument("--checkpoint", required=True, nargs="+", help="work dir(s) holding the five modules")
+    parser.add_argument("--camk", default=None, help="3x3 camera intrinsics .npy of the query image")
+    parser.add_argument("--overlay", default=None, help="PNG to draw the grasp on (a folder in batch mode)")
+    parser.add_argument("--json", default=None, help="write the JSON here instead of stdout")
+
+
+# ------------------------------------------------------------------------------------------------------
+# reading and checking inputs (no JAX)
+
+
+def read_image(path: str, what: str, depth: bool = False) -> np.ndarray:
+    import cv2
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} ({what}) does not exist")
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"{path} ({what}) is not a readable image")
+    if depth:
+        if img.ndim == 3:
+            raise ValueError(f"{path} ({what}) has {img.shape[2]} channels; depth must be a 1-channel uint16 PNG in mm")
+        if img.dtype != np.uint16:
+            raise ValueError(f"{path} ({what}) is {img.dtype}; depth must be a uint16 PNG in millimetres")
+        if not (img > 0).any():
+            raise ValueError(f"{path} ({what}) is all zero (no valid depth)")
+        return img
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.dtype != np.uint8:
+        raise ValueError(f"{path} ({what}) is {img.dtype}; RGB must be 8-bit")
+    return cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+
+
+def read_mask(path: str) -> np.ndarray:
+    import cv2
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} (support mask) does not exist")
+    m = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if m is None:
+        raise ValueError(f"{path} (support mask) is not a readable image")
+    if m.ndim == 3:
+        m = m[..., :3].max(axis=2)
+    m = (m > 0).astype(np.uint8)
+    if not m.any():
+        raise ValueError(f"{path} (support mask) has no foreground pixel (every value is 0)")
+    return m
+
+
+def support_pairs(folder: str) -> list[tuple[str, str]]:
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"{folder} (support folder) does not exist")
+    names = sorted(os.listdir(folder))
+    pairs = []
+    for n in names:
+        stem, ext = os.path.splitext(n)
+        if ext.lower() not in IMAGE_EXTS or stem.endswith("_mask"):
+            continue
+        mask = os.path.join(folder, stem + "_mask.png")
+        if not os.path.isfile(mask):
+            raise FileNotFoundError(f"{mask} (mask of support {os.path.join(folder, n)}) does not exist")
+        pairs.append((os.path.join(folder, n), mask))
+    if not pairs:
+        raise ValueError(f"{folder} holds no support pairs (NAME.png + NAME_mask.png)")
+    return pairs
+
+
+def load_supports(folder: str, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(K, size, size, 3) uint8 and (K, size, size) uint8 model-view supports (centred square crop)."""
+    from fsg_jax.data.augment import augment_support
+
+    rgbs, masks = [], []
+    for img_path, mask_path in support_pairs(folder):
+        rgb = read_image(img_path, "support image")
+        m = read_mask(mask_path)
+        if m.shape != rgb.shape[:2]:
+            raise ValueError(f"{mask_path} (support mask) is {m.shape[1]}x{m.shape[0]} but {img_path} is "
+                             f"{rgb.shape[1]}x{rgb.shape[0]}")
+        r, mv = augment_support(rgb, m, size, None)
+        if not mv.any():
+            raise ValueError(f"{mask_path} (support mask): its foreground lies outside the centred square crop "
+                             f"the model sees; centre the object")
+        rgbs.append(r)
+        masks.append(mv)
+    return np.stack(rgbs), np.stack(masks)
+
+
+def query_pairs(rgb: str, depth: str) -> tuple[list[tuple[str, str]], bool]:
+    if os.path.isdir(rgb) != os.path.isdir(depth):
+        raise ValueError(f"--rgb {rgb} and --depth {depth}: both must be files or both folders (batch mode)")
+    if not os.path.isdir(rgb):
+        return [(rgb, depth)], False
+    by_stem = {os.path.splitext(n)[0]: n for n in os.listdir(depth) if os.path.splitext(n)[1].lower() in IMAGE_EXTS}
+    pairs = []
+    for n in sorted(os.listdir(rgb)):
+        stem, ext = os.path.splitext(n)
+        if ext.lower() not in IMAGE_EXTS:
+            continue
+        if stem not in by_stem:
+            raise FileNotFoundError(f"{os.path.join(depth, stem)}.png (depth of query {os.path.join(rgb, n)}) does not exist")
+        pairs.append((os.path.join(rgb, n), os.path.join(depth, by_stem[stem])))
+    if not pairs:
+        raise ValueError(f"{rgb} holds no query images")
+    return pairs, True
+
+
+def default_camk(shape) -> np.ndarray:
+    from fsg_jax.data.synthetic import KINECT_K, KINECT_SIZE
+
+    h, w = shape[:2]
+    k = np.array(KINECT_K, np.float64)
+    k[0] *= w / KINECT_SIZE[0]
+    k[1] *= h / KINECT_SIZE[1]
+    return k
+
+
+def grasp_pose(x, y, theta, z, k) -> dict:
+    fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
+    p = [(x - cx) * z / fx, (y - cy) * z / fy, z]
+    closing = np.array([np.cos(theta), -np.sin(theta), 0.0])
+    approach = np.array([0.0, 0.0, 1.0])
+    rot = np.stack([closing, np.cross(approach, closing), approach], axis=1)
+    return {"position_m": [float(v) for v in p], "rotation": rot.round(9).tolist(),
+            "approach": approach.tolist(), "closing_axis": closing.round(9).tolist()}
+
+
+# ------------------------------------------------------------------------------------------------------
+# prediction
+
+
+class GraspPredictor:
+    """FSG-Net from work dirs + the model view of their config: `predict(rgb, depth_mm, supports, masks, camk)`."""
+
+    def __init__(self, checkpoints, batch_size: int = 1):
+        from fsg_jax.eval import evaluate as ev
+
+        models, variables, meta = ev.load_modules(list(checkpoints), ["fss", "backbone", "angle", "width", "quality"])
+        self.runner = ev.make_runner("fsgnet", models, variables)
+        d = meta.get("data", {})
+        self.image_size = int(d.get("image_size") or 65)
+        self.crop_size = d.get("crop_size")
+        self.max_sp = int(d.get("max_sp", 5))
+        self.asgnet = meta.get("model", {}).get("fss_name", "asgnet") == "asgnet"
+
+    def view(self, rgb, depth):
+        from fsg_jax.data.augment import augment_query
+        from fsg_jax.eval.evaluate import ViewGeometry
+
+        crop = self.crop_size or min(depth.shape)
+        q = augment_query({"rgb": rgb, "depth": depth}, None, crop, self.image_size, None, 0)
+        return q["rgb"], q["depth"].astype(np.float32), ViewGeometry.of_frame(depth.shape, self.image_size, crop)
+
+    def seeds(self, masks):
+        from fsg_jax.data.seeds import feature_grid_size, place_seed_points
+
+        if not self.asgnet:
+            return np.zeros((masks.shape[0], self.max_sp, 2), np.int32)
+        grid = feature_grid_size(self.image_size)
+        return np.stack([place_seed_points(m, grid, self.max_sp) for m in masks]).astype(np.int32)
+
+    def predict(self, rgb, depth, supports, masks, camk) -> tuple[dict, dict]:
+        from fsg_jax.eval.evaluate import decode_grasp
+
+        vr, vd, geom = self.view(rgb, depth)
+        batch = {"query_rgb": vr[None], "query_depth_mm": vd[None], "supports": supports[None],
+                 "support_masks": masks[None], "seeds": self.seeds(masks)[None]}
+        maps = {k: v[0] for k, v in self.runner(batch).items()}
+        return decode_grasp(maps, geom, depth, camk, vd), maps
+
+
+def draw_overlay(path: str, rgb: np.ndarray, g: dict) -> None:
+    import cv2
+
+    from fsg_jax.data.rects import rect_corners
+    from fsg_jax.eval.metrics import pred_rect
+
+    img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR).copy()
+    c = rect_corners(pred_rect(g["x"], g["y"], g["theta"], g["width_px"], g["jaw_px"])[None])[0]
+    pts = np.round(c).astype(np.int32)
+    cv2.polylines(img, [pts], True, (0, 0, 255), 1, cv2.LINE_AA)
+    cv2.line(img, tuple(pts[0]), tuple(pts[3]), (0, 0, 255), 2, cv2.LINE_AA)  # jaws: the two short sides
+    cv2.line(img, tuple(pts[1]), tuple(pts[2]), (0, 0, 255), 2, cv2.LINE_AA)
+    cv2.circle(img, (int(round(g["x"])), int(round(g["y"]))), 2, (0, 255, 255), -1)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    if not cv2.imwrite(path, img):
+        raise ValueError(f"{path} (overlay) could not be written")
+
+
+def predict_files(args) -> list[dict] | dict:
+    pairs, batch = query_pairs(args.rgb, args.depth)
+    # Check every input before loading the model (fast, clear failures).
+    queries = []
+    for rp, dp in pairs:
+        rgb = read_image(rp, "query RGB")
+        depth = read_image(dp, "query depth", depth=True)
+        if rgb.shape[:2] != depth.shape:
+            raise ValueError(f"{dp} (query depth) is {depth.shape[1]}x{depth.shape[0]} but {rp} (query RGB) is "
+                             f"{rgb.shape[1]}x{rgb.shape[0]}")
+        queries.append((rp, dp, rgb, depth))
+    camk, camk_source = None, "default Azure Kinect intrinsics scaled to the image"
+    if args.camk:
+        if not os.path.isfile(args.camk):
+            raise FileNotFoundError(f"{args.camk} (camera intrinsics) does not exist")
+        camk = np.load(args.camk).astype(np.float64)
+        if camk.shape != (3, 3) or camk[0, 0] <= 0 or camk[1, 1] <= 0:
+            raise ValueError(f"{args.camk} (camera intrinsics) must be a 3x3 matrix with fx, fy > 0, got {camk.shape}")
+        camk_source = args.camk
+    pairs_s = support_pairs(args.support)
+    for _, mask_path in pairs_s:  # fail on a bad mask before the model loads
+        read_mask(mask_path)
+    predictor = GraspPredictor(args.checkpoint)
+    supports, masks = load_supports(args.support, predictor.image_size)
+    out = []
+    for rp, dp, rgb, depth in queries:
+        k = camk if camk is not None else default_camk(depth.shape)
+        g, _ = predictor.predict(rgb, depth, supports, masks, k)
+        res = {"query": {"rgb": rp, "depth": dp, "width": int(depth.shape[1]), "height": int(depth.shape[0])},
+               "grasp": {"x": g["x"], "y": g["y"], "theta_rad": g["theta"], "theta_deg": float(np.rad2deg(g["theta"])),
+                         "width_px": g["width_px"], "width_mm": g["width_mm"], "jaw_px": g["jaw_px"],
+                         "score": g["score"], "depth_m": g["depth_m"]},
+               "pose_camera": grasp_pose(g["x"], g["y"], g["theta"], g["depth_m"], k),
+               "camk": k.tolist(), "camk_source": camk_source, "supports": len(supports),
+               "checkpoint": list(args.checkpoint)}
+        if args.overlay:
+            path = (os.path.join(args.overlay, os.path.splitext(os.path.basename(rp))[0] + "_grasp.png")
+                    if batch else args.overlay)
+            draw_overlay(path, rgb, g)
+            res["overlay"] = path
+        out.append(res)
+    return out if batch else out[0]
+
+
+def run(args) -> int:
+    result = predict_files(args)
+    text = json.dumps(result, indent=2)
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(text + "\n")
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from fsg_jax.cli import main
+
+    sys.exit(main(["predict"] + sys.argv[1:]))

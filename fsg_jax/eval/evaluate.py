@@ -46,6 +46,7 @@ import numpy as np
 from fsg_jax.eval.metrics import AccuracyTable, SegmentationIoU, grasp_outcomes, jaw_px_at_depth, pred_rect
 
 KINDS = ("fsgnet", "backbone_fss", "ggcnn_fss", "grconvnet_fss")
+FSS_KIND = "fss"  # the few-shot module alone (the FSS table): score = foreground probability, no grasp heads
 BASELINE_WIDTH_SCALE_MM = 150.0  # GG-CNN-style width head: width_mm / 150
 
 
@@ -179,6 +180,7 @@ def seg_from_records(records: Sequence[dict]) -> SegmentationIoU:
 # ------------------------------------------------------------------------------------------------------
 # model runners: batch (numpy, model view) -> maps (numpy, B x H x W)
 
+_JIT_CACHE: dict = {}
 Runner = Callable[[dict], dict]  # maps: 'score', 'angle_rad', 'width_mm' (+ 'fss_fg', 'fss_mask', 'quality')
 
 
@@ -204,11 +206,11 @@ def make_runner(kind: str, models: Mapping[str, Any], variables: Mapping[str, An
     from fsg_jax.models.ggcnn import normalize_depth_ggcnn
     from fsg_jax.train.stages import normalize_depth, normalize_rgb
 
-    if kind not in KINDS:
-        raise ValueError(f"unknown model kind {kind!r}; known: {KINDS}")
+    if kind not in KINDS + (FSS_KIND,):
+        raise ValueError(f"unknown model kind {kind!r}; known: {KINDS + (FSS_KIND,)}")
     need = {"fsgnet": ("fss", "backbone", "angle", "width", "quality"),
             "backbone_fss": ("fss", "backbone", "angle", "width"),
-            "ggcnn_fss": ("fss", "ggcnn"), "grconvnet_fss": ("fss", "grconvnet")}[kind]
+            "ggcnn_fss": ("fss", "ggcnn"), "grconvnet_fss": ("fss", "grconvnet"), FSS_KIND: ("fss",)}[kind]
     missing = [m for m in need if m not in models or m not in variables]
     if missing:
         raise ValueError(f"model kind {kind!r} needs modules {list(need)}; missing {missing}")
@@ -222,6 +224,11 @@ def make_runner(kind: str, models: Mapping[str, Any], variables: Mapping[str, An
         rgb = normalize_rgb(batch["query_rgb"])
         fss = run("fss", rgb, normalize_rgb(batch["supports"]), batch["support_masks"], batch["seeds"])
         out = {}
+        if kind == FSS_KIND:
+            fg = jax_softmax(jnp, fss.astype(jnp.float32))[..., 1]
+            zero = jnp.zeros_like(fg)
+            return {"score": fg, "fss_fg": fg, "fss_mask": jnp.argmax(fss, -1) == 1, "angle_rad": zero,
+                    "width_mm": zero + 50.0}
         if kind in ("fsgnet", "backbone_fss"):
             depth = normalize_depth(batch["query_depth_mm"])
             back = run("backbone", depth)
@@ -254,7 +261,10 @@ def make_runner(kind: str, models: Mapping[str, Any], variables: Mapping[str, An
             out["score"], out["fss_fg"], out["fss_mask"] = _mask_score(jnp, g["pos"], fss.astype(jnp.float32))
         return out
 
-    jitted = jax.jit(fn)
+    key = (kind, tuple((m, repr(models[m])) for m in need))
+    if key not in _JIT_CACHE:  # one compiled program per (kind, module configs), shared across runners
+        _JIT_CACHE[key] = jax.jit(fn)
+    jitted = _JIT_CACHE[key]
     keys = ("query_rgb", "query_depth_mm", "supports", "support_masks", "seeds")
 
     def runner(batch: dict) -> dict:

@@ -1,8 +1,146 @@
-"""placeholder"""
+"""`fsg-jax tables --config experiments/table2.py[:quick] --out DIR`: every Table II row and FSS-table entry.
 
-def add_arguments(parser):
-    pass
+For each Table II row of the config (``config.rows.<key> = {kind, workdirs}``) and each split of
+``config.splits``, the row's modules are loaded from its work dirs (`evaluate.load_modules`) and
+`evaluate.evaluate` runs (or resumes, or just reloads) ``config.eval.episodes`` episodes; per-episode
+outcomes go to ``DIR/episodes/<row>__<split>.jsonl``. For each few-shot module of ``config.fss``
+(``{module: {fold: workdir}}``) the fold's work dir is evaluated on ``config.fss_split`` (test_seen) with
+the fold's held-out classes (``data.folds[fold]`` of that work dir's config.json) as targets.
+A row or fold whose work dir does not exist is skipped with a note and printed as "—".
+
+Outputs (DIR): ``results.json`` (the `fsg_jax.eval.tables` input + per-row summaries), the files of
+`write_tables` (tables.md, table2.csv, fss_miou.csv, tables.json, table2.png) and, with
+``config.pictures > 0``, Fig. 3-style PNGs of the first episodes of the FSG-Net row in ``DIR/pictures``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+ACCEPTS_CONFIG_OVERRIDES = True
 
 
-def run(args):
-    raise NotImplementedError
+def add_arguments(parser) -> None:
+    parser.add_argument("--config", required=True, help="experiments/table2.py[:quick]")
+    parser.add_argument("--out", required=True, help="output folder (resumable: episodes already there are reused)")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def _exists(paths) -> list[str]:
+    return [p for p in paths if not os.path.isdir(p)]
+
+
+def _spec(config, split, meta, classes=None):
+    from fsg_jax.eval.evaluate import EvalSpec
+
+    d = meta.get("data", {})
+    e = config.eval
+    return EvalSpec(split=split, episodes=int(e.episodes), image_size=int(e.get("image_size") or d.get("image_size", 65)),
+                    crop_size=e.get("crop_size", d.get("crop_size")), shots=int(d.get("shots", 5)),
+                    max_sp=int(d.get("max_sp", 5)), seed=int(e.seed), batch_size=int(e.batch_size),
+                    asgnet_seeds=meta.get("model", {}).get("fss_name", "asgnet") == "asgnet",
+                    classes=classes, min_support_frames=e.get("min_support_frames"))
+
+
+def run_tables(config, out: str, progress: bool = True, log=print) -> dict:
+    from fsg_jax.data.dataset import OfflineDataset
+    from fsg_jax.eval import evaluate as ev
+    from fsg_jax.eval.tables import write_tables
+
+    ds = OfflineDataset(config.data_path)
+    ep_dir = os.path.join(out, "episodes")
+    results = {"meta": {"dataset": config.data_path, "episodes_per_split": int(config.eval.episodes),
+                        "seed": int(config.eval.seed)}, "table2": {}, "fss": {}}
+    summaries = {}
+    picture_sink: dict = {}
+    for row, rc in config.rows.items():
+        missing = _exists(rc.workdirs)
+        if missing:
+            log(f"[tables] {row}: skipped, work dir(s) {missing} missing (train them first)")
+            continue
+        t = time.perf_counter()
+        models, variables, meta = ev.load_modules(list(rc.workdirs))
+        runner = ev.make_runner(rc.kind, models, variables)
+        for split in config.splits:
+            spec = _spec(config, split, meta)
+            keep = range(int(config.get("pictures", 0))) if rc.kind == "fsgnet" else ()
+            sink = picture_sink.setdefault(split, {}) if keep else None
+            s = ev.evaluate(ds, runner, spec, out_dir=ep_dir, row=row, progress=progress, keep_maps=keep,
+                            maps_sink=sink)
+            results["table2"].setdefault(row, {})[split] = s["accuracy"]
+            summaries.setdefault(row, {})[split] = {k: v for k, v in s.items() if k != "records"}
+            results["meta"][f"random_object_A_Sem_{split}_pct"] = round(100 * s["random_object_A_Sem"], 1)
+            acc = s["accuracy"]
+            log(f"[tables] {row:14s} {split:12s} n={s['n']:4d}  A_Sem {100 * acc['A_Sem']['accuracy']:5.1f}  "
+                f"A_SemGR {100 * acc['A_SemGR']['accuracy']:5.1f}  A_AgnGR {100 * acc['A_AgnGR']['accuracy']:5.1f}  "
+                f"FSS mIoU {100 * s['fss']['miou']:5.1f}  (random object A_Sem {100 * s['random_object_A_Sem']:.1f})")
+        log(f"[tables] {row}: {time.perf_counter() - t:.0f} s")
+        if rc.kind == "fsgnet" and keep:
+            from fsg_jax.eval.pictures import draw_episodes
+
+            for split, sink in picture_sink.items():
+                draw_episodes(ds, sink, _spec(config, split, meta), os.path.join(out, "pictures"), split)
+    for module, folds in (config.get("fss") or {}).items():
+        entry = {"fold_miou": {}, "fold_fb_iou": {}, "n_episodes": {}, "fold_class_iou": {}}
+        for fold, wd in folds.items():
+            if _exists([wd]):
+                log(f"[tables] fss {module} fold {fold}: skipped, {wd} missing")
+                continue
+            models, variables, meta = ev.load_modules([wd], ["fss"])
+            with open(os.path.join(wd, "config.json")) as f:
+                wcfg = json.load(f)
+            classes = tuple(int(c) for c in wcfg["data"]["folds"][int(fold)])
+            indexed = set(ds.class_frames(config.fss_split))
+            classes = tuple(c for c in classes if c in indexed)
+            if not classes:
+                log(f"[tables] fss {module} fold {fold}: no class of the fold in {config.fss_split}; skipped")
+                continue
+            runner = ev.make_runner(ev.FSS_KIND, models, variables)
+            spec = _spec(config, config.fss_split, meta, classes)
+            spec = type(spec)(**{**spec.__dict__, "episodes": int(config.eval.fss_episodes)})
+            s = ev.evaluate(ds, runner, spec, out_dir=ep_dir, row=f"fss_{module}_fold{fold}", progress=progress)
+            entry["fold_miou"][str(fold)] = s["fss"]["miou"]
+            entry["fold_fb_iou"][str(fold)] = s["fss"]["fb_iou"]
+            entry["n_episodes"][str(fold)] = s["n"]
+            entry["fold_class_iou"][str(fold)] = s["fss"]["class_iou"]
+            log(f"[tables] fss {module} fold {fold}: mIoU {100 * s['fss']['miou']:.1f} over classes {classes} "
+                f"({s['n']} episodes)")
+        if entry["fold_miou"]:
+            results["fss"][module] = entry
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump({"results": results, "summaries": summaries}, f, indent=2, default=float)
+    paths = write_tables(results, out)
+    return {"results": results, "summaries": summaries, "paths": paths}
+
+
+def load_table_config(spec: str, overrides=()):
+    """`experiments/table2.py[:arg]` -> its get_config(arg) with `--config.key=value` overrides (no stage)."""
+    import importlib.util
+
+    from fsg_jax.train.config import apply_override, parse_value
+
+    path, _, arg = spec.partition(":")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} (tables config) does not exist")
+    mspec = importlib.util.spec_from_file_location(f"_fsg_tables_{abs(hash(path))}", path)
+    module = importlib.util.module_from_spec(mspec)
+    mspec.loader.exec_module(module)
+    config = module.get_config(arg or None)
+    for item in overrides:
+        if not item.startswith("--config.") or "=" not in item:
+            raise ValueError(f"override {item!r} must look like --config.key=value")
+        key, _, value = item[len("--config."):].partition("=")
+        apply_override(config, key, parse_value(value))
+    return config
+
+
+def run(args) -> int:
+    config = load_table_config(args.config, getattr(args, "overrides", []))
+    r = run_tables(config, args.out, progress=not args.no_progress,
+                   log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(r["paths"]["markdown"].read_text())
+    return 0

@@ -1,0 +1,51 @@
+"""Table II and the few-shot table: which work dirs make each row (`fsg-jax tables`).
+
+    fsg-jax tables --config experiments/table2.py --out results/table2 --config.data_path=/data/graspnet_offline
+    fsg-jax tables --config experiments/table2.py:quick --out runs/tables_quick
+    fsg-jax tables --config experiments/table2.py:quick,runs=demo_out/runs --out demo_out/tables \
+        --config.data_path=demo_out/dataset
+
+Rows (kind -> `fsg_jax.eval.evaluate.make_runner`): modules are taken from the listed work dirs in order,
+later ones overriding earlier ones. FSG-Net = the Quality stage's work dir (it holds the frozen FSS and
+Backbone it was trained with, plus Quality) + the Angle and Width stages. The baselines use the same FSS
+(from the Quality stage's fss work dir) so that only the grasp part differs.
+
+`runs=DIR` puts every work dir under DIR (default 'runs'); the quick variant's work dirs end in `_quick`,
+as `make quick-train` writes them.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import ml_collections
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import parse_arg  # noqa: E402
+
+
+def get_config(arg=None):
+    variant, kv = parse_arg(arg)
+    quick = variant == "quick"
+    runs = kv.get("runs", "runs")
+    sfx = "_quick" if quick else ""
+    w = lambda name: os.path.join(runs, name + sfx)  # noqa: E731
+    c = ml_collections.ConfigDict(type_safe=False)
+    c.data_path = "synthetic_out" if quick else "graspnet_offline"
+    c.splits = ["test_similar", "test_novel"]
+    c.eval = dict(episodes=96 if quick else 1000, fss_episodes=48 if quick else 1000, seed=1234,
+                  batch_size=4, image_size=None, crop_size=None, min_support_frames=None)
+    c.rows = dict(
+        ggcnn_fss=dict(kind="ggcnn_fss", workdirs=[w("fss_fold3"), w("ggcnn")]),
+        grconvnet_fss=dict(kind="grconvnet_fss", workdirs=[w("fss_fold3"), w("grconvnet")]),
+        backbone_fss=dict(kind="backbone_fss", workdirs=[w("quality"), w("angle"), w("width")]),
+        fsgnet=dict(kind="fsgnet", workdirs=[w("quality"), w("angle"), w("width")]),
+    )
+    # FSS table: module -> {fold: work dir of that fold's fss stage}; evaluated on test_seen, fold's classes.
+    c.fss = dict(asgnet={str(f): w(f"fss_fold{f}") for f in range(4)},
+                 pfenet={str(f): w(f"fss_pfenet_fold{f}") for f in range(4)},
+                 scl_pfenet={str(f): w(f"fss_scl_fold{f}") for f in range(4)})
+    c.fss_split = "test_seen"
+    c.pictures = 6
+    return c

@@ -1,0 +1,156 @@
+"""`fsg-jax predict` end to end on a synthetic (toy) frame with a tiny random-init FSG-Net, and its errors."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from fsg_jax.cli import main
+
+SIZE = 17  # model view
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    """A work dir (trainer layout) holding random fss / backbone / angle / width / quality of the tiny config."""
+    import importlib.util
+
+    from fsg_jax.train import checkpoint as ckpt
+    from fsg_jax.train.trainer import build_models, init_variables
+    from fsg_jax.train.stages import get_stage
+
+    spec = importlib.util.spec_from_file_location("tiny_exp", os.path.join(os.path.dirname(__file__), "train",
+                                                                              "tiny_experiment.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    config = mod.get_config("joint")
+    config.data.image_size = SIZE
+    models = build_models(config, get_stage("joint"))
+    variables = init_variables(models, config)
+    w = tmp_path_factory.mktemp("fsgnet")
+    m = ckpt.manager(str(w / "best"), 1, items=("params", "meta"))
+    ckpt.save(m, 1, variables, {"step": 1, "stage": "joint", "model": json.loads(config.model.to_json_best_effort())})
+    m.close()
+    (w / "config.json").write_text(config.to_json_best_effort())
+    return str(w)
+
+
+def write_frame(d, rng, name="q", classes=(0, 1, 2)):
+    from fsg_jax.data.episodes import toy_example
+
+    ex = toy_example(rng, (48, 64), list(classes))
+    os.makedirs(d, exist_ok=True)
+    cv2.imwrite(os.path.join(d, f"{name}_rgb.png"), cv2.cvtColor(ex["rgb"], cv2.COLOR_RGB2BGR))
+    cv2.imwrite(os.path.join(d, f"{name}_depth.png"), ex["depth"])
+    return ex
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("inputs")
+    rng = np.random.default_rng(0)
+    q = write_frame(str(root), rng)
+    sup = root / "support"
+    sup.mkdir()
+    for k in range(5):
+        ex = write_frame(str(root / "tmp"), rng, f"s{k}", classes=(1, 3))
+        cv2.imwrite(str(sup / f"s{k}.png"), cv2.cvtColor(ex["rgb"], cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(sup / f"s{k}_mask.png"), ((ex["label"] == 2) * 255).astype(np.uint8))
+    k = np.array([[80.0, 0, 31.5], [0, 80.0, 23.5], [0, 0, 1]])
+    np.save(root / "K.npy", k)
+    return {"root": root, "rgb": str(root / "q_rgb.png"), "depth": str(root / "q_depth.png"), "support": str(sup),
+            "camk": str(root / "K.npy"), "K": k, "query": q}
+
+
+def test_predict_end_to_end(workdir, inputs, tmp_path, capsys):
+    out = tmp_path / "g.json"
+    overlay = tmp_path / "overlay.png"
+    rc = main(["predict", "--rgb", inputs["rgb"], "--depth", inputs["depth"], "--support", inputs["support"],
+               "--checkpoint", workdir, "--camk", inputs["camk"], "--overlay", str(overlay), "--json", str(out)])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    g, k = r["grasp"], inputs["K"]
+    assert r["supports"] == 5 and r["camk_source"] == inputs["camk"]
+    # the grasp pixel is a pixel of the model view mapped back: crop 48 of 64 wide (left 8), scale 48/17
+    s = 48 / SIZE
+    u, v = (g["x"] - 8 + 0.5) / s - 0.5, (g["y"] + 0.5) / s - 0.5
+    assert abs(u - round(u)) < 1e-9 and abs(v - round(v)) < 1e-9 and 0 <= round(u) < SIZE and 0 <= round(v) < SIZE
+    z = inputs["query"]["depth"][int(round(g["y"])), int(round(g["x"]))] / 1000.0
+    assert g["depth_m"] == pytest.approx(z)
+    assert g["width_px"] == pytest.approx(g["width_mm"] / 1000 * k[0, 0] / z)
+    assert g["jaw_px"] == pytest.approx(0.02 * k[0, 0] / z)
+    assert g["theta_deg"] == pytest.approx(np.rad2deg(g["theta_rad"]))
+    assert (g["width_mm"] - 5) % 10 == pytest.approx(0)  # a width bin centre
+    p = r["pose_camera"]
+    assert p["position_m"] == pytest.approx([(g["x"] - 31.5) * z / 80, (g["y"] - 23.5) * z / 80, z])
+    rot = np.array(p["rotation"])
+    assert np.allclose(rot.T @ rot, np.eye(3), atol=1e-9) and np.linalg.det(rot) == pytest.approx(1.0)
+    assert np.allclose(rot[:, 0], [np.cos(g["theta_rad"]), -np.sin(g["theta_rad"]), 0])
+    img = cv2.imread(str(overlay))
+    assert img.shape == (48, 64, 3) and (img[..., 2] > 200).sum() > 5  # red rect drawn
+
+
+def test_predict_batch_matches_single(workdir, inputs, tmp_path):
+    qr, qd = tmp_path / "rgb", tmp_path / "depth"
+    qr.mkdir(), qd.mkdir()
+    for name in ("a", "b"):
+        cv2.imwrite(str(qr / f"{name}.png"), cv2.imread(inputs["rgb"]))
+        cv2.imwrite(str(qd / f"{name}.png"), cv2.imread(inputs["depth"], cv2.IMREAD_UNCHANGED))
+    out = tmp_path / "batch.json"
+    assert main(["predict", "--rgb", str(qr), "--depth", str(qd), "--support", inputs["support"], "--checkpoint",
+                 workdir, "--camk", inputs["camk"], "--overlay", str(tmp_path / "ov"), "--json", str(out)]) == 0
+    rs = json.loads(out.read_text())
+    assert [os.path.basename(r["query"]["rgb"]) for r in rs] == ["a.png", "b.png"]
+    assert rs[0]["grasp"] == rs[1]["grasp"]
+    assert sorted(os.listdir(tmp_path / "ov")) == ["a_grasp.png", "b_grasp.png"]
+
+
+def _err(capsys, argv):
+    rc = main(argv)
+    return rc, capsys.readouterr().err
+
+
+def test_predict_bad_inputs(workdir, inputs, tmp_path, capsys):
+    base = ["predict", "--checkpoint", workdir, "--support", inputs["support"]]
+    # depth all zero
+    zero = tmp_path / "zero.png"
+    cv2.imwrite(str(zero), np.zeros((48, 64), np.uint16))
+    rc, err = _err(capsys, base + ["--rgb", inputs["rgb"], "--depth", str(zero)])
+    assert rc == 2 and str(zero) in err and "all zero" in err
+    # mismatched sizes
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.full((40, 64), 500, np.uint16))
+    rc, err = _err(capsys, base + ["--rgb", inputs["rgb"], "--depth", str(small)])
+    assert rc == 2 and str(small) in err and "64x40" in err and "64x48" in err
+    # a support mask with no foreground
+    sup = tmp_path / "sup"
+    sup.mkdir()
+    for k in range(5):
+        cv2.imwrite(str(sup / f"s{k}.png"), cv2.imread(os.path.join(inputs["support"], f"s{k}.png")))
+        m = cv2.imread(os.path.join(inputs["support"], f"s{k}_mask.png"), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(sup / f"s{k}_mask.png"), m * 0 if k == 3 else m)
+    rc, err = _err(capsys, ["predict", "--checkpoint", workdir, "--support", str(sup), "--rgb", inputs["rgb"],
+                            "--depth", inputs["depth"]])
+    assert rc == 2 and str(sup / "s3_mask.png") in err and "no foreground" in err
+    # a support image without its mask
+    os.remove(sup / "s2_mask.png")
+    rc, err = _err(capsys, ["predict", "--checkpoint", workdir, "--support", str(sup), "--rgb", inputs["rgb"],
+                            "--depth", inputs["depth"]])
+    assert rc == 2 and str(sup / "s2_mask.png") in err
+    # a checkpoint dir that is not a work dir
+    rc, err = _err(capsys, ["predict", "--checkpoint", str(tmp_path / "nope"), "--support", inputs["support"],
+                            "--rgb", inputs["rgb"], "--depth", inputs["depth"]])
+    assert rc == 2 and "nope" in err
+
+
+def test_predict_cli_imports_no_jax():
+    import subprocess
+    import sys
+
+    code = "import sys, fsg_jax.predict_cli, fsg_jax.eval.run_tables, fsg_jax.eval.baselines; print('jax' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
