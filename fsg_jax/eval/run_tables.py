@@ -45,12 +45,12 @@ def _spec(config, split, meta, classes=None):
                     classes=classes, min_support_frames=e.get("min_support_frames"))
 
 
-def run_tables(config, out: str, progress: bool = True, log=print) -> dict:
+def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> dict:
     from fsg_jax.data.dataset import OfflineDataset
     from fsg_jax.eval import evaluate as ev
     from fsg_jax.eval.tables import write_tables
 
-    ds = OfflineDataset(config.data_path)
+    ds = OfflineDataset(config.data_path) if ds is None else ds
     ep_dir = os.path.join(out, "episodes")
     results = {"meta": {"dataset": config.data_path, "episodes_per_split": int(config.eval.episodes),
                         "seed": int(config.eval.seed)}, "table2": {}, "fss": {}}

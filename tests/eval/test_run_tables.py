@@ -1,0 +1,98 @@
+"""Table writer on a tiny run: stub rows with known outcomes -> Table II cells; `run_tables` plumbing."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_evaluate import OTHER_C, SPEC, TARGET_C, StubRunner, frame  # noqa: E402
+
+from fsg_jax.data.episodes import InMemoryDataset  # noqa: E402
+from fsg_jax.eval import evaluate as ev  # noqa: E402
+from fsg_jax.eval.tables import write_tables  # noqa: E402
+
+
+def test_tables_from_a_tiny_run(tmp_path):
+    ds = InMemoryDataset({"test_similar": [frame(i) for i in range(3)], "test_novel": [frame(i) for i in range(3)]},
+                         min_class_pixels=100)
+    stubs = {"fsgnet": StubRunner(*TARGET_C, 0.0, 30.0),  # perfect
+             "ggcnn_fss": StubRunner(*OTHER_C, 0.0, 30.0),  # wrong object, good grasp
+             "backbone_fss": StubRunner(*TARGET_C, np.deg2rad(40), 30.0)}  # 40 deg off
+    results = {"table2": {}, "fss": {}}
+    for row, runner in stubs.items():
+        for split in ("test_similar", "test_novel"):
+            spec = ev.EvalSpec(**{**SPEC.__dict__, "split": split})
+            results["table2"].setdefault(row, {})[split] = ev.evaluate(ds, runner, spec, progress=False)["accuracy"]
+    paths = write_tables(results, tmp_path, plot=False)
+    rows = {(r["split"], r["model"], r["metric"]): r for r in csv.DictReader(open(paths["table2_csv"]))}
+    expect = {"fsgnet": (100, 100, 100), "ggcnn_fss": (0, 0, 100), "backbone_fss": (0, 0, 0)}
+    for model, accs in expect.items():
+        for metric, acc in zip(("A_Sem", "A_SemGR", "A_AgnGR"), accs):
+            for split in ("test_similar", "test_novel"):
+                r = rows[(split, model, metric)]
+                assert float(r["accuracy_pct"]) == acc and int(r["n"]) == 3
+    assert rows[("test_similar", "fsgnet", "A_SemGR")]["paper_pct"] == "43.51"
+    assert rows[("test_novel", "grconvnet_fss", "A_Sem")]["accuracy_pct"] == ""  # not run: empty
+    md = paths["markdown"].read_text()
+    assert "| FSG-Net | 3 | 100.0 [43.9, 100.0] | 51.54" in md  # Wilson interval of 3/3
+    assert "| GR-ConvNet + FSS | — |" in md
+
+
+def test_run_tables_plumbing(tmp_path):
+    """run_tables over a tiny FSG-Net work dir: rows run, a missing row is '—', a second run resumes."""
+    import ml_collections
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+    from test_predict_cli import SIZE  # noqa: F401
+    import test_predict_cli
+
+    from fsg_jax.data.episodes import toy_dataset
+    from fsg_jax.eval.run_tables import run_tables
+
+    workdir = test_predict_cli.workdir.__wrapped__(_Factory(tmp_path))
+    ds = toy_dataset(seed=1, frames={"test_similar": 6, "test_novel": 6, "test_seen": 6}, min_class_pixels=64)
+    for exs in ds._splits.values():
+        for ex in exs:
+            ex["camK"] = np.array([[80.0, 0, 31.5], [0, 80.0, 23.5], [0, 0, 1]])
+    c = ml_collections.ConfigDict(type_safe=False)
+    c.data_path = "unused"
+    c.splits = ["test_similar", "test_novel"]
+    c.eval = dict(episodes=3, fss_episodes=2, seed=3, batch_size=2, image_size=None, crop_size=None,
+                  min_support_frames=1)
+    c.rows = dict(fsgnet=dict(kind="fsgnet", workdirs=[workdir]),
+                  backbone_fss=dict(kind="backbone_fss", workdirs=[workdir]),
+                  ggcnn_fss=dict(kind="ggcnn_fss", workdirs=[str(tmp_path / "missing")]))
+    c.fss = {}
+    c.fss_split = "test_seen"
+    c.pictures = 1
+    logs = []
+    r = run_tables(c, str(tmp_path / "out"), progress=False, log=logs.append, ds=ds)
+    assert set(r["results"]["table2"]) == {"fsgnet", "backbone_fss"}
+    assert any("ggcnn_fss: skipped" in m for m in logs)
+    for row in ("fsgnet", "backbone_fss"):
+        for split in c.splits:
+            recs = [json.loads(x) for x in open(tmp_path / "out" / "episodes" / f"{row}__{split}.jsonl")]
+            cell = r["results"]["table2"][row][split]["A_AgnGR"]
+            assert cell["n"] == 3 == len(recs) and cell["correct"] == sum(x["agn_gr"] for x in recs)
+    assert sorted(os.listdir(tmp_path / "out" / "pictures")) == ["test_novel_episode000.png",
+                                                                 "test_similar_episode000.png"]
+    before = (tmp_path / "out" / "episodes" / "fsgnet__test_similar.jsonl").read_text()
+    run_tables(c, str(tmp_path / "out"), progress=False, log=logs.append, ds=ds)
+    assert (tmp_path / "out" / "episodes" / "fsgnet__test_similar.jsonl").read_text() == before
+    assert (tmp_path / "out" / "tables.md").exists() and (tmp_path / "out" / "table2.png").exists()
+
+
+class _Factory:
+    def __init__(self, root):
+        self.root = root
+
+    def mktemp(self, name):
+        p = self.root / name
+        p.mkdir()
+        return p
