@@ -48,4 +48,5 @@ def get_config(arg=None):
                  scl_pfenet={str(f): w(f"fss_scl_fold{f}") for f in range(4)})
     c.fss_split = "test_seen"
     c.pictures = 6
+    c.oracle = True  # also score the GT maps through the same path (meta: oracle_* upper bounds)
     return c

@@ -1,32 +1,129 @@
-"""`make demo`: the synthetic end-to-end demo.
+"""`make demo`: the synthetic end-to-end demo — data, every training stage and baseline, Table II.
 
-Today it runs the data pipeline end to end: generate a small synthetic GraspNet-format dataset (pybullet
-clutter, 20 scenes x 8 frames), convert it to the offline array_record dataset and inspect it (summary +
-a picture). Training and evaluation stages join as they land.
+    python -m fsg_jax.demo --out demo_out [--skip-train] [--episodes 96] [--fss-folds 3]
 
-    python -m fsg_jax.demo --out demo_out
+Phases (each resumable: rerunning the command skips finished phases and resumes an interrupted stage
+from its checkpoint or an interrupted evaluation from its episode files):
+
+1. data: a small synthetic GraspNet-format dataset (pybullet clutter, 14 scenes x 6 views at 320 x 180,
+   4 objects per scene, 32 classes: train 0-7, test_seen 100-101, test_similar 130-131, test_novel
+   160-161; the similar / novel splits hold 4 classes each) and its conversion to the offline dataset;
+2. train, with the `:quick` configs: backbone, angle, width, the few-shot module (fold 3, plus the folds of
+   ``--fss-folds``), quality, and the GG-CNN / GR-ConvNet baselines; the few-shot folds are the seen classes of
+   test_seen split into four (the quick configs' default folds assume `fsg-jax synth --classes 12`);
+3. evaluate test_similar and test_novel (``--episodes`` per split) for the four Table II rows, write the
+   tables (Markdown / CSV / JSON / bar chart) and Fig. 3-style pictures, export the full FSG-Net to
+   ``OUT/runs/fsgnet`` (for `fsg-jax predict`) and print Table II with the checks of the issue (FSG-Net's
+   A_SemGR above every baseline; A_Sem above the random-object reference).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
 
+DEMO_SCENES = [0, 1, 2, 3, 4, 5, 6, 7, 100, 101, 130, 131, 160, 161]
+DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 180))
+STAGES = ("backbone", "angle", "width", "fss_fold3", "quality")
+BASELINES = ("ggcnn", "grconvnet")
 
-def _step(name: str):
+
+def _phase(name: str):
     print(f"\n== {name} ==", flush=True)
     return time.perf_counter()
 
 
-def generate(root: str, seed: int, workers: int) -> str:
-    """The synthetic GraspNet-format dataset (20 scenes x 8 frames; kept if already complete)."""
+def generate(root: str, seed: int, workers: int) -> None:
     from fsg_jax.data import synthetic
 
-    if not os.path.isfile(os.path.join(root, "synthetic.json")):
-        synthetic.generate(root, synthetic.default_scene_ids(20), seed=seed, workers=workers, force=True)
-    return "synthetic"
+    if os.path.isfile(os.path.join(root, "synthetic.json")):
+        print(f"kept {root}")
+        return
+    synthetic.generate(root, DEMO_SCENES, seed=seed, workers=workers, force=True, frames=DEMO_SYNTH["frames"],
+                       objects=DEMO_SYNTH["objects"], num_classes=DEMO_SYNTH["classes"],
+                       points=DEMO_SYNTH["points"], resolution=DEMO_SYNTH["resolution"])
+
+
+def demo_folds(data: str, shots: int = 5) -> list[list[int]]:
+    """Four few-shot folds from the seen classes that test_seen can validate (>= shots + 1 frames)."""
+    from fsg_jax.data.dataset import OfflineDataset
+
+    ds = OfflineDataset(data)
+    cf = ds.class_frames("test_seen")
+    classes = sorted(c for c, f in cf.items() if len(f) >= shots + 1)
+    extra = sorted(c for c in cf if c not in classes)
+    classes = classes + extra  # classes without enough frames still count as fold members (trained on)
+    if len(classes) < 4:
+        raise ValueError(f"test_seen of {data} indexes classes {sorted(cf)}: too few for four folds")
+    return [classes[i::4] for i in range(4)]
+
+
+def stage_config(name: str, data: str, runs: str, folds):
+    from fsg_jax.train.config import load_config
+
+    cfg = load_config(f"experiments/{name}.py:quick" if os.path.isfile(f"experiments/{name}.py")
+                      else os.path.join(os.path.dirname(__file__), "..", "experiments", f"{name}.py") + ":quick")
+    cfg.data.path = data
+    cfg.data.folds = [list(f) for f in folds]
+    for module in list((cfg.get("init") or {}).keys()):
+        src = {"backbone": "backbone", "fss": "fss_fold3"}.get(module, module)
+        cfg.init[module] = os.path.join(runs, src)
+    return cfg
+
+
+def _done(workdir: str) -> bool:
+    return os.path.isfile(os.path.join(workdir, "DONE"))
+
+
+def train_all(data: str, runs: str, folds, fss_folds=(3,), progress: bool = True) -> dict:
+    from fsg_jax.eval.baselines import train_baseline
+    from fsg_jax.train.trainer import train
+
+    times = {}
+    names = list(STAGES[:3]) + [f"fss_fold{f}" for f in sorted(set(fss_folds) | {3})] + ["quality"] + list(BASELINES)
+    for i, name in enumerate(names):
+        wd = os.path.join(runs, name)
+        if _done(wd):
+            print(f"[{i + 1}/{len(names)}] {name}: done (kept {wd})")
+            continue
+        print(f"[{i + 1}/{len(names)}] {name} -> {wd}", flush=True)
+        t = time.perf_counter()
+        cfg = stage_config(name, data, runs, folds)
+        out = (train_baseline if name in BASELINES else train)(cfg, wd, progress=progress)
+        times[name] = time.perf_counter() - t
+        last = ", ".join(f"{k} {v:.3g}" for k, v in out["last_metrics"].items() if k in ("loss", "acc", "iou"))
+        val = out.get("val") or {}
+        print(f"    {name}: {out['step']} steps in {times[name]:.0f} s; train {last}"
+              + (f"; val loss {val.get('loss', float('nan')):.3g}" + (f", IoU {val['iou']:.3f}" if "iou" in val else "")
+                 if val else ""), flush=True)
+        with open(os.path.join(wd, "DONE"), "w") as f:
+            json.dump({"seconds": times[name], "step": out["step"]}, f)
+    return times
+
+
+def checks(results: dict) -> list[str]:
+    """The issue's two demo checks, as printed lines."""
+    t2, meta = results["table2"], results["meta"]
+    lines = []
+    for split in ("test_similar", "test_novel"):
+        if "fsgnet" not in t2:
+            lines.append(f"{split}: FSG-Net row missing")
+            continue
+        ours = t2["fsgnet"][split]
+        best_base = max((t2[r][split]["A_SemGR"]["accuracy"], r) for r in t2 if r != "fsgnet") if len(t2) > 1 else None
+        if best_base is not None:
+            ok = ours["A_SemGR"]["accuracy"] > best_base[0]
+            lines.append(f"{split}: FSG-Net A_SemGR {100 * ours['A_SemGR']['accuracy']:.1f} % vs best baseline "
+                         f"{best_base[1]} {100 * best_base[0]:.1f} % -> {'PASS' if ok else 'FAIL'}")
+        rnd = meta.get(f"random_object_A_Sem_{split}_pct")
+        lo = 100 * ours["A_Sem"]["ci_low"]
+        ok = rnd is not None and lo > rnd
+        lines.append(f"{split}: FSG-Net A_Sem {100 * ours['A_Sem']['accuracy']:.1f} % (95 % CI low {lo:.1f}) vs "
+                     f"random object {rnd} % -> {'PASS' if ok else 'FAIL'}")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,24 +131,56 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="demo_out")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--episodes", type=int, default=96, help="evaluation episodes per split and row")
+    ap.add_argument("--fss-folds", default="3", help="few-shot folds to train (3 is needed; '0,1,2,3' fills the FSS table)")
+    ap.add_argument("--skip-train", action="store_true", help="only data + evaluation of existing work dirs")
+    ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    root, data = os.path.join(args.out, "graspnet"), os.path.join(args.out, "dataset")
-    t = _step("1. GraspNet-format data")
-    kind = generate(root, args.seed, args.workers)
-    print(f"{kind} dataset at {root} ({time.perf_counter() - t:.1f} s)")
+    t_all = time.perf_counter()
+    root, data, runs = (os.path.join(args.out, x) for x in ("graspnet", "dataset", "runs"))
+    progress = not args.no_progress
 
-    t = _step("2. convert: 6-DoF labels -> rects and owner/angle/width maps")
+    t = _phase("1/3 data: synthetic GraspNet-format scenes -> offline dataset")
+    generate(root, args.seed, args.workers)
     from fsg_jax.data.convert import ConvertParams, convert
+    from fsg_jax.data.dataset import dataset_dir
 
-    path = convert(root, data, params=ConvertParams(), workers=args.workers)
-    print(f"offline dataset at {path} ({time.perf_counter() - t:.1f} s)")
+    try:
+        dataset_dir(data)
+        print(f"kept {data}")
+    except FileNotFoundError:
+        convert(root, data, params=ConvertParams(min_class_pixels=256), workers=args.workers, progress=progress)
+    folds = demo_folds(data)
+    print(f"data ready ({time.perf_counter() - t:.0f} s); few-shot folds {folds}")
 
-    _step("3. inspect")
-    from fsg_jax.cli import main as cli
+    t = _phase("2/3 train: every stage + baselines (:quick configs)")
+    if not args.skip_train:
+        train_all(data, runs, folds, [int(f) for f in args.fss_folds.split(",") if f.strip()], progress)
+    print(f"training done ({time.perf_counter() - t:.0f} s)")
 
-    rc = cli(["inspect", data, "--png", os.path.join(args.out, "inspect.png")])
-    print(f"\ndemo done: see {os.path.join(args.out, 'inspect.png')}")
-    return rc
+    t = _phase("3/3 evaluate: Table II rows on test_similar + test_novel, tables, pictures")
+    from fsg_jax.eval.evaluate import export_modules
+    from fsg_jax.eval.run_tables import load_table_config, run_tables
+
+    cfg = load_table_config(f"experiments/table2.py:quick,runs={runs}", [f"--config.data_path={data}"])
+    for row in cfg.rows.values():  # demo work dirs carry no _quick suffix
+        row.workdirs = [p[:-len("_quick")] if p.endswith("_quick") else p for p in row.workdirs]
+    for module, fd in cfg.fss.items():
+        cfg.fss[module] = {f: (p[:-len("_quick")] if p.endswith("_quick") else p) for f, p in fd.items()}
+    cfg.eval.episodes = args.episodes
+    tables_dir = os.path.join(args.out, "tables")
+    r = run_tables(cfg, tables_dir, progress=progress, log=lambda m: print(m, flush=True))
+    fsg = os.path.join(runs, "fsgnet")
+    if all(os.path.isdir(p) for p in cfg.rows.fsgnet.workdirs) and not os.path.isdir(os.path.join(fsg, "best")):
+        export_modules(fsg, list(cfg.rows.fsgnet.workdirs), ["fss", "backbone", "angle", "width", "quality"])
+    print(f"evaluation done ({time.perf_counter() - t:.0f} s)\n")
+    from fsg_jax.eval.tables import table2_markdown
+
+    print(table2_markdown(r["results"]))
+    print("\n".join(checks(r["results"])))
+    print(f"\ndemo done in {time.perf_counter() - t_all:.0f} s: tables in {tables_dir} (tables.md, table2.png), "
+          f"pictures in {os.path.join(tables_dir, 'pictures')}, FSG-Net for `fsg-jax predict` in {fsg}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -104,7 +104,8 @@ def train_baseline(config, workdir: str, progress: bool = True, stop_after: int 
         per = {}
         for k in out:
             d = out[k] - tgt[k]
-            per[k] = jnp.mean(optax.huber_loss(out[k], tgt[k], 1.0)) if loss_kind == "smooth_l1" else jnp.mean(d * d)
+            ad = jnp.abs(d)  # smooth L1 (torch's, beta 1) or squared error
+            per[k] = jnp.mean(jnp.where(ad < 1.0, 0.5 * d * d, ad - 0.5)) if loss_kind == "smooth_l1" else jnp.mean(d * d)
         loss = sum(per.values())
         return loss, ({f"{k}_loss": v for k, v in per.items()}, upd)
 

@@ -181,6 +181,8 @@ def seg_from_records(records: Sequence[dict]) -> SegmentationIoU:
 # model runners: batch (numpy, model view) -> maps (numpy, B x H x W)
 
 _JIT_CACHE: dict = {}
+# A runner gets the stacked episode items (query_rgb, query_depth_mm, supports, support_masks, seeds, and the
+# sampler's targets fss_label / grasp / angle / width / quality, which only oracle runners may use) and returns
 Runner = Callable[[dict], dict]  # maps: 'score', 'angle_rad', 'width_mm' (+ 'fss_fg', 'fss_mask', 'quality')
 
 
@@ -326,8 +328,7 @@ def evaluate(ds, runner: Runner, spec: EvalSpec, out_dir: str | None = None, row
             idx = todo[start:start + spec.batch_size]
             items = [episode_item(sampler, i) for i in idx]
             pad = spec.batch_size - len(items)
-            batch = {k: np.stack([it[k] for it in items] + [items[-1][k]] * pad)
-                     for k in ("query_rgb", "query_depth_mm", "supports", "support_masks", "seeds")}
+            batch = {k: np.stack([it[k] for it in items] + [items[-1][k]] * pad) for k in items[0]}
             maps = runner(batch)
             for j, (i, it) in enumerate(zip(idx, items)):
                 m = {k: v[j] for k, v in maps.items()}
@@ -434,3 +435,17 @@ def export_modules(out: str, paths: Sequence[str], modules: Sequence[str] | None
     with open(os.path.join(out, "config.json"), "w") as fh:
         json.dump({"data": meta.get("data", {}), "model": meta.get("model", {}), "sources": list(paths)}, fh, indent=2)
     return out
+
+
+def oracle_runner(batch: dict) -> dict:
+    """The GT maps of the episode as predictions (a check of the evaluation path and an upper bound at the
+    model view's resolution): score = the target's Quality target, angle / width = centres of the GT bins,
+    few-shot mask = the GT target mask."""
+    from fsg_jax.data.augment import NUM_ANGLE_BINS
+
+    centres_a = -np.pi / 2 + (np.arange(NUM_ANGLE_BINS) + 0.5) * np.pi / NUM_ANGLE_BINS
+    centres_w = (np.arange(15) + 0.5) * 10.0
+    label = np.asarray(batch["fss_label"])
+    return {"score": np.asarray(batch["quality"], np.float32), "angle_rad": centres_a[np.asarray(batch["angle"])],
+            "width_mm": centres_w[np.clip(np.asarray(batch["width"]), 0, 14)], "fss_mask": label == 1,
+            "fss_fg": (label == 1).astype(np.float32)}

@@ -55,6 +55,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
     results = {"meta": {"dataset": config.data_path, "episodes_per_split": int(config.eval.episodes),
                         "seed": int(config.eval.seed)}, "table2": {}, "fss": {}}
     summaries = {}
+    summaries_meta: dict = {}
     picture_sink: dict = {}
     for row, rc in config.rows.items():
         missing = _exists(rc.workdirs)
@@ -66,6 +67,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
         runner = ev.make_runner(rc.kind, models, variables)
         for split in config.splits:
             spec = _spec(config, split, meta)
+            summaries_meta[split] = meta
             keep = range(int(config.get("pictures", 0))) if rc.kind == "fsgnet" else ()
             sink = picture_sink.setdefault(split, {}) if keep else None
             s = ev.evaluate(ds, runner, spec, out_dir=ep_dir, row=row, progress=progress, keep_maps=keep,
@@ -83,6 +85,15 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
 
             for split, sink in picture_sink.items():
                 draw_episodes(ds, sink, _spec(config, split, meta), os.path.join(out, "pictures"), split)
+    if config.get("oracle", False) and results["table2"]:  # GT maps through the same path: an upper bound
+        any_meta = {"data": {}}
+        for split in config.splits:
+            spec = _spec(config, split, summaries_meta.get(split, any_meta))
+            s = ev.evaluate(ds, ev.oracle_runner, spec, out_dir=ep_dir, row="oracle", progress=progress)
+            for m in ("A_Sem", "A_SemGR", "A_AgnGR"):
+                results["meta"][f"oracle_{m}_{split}_pct"] = round(100 * s["accuracy"][m]["accuracy"], 1)
+            log(f"[tables] oracle (GT maps) {split}: " + ", ".join(
+                f"{m} {100 * s['accuracy'][m]['accuracy']:.1f}" for m in ("A_Sem", "A_SemGR", "A_AgnGR")))
     for module, folds in (config.get("fss") or {}).items():
         entry = {"fold_miou": {}, "fold_fb_iou": {}, "n_episodes": {}, "fold_class_iou": {}}
         for fold, wd in folds.items():
