@@ -96,3 +96,20 @@ class _Factory:
         p = self.root / name
         p.mkdir()
         return p
+
+
+def test_demo_checks():
+    from fsg_jax.demo import checks
+    from fsg_jax.eval.metrics import accuracy_cell
+
+    def row(sem, semgr, n=100):
+        return {"A_Sem": accuracy_cell(sem, n), "A_SemGR": accuracy_cell(semgr, n), "A_AgnGR": accuracy_cell(90, n)}
+
+    results = {"meta": {"random_object_A_Sem_test_similar_pct": 25.0, "random_object_A_Sem_test_novel_pct": 25.0},
+               "table2": {"fsgnet": {"test_similar": row(60, 40), "test_novel": row(30, 20)},
+                          "ggcnn_fss": {"test_similar": row(40, 30), "test_novel": row(40, 25)}}}
+    lines = checks(results)
+    assert lines[0].endswith("PASS") and "ggcnn_fss 30.0 %" in lines[0]
+    assert lines[1].endswith("PASS")  # 60/100: CI low 50.2 > 25
+    assert lines[2].endswith("FAIL")  # 20 < 25
+    assert lines[3].endswith("FAIL")  # 30/100: CI low 21.9 < 25
