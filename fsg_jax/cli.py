@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tables": ("fsg_jax.eval.run_tables", "evaluate every Table II row (or load its episodes) and write Table II + the few-shot table"),
     "predict": ("fsg_jax.predict_cli", "predict one semantic grasp per query image from 5 support image+mask pairs (JSON; optional overlay)"),
     "plot": ("fsg_jax.train.plot", "draw a work dir's training curves (metrics.jsonl) to a PNG"),
+    "sim-trials": ("fsg_jax.sim.trials", "simulated robot trials (paper §VI-C): grasp novel objects with a parallel-jaw gripper in pybullet"),
 }
 
 
