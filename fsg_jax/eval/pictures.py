@@ -38,12 +38,16 @@ def draw_episode(path: str, example: Mapping, item: Mapping, maps: Mapping, reco
     masks = np.asarray(item["support_masks"])
     k = supports.shape[0]
     panels_bottom = ["fss fg", "fss bg", "fss mask", "Q / score", "GT target"]
-    ncols = max(1 + k, len(panels_bottom))
+    ncols = max(2 + k, len(panels_bottom))
     fig, axes = plt.subplots(2, ncols, figsize=(2.3 * ncols, 4.9), squeeze=False)
     for ax in axes.ravel():
         ax.axis("off")
     target = int(item["target_id"])
-    ax = axes[0, 0]
+    gs = axes[0, 0].get_gridspec()
+    axes[0, 0].remove()
+    axes[0, 1].remove()
+    ax = fig.add_subplot(gs[0, 0:2])  # the query spans two columns (frames are wider than tall)
+    ax.axis("off")
     ax.imshow(example["rgb"])
     rects = np.asarray(example["rects"])
     if rects.size:
@@ -64,7 +68,7 @@ def draw_episode(path: str, example: Mapping, item: Mapping, maps: Mapping, reco
     ax.set_xlim(-0.5, w - 0.5)
     ax.set_ylim(h - 0.5, -0.5)
     for j in range(k):
-        a = axes[0, 1 + j]
+        a = axes[0, 2 + j]
         a.imshow(supports[j].astype(np.uint8))
         a.contour(masks[j], levels=[0.5], colors="yellow", linewidths=1.0)
         a.set_title(f"support {j + 1}", fontsize=8)
