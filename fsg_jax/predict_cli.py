@@ -204,13 +204,13 @@ class GraspPredictor:
         return np.stack([place_seed_points(m, grid, self.max_sp) for m in masks]).astype(np.int32)
 
     def predict(self, rgb, depth, supports, masks, camk) -> tuple[dict, dict]:
-        from fsg_jax.eval.evaluate import decode_grasp
+        from fsg_jax.eval.evaluate import decode_grasp, upstream_border_px
 
         vr, vd, geom = self.view(rgb, depth)
         batch = {"query_rgb": vr[None], "query_depth_mm": vd[None], "supports": supports[None],
                  "support_masks": masks[None], "seeds": self.seeds(masks)[None]}
         maps = {k: v[0] for k, v in self.runner(batch).items()}
-        return decode_grasp(maps, geom, depth, camk, vd), maps
+        return decode_grasp(maps, geom, depth, camk, vd, upstream_border_px(self.image_size)), maps
 
 
 def draw_overlay(path: str, rgb: np.ndarray, g: dict) -> None:

@@ -16,7 +16,8 @@ Model kinds (one predicted grasp per episode):
 
 "Restricted to the mask": pixels outside the mask get -inf. When the few-shot mask is empty the map is
 weighted by the few-shot foreground probability instead (so the argmax still prefers the likeliest target
-pixels rather than falling back to pixel 0). The argmax runs over pixels with depth > 0.
+pixels rather than falling back to pixel 0). The argmax runs over pixels with depth > 0 outside a border
+of the view (upstream's peak picking excludes 20 px of its 721 px view; scaled, at least 1 px).
 
 Scoring. The argmax pixel (u, v) of the model view is mapped back to the full frame (x = left + (u + 0.5) s
 - 0.5, s = crop / image_size), the grasp's depth is the frame's depth there (the model view's if 0), width
@@ -63,6 +64,20 @@ class EvalSpec:
     asgnet_seeds: bool = True
     classes: tuple[int, ...] | None = None  # target classes (None = every indexed class of the split)
     min_support_frames: int | None = None
+    border_px: int | None = None  # argmax excludes this many view pixels at each edge; None = upstream's rule
+
+    @property
+    def border(self) -> int:
+        return upstream_border_px(self.image_size) if self.border_px is None else int(self.border_px)
+
+
+UPSTREAM_PEAK_MIN_DISTANCE = 20  # px of upstream's 721-px view: peak_local_max(min_distance=20) excludes that border
+UPSTREAM_VIEW = 721
+
+
+def upstream_border_px(size: int) -> int:
+    """Upstream's excluded border (20 px of 721) scaled to a view of `size` px (1 px at least)."""
+    return max(1, int(round(UPSTREAM_PEAK_MIN_DISTANCE * size / UPSTREAM_VIEW)))
 
 
 def eval_sampler(ds, spec: EvalSpec):
@@ -126,9 +141,18 @@ def argmax_pixel(score: np.ndarray, valid: np.ndarray | None = None) -> tuple[in
 
 
 def decode_grasp(maps: Mapping[str, np.ndarray], geom: ViewGeometry, frame_depth_mm: np.ndarray,
-                 camk: np.ndarray, view_depth_mm: np.ndarray | None = None) -> dict:
-    """The episode's grasp in frame coordinates from model-view maps 'score', 'angle_rad', 'width_mm'."""
-    valid = None if view_depth_mm is None else np.asarray(view_depth_mm) > 0
+                 camk: np.ndarray, view_depth_mm: np.ndarray | None = None, border_px: int = 0) -> dict:
+    """The episode's grasp in frame coordinates from model-view maps 'score', 'angle_rad', 'width_mm'.
+
+    The argmax runs over pixels with depth > 0 at least `border_px` from every edge of the view (upstream's
+    `peak_local_max(min_distance=20)` excludes a 20 px border of its 721 px view; `upstream_border_px`).
+    """
+    shape = np.shape(maps["score"])
+    valid = np.ones(shape, bool) if view_depth_mm is None else np.asarray(view_depth_mm) > 0
+    if border_px > 0 and min(shape) > 2 * border_px:
+        inner = np.zeros(shape, bool)
+        inner[border_px:-border_px, border_px:-border_px] = True
+        valid = valid & inner
     u, v = argmax_pixel(maps["score"], valid)
     x, y = geom.to_frame(u, v)
     h, w = frame_depth_mm.shape
@@ -352,7 +376,7 @@ def evaluate(ds, runner: Runner, spec: EvalSpec, out_dir: str | None = None, row
 
 def episode_record(i: int, item: dict, maps: dict, ex: dict, spec: EvalSpec) -> dict:
     geom = ViewGeometry.of_frame(ex["depth"].shape, spec.image_size, spec.crop_size)
-    grasp = decode_grasp(maps, geom, ex["depth"], np.asarray(ex["camK"]), item["query_depth_mm"])
+    grasp = decode_grasp(maps, geom, ex["depth"], np.asarray(ex["camK"]), item["query_depth_mm"], spec.border)
     target = int(item["target_id"])
     rec = {"episode": int(i), "frame": int(item["frame"]), "scene_id": int(ex.get("scene_id", -1)),
            "ann_id": int(ex.get("ann_id", -1)), "target_id": target, "grasp": grasp,

@@ -144,3 +144,16 @@ def test_mask_score_restricts_and_falls_back():
     assert np.allclose(score[1], np.asarray(q[1] * fg[1]))
     assert ev.argmax_pixel(score[1]) == (1, 0)  # 5 * sigmoid(-1) beats 3 * sigmoid(-4) and 2 * sigmoid(-2)
     assert math.isclose(float(fg[1, 0, 1]), 1 / (1 + math.exp(1.0)), rel_tol=1e-6)
+
+
+def test_border_is_excluded_like_upstream_peak_picking():
+    assert ev.upstream_border_px(721) == 20 and ev.upstream_border_px(65) == 2 and ev.upstream_border_px(17) == 1
+    score = np.zeros((S, S), np.float32)
+    score[1, 30], score[S - 2, 5], score[10, 12] = 9.0, 8.0, 1.0  # the two border peaks are skipped
+    maps = {"score": score, "angle_rad": np.zeros((S, S)), "width_mm": np.full((S, S), 30.0)}
+    g = ev.decode_grasp(maps, ev.ViewGeometry.of_frame((S, S), S), np.full((S, S), 500.0), frame(0)["camK"],
+                        np.full((S, S), 500.0), border_px=2)
+    assert (g["u"], g["v"]) == (12, 10)
+    g0 = ev.decode_grasp(maps, ev.ViewGeometry.of_frame((S, S), S), np.full((S, S), 500.0), frame(0)["camK"],
+                         np.full((S, S), 500.0), border_px=0)
+    assert (g0["u"], g0["v"]) == (30, 1)
