@@ -135,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fss-folds", default="3", help="few-shot folds to train (3 is needed; '0,1,2,3' fills the FSS table)")
     ap.add_argument("--skip-train", action="store_true", help="only data + evaluation of existing work dirs")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--strict", action="store_true", help="exit 1 when a Table II check fails")
     args = ap.parse_args(argv)
     t_all = time.perf_counter()
     root, data, runs = (os.path.join(args.out, x) for x in ("graspnet", "dataset", "runs"))
@@ -177,10 +178,11 @@ def main(argv: list[str] | None = None) -> int:
     from fsg_jax.eval.tables import table2_markdown
 
     print(table2_markdown(r["results"]))
-    print("\n".join(checks(r["results"])))
+    lines = checks(r["results"])
+    print("\n".join(lines))
     print(f"\ndemo done in {time.perf_counter() - t_all:.0f} s: tables in {tables_dir} (tables.md, table2.png), "
           f"pictures in {os.path.join(tables_dir, 'pictures')}, FSG-Net for `fsg-jax predict` in {fsg}")
-    return 0
+    return 1 if args.strict and any(x.endswith("FAIL") for x in lines) else 0
 
 
 if __name__ == "__main__":
