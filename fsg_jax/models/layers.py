@@ -18,24 +18,34 @@ import numpy as np
 def bilinear_matrix(in_size: int, out_size: int, align_corners: bool) -> np.ndarray:
     """(out_size, in_size) float32 matrix of 1-D linear interpolation weights, PyTorch semantics.
 
-    align_corners=True:  src = i * (in - 1) / (out - 1)   (src = 0 when out == 1)
-    align_corners=False: src = (i + 0.5) * in / out - 0.5, clamped at 0 (PyTorch clamps negatives)
+    Reproduces ATen's float32 arithmetic (`area_pixel_compute_scale`, `area_pixel_compute_source_index`,
+    `guard_index_and_lambda` in UpSample.h), so the weights equal torch's bit for bit:
+      align_corners=True:  scale = float32(in - 1) / float32(out - 1) (0 when out == 1), src = scale * i
+      align_corners=False: scale = float32(in) / float32(out), src = max(fma(scale, i + 0.5, -0.5), 0)
+      i0 = min(floor(src), in - 1), i1 = min(i0 + 1, in - 1), lambda = clip(src - i0, 0, 1),
+      weights (1 - lambda, lambda), every operation rounded to float32.
     """
     if in_size < 1 or out_size < 1:
         raise ValueError(f"resize sizes must be >= 1, got in={in_size}, out={out_size}")
-    i = np.arange(out_size, dtype=np.float64)
+    f32 = np.float32
+    i = np.arange(out_size).astype(f32)
     if align_corners:
-        scale = (in_size - 1) / (out_size - 1) if out_size > 1 else 0.0
-        src = i * scale
+        scale = f32(in_size - 1) / f32(out_size - 1) if out_size > 1 else f32(0.0)
+        src = f32(scale) * i
     else:
-        src = np.maximum((i + 0.5) * (in_size / out_size) - 0.5, 0.0)
+        scale = f32(in_size) / f32(out_size)
+        # ATen's `scale * (i + 0.5) - 0.5` is contracted to one fused multiply-add in torch's CPU build
+        # (measured: rounding the product first differs by up to 1.5e-5 at 512 -> 721). The float64
+        # product of two float32 values is exact, so this rounds once, like the FMA.
+        src = np.maximum((np.float64(scale) * (i + f32(0.5)).astype(np.float64) - 0.5).astype(f32), f32(0.0))
+    src = src.astype(f32)
     i0 = np.minimum(np.floor(src).astype(np.int64), in_size - 1)
     i1 = np.minimum(i0 + 1, in_size - 1)
-    lam = src - i0
-    m = np.zeros((out_size, in_size), np.float64)
-    np.add.at(m, (np.arange(out_size), i0), 1.0 - lam)
+    lam = np.clip(src - i0.astype(f32), f32(0.0), f32(1.0)).astype(f32)
+    m = np.zeros((out_size, in_size), f32)
+    np.add.at(m, (np.arange(out_size), i0), (f32(1.0) - lam).astype(f32))
     np.add.at(m, (np.arange(out_size), i1), lam)
-    return m.astype(np.float32)
+    return m
 
 
 @functools.lru_cache(maxsize=None)
@@ -52,11 +62,15 @@ def adaptive_pool_matrix(in_size: int, out_size: int) -> np.ndarray:
 
 
 def _apply_separable(x: jnp.ndarray, mh: np.ndarray, mw: np.ndarray) -> jnp.ndarray:
-    """Apply (Ho,H) along axis 1 and (Wo,W) along axis 2 of an NHWC array, keeping its dtype."""
+    """Apply (Wo,W) along axis 2, then (Ho,H) along axis 1 of an NHWC array, keeping its dtype.
+
+    Width first, as ATen's separable CPU kernel nests it (h-weights outside, w-weights inside), so that
+    bilinear resizes round like torch's.
+    """
     mh = jnp.asarray(mh, x.dtype)
     mw = jnp.asarray(mw, x.dtype)
-    y = jnp.einsum("oh,bhwc->bowc", mh, x, precision="highest")
-    return jnp.einsum("pw,bowc->bopc", mw, y, precision="highest")
+    y = jnp.einsum("pw,bhwc->bhpc", mw, x, precision="highest")
+    return jnp.einsum("oh,bhpc->bopc", mh, y, precision="highest")
 
 
 def resize_bilinear(x: jnp.ndarray, size: tuple[int, int], align_corners: bool) -> jnp.ndarray:

@@ -37,31 +37,53 @@ def test_against_torch():
     for size in [(25, 21), (4, 3), (13, 11), (1, 1), (7, 30)]:
         for ac in (True, False):
             want = to_nhwc(F.interpolate(xt, size=size, mode="bilinear", align_corners=ac))
-            np.testing.assert_allclose(np.asarray(resize_bilinear(x, size, ac)), want, atol=2e-6, rtol=1e-5)
+            np.testing.assert_allclose(np.asarray(resize_bilinear(x, size, ac)), want, atol=5e-7, rtol=0)
         want = to_nhwc(F.interpolate(xt, size=size, mode="nearest"))
         np.testing.assert_array_equal(np.asarray(resize_nearest(x, size)), want)
     for size in [(1, 1), (6, 5), (4, 8), (13, 11), (2, 3)]:
         want = to_nhwc(torch.nn.AdaptiveAvgPool2d(size)(xt))
         np.testing.assert_allclose(np.asarray(adaptive_avg_pool(x, size)), want, atol=2e-6, rtol=1e-5)
-    # The FEM's bins at FSG-Net's 91 x 91 features. PyTorch computes source coordinates in float32
-    # (scale = float32((in - 1) / (out - 1)), src = float32(scale * i)); `bilinear_matrix` uses float64,
-    # so its weights differ from torch's by up to ~6e-6 here (measured), hence the looser tolerance.
+    # The FEM's bins at FSG-Net's 91 x 91 features.
     y = rng.normal(size=(1, 91, 91, 2)).astype(np.float32)
     yt = torch.from_numpy(y).permute(0, 3, 1, 2)
     for b in (45, 22, 11):
         np.testing.assert_allclose(np.asarray(adaptive_avg_pool(y, (b, b))),
                                    to_nhwc(torch.nn.AdaptiveAvgPool2d(b)(yt)), atol=2e-6)
-        np.testing.assert_allclose(np.asarray(resize_bilinear(y[..., :1], (b, b), True)),
-                                   to_nhwc(F.interpolate(yt[:, :1], size=(b, b), mode="bilinear", align_corners=True)),
-                                   atol=5e-5)
 
 
-def test_bilinear_weights_close_to_torch_float32_coordinates():
+def _torch_weights(torch, n_in, n_out, align_corners):
+    """torch's 1-D interpolation matrix: interpolate the identity (w * 1 + w' * 0 is exact)."""
+    eye = torch.eye(n_in).reshape(n_in, 1, n_in, 1).expand(n_in, 1, n_in, 2).contiguous()
+    got = torch.nn.functional.interpolate(eye, size=(n_out, 2), mode="bilinear", align_corners=align_corners)
+    return got[:, 0, :, 0].T.numpy()
+
+
+SIZES = [(91, 45), (721, 512), (512, 721), (45, 91), (91, 22), (60, 8), (721, 91), (13, 25), (2, 4), (5, 1)]
+
+
+@pytest.mark.parametrize("align_corners", [True, False])
+def test_bilinear_weights_equal_torch_float32_arithmetic(align_corners):
+    """The weights are torch's bit for bit (float32 source coordinates, FMA for align_corners=False)."""
     torch = pytest.importorskip("torch")
-    for n_in, n_out in [(91, 45), (91, 22), (45, 91), (60, 8), (721, 91)]:
-        eye = torch.eye(n_in).reshape(n_in, 1, n_in, 1).expand(n_in, 1, n_in, 2).contiguous()
-        got = torch.nn.functional.interpolate(eye, size=(n_out, 2), mode="bilinear", align_corners=True)
-        np.testing.assert_allclose(bilinear_matrix(n_in, n_out, True), got[:, 0, :, 0].T.numpy(), atol=1e-5)
+    for n_in, n_out in SIZES:
+        np.testing.assert_array_equal(bilinear_matrix(n_in, n_out, align_corners),
+                                      _torch_weights(torch, n_in, n_out, align_corners), err_msg=f"{n_in}->{n_out}")
+
+
+@pytest.mark.parametrize("align_corners", [True, False])
+def test_resize_equals_torch_to_float32_rounding(align_corners):
+    """Same weights, same (width-then-height) order: outputs differ only by the last bit of a sum
+    (torch fuses multiply-adds), i.e. by <= 2 float32 ulps of the input's magnitude."""
+    torch = pytest.importorskip("torch")
+    F = torch.nn.functional
+    rng = np.random.default_rng(1)
+    for n_in, n_out in [(91, 45), (721, 512), (512, 721), (45, 91)]:
+        x = rng.normal(size=(1, n_in, n_in, 1)).astype(np.float32)
+        want = F.interpolate(torch.from_numpy(x).permute(0, 3, 1, 2), size=(n_out, n_out), mode="bilinear",
+                             align_corners=align_corners).permute(0, 2, 3, 1).numpy()
+        got = np.asarray(resize_bilinear(x, (n_out, n_out), align_corners))
+        err = np.abs(got - want).max()
+        assert err <= 2 * np.finfo(np.float32).eps * np.abs(x).max(), (n_in, n_out, err)
 
 
 def test_size_errors():
