@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
 from fsg_jax.models.fsgnet import normalize_depth
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32) * 255.0
@@ -113,18 +114,23 @@ class Predictor:
     >>> out = p.predict(query_rgb, query_depth_mm, code, camera_k)       # any number of queries
     >>> out['grasp']['u'], out['grasp']['angle_rad'], out['maps']['quality']
 
-    Shapes: supports_rgb (K,H,W,3) 0..255, support_masks (K,H,W) {0,1}, seeds (K,5,2) int32 (ASGNet's
-    `place_seed_points`; zeros for modules that ignore them); query_rgb (n,H,W,3) 0..255, query_depth_mm
+    Shapes: supports_rgb (K,H,W,3) 0..255, support_masks (K,H,W) {0,1}, seeds (K,5,2) int32 or None.
+    Seeds left as None are computed here, on the host, for a few-shot module that uses them (ASGNet, which
+    has `max_sp`): `place_seed_points` of each support mask on the stride-8 feature grid, with
+    `seed_avg_sp_area` (upstream's 100) pixels of that grid per superpixel; other modules get zeros.
+    query_rgb (n,H,W,3) 0..255, query_depth_mm
     (n,H,W), camera_k (3,3) or (n,3,3), valid_pixels (n,H,W) bool or None. The support code's leaves
     must have a leading batch axis (1 here; it is broadcast to the batch inside the program).
     Outputs are numpy, cut to n rows: 'maps' {'quality', 'angle_rad', 'width_mm', 'target_logit'} (n,H,W)
     and 'grasp' (see `decode_grasp`). `predict_episodes` runs the full episode with per-query supports.
     """
 
-    def __init__(self, model, variables: Mapping[str, Any], batch_size: int, width_bin_mm: float = 10.0):
+    def __init__(self, model, variables: Mapping[str, Any], batch_size: int, width_bin_mm: float = 10.0,
+                 seed_avg_sp_area: int = 100):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.model = model
+        self.seed_avg_sp_area = int(seed_avg_sp_area)
         self.variables = jax.device_put(dict(variables))
         self.batch_size = int(batch_size)
         self.width_bin_mm = float(width_bin_mm)
@@ -173,14 +179,33 @@ class Predictor:
         return self._outputs(out, depth_mm, camera_k, valid_pixels, row_valid)
 
     # ---- host API ----
+    @property
+    def uses_seeds(self) -> bool:
+        """Whether the few-shot module consumes superpixel seeds (ASGNet: it has `max_sp` slots)."""
+        return getattr(getattr(self.model, "fss", None), "max_sp", None) is not None
+
+    def seeds_for(self, support_masks) -> np.ndarray:
+        """Seeds of (..., H, W) support masks: (..., max_sp, 2) int32 (`place_seed_points` for ASGNet on
+        the (feature_grid_size(H), feature_grid_size(W)) grid, zeros for modules without seeds)."""
+        masks = np.asarray(support_masks)
+        if masks.ndim < 2:
+            raise ValueError(f"support_masks must be (..., H, W), got shape {masks.shape}")
+        if not self.uses_seeds:
+            return np.zeros(masks.shape[:-2] + (5, 2), np.int32)
+        grid = (feature_grid_size(masks.shape[-2]), feature_grid_size(masks.shape[-1]))
+        return place_seed_points_batch(masks, grid, max_num_sp=int(self.model.fss.max_sp),
+                                       avg_sp_area=self.seed_avg_sp_area)
+
     def encode_support(self, supports_rgb, support_masks, seeds=None):
-        """Support code of one target from (K,H,W,3) RGB 0..255, (K,H,W) masks and (K,5,2) seeds."""
+        """Support code of one target from (K,H,W,3) RGB 0..255, (K,H,W) masks and (K,5,2) seeds (None:
+        computed on the host, see `seeds_for`)."""
         supports = np.asarray(supports_rgb, np.float32)
         if supports.ndim != 4 or supports.shape[-1] != 3:
             raise ValueError(f"supports_rgb must be (K, H, W, 3), got {supports.shape}")
-        k = supports.shape[0]
         masks = np.asarray(support_masks, np.float32)
-        seeds = np.zeros((k, 5, 2), np.int32) if seeds is None else np.asarray(seeds, np.int32)
+        if masks.shape != supports.shape[:3]:
+            raise ValueError(f"support_masks must be (K, H, W) = {supports.shape[:3]}, got {masks.shape}")
+        seeds = self.seeds_for(masks) if seeds is None else np.asarray(seeds, np.int32)
         return self._encode(self.variables, supports[None], masks[None], seeds[None])
 
     def predict(self, query_rgb, query_depth_mm, support_code, camera_k, valid_pixels=None) -> dict:
@@ -190,9 +215,11 @@ class Predictor:
 
     def predict_episodes(self, query_rgb, query_depth_mm, supports_rgb, support_masks, seeds, camera_k,
                          valid_pixels=None) -> dict:
-        """Full episodes: per-query supports (n,K,H,W,3) 0..255, masks (n,K,H,W), seeds (n,K,5,2)."""
-        per_row = {"supports": np.asarray(supports_rgb, np.float32),
-                   "masks": np.asarray(support_masks, np.float32), "seeds": np.asarray(seeds, np.int32)}
+        """Full episodes: per-query supports (n,K,H,W,3) 0..255, masks (n,K,H,W), seeds (n,K,5,2) or None
+        (computed on the host, see `seeds_for`)."""
+        masks = np.asarray(support_masks, np.float32)
+        seeds = self.seeds_for(masks) if seeds is None else np.asarray(seeds, np.int32)
+        per_row = {"supports": np.asarray(supports_rgb, np.float32), "masks": masks, "seeds": seeds}
         return self._batched(self._episode, query_rgb, query_depth_mm, camera_k, valid_pixels, per_row)
 
     def _batched(self, program, query_rgb, query_depth_mm, camera_k, valid_pixels, per_row: dict) -> dict:

@@ -129,3 +129,84 @@ def test_bad_inputs_are_named(predictor, data):
         predictor.predict(data["rgb"][:1], data["depth"][:1], code, np.eye(4))
     with pytest.raises(ValueError, match="query_depth_mm"):
         predictor.predict(data["rgb"][:1], data["depth"][:2], code, K)
+
+
+# ------------------------------------------------------------------------- FSG-Net with the real ASGNet
+# 57 x 57 -> 8 x 8 features: the smallest side where the FEM's 1/8 bin is non-empty. The 8 x 8 grid holds
+# 64 cells, so upstream's 100 cells per superpixel would always give the MAP fallback: 8 gives 2..5 seeds.
+ASG_SIZE, ASG_SHOTS, ASG_BATCH, ASG_AREA = 57, 2, 2, 8
+TINY_HEADS = {"backbone": {"filters": (2, 4, 8, 16, 32)}, "angle": {"filters": (2, 4, 8, 16, 32)},
+              "width": {"filters": (2, 4, 8, 16, 32)}}
+ASG_CONFIG = dict(fss="asgnet", fss_overrides={"layers": (1, 1, 1, 1), "width": 8, "stem_width": 8,
+                                               "reduce_dim": 16}, internal_size=27, **TINY_HEADS)
+
+
+@pytest.fixture(scope="module")
+def asg():
+    from fsg_jax.data.seeds import place_seed_points_batch
+
+    model = models.build("fsgnet", **ASG_CONFIG)
+    template, _ = torch_import.template("fsgnet", model)
+    variables = random_like(template, seed=1)
+    r = np.random.default_rng(1)
+    s, n = ASG_SIZE, 3
+    masks = np.zeros((ASG_SHOTS, s, s), np.float32)
+    masks[0, 4:50, 6:52] = 1           # big: 5 seeds
+    masks[1, 10:40, 20:44] = 1         # smaller: 2..4 seeds
+    depth = r.uniform(400, 1200, size=(n, s, s)).astype(np.float32)
+    depth[:, :4] = 0.0
+    data = dict(rgb=r.uniform(0, 255, size=(n, s, s, 3)).astype(np.float32), depth=depth,
+                supports=r.uniform(0, 255, size=(ASG_SHOTS, s, s, 3)).astype(np.float32), masks=masks,
+                seeds=place_seed_points_batch(masks, 8, avg_sp_area=ASG_AREA))
+    predictor = Predictor.from_config({"name": "fsgnet", **ASG_CONFIG}, variables, batch_size=ASG_BATCH,
+                                      seed_avg_sp_area=ASG_AREA)
+
+    @jax.jit
+    def both(v, rgb, depth, supports, masks, seeds):
+        """The model's full call and predict_with_support(encode_support(...)), in one program."""
+        full = model.apply(v, rgb, depth, supports, masks, seeds, train=False)
+        code = model.apply(v, supports, masks, seeds, method=model.encode_support)
+        return full, model.apply(v, rgb, depth, code, method=model.predict_with_support), code
+
+    rep = lambda x: np.repeat(x[None], n, 0)  # noqa: E731
+    direct = both(variables, normalize_rgb(data["rgb"]), normalize_depth(data["depth"])[..., None],
+                  normalize_rgb(rep(data["supports"])), rep(data["masks"]), rep(data["seeds"]))
+    return predictor, data, jax.tree.map(np.asarray, direct)
+
+
+def test_fsgnet_asgnet_full_episode_equals_cached_support(asg):
+    from fsg_jax.models.asgnet import seed_count
+
+    _, data, (full, cached, code) = asg
+    counts = np.asarray(seed_count(jnp.asarray(data["seeds"])))
+    assert counts[0] == 5 and counts[1] >= 2  # real superpixel seeds, not the MAP fallback
+    np.testing.assert_array_equal(code["valid"][0].reshape(ASG_SHOTS, 5).sum(-1), counts)
+    assert set(full) == {"quality", "angle", "width", "backbone", "fss"}
+    for key in full:
+        assert full[key].shape[:3] == (3, ASG_SIZE, ASG_SIZE) and np.isfinite(full[key]).all(), key
+        np.testing.assert_allclose(cached[key], full[key], rtol=1e-5, atol=1e-5, err_msg=key)
+    assert full["fss"].std() > 0 and full["quality"].std() > 0
+
+
+def test_predictor_computes_asgnet_seeds_and_decodes_the_models_q_argmax(asg):
+    predictor, data, (full, _, _) = asg
+    assert predictor.uses_seeds
+    np.testing.assert_array_equal(predictor.seeds_for(data["masks"]), data["seeds"])
+    code = predictor.encode_support(data["supports"], data["masks"])  # seeds computed on the host
+    out = predictor.predict(data["rgb"], data["depth"], code, K)      # 2 + 1 (padded) rows
+    np.testing.assert_allclose(out["maps"]["quality"], full["quality"][..., 0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out["maps"]["target_logit"], full["fss"][..., 1], rtol=1e-5, atol=1e-5)
+    for i in range(3):
+        q = np.where(data["depth"][i] > 0, full["quality"][i, ..., 0], -np.inf)
+        v, u = np.unravel_index(np.argmax(q), q.shape)
+        assert (out["grasp"]["u"][i], out["grasp"]["v"][i]) == (u, v)
+    # the seeds matter: all-zero seeds (MAP prototypes) give another support code
+    zero = predictor.encode_support(data["supports"], data["masks"], np.zeros((ASG_SHOTS, 5, 2), np.int32))
+    assert np.asarray(zero["valid"]).sum() == ASG_SHOTS < np.asarray(code["valid"]).sum()
+    # full episodes with host seeds give the same grasps
+    n = 2
+    ep = predictor.predict_episodes(data["rgb"][:n], data["depth"][:n], np.repeat(data["supports"][None], n, 0),
+                                    np.repeat(data["masks"][None], n, 0), None, K)
+    np.testing.assert_allclose(ep["maps"]["quality"], out["maps"]["quality"][:n], rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(ep["grasp"]["u"], out["grasp"]["u"][:n])
+    assert predictor.trace_counts == {"encode_support": 1, "predict": 1, "episode": 1}
