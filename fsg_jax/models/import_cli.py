@@ -5,6 +5,9 @@ Examples (the released FSG-Net files and the baselines):
     fsg-jax import-weights --name backbone --pth epoch_54_val_error_0.12_statedict.pt --out ckpt/backbone
     fsg-jax import-weights --name width --pth width_head.pt --override num_classes=16 --out ckpt/width
     fsg-jax import-weights --name ggcnn --pth ggcnn_epoch_23_cornell_statedict.pt --out ckpt/ggcnn
+    fsg-jax import-weights --name asgnet --pth asgnet_fold0_resnet50_5shot.pth --out ckpt/asgnet
+    fsg-jax import-weights --name resnet50_v2 --pth initmodel/resnet50_v2.pth --out ckpt/resnet50_v2
+    fsg-jax import-weights --name asgnet --trunk-only --pth initmodel/resnet50_v2.pth --out ckpt/asgnet_trunk
 
 The written tree is ``{'params', 'batch_stats'}`` (empty sub-trees dropped: orbax cannot store them);
 `load_variables(DIR)` restores it with both collections present. JAX is imported only inside `run`.
@@ -25,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                         help="a build override, e.g. num_classes=16 or filters=(32,64,128,256,512); repeatable")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    parser.add_argument("--trunk-only", action="store_true",
+                        help="asgnet/pfenet/scl: convert only the ResNet trunk (layer0..4), e.g. from PSPNet's "
+                             "resnet50_v2.pth (the ImageNet initialisation)")
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -82,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
 
     overrides = parse_overrides(args.override)
     state_dict = torch_import.load_torch_checkpoint(args.pth)
-    variables = torch_import.convert(args.name, state_dict, **overrides)
+    variables = torch_import.convert(args.name, state_dict, trunk_only=getattr(args, "trunk_only", False),
+                                     **overrides)
     out = save_variables(args.out, variables, force=args.force)
     n = sum(int(np.prod(np.shape(x))) for x in jax.tree.leaves(variables["params"]))
     print(f"{args.name}: {len(state_dict)} tensors from {args.pth} -> {n:,} parameters in {out}")

@@ -258,7 +258,8 @@ def prepare_state_dict(name: str, state_dict: Mapping[str, Any]) -> dict[str, An
     return sd
 
 
-def convert(name: str, state_dict: Mapping[str, Any], *, strict: bool = True, **build_overrides) -> dict:
+def convert(name: str, state_dict: Mapping[str, Any], *, strict: bool = True, trunk_only: bool = False,
+            **build_overrides) -> dict:
     """Upstream `state_dict` -> Flax variables ``{'params', 'batch_stats'}`` for registry model `name`.
 
     Builds ``fsg_jax.models.build(name, **build_overrides)``, takes its init's shapes as the template and
@@ -268,24 +269,48 @@ def convert(name: str, state_dict: Mapping[str, Any], *, strict: bool = True, **
 
     `fsgnet` takes a mapping ``{'fss', 'backbone', 'angle', 'width', 'quality'} -> state_dict`` (each part
     converted as its own registry name; the few-shot part as `build_overrides['fss']`, default 'asgnet').
+
+    `resnet50_v2` reads PSPNet's `resnet50_v2.pth` as it is (its `fc.*` classifier is dropped; with
+    ``stem_layout='sequential'`` the stem keys are renamed to `layer0.N`). `trunk_only=True` (few-shot
+    models) converts only the ResNet trunk ('layer0'..'layer4' entries of the variables) from either a
+    `resnet50_v2.pth`-style file or a full few-shot checkpoint: the ImageNet initialisation of upstream's
+    training, to be merged into the model's variables.
     """
     from fsg_jax import models
 
     if name == "fsgnet":
+        if trunk_only:
+            raise ValueError("trunk_only applies to the few-shot models (asgnet, pfenet, scl), not fsgnet")
         return _convert_fsgnet(state_dict, strict=strict, **build_overrides)
     module = models.build(name, **build_overrides)
-    return convert_module(name, module, state_dict, strict=strict)
+    return convert_module(name, module, state_dict, strict=strict, trunk_only=trunk_only)
 
 
-def convert_module(name: str, module, state_dict: Mapping[str, Any], *, strict: bool = True) -> dict:
+def convert_module(name: str, module, state_dict: Mapping[str, Any], *, strict: bool = True,
+                   trunk_only: bool = False) -> dict:
     """`convert` for an already-built `module` of registry kind `name`."""
+    from fsg_jax.models import resnet
+
     variables, overrides = template(name, module)
     sd = prepare_state_dict(name, state_dict)
+    if name == "resnet50_v2":
+        if getattr(module, "stem_layout", "pspnet") == "sequential":
+            sd = resnet.pspnet_to_sequential_keys(sd)
+        else:
+            sd = {k: v for k, v in sd.items() if not k.startswith("fc.")}
+    if trunk_only:
+        if name not in ("asgnet", "pfenet", "scl"):
+            raise ValueError(f"trunk_only applies to the few-shot models (asgnet, pfenet, scl), not {name!r}")
+        if "conv1.weight" in sd:  # resnet50_v2.pth: PSPNet stem names
+            sd = resnet.pspnet_to_sequential_keys(sd)
+        sd = {k: v for k, v in sd.items() if k.startswith("layer")}
+        variables = resnet.trunk_only(variables)
     if hasattr(module, "prepare_torch_state_dict"):
         sd = module.prepare_torch_state_dict(sd)
     if hasattr(module, "torch_overrides"):
         overrides.update(module.torch_overrides())
-    out = convert_state_dict(variables, sd, overrides=overrides, strict=strict, what=f"{name} ({type(module).__name__})")
+    what = f"{name} ({type(module).__name__}{', trunk only' if trunk_only else ''})"
+    out = convert_state_dict(variables, sd, overrides=overrides, strict=strict, what=what)
     out.setdefault("batch_stats", {})
     return out
 

@@ -249,8 +249,9 @@ class TorchFSGNet(nn.Module):
         x3 = torch.cat([depth[:, 0:1], back], 1)
         return self.quality(back, fs), self.angle(x3), self.width(x3)
 
-    def forward(self, rgb, depth, supports, masks):
-        return self.heads(depth, self.fss(rgb, supports, masks))
+    def forward(self, rgb, depth, *support_args):
+        """support_args: (supports, masks) or, for ASGNet, (supports, masks, seeds)."""
+        return self.heads(depth, self.fss(rgb, *support_args))
 
     def predict_with_support(self, rgb, depth, proto):
         return self.heads(depth, self.fss.decode(rgb, proto))

@@ -2,15 +2,13 @@
 
 Sizes are tiny (57 x 57 inputs -> 8 x 8 features, the smallest side where the FEM's 1/8 bin is non-empty;
 one block per stage, width 8) and compiled functions are shared through module-scoped fixtures.
-PyTorch parity uses `torch_ref_fewshot.py` (re-implementations written from the reference notes, with
+PyTorch parity uses `fsg_jax.testing.torch_fewshot` (re-implementations written from the reference notes, with
 upstream's state_dict names), random weights AND random BatchNorm statistics, eval mode.
 """
 
 from __future__ import annotations
 
 import functools
-import os
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -25,8 +23,6 @@ from fsg_jax.models.pfenet import PFENet
 from fsg_jax.models.resnet import ResNet, pspnet_to_sequential_keys, resnet50_v2, trunk_only
 from fsg_jax.models.scl import SCLPFENet, two_class_iou
 from fsg_jax.models.torch_import import convert_state_dict
-
-sys.path.insert(0, os.path.dirname(__file__))
 
 TINY = dict(layers=(1, 1, 1, 1), width=8, stem_width=8)
 RD = 16
@@ -118,7 +114,7 @@ def flax_variables(episode):
 @pytest.fixture(scope="module")
 def torch_refs():
     torch = pytest.importorskip("torch")
-    import torch_ref_fewshot as R
+    from fsg_jax.testing import torch_fewshot as R
 
     torch.manual_seed(0)
     refs = {"asgnet": R.ASGNetRef(TINY["layers"], 8, 8, rd=RD), "pfenet": R.PFENetRef(TINY["layers"], 8, 8, rd=RD),

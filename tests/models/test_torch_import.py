@@ -118,3 +118,105 @@ def test_import_weights_command_writes_orbax_checkpoint(tmp_path):
         import_cli.run(args)
     assert import_cli.parse_overrides(["num_classes=16", "dtype=bfloat16", "filters=(1,2)"]) == {
         "num_classes": 16, "dtype": "bfloat16", "filters": (1, 2)}
+
+
+# ----------------------------------------------------------------- few-shot files: ASGNet, resnet50_v2.pth
+TINY_FS = {"layers": (1, 1, 1, 1), "width": 8, "stem_width": 8}
+TINY_OVERRIDES = ["--override", "layers=(1,1,1,1)", "--override", "width=8", "--override", "stem_width=8"]
+
+
+@pytest.fixture(scope="module")
+def asgnet_ref():
+    from fsg_jax.testing import torch_fewshot as R
+
+    torch.manual_seed(0)
+    return tr.randomize_(R.ASGNetRef(TINY_FS["layers"], 8, 8, rd=16), seed=11)
+
+
+def _import_weights(argv) -> int:
+    parser = argparse.ArgumentParser()
+    import_cli.add_arguments(parser)
+    return import_cli.run(parser.parse_args(argv))
+
+
+def _flat(tree):
+    return {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_leaves_with_path(tree)}
+
+
+def test_convert_state_dict_fills_an_eval_shape_template_with_typed_arrays(asgnet_ref):
+    module = models.build("asgnet", **TINY_FS, reduce_dim=16)
+    template, _ = torch_import.template("asgnet", module)  # jax.eval_shape: ShapeDtypeStruct leaves
+    assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree_util.tree_leaves(template))
+    v = torch_import.convert_state_dict(template, asgnet_ref.state_dict())
+    for (path, leaf), want in zip(jax.tree_util.tree_leaves_with_path(v), jax.tree_util.tree_leaves(template)):
+        assert isinstance(leaf, np.ndarray) and leaf.dtype == want.dtype != object, path
+        assert leaf.shape == want.shape, path
+    np.testing.assert_array_equal(v["params"]["layer0.0"]["kernel"],
+                                  asgnet_ref.layer0[0].weight.detach().numpy().transpose(2, 3, 1, 0))
+    np.testing.assert_array_equal(v["batch_stats"]["layer1"]["0"]["bn1"]["var"],
+                                  asgnet_ref.layer1[0].bn1.running_var.numpy())
+    # a template leaf's dtype is kept (bfloat16 here), never an object array
+    half = {"params": {"down_conv.0": {"kernel": jax.ShapeDtypeStruct((1, 1, 192, 16), jax.numpy.bfloat16)}}}
+    out = torch_import.convert_state_dict(half, {"down_conv.0.weight": asgnet_ref.down_conv[0].weight}, strict=False)
+    assert out["params"]["down_conv.0"]["kernel"].dtype == jax.numpy.bfloat16
+
+
+def test_import_weights_asgnet_with_wrapper_and_module_prefix(tmp_path, asgnet_ref):
+    pth = tmp_path / "asgnet.pth"
+    torch.save({"state_dict": {f"module.{k}": v for k, v in asgnet_ref.state_dict().items()}, "epoch": 50}, pth)
+    out = tmp_path / "asgnet_ck"
+    assert _import_weights(["--name", "asgnet", "--pth", str(pth), "--out", str(out), *TINY_OVERRIDES,
+                            "--override", "reduce_dim=16"]) == 0
+    restored = import_cli.load_variables(str(out))
+    want = torch_import.convert("asgnet", tr.state_dict_numpy(asgnet_ref), **TINY_FS, reduce_dim=16)
+    got, want = _flat(restored), _flat(want)
+    assert got.keys() == want.keys() and len(got) > 50
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    assert "0" in restored["params"]["layer4"] and "corr_conv.3.0" in restored["params"]
+
+
+def test_asgnet_mismatch_lists_every_offending_key(asgnet_ref):
+    sd = tr.state_dict_numpy(asgnet_ref)
+    del sd["layer2.0.conv2.weight"], sd["cls.3.bias"]
+    sd["aux_head.weight"] = np.zeros(3, np.float32)
+    with pytest.raises(ValueError) as err:
+        torch_import.convert("asgnet", sd, **TINY_FS, reduce_dim=32)  # every FEM conv is the wrong size
+    msg = str(err.value)
+    assert msg.startswith("state_dict does not match asgnet (ASGNet):")
+    assert "missing key: layer2.0.conv2.weight" in msg and "missing key: cls.3.bias" in msg
+    assert "unexpected key: aux_head.weight" in msg
+    assert "shape mismatch: down_conv.0.weight: checkpoint (1, 1, 192, 16) vs model (1, 1, 192, 32)" in msg
+    fem = [k for k in sd if k.startswith(("corr_conv", "beta_conv", "alpha_conv", "res1", "res2", "inner_cls"))
+           and k.endswith("weight")]
+    assert all(f"shape mismatch: {k}:" in msg for k in fem), msg
+
+
+def test_import_weights_resnet50_v2_and_trunk_only_from_pspnet_keys(tmp_path, asgnet_ref):
+    from fsg_jax.testing.torch_fewshot import pspnet_state_dict
+
+    psp = pspnet_state_dict(asgnet_ref)
+    assert "conv1.weight" in psp and "fc.weight" in psp and not any(k.startswith("layer0") for k in psp)
+    pth = tmp_path / "resnet50_v2.pth"
+    torch.save({f"module.{k}": v for k, v in psp.items()}, pth)
+    assert _import_weights(["--name", "resnet50_v2", "--pth", str(pth), "--out", str(tmp_path / "r"),
+                            *TINY_OVERRIDES]) == 0
+    r = import_cli.load_variables(str(tmp_path / "r"))
+    np.testing.assert_array_equal(r["params"]["conv1"]["kernel"], psp["conv1.weight"].numpy().transpose(2, 3, 1, 0))
+    np.testing.assert_array_equal(r["batch_stats"]["bn3"]["mean"], psp["bn3.running_mean"].numpy())
+    # the same file initialises a few-shot model's trunk (layer0.N names), and so does a full checkpoint
+    assert _import_weights(["--name", "asgnet", "--trunk-only", "--pth", str(pth), "--out", str(tmp_path / "t"),
+                            *TINY_OVERRIDES, "--override", "reduce_dim=16"]) == 0
+    t = import_cli.load_variables(str(tmp_path / "t"))
+    assert set(t["params"]) == {"layer0.0", "layer0.1", "layer0.3", "layer0.4", "layer0.6", "layer0.7",
+                                "layer1", "layer2", "layer3", "layer4"}
+    full = torch_import.convert("asgnet", tr.state_dict_numpy(asgnet_ref), **TINY_FS, reduce_dim=16)
+    from_full = torch_import.convert("asgnet", tr.state_dict_numpy(asgnet_ref), trunk_only=True, **TINY_FS,
+                                     reduce_dim=16)
+    got, want, want2 = _flat(t), _flat(from_full), _flat(full)
+    assert got.keys() == want.keys()
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+        np.testing.assert_array_equal(got[key], want2[key], err_msg=key)  # same keys as the full model's
+    with pytest.raises(ValueError, match="trunk_only applies"):
+        torch_import.convert("angle", {}, trunk_only=True)

@@ -120,12 +120,12 @@ def cluster(feat, mask, seeds, n_iter):
     if num_sp <= 1:
         return [gap(feat[None], mask[None, None])[0, :, 0, 0]]
     c, h, w = feat.shape
-    rows = torch.arange(h, dtype=torch.float32)[:, None].expand(h, w)
-    cols = torch.arange(w, dtype=torch.float32)[None, :].expand(h, w)
+    rows = torch.arange(h, dtype=feat.dtype)[:, None].expand(h, w)
+    cols = torch.arange(w, dtype=feat.dtype)[None, :].expand(h, w)
     full = torch.cat([feat, rows[None], cols[None]], 0)
     roi = full[:, mask == 1]  # (C + 2, N)
     seeds = seeds[:num_sp]
-    centres = torch.cat([feat[:, seeds[:, 0], seeds[:, 1]], seeds.t().float()], 0)  # (C + 2, S)
+    centres = torch.cat([feat[:, seeds[:, 0], seeds[:, 1]], seeds.t().to(feat.dtype)], 0)  # (C + 2, S)
     for _ in range(n_iter):
         d = (roi[:, :, None] - centres[:, None, :]) ** 2
         dist = torch.sqrt(d[:-2].sum(0) + d[-2:].sum(0) / 100)
@@ -147,16 +147,28 @@ class ASGNetRef(nn.Module):
         f2, f3 = trunk_feats(self, x)
         return self.down_conv(torch.cat([f3, f2], 1))
 
-    def forward(self, x, s_x, s_y, s_seed):
-        fq = self.feats(x)
-        h, w = fq.shape[2:]
-        guides, probs = [], []
-        shots = [(self.feats(s_x[:, k]), interp((s_y[:, k] == 1).float()[:, None], (h, w))) for k in range(s_x.shape[1])]
-        for b in range(x.shape[0]):
+    def encode_support(self, s_x, s_y, s_seed):
+        """Per episode, the (C, P) prototypes of its K shots (P varies: upstream's data-dependent shapes)."""
+        shots = []
+        for k in range(s_x.shape[1]):
+            fs = self.feats(s_x[:, k])
+            shots.append((fs, interp((s_y[:, k] == 1).to(fs.dtype)[:, None], fs.shape[2:])))
+        out = []
+        for b in range(s_x.shape[0]):
             protos = []
             for k, (fs, m) in enumerate(shots):
                 protos += cluster(fs[b], m[b, 0], s_seed[b, k], self.eval_iter)
-            p = torch.stack(protos, 1)  # (C, P)
+            out.append(torch.stack(protos, 1))
+        return out
+
+    def forward(self, x, s_x, s_y, s_seed):
+        return self.decode(x, self.encode_support(s_x, s_y, s_seed))
+
+    def decode(self, x, prototypes):
+        fq = self.feats(x)
+        guides, probs = [], []
+        for b in range(x.shape[0]):
+            p = prototypes[b]  # (C, P)
             cos = F.cosine_similarity(p[:, :, None, None], fq[b][:, None], dim=0, eps=1e-7)  # (P, h, w)
             probs.append(cos.sum(0, keepdim=True))
             guides.append(torch.cat([fq[b], p[:, cos.max(0)[1]]], 0))
@@ -268,3 +280,21 @@ def two_class_iou(pred, label):
                 ious.append(inter / union)
         out.append(torch.stack(ious).mean() if ious else torch.tensor(0.0))
     return torch.stack(out)
+
+
+PSPNET_STEM = {"layer0.0": "conv1", "layer0.1": "bn1", "layer0.3": "conv2", "layer0.4": "bn2",
+               "layer0.6": "conv3", "layer0.7": "bn3"}
+
+
+def pspnet_state_dict(model: nn.Module, fc_classes: int = 10) -> dict:
+    """A `resnet50_v2.pth`-style state_dict of a reference model's trunk: stem keys conv1/bn1/..., layer1..4,
+    plus PSPNet's ImageNet classifier `fc.*` (the released file has it)."""
+    out = {}
+    for key, v in model.state_dict().items():
+        if not key.startswith("layer"):
+            continue
+        head = key.rsplit(".", 1)[0]
+        out[key.replace(head, PSPNET_STEM[head], 1) if head in PSPNET_STEM else key] = v
+    width = out["layer4.0.conv3.weight"].shape[0]
+    out["fc.weight"], out["fc.bias"] = torch.zeros(fc_classes, width), torch.zeros(fc_classes)
+    return out
