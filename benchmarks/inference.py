@@ -1,16 +1,20 @@
 """FSG-Net inference throughput and memory: full episode vs cached-support query, float32 / bfloat16, JAX
 against the same-size PyTorch forward pass of equivalent modules, measured in the same run.
 
-    PYTHONPATH=. python benchmarks/inference.py                 # CPU quick size (< 2 min)
+    PYTHONPATH=. python benchmarks/inference.py                 # CPU quick size, ASGNet (a few minutes)
     PYTHONPATH=. python benchmarks/inference.py --paper         # 721 x 721 query, internal 512, K = 5
-    PYTHONPATH=. python benchmarks/inference.py --fss asgnet    # once fsg_jax.models.asgnet exists
+    PYTHONPATH=. python benchmarks/inference.py --fss prototype_fss   # heads + the tiny stand-in FSS
 
-The heads always have upstream's filters. The few-shot module defaults to `prototype_fss` (the tiny
-stand-in: ASGNet is not on this branch) so the numbers measure the heads plus a cheap FSS; its PyTorch twin
-is `fsg_jax.testing.torch_reference.TorchPrototypeFSS`. With --fss asgnet/pfenet/scl there is no PyTorch
-column (no upstream-equivalent torch module here). Memory: JAX = XLA's buffer estimate of the compiled
-program (arguments + outputs + temporaries, `memory_analysis()`); PyTorch = growth of the process max-RSS
-while running it (coarse, includes allocator caching).
+Both sides are the full-size modules (upstream's filters; ASGNet with the ResNet-50 deep-stem trunk,
+reduce_dim 256) with random weights. The PyTorch side is `fsg_jax.testing.torch_fewshot.ASGNetRef` (written
+like upstream: Python loops over episodes and shots, data-dependent prototype counts) plus the heads of
+`fsg_jax.testing.torch_reference`, wired as upstream's E2E model; `prototype_fss` has its twin
+`TorchPrototypeFSS`; pfenet/scl have no PyTorch column. Supports are K rectangles (realistic superpixel
+seeds from `place_seed_points`, `--avg-sp-area` scaled to the feature grid so that the quick size gets
+~5 seeds per shot like 721 px does with upstream's 100). "episode" = supports + query from scratch;
+"cached query" = query with a precomputed support code. Memory: JAX = XLA's buffer estimate of the
+compiled program (arguments + outputs + temporaries, `memory_analysis()`); PyTorch = growth of the process
+max-RSS while running it (coarse, includes allocator caching; 0 once an earlier run reached that peak).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from fsg_jax import models  # noqa: E402
+from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch  # noqa: E402
 from fsg_jax.models import torch_import  # noqa: E402
 from fsg_jax.testing.random_variables import random_like  # noqa: E402
 
@@ -59,14 +64,20 @@ def max_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def make_inputs(batch, size, shots, seed=0):
+def make_inputs(batch, size, shots, avg_sp_area, seed=0):
+    """Normalised RGB / depth and K rectangular support masks (20..60 % of each side) with their seeds."""
     r = np.random.default_rng(seed)
+    masks = np.zeros((batch, shots, size, size), np.float32)
+    for b in range(batch):
+        for k in range(shots):
+            h, w = (r.uniform(0.2, 0.6, 2) * size).astype(int) + 1
+            y, x = r.integers(0, size - h), r.integers(0, size - w)
+            masks[b, k, y:y + h, x:x + w] = 1
     return dict(
         rgb=r.normal(size=(batch, size, size, 3)).astype(np.float32),
         depth=r.uniform(1.5, 4.5, size=(batch, size, size, 1)).astype(np.float32),
-        supports=r.normal(size=(batch, shots, size, size, 3)).astype(np.float32),
-        masks=(r.random((batch, shots, size, size)) > 0.5).astype(np.float32),
-        seeds=np.zeros((batch, shots, 5, 2), np.int32))
+        supports=r.normal(size=(batch, shots, size, size, 3)).astype(np.float32), masks=masks,
+        seeds=place_seed_points_batch(masks, feature_grid_size(size), avg_sp_area=avg_sp_area))
 
 
 def bench_jax(args, dtype: str, x: dict) -> dict:
@@ -94,7 +105,7 @@ def bench_jax(args, dtype: str, x: dict) -> dict:
 
 
 def bench_torch(args, dtype: str, x: dict) -> dict | None:
-    if args.fss != "prototype_fss":
+    if args.fss not in ("prototype_fss", "asgnet"):
         return None
     try:
         import torch
@@ -102,20 +113,28 @@ def bench_torch(args, dtype: str, x: dict) -> dict | None:
         return None
     from fsg_jax.testing import torch_reference as tr
 
-    torch.set_num_threads(os.cpu_count() or 1)
+    torch.set_num_threads(args.threads or os.cpu_count() or 1)
     tdtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype]
-    m = tr.TorchFSGNet(tr.TorchPrototypeFSS(16), tr.TorchBackbone(internal_size=args.internal_size),
+    if args.fss == "asgnet":
+        from fsg_jax.testing.torch_fewshot import ASGNetRef
+
+        torch.manual_seed(0)
+        fss = tr.randomize_(ASGNetRef((3, 4, 6, 3), 64, 64, rd=256))
+    else:
+        fss = tr.TorchPrototypeFSS(16)
+    m = tr.TorchFSGNet(fss, tr.TorchBackbone(internal_size=args.internal_size),
                        tr.TorchDepthLogitsHead((3, 32, 64, 128, 256, 512, 18)),
                        tr.TorchDepthLogitsHead((3, 16, 32, 64, 128, 256, args.width_classes)),
                        tr.TorchQuality(internal_size=args.internal_size)).eval().to(tdtype)
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(tdtype)  # noqa: E731
     rgb, depth = t(np.moveaxis(x["rgb"], -1, 1)), t(np.moveaxis(x["depth"], -1, 1))
     sup, masks = t(np.moveaxis(x["supports"], -1, 2)), t(x["masks"])
+    support_args = (sup, masks) + ((torch.from_numpy(x["seeds"]).long(),) if args.fss == "asgnet" else ())
     rss0 = max_rss_mb()
     with torch.inference_mode():
-        t_full = timed(lambda: m(rgb, depth, sup, masks), args.min_runs, args.min_seconds)
+        t_full = timed(lambda: m(rgb, depth, *support_args), args.min_runs, args.min_seconds)
         rss1 = max_rss_mb()
-        proto = m.fss.encode_support(sup, masks)
+        proto = m.fss.encode_support(*support_args)
         t_query = timed(lambda: m.predict_with_support(rgb, depth, proto), args.min_runs, args.min_seconds)
     b = x["rgb"].shape[0]
     return {"framework": "torch", "dtype": dtype, "compile_s": 0.0,
@@ -131,7 +150,11 @@ def main(argv=None) -> int:
     p.add_argument("--shots", type=int, default=5)
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--width-classes", type=int, default=15)
-    p.add_argument("--fss", default="prototype_fss", choices=list(models.FEW_SHOT_NAMES))
+    p.add_argument("--fss", default="asgnet", choices=list(models.FEW_SHOT_NAMES))
+    p.add_argument("--avg-sp-area", type=int, default=None,
+                   help="feature-grid cells per superpixel seed (default: upstream's 100 at 91 x 91, scaled "
+                        "by the grid's area)")
+    p.add_argument("--threads", type=int, default=None, help="PyTorch intra-op threads (default: all cpus)")
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--no-torch", action="store_true")
     p.add_argument("--min-runs", type=int, default=3)
@@ -140,7 +163,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.paper:
         args.size, args.internal_size = 721, 512
-    x = make_inputs(args.batch, args.size, args.shots)
+    if args.avg_sp_area is None:
+        args.avg_sp_area = max(1, round(100 * (feature_grid_size(args.size) / 91) ** 2))
+    x = make_inputs(args.batch, args.size, args.shots, args.avg_sp_area)
     rows = []
     for dtype in args.dtypes.split(","):
         rows.append(bench_jax(args, dtype, x))
@@ -149,8 +174,9 @@ def main(argv=None) -> int:
             if r is not None:
                 rows.append(r)
     device = f"{jax.devices()[0].platform} x{len(jax.devices())}, {os.cpu_count()} cpus"
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
     print(f"FSG-Net inference, query {args.size}x{args.size}, internal {args.internal_size}, K={args.shots}, "
-          f"batch {args.batch}, fss={args.fss}, {device}")
+          f"batch {args.batch}, fss={args.fss}, {device}, load average {load}")
     fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
     print(f"{'framework':9} {'dtype':9} {'episodes/s':>10} {'cached q/s':>10} {'cached/full':>11} "
           f"{'ep MB':>8} {'q MB':>8} {'compile s':>9}")
@@ -166,7 +192,7 @@ def main(argv=None) -> int:
                   f"cached query {j[0]['cached_query_per_s'] / t[0]['cached_query_per_s']:.2f}x")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
-        json.dump({"config": vars(args), "device": device, "rows": rows}, f, indent=2)
+        json.dump({"config": vars(args), "device": device, "load_average": load, "rows": rows}, f, indent=2)
     print(f"wrote {args.out}")
     return 0
 

@@ -123,6 +123,30 @@ def test_full_episode_equals_cached_support(predictor, data):
     assert predictor.trace_counts["episode"] == 1
 
 
+def test_bfloat16_predictor_grasps_close_to_float32(predictor, data):
+    """Same variables, bfloat16 compute: Q maps close, and each bfloat16 grasp is (near-)best under f32's Q."""
+    config = dict(fss="prototype_fss", fss_overrides={"filters": 8}, internal_size=27,
+                  backbone={"filters": (2, 4, 8, 16, 32)}, angle={"filters": (2, 4, 8, 16, 32)},
+                  width={"filters": (2, 4, 8, 16, 32)})
+    half = Predictor.from_config({"name": "fsgnet", "dtype": "bfloat16", **config}, predictor.variables,
+                                 batch_size=BATCH)
+    n = BATCH
+    out32 = predictor.predict(data["rgb"][:n], data["depth"][:n], predictor.encode_support(data["supports"],
+                                                                                          data["masks"]), K)
+    out16 = half.predict(data["rgb"][:n], data["depth"][:n], half.encode_support(data["supports"], data["masks"]), K)
+    q32, q16 = out32["maps"]["quality"], out16["maps"]["quality"]
+    assert q16.dtype == np.float32
+    rel = np.linalg.norm(q16 - q32) / np.linalg.norm(q32)
+    assert 0 < rel < 0.05, rel  # > 0: bfloat16 compute is in effect
+    for i in range(n):
+        u, v = out16["grasp"]["u"][i], out16["grasp"]["v"][i]
+        assert data["depth"][i, v, u] > 0
+        best = q32[i][data["depth"][i] > 0].max()
+        assert q32[i, v, u] >= best - 0.05 * (best - q32[i].min()), i
+    assert np.mean(out16["maps"]["angle_rad"] == out32["maps"]["angle_rad"]) > 0.9  # per-pixel argmax bins
+    assert np.mean(out16["maps"]["width_mm"] == out32["maps"]["width_mm"]) > 0.9
+
+
 def test_bad_inputs_are_named(predictor, data):
     code = predictor.encode_support(data["supports"], data["masks"])
     with pytest.raises(ValueError, match="camera_k"):
