@@ -37,18 +37,26 @@ from fsg_jax.models import torch_import  # noqa: E402
 from fsg_jax.testing.random_variables import random_like  # noqa: E402
 
 
-def timed(fn, min_runs=3, min_seconds=2.0) -> float:
-    """Best (minimum) seconds per call after one warm-up call: on a shared CPU the minimum is the least
-    contended run, which makes the JAX/PyTorch comparison fairer than a median."""
+CPU_TIMES: dict = {}
+
+
+def timed(fn, min_runs=3, min_seconds=2.0, key=None) -> float:
+    """Best (minimum) wall seconds per call after one warm-up call: on a shared CPU the minimum is the
+    least contended run, which makes the JAX/PyTorch comparison fairer than a median. The minimum process
+    CPU seconds per call (all threads) is recorded in CPU_TIMES[key]: with one thread it is the work
+    itself, nearly independent of the machine's load."""
     fn()
-    times = []
+    times, cpu = [], []
     start = time.perf_counter()
     while len(times) < min_runs or time.perf_counter() - start < min_seconds:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
         if len(times) >= 50:
             break
+    if key is not None:
+        CPU_TIMES[key] = float(np.min(cpu))
     return float(np.min(times))
 
 
@@ -95,16 +103,18 @@ def bench_jax(args, dtype: str, x: dict) -> dict:
     code = encode(variables, x["supports"], x["masks"], x["seeds"])
     query_c = query.lower(variables, x["rgb"], x["depth"], code).compile()
     compile_s = time.perf_counter() - t0
-    t_full = timed(lambda: jax.block_until_ready(full_c(variables, *ep_args)), args.min_runs, args.min_seconds)
+    t_full = timed(lambda: jax.block_until_ready(full_c(variables, *ep_args)), args.min_runs, args.min_seconds,
+                   "full")
     t_query = timed(lambda: jax.block_until_ready(query_c(variables, x["rgb"], x["depth"], code)),
-                    args.min_runs, args.min_seconds)
+                    args.min_runs, args.min_seconds, "query")
     b = x["rgb"].shape[0]
-    return {"framework": "jax", "dtype": dtype, "compile_s": compile_s,
+    return {"framework": "jax", "dtype": dtype, "compile_s": compile_s, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "episode_cpu_s": CPU_TIMES["full"] / b, "cached_query_cpu_s": CPU_TIMES["query"] / b,
             "episode_per_s": b / t_full, "cached_query_per_s": b / t_query, "cached_over_full": t_query / t_full,
             "episode_mem_mb": jax_memory_mb(full_c), "cached_query_mem_mb": jax_memory_mb(query_c)}
 
 
-def bench_torch(args, dtype: str, x: dict) -> dict | None:
+def bench_torch(args, dtype: str, x: dict, threads: int) -> dict | None:
     if args.fss not in ("prototype_fss", "asgnet"):
         return None
     try:
@@ -113,7 +123,7 @@ def bench_torch(args, dtype: str, x: dict) -> dict | None:
         return None
     from fsg_jax.testing import torch_reference as tr
 
-    torch.set_num_threads(args.threads or os.cpu_count() or 1)
+    torch.set_num_threads(threads)
     tdtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype]
     if args.fss == "asgnet":
         from fsg_jax.testing.torch_fewshot import ASGNetRef
@@ -132,12 +142,13 @@ def bench_torch(args, dtype: str, x: dict) -> dict | None:
     support_args = (sup, masks) + ((torch.from_numpy(x["seeds"]).long(),) if args.fss == "asgnet" else ())
     rss0 = max_rss_mb()
     with torch.inference_mode():
-        t_full = timed(lambda: m(rgb, depth, *support_args), args.min_runs, args.min_seconds)
+        t_full = timed(lambda: m(rgb, depth, *support_args), args.min_runs, args.min_seconds, "full")
         rss1 = max_rss_mb()
         proto = m.fss.encode_support(*support_args)
-        t_query = timed(lambda: m.predict_with_support(rgb, depth, proto), args.min_runs, args.min_seconds)
+        t_query = timed(lambda: m.predict_with_support(rgb, depth, proto), args.min_runs, args.min_seconds, "query")
     b = x["rgb"].shape[0]
-    return {"framework": "torch", "dtype": dtype, "compile_s": 0.0,
+    return {"framework": f"torch/{threads}t", "threads": threads, "dtype": dtype, "compile_s": 0.0,
+            "episode_cpu_s": CPU_TIMES["full"] / b, "cached_query_cpu_s": CPU_TIMES["query"] / b,
             "episode_per_s": b / t_full, "cached_query_per_s": b / t_query, "cached_over_full": t_query / t_full,
             "episode_mem_mb": rss1 - rss0, "cached_query_mem_mb": None}
 
@@ -154,7 +165,9 @@ def main(argv=None) -> int:
     p.add_argument("--avg-sp-area", type=int, default=None,
                    help="feature-grid cells per superpixel seed (default: upstream's 100 at 91 x 91, scaled "
                         "by the grid's area)")
-    p.add_argument("--threads", type=int, default=None, help="PyTorch intra-op threads (default: all cpus)")
+    p.add_argument("--threads", default=None,
+                   help="comma-separated PyTorch intra-op thread counts, each measured (default: 1 and all cpus; "
+                        "on a loaded machine one thread can be much faster); the speed-up uses the fastest")
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--no-torch", action="store_true")
     p.add_argument("--min-runs", type=int, default=3)
@@ -167,10 +180,11 @@ def main(argv=None) -> int:
         args.avg_sp_area = max(1, round(100 * (feature_grid_size(args.size) / 91) ** 2))
     x = make_inputs(args.batch, args.size, args.shots, args.avg_sp_area)
     rows = []
+    threads = sorted({int(t) for t in (args.threads or f"1,{os.cpu_count() or 1}").split(",")})
     for dtype in args.dtypes.split(","):
         rows.append(bench_jax(args, dtype, x))
-        if not args.no_torch:
-            r = bench_torch(args, dtype, x)
+        for n in ([] if args.no_torch else threads):
+            r = bench_torch(args, dtype, x, n)
             if r is not None:
                 rows.append(r)
     device = f"{jax.devices()[0].platform} x{len(jax.devices())}, {os.cpu_count()} cpus"
@@ -179,17 +193,20 @@ def main(argv=None) -> int:
           f"batch {args.batch}, fss={args.fss}, {device}, load average {load}")
     fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
     print(f"{'framework':9} {'dtype':9} {'episodes/s':>10} {'cached q/s':>10} {'cached/full':>11} "
-          f"{'ep MB':>8} {'q MB':>8} {'compile s':>9}")
+          f"{'ep cpu s':>8} {'q cpu s':>8} {'ep MB':>8} {'q MB':>8} {'compile s':>9}")
     for r in rows:
         print(f"{r['framework']:9} {r['dtype']:9} {r['episode_per_s']:10.2f} {r['cached_query_per_s']:10.2f} "
-              f"{r['cached_over_full']:11.2f} {fmt(r['episode_mem_mb'], '8.1f')} "
-              f"{fmt(r['cached_query_mem_mb'], '8.1f')} {r['compile_s']:9.1f}")
+              f"{r['cached_over_full']:11.2f} {r['episode_cpu_s']:8.3f} {r['cached_query_cpu_s']:8.3f} "
+              f"{fmt(r['episode_mem_mb'], '8.1f')} {fmt(r['cached_query_mem_mb'], '8.1f')} {r['compile_s']:9.1f}")
     for dtype in args.dtypes.split(","):
         j = [r for r in rows if r["framework"] == "jax" and r["dtype"] == dtype]
-        t = [r for r in rows if r["framework"] == "torch" and r["dtype"] == dtype]
+        t = [r for r in rows if r["framework"].startswith("torch") and r["dtype"] == dtype]
         if j and t:
-            print(f"jax/torch speed-up ({dtype}): episode {j[0]['episode_per_s'] / t[0]['episode_per_s']:.2f}x, "
-                  f"cached query {j[0]['cached_query_per_s'] / t[0]['cached_query_per_s']:.2f}x")
+            best_ep = max(t, key=lambda r: r["episode_per_s"])
+            best_q = max(t, key=lambda r: r["cached_query_per_s"])
+            print(f"jax/torch speed-up ({dtype}, vs the fastest torch thread count): episode "
+                  f"{j[0]['episode_per_s'] / best_ep['episode_per_s']:.2f}x ({best_ep['framework']}), cached query "
+                  f"{j[0]['cached_query_per_s'] / best_q['cached_query_per_s']:.2f}x ({best_q['framework']})")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"config": vars(args), "device": device, "load_average": load, "rows": rows}, f, indent=2)
