@@ -234,3 +234,26 @@ def test_predictor_computes_asgnet_seeds_and_decodes_the_models_q_argmax(asg):
     np.testing.assert_allclose(ep["maps"]["quality"], out["maps"]["quality"][:n], rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(ep["grasp"]["u"], out["grasp"]["u"][:n])
     assert predictor.trace_counts == {"encode_support": 1, "predict": 1, "episode": 1}
+
+
+@pytest.mark.parametrize("fss", ["pfenet", "scl"])
+def test_fsgnet_with_pfenet_and_scl_traces_full_and_cached(fss):
+    """Shapes only (eval_shape, nothing compiled): the composition's interface holds for PFENet and SCL;
+    their cached-support numerics are checked at the few-shot level in tests/models/test_fewshot.py."""
+    config = {**ASG_CONFIG, "fss": fss}
+    model = models.build("fsgnet", **config)
+    s, k = ASG_SIZE, 1
+    sds = jax.ShapeDtypeStruct
+    args = (sds((2, s, s, 3), jnp.float32), sds((2, s, s, 1), jnp.float32), sds((2, k, s, s, 3), jnp.float32),
+            sds((2, k, s, s), jnp.float32), sds((2, k, 5, 2), jnp.int32))
+    v = jax.eval_shape(lambda *a: model.init(jax.random.PRNGKey(0), *a), *args)
+    assert set(v["params"]) == {"fss", "backbone", "angle", "width", "quality"}
+    full = jax.eval_shape(lambda v, *a: model.apply(v, *a), v, *args)
+
+    def cached(v, rgb, depth, supports, masks, seeds):
+        code = model.apply(v, supports, masks, seeds, method=model.encode_support)
+        return model.apply(v, rgb, depth, code, method=model.predict_with_support)
+
+    got = jax.eval_shape(cached, v, *args)
+    assert jax.tree.map(lambda a: (a.shape, a.dtype), got) == jax.tree.map(lambda a: (a.shape, a.dtype), full)
+    assert full["quality"].shape == (2, s, s, 1) and full["fss"].shape == (2, s, s, 2)

@@ -159,7 +159,10 @@ class ASGNet(nn.Module):
         """Prototypes of K support shots (no gradient flows into them, as upstream's no_grad)."""
         check_episode(None, supports, support_masks, seeds, self.max_sp)
         b, k, h, w, _ = supports.shape
-        feat = self._features(supports.reshape(b * k, h, w, 3), train)
+        return self._prototypes(self._features(supports.reshape(b * k, h, w, 3), train), support_masks, seeds, train)
+
+    def _prototypes(self, feat, support_masks, seeds, train: bool) -> dict:
+        b, k, h, w = support_masks.shape
         feat = jax.lax.stop_gradient(feat).astype(geometry_dtype(feat.dtype))
         mask = support_mask_on_grid(support_masks.reshape(b * k, h, w), feat.shape[1:3])
         n_iter = self.train_iter if train else self.eval_iter
@@ -170,10 +173,11 @@ class ASGNet(nn.Module):
     def decode(self, query, support_code: dict, train: bool = False, return_aux: bool = False):
         """Query logits given `encode_support`'s output (reusable across queries of the same target)."""
         check_episode(query, None, None)
-        fq = self._features(query, train)
+        return self._decode_features(self._features(query, train), query.shape[1:3], support_code, train, return_aux)
+
+    def _decode_features(self, fq, size, support_code: dict, train: bool, return_aux: bool):
         guide, prob = allocate_prototypes(fq, support_code["prototypes"], support_code["valid"])
         logits, aux, _ = self.fem(guide, maps=[prob], merge="corr_conv", train=train)
-        size = query.shape[1:3]
         logits = upsample_logits(logits, size)
         if not return_aux:
             return logits
@@ -181,8 +185,15 @@ class ASGNet(nn.Module):
 
     def __call__(self, query, supports, support_masks, seeds, train: bool = False, return_aux: bool = False):
         check_episode(query, supports, support_masks, seeds, self.max_sp)
-        code = self.encode_support(supports, support_masks, seeds, train)
-        return self.decode(query, code, train, return_aux)
+        if train or query.shape[1:3] != supports.shape[2:4]:
+            # separate trunk batches: BatchNorm batch statistics per batch in training, as upstream
+            code = self.encode_support(supports, support_masks, seeds, train)
+            return self.decode(query, code, train, return_aux)
+        # eval: one trunk pass over the query and its K shots (the same function, one larger batch)
+        b, k, h, w, _ = supports.shape
+        feat = self._features(jnp.concatenate([query, supports.reshape(b * k, h, w, 3)], 0), train)
+        code = self._prototypes(feat[b:], support_masks, seeds, train)
+        return self._decode_features(feat[:b], (h, w), code, train, return_aux)
 
 
 def torch_overrides() -> dict:
