@@ -15,6 +15,10 @@ seeds from `place_seed_points`, `--avg-sp-area` scaled to the feature grid so th
 "cached query" = query with a precomputed support code. Memory: JAX = XLA's buffer estimate of the
 compiled program (arguments + outputs + temporaries, `memory_analysis()`); PyTorch = growth of the process
 max-RSS while running it (coarse, includes allocator caching; 0 once an earlier run reached that peak).
+PyTorch runs at each `--threads` count (default 1 and all cpus: on a loaded machine one thread is often
+fastest) and the speed-up is against the fastest. "cpu s" columns are process CPU seconds per call (all
+threads): with one thread on each side (`XLA_FLAGS="--xla_cpu_multi_thread_eigen=false
+intra_op_parallelism_threads=1"`) they compare the work itself, nearly independent of the load.
 """
 
 from __future__ import annotations
@@ -181,13 +185,21 @@ def main(argv=None) -> int:
     x = make_inputs(args.batch, args.size, args.shots, args.avg_sp_area)
     rows = []
     threads = sorted({int(t) for t in (args.threads or f"1,{os.cpu_count() or 1}").split(",")})
+    device = f"{jax.devices()[0].platform} x{len(jax.devices())}, {os.cpu_count()} cpus"
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+
+    def add(row):  # print and save each row as soon as it is measured (long --paper runs)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        with open(args.out, "w") as f:
+            json.dump({"config": vars(args), "device": device, "partial": True, "rows": rows}, f, indent=2)
+
     for dtype in args.dtypes.split(","):
-        rows.append(bench_jax(args, dtype, x))
+        add(bench_jax(args, dtype, x))
         for n in ([] if args.no_torch else threads):
             r = bench_torch(args, dtype, x, n)
             if r is not None:
-                rows.append(r)
-    device = f"{jax.devices()[0].platform} x{len(jax.devices())}, {os.cpu_count()} cpus"
+                add(r)
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     print(f"FSG-Net inference, query {args.size}x{args.size}, internal {args.internal_size}, K={args.shots}, "
           f"batch {args.batch}, fss={args.fss}, {device}, load average {load}")
@@ -207,7 +219,6 @@ def main(argv=None) -> int:
             print(f"jax/torch speed-up ({dtype}, vs the fastest torch thread count): episode "
                   f"{j[0]['episode_per_s'] / best_ep['episode_per_s']:.2f}x ({best_ep['framework']}), cached query "
                   f"{j[0]['cached_query_per_s'] / best_q['cached_query_per_s']:.2f}x ({best_q['framework']})")
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"config": vars(args), "device": device, "load_average": load, "rows": rows}, f, indent=2)
     print(f"wrote {args.out}")
