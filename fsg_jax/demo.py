@@ -27,6 +27,10 @@ import time
 
 DEMO_SCENES = [0, 1, 2, 3, 4, 5, 6, 7, 100, 101, 130, 131, 160, 161]
 DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 180))
+# Demo conversion setting (the paper default stays 0.1 rad): with 16 grasp points per synthetic model, the 0.1 rad
+# approach cone keeps grasps on ~2/3 of the objects and 0.5 % of the pixels of a frame, too few to learn from
+# in minutes; 0.5 rad keeps grasps on every object and ~3.5 % of the pixels.
+DEMO_MAX_APPROACH_ANGLE = 0.5
 STAGES = ("backbone", "angle", "width", "fss_fold3", "quality")
 BASELINES = ("ggcnn", "grconvnet")
 
@@ -150,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
         dataset_dir(data)
         print(f"kept {data}")
     except FileNotFoundError:
-        convert(root, data, params=ConvertParams(min_class_pixels=256), workers=args.workers, progress=progress)
+        convert(root, data, params=ConvertParams(min_class_pixels=256, max_approach_angle=DEMO_MAX_APPROACH_ANGLE),
+                workers=args.workers, progress=progress)
     folds = demo_folds(data)
     print(f"data ready ({time.perf_counter() - t:.0f} s); few-shot folds {folds}")
 

@@ -46,7 +46,7 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
     c.stage = stage
     c.seed = 0
     c.data = dict(path=QUICK_DATA if quick else "graspnet_offline", train_split="train", val_split="test_seen",
-                  image_size=65 if quick else 721, crop_size=None if quick else 721, shots=5, max_sp=5,
+                  image_size=97 if quick else 721, crop_size=None if quick else 721, shots=5, max_sp=5,
                   folds=[list(f) for f in (QUICK_FOLDS if quick else TABLE_I_FOLDS)], fold=3 if stage == "quality" else 0,
                   classes=None, exclude_classes=[], min_support_frames=None, augment=True,
                   depth_span_mm=50 if quick else 400, workers=2 if quick else 4, prefetch=2, toy=False,
@@ -60,12 +60,20 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
                    width=dict(filters=[4, 8, 16, 32, 64]) if quick else {},
                    quality=dict(filters=[4, 4, 4], internal_size=64) if quick else {})
     if stage == "fss":  # ASGNet recipe: SGD momentum 0.9, wd 1e-4, poly 0.9, effective lr 10 x 0.005
-        c.optimizer = dict(name="sgd", lr=0.05 if not quick else 0.01, momentum=0.9, weight_decay=1e-4,
+        c.optimizer = dict(name="sgd", lr=0.05, momentum=0.9, weight_decay=1e-4,
                            schedule="poly", power=0.9, decoupled=False)
     else:  # upstream grasp stages: Adam lr 1e-4, weight decay 1e-5 (coupled L2, as torch.optim.Adam)
         c.optimizer = dict(name="adam", lr=3e-3 if quick else 1e-4, momentum=0.0, weight_decay=1e-5,
                            schedule="constant", power=0.9, decoupled=False)
-    c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False)
+    c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
+                  fss_fg_weight=None, quality_pos_weight=None)
+    if quick:
+        # Deviations of the quick (tiny synthetic, random-init trunk) recipe, measured on the demo data: the
+        # target covers ~3 % of the view and plain CE collapses to all-background (val IoU 0), so the
+        # few-shot CE weighs foreground 5x; the blurred quality target covers < 1 % of the pixels and the
+        # plain smooth-L1 mean is minimised by ~0 everywhere, so its pixels are weighted 1 + 20 x target.
+        c.loss.fss_fg_weight = 5.0
+        c.loss.quality_pos_weight = 20.0
     c.train = dict(num_steps=150 if quick else 200_000, batch_size=4,
                    log_every=5 if quick else 50, val_every=50 if quick else 2000, val_steps=3 if quick else 200,
                    ckpt_every=50 if quick else 2000, max_to_keep=2, trainable=None, freeze=[],

@@ -51,13 +51,18 @@ def weighted_cross_entropy(logits: jnp.ndarray, labels: jnp.ndarray, weights: Se
 
 
 def fss_loss(logits: jnp.ndarray, labels: jnp.ndarray, aux_logits: Sequence[jnp.ndarray] = (),
-             aux_weight: float = 1.0) -> tuple[jnp.ndarray, dict]:
-    """Main CE (ignore 255) + aux_weight x mean of the auxiliary CEs. labels (B,H,W) in {0, 1, 255}."""
-    main = weighted_cross_entropy(logits, labels)
+             aux_weight: float = 1.0, fg_weight: float | None = None) -> tuple[jnp.ndarray, dict]:
+    """Main CE (ignore 255) + aux_weight x mean of the auxiliary CEs. labels (B,H,W) in {0, 1, 255}.
+
+    `fg_weight` (None = upstream's plain CE): class weights (1, fg_weight) with PyTorch's normalisation, a
+    deviation for tiny settings where the target covers a few % of the view and plain CE collapses to
+    all-background (the quick / demo configs)."""
+    weights = None if fg_weight is None else (1.0, float(fg_weight))
+    main = weighted_cross_entropy(logits, labels, weights)
     metrics = {"ce": main}
     total = main
     if aux_logits:
-        aux = sum(weighted_cross_entropy(a, labels) for a in aux_logits) / len(aux_logits)
+        aux = sum(weighted_cross_entropy(a, labels, weights) for a in aux_logits) / len(aux_logits)
         metrics["aux_ce"] = aux
         total = main + aux_weight * aux
     return total, metrics
@@ -78,8 +83,17 @@ def bins_loss(logits: jnp.ndarray, bins: jnp.ndarray, grasp: jnp.ndarray, weight
     return weighted_cross_entropy(logits, labels, weights, ignore_label=None)
 
 
-def quality_loss(pred: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:
-    """Smooth L1 with beta 1 (`F.smooth_l1_loss`), mean. pred (B,H,W,1) or (B,H,W); target (B,H,W)."""
+def quality_loss(pred: jnp.ndarray, target: jnp.ndarray, pos_weight: float | None = None) -> jnp.ndarray:
+    """Smooth L1 with beta 1 (`F.smooth_l1_loss`), mean. pred (B,H,W,1) or (B,H,W); target (B,H,W).
+
+    `pos_weight` (None = upstream's plain mean): per-pixel weights 1 + pos_weight x target, normalised by
+    their sum, so the few pixels with a non-zero target are not drowned by the zero background (a
+    deviation for the tiny quick / demo views, where the blurred target covers < 1 % of the pixels and the
+    plain mean is minimised by predicting ~0 everywhere)."""
     if pred.ndim == target.ndim + 1:
         pred = pred[..., 0]
-    return jnp.mean(optax.huber_loss(pred.astype(jnp.float32), target.astype(jnp.float32), delta=1.0))
+    err = optax.huber_loss(pred.astype(jnp.float32), target.astype(jnp.float32), delta=1.0)
+    if pos_weight is None:
+        return jnp.mean(err)
+    w = 1.0 + float(pos_weight) * target.astype(jnp.float32)
+    return jnp.sum(w * err) / jnp.sum(w)

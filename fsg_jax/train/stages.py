@@ -106,7 +106,8 @@ def stage_loss(stage: str, models: dict, variables: dict, batch: dict, rng, trai
     m: dict = {}
     if stage == "fss":
         logits, aux = _fss_logits(run, batch, with_aux="fss" in train_modules)
-        loss, m = losses.fss_loss(logits, batch["fss_label"], aux.get("query_aux", ()), loss_cfg["aux_weight"])
+        loss, m = losses.fss_loss(logits, batch["fss_label"], aux.get("query_aux", ()), loss_cfg["aux_weight"],
+                                  loss_cfg.get("fss_fg_weight"))
         pred = jnp.argmax(logits, -1)
         valid = batch["fss_label"] != losses.IGNORE_LABEL
         m["inter"] = jnp.sum((pred == 1) & (batch["fss_label"] == 1) & valid)
@@ -134,7 +135,7 @@ def stage_loss(stage: str, models: dict, variables: dict, batch: dict, rng, trai
     if stage in ("quality", "joint"):
         fss_logits, _ = _fss_logits(run, batch, with_aux=False)
         q = run("quality", jax.lax.stop_gradient(back), jax.lax.stop_gradient(fss_logits))
-        loss = losses.quality_loss(q, batch["quality"])
+        loss = losses.quality_loss(q, batch["quality"], loss_cfg.get("quality_pos_weight"))
         m["quality_l1"] = loss
         total = total + loss
     if stage == "joint":

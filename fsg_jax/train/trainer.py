@@ -132,7 +132,9 @@ def loss_config(config) -> dict:
     lc = config.loss
     return {"aux_weight": float(lc.aux_weight), "background_bins": bool(lc.background_bins),
             "angle_weights": None if lc.angle_weights is None else tuple(lc.angle_weights),
-            "width_weights": None if lc.width_weights is None else tuple(lc.width_weights)}
+            "width_weights": None if lc.width_weights is None else tuple(lc.width_weights),
+            "fss_fg_weight": None if lc.get("fss_fg_weight") is None else float(lc.fss_fg_weight),
+            "quality_pos_weight": None if lc.get("quality_pos_weight") is None else float(lc.quality_pos_weight)}
 
 
 def params_of_new(tree):
