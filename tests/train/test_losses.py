@@ -66,3 +66,23 @@ def test_quality_hand_computed():
     pred = np.array([0.0, 0.5, 3.0], np.float32)
     target = np.zeros(3, np.float32)
     assert np.isclose(losses.quality_loss(pred, target), (0 + 0.125 + 2.5) / 3)
+
+
+def test_quality_pos_weight_hand_computed():
+    pred = np.array([0.0, 0.5, 3.0], np.float32)
+    target = np.array([0.0, 1.0, 0.5], np.float32)
+    err = np.array([0.0, 0.125, 2.0])  # huber(d=1): 0.5 d^2 below 1, |d| - 0.5 above
+    w = 1 + 4 * target
+    assert np.isclose(losses.quality_loss(pred, target, pos_weight=4.0), (w * err).sum() / w.sum(), rtol=1e-6)
+    assert np.isclose(losses.quality_loss(pred, target, pos_weight=None), err.mean(), rtol=1e-6)
+
+
+def test_fss_fg_weight_is_class_weighted_ce():
+    logits = _rand(3, 2, 5, 6, 2)
+    aux = [_rand(4, 2, 5, 6, 2)]
+    lab = np.random.default_rng(9).choice([0, 1, 255], (2, 5, 6))
+    got, m = losses.fss_loss(logits, lab, aux, aux_weight=0.5, fg_weight=3.0)
+    main = losses.weighted_cross_entropy(logits, lab, (1.0, 3.0))
+    assert np.isclose(m["ce"], main) and np.isclose(got, main + 0.5 * losses.weighted_cross_entropy(aux[0], lab, (1.0, 3.0)))
+    plain, _ = losses.fss_loss(logits, lab, aux, aux_weight=0.5)
+    assert not np.isclose(got, plain)
