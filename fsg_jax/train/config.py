@@ -58,7 +58,9 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
                    backbone=dict(filters=[4, 8, 16, 32, 64], internal_size=64) if quick else {},
                    angle=dict(filters=[4, 8, 16, 32, 64]) if quick else {},
                    width=dict(filters=[4, 8, 16, 32, 64]) if quick else {},
-                   quality=dict(filters=[4, 4, 4], internal_size=64) if quick else {})
+                   # quick quality: at 97 px the 97 -> 64 -> 97 round trip of [4, 4, 4] left border artefacts
+                   # that won the argmax (FSG-Net A_AgnGR 7 %); [8, 8, 8] at the view's own size does not
+                   quality=dict(filters=[8, 8, 8], internal_size=None) if quick else {})
     if stage == "fss":  # ASGNet recipe: SGD momentum 0.9, wd 1e-4, poly 0.9, effective lr 10 x 0.005
         c.optimizer = dict(name="sgd", lr=0.05, momentum=0.9, weight_decay=1e-4,
                            schedule="poly", power=0.9, decoupled=False)
