@@ -29,5 +29,5 @@ def get_config(arg=None):
     config.init.backbone = 'runs/backbone' + suffix
     config.init.fss = 'runs/fss_fold3' + suffix
     if variant == 'quick':
-        config.train.num_steps = 600  # 150 steps left the quality map's maximum on border artefacts (demo)
+        config.train.num_steps = 1000  # 150 steps left the quality map's maximum on border artefacts (demo)
     return config
