@@ -128,7 +128,7 @@ def bench_torch(stage: str, config, steps: int, seed: int = 0) -> dict | None:
         trainable, frozen = heads[stage](), [backbone]
     else:
         qf = tuple(mc.quality.get("filters") or (8, 10, 12))
-        trainable = tr.TorchQuality((4, *qf), internal_size=mc.quality.get("internal_size", 512))
+        trainable = tr.TorchQuality((4, *qf), internal_size=mc.quality.get("internal_size", 512) or size)
         frozen = [backbone]
     for m in frozen:
         m.eval()
