@@ -130,23 +130,9 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
 
 def load_table_config(spec: str, overrides=()):
     """`experiments/table2.py[:arg]` -> its get_config(arg) with `--config.key=value` overrides (no stage)."""
-    import importlib.util
+    from fsg_jax.train.config import load_config
 
-    from fsg_jax.train.config import apply_override, parse_value
-
-    path, _, arg = spec.partition(":")
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path} (tables config) does not exist")
-    mspec = importlib.util.spec_from_file_location(f"_fsg_tables_{abs(hash(path))}", path)
-    module = importlib.util.module_from_spec(mspec)
-    mspec.loader.exec_module(module)
-    config = module.get_config(arg or None)
-    for item in overrides:
-        if not item.startswith("--config.") or "=" not in item:
-            raise ValueError(f"override {item!r} must look like --config.key=value")
-        key, _, value = item[len("--config."):].partition("=")
-        apply_override(config, key, parse_value(value))
-    return config
+    return load_config(spec, overrides, what="tables config", check_stage=False)
 
 
 def run(args) -> int:

@@ -107,11 +107,15 @@ def apply_override(config: ml_collections.ConfigDict, key: str, value) -> None:
     node[leaf] = value
 
 
-def load_config(spec: str, overrides: list[str] = ()) -> ml_collections.ConfigDict:
-    """`path/to/file.py[:arg]` -> the file's get_config(arg), then `--config.key=value` overrides."""
+def load_config(spec: str, overrides: list[str] = (), *, what: str = "experiment config",
+                check_stage: bool = True) -> ml_collections.ConfigDict:
+    """`path/to/file.py[:arg]` -> the file's get_config(arg), then `--config.key=value` overrides.
+
+    With `check_stage` (training configs) an unknown `config.stage` is an error before anything is built.
+    """
     path, _, arg = spec.partition(":")
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path} (experiment config) does not exist")
+        raise FileNotFoundError(f"{path} ({what}) does not exist")
     mod_spec = importlib.util.spec_from_file_location(f"_fsg_config_{abs(hash(path))}", path)
     module = importlib.util.module_from_spec(mod_spec)
     mod_spec.loader.exec_module(module)
@@ -123,7 +127,8 @@ def load_config(spec: str, overrides: list[str] = ()) -> ml_collections.ConfigDi
             raise ValueError(f"override {item!r} must look like --config.key=value")
         key, _, value = item[len("--config."):].partition("=")
         apply_override(config, key, parse_value(value))
-    from fsg_jax.train.stages import get_stage
+    if check_stage:
+        from fsg_jax.train.stages import get_stage
 
-    get_stage(config.stage)  # unknown stage -> clear error before anything is built
+        get_stage(config.stage)
     return config
