@@ -52,16 +52,24 @@ def generate(root: str, seed: int, workers: int) -> None:
 
 
 def demo_folds(data: str, shots: int = 5) -> list[list[int]]:
-    """Four few-shot folds from the seen classes that test_seen can validate (>= shots + 1 frames)."""
+    """Four few-shot folds over **every** class of the train split (PASCAL-5i style).
+
+    The classes test_seen can validate (>= shots + 1 frames there) are dealt out first, so every fold's
+    held-out classes include some that the few-shot stage can validate on; the other train classes follow
+    round-robin. With all train classes in folds the fold-3 few-shot module learns from three quarters of
+    them (the demo's first folds held only the 8 test_seen classes: 6 training classes left its novel-class
+    IoU at 16 %), and the Quality module trains on the fold-3 quarter, which that module never saw.
+    """
     from fsg_jax.data.dataset import OfflineDataset
 
     ds = OfflineDataset(data)
     cf = ds.class_frames("test_seen")
-    classes = sorted(c for c, f in cf.items() if len(f) >= shots + 1)
-    extra = sorted(c for c in cf if c not in classes)
-    classes = classes + extra  # classes without enough frames still count as fold members (trained on)
-    if len(classes) < 4:
-        raise ValueError(f"test_seen of {data} indexes classes {sorted(cf)}: too few for four folds")
+    validated = sorted(c for c, f in cf.items() if len(f) >= shots + 1)
+    if len(validated) < 4:
+        raise ValueError(f"test_seen of {data} indexes classes {sorted(cf)} (>= {shots + 1} frames: {validated}): "
+                         "too few to validate four folds")
+    rest = sorted(c for c in set(ds.class_frames("train")) | set(cf) if c not in validated)
+    classes = validated + rest
     return [classes[i::4] for i in range(4)]
 
 

@@ -112,7 +112,8 @@ class ASGNet(nn.Module):
     `num_classes` (2: background, target), `ppm_scales` (FEM bins; <= 1.0 = fraction of the feature
     height, > 1 = absolute), `max_sp` (prototype slots per shot, 5), `train_iter`/`eval_iter` (SGC
     iterations, 10/5), `build_layer4` (create layer4's parameters at init so upstream checkpoints load
-    strictly; it is never run), `dtype`.
+    strictly; it is never run), `feat_dropout_rate` (the Dropout2d after the 1x1 reduction, upstream 0.5; the CPU
+    quick configs use 0.1 with 64 channels, see `fsg_jax.train.config`), `dtype`.
 
     Inputs (every method): RGB normalised with `fewshot_common.normalize_rgb` (ImageNet mean/std x 255 on
     0..255 RGB), NHWC, sides with (size - 1) % 8 == 0. `support_masks` are labels: 1 = target, 0 =
@@ -137,6 +138,7 @@ class ASGNet(nn.Module):
     train_iter: int = 10
     eval_iter: int = 5
     build_layer4: bool = True
+    feat_dropout_rate: float = 0.5
     dtype: Any = jnp.float32
 
     def setup(self):
@@ -144,7 +146,7 @@ class ASGNet(nn.Module):
                             stem_layout="sequential", dtype=self.dtype)
         nn.share_scope(self, self.trunk)  # trunk params at the top: 'layer0.0', 'layer1.0.conv1', ...
         setattr(self, "down_conv.0", conv(self.reduce_dim, 1, dtype=self.dtype))
-        self.feat_dropout = nn.Dropout(0.5, broadcast_dims=(1, 2))
+        self.feat_dropout = nn.Dropout(self.feat_dropout_rate, broadcast_dims=(1, 2))
         self.fem = FEM(self.reduce_dim, self.num_classes, self.ppm_scales, self.dtype)
         nn.share_scope(self, self.fem)
 

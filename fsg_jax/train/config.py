@@ -52,7 +52,12 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
                   depth_span_mm=50 if quick else 400, workers=2 if quick else 4, prefetch=2, toy=False,
                   toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
     c.model = dict(fss_name="asgnet",
-                   fss=dict(layers=[1, 1, 1, 1], width=8, stem_width=8, reduce_dim=16, build_layer4=False) if quick else {},
+                   # quick few-shot trunk: upstream's Dropout2d(0.5) after the 1x1 reduction drops whole channels of the
+                   # features both prototypes and query come from; at reduce_dim 16 that left the cosine matching
+                   # so noisy the module fitted not even its training classes (demo: train-class IoU 29 %, novel
+                   # 16 %); 64 channels with p = 0.1 reach 55 % / 34 % in the same time
+                   fss=dict(layers=[1, 1, 1, 1], width=8, stem_width=8, reduce_dim=64, feat_dropout_rate=0.1,
+                            build_layer4=False) if quick else {},
                    # quick UNets keep upstream's doubling (f, 2f, 4f, 8f, 16f) so the PyTorch reference
                    # of benchmarks/train_step.py can build the same network
                    backbone=dict(filters=[4, 8, 16, 32, 64], internal_size=64) if quick else {},
@@ -82,6 +87,8 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
                    # the fss stage freezes the (pretrained) ResNet trunk; the quick trunk is random, so train it
                    freeze_trunk=not quick, data_parallel=True,
                    fast_compile=False)
+    if quick and stage == "fss":
+        c.train.num_steps = 600  # demo: val IoU still rose between 300 and 600 steps (0.11 -> 0.21)
     c.init = {}
     return c
 
