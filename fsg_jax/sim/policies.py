@@ -13,9 +13,14 @@ are references, look at it). ``needs_supports = False`` lets the protocol skip r
   "the right object, a sensible grasp"; it also exercises the physics in the tests).
 * `RandomObjectPolicy`: the same rule on a uniformly random object of the scene (lower bound: A_SemGR
   ~ 1/N, A_AgnGR like the oracle's).
-* `ModelPolicy`: a checkpoint, through the evaluation runners (`fsg_jax.eval.evaluate`, all four model
-  kinds) where this checkout has them, else `fsg_jax.inference.Predictor` (fsgnet); JAX is imported only
-  when one is built.
+* `RunnerPolicy`: a trained model (fsgnet, backbone_fss, ggcnn_fss, grconvnet_fss) from `fsg-jax train`
+  work dirs, through the rectangle evaluation's own code (`fsg_jax.eval.evaluate.load_modules`,
+  `make_runner`, the deterministic model view and `decode_grasp`), so a simulated attempt and a Table II
+  episode decode a grasp the same way;
+* `PredictorPolicy`: FSG-Net from an orbax variables directory (`fsg-jax import-weights`) through
+  `fsg_jax.inference.Predictor`.
+
+`model_policy(checkpoint, model)` picks one of the two; JAX is imported only when one is built.
 """
 
 from __future__ import annotations
@@ -137,177 +142,135 @@ class RandomObjectPolicy:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# the trained model
+# the trained models
+
+MODEL_KINDS = ("fsgnet", "backbone_fss", "ggcnn_fss", "grconvnet_fss")  # = fsg_jax.eval.evaluate.KINDS
+MODULES_OF_KIND = {"fsgnet": ("fss", "backbone", "angle", "width", "quality"),
+                   "backbone_fss": ("fss", "backbone", "angle", "width"),
+                   "ggcnn_fss": ("fss", "ggcnn"), "grconvnet_fss": ("fss", "grconvnet")}
+KINECT_FRAME_WIDTH = 1280  # GraspNet's (and `fsg-jax synth`'s default) frame width
 
 
-def fsgnet_variables_from_modules(modules: dict) -> dict:
-    """{'fss': {'params', 'batch_stats'}, 'backbone': ...} (a train work dir's `params` item) -> FSGNet
-    variables {'params': {'fss': ..., ...}, 'batch_stats': {...}}."""
-    out = {"params": {}, "batch_stats": {}}
-    for name, tree in modules.items():
-        for collection in ("params", "batch_stats"):
-            if collection in tree and tree[collection]:
-                out[collection][name] = tree[collection]
-    return out
-
-
-FSGNET_MODULES = ("fss", "backbone", "angle", "width", "quality")
-
-
-def fsgnet_build_config(model_meta: dict) -> dict:
-    """`models.build('fsgnet', **cfg)` overrides from a train work dir's meta['model'] (the stage config's model
-    section: {'fss_name', 'fss': {...}, 'backbone': {...}, ...}); a dict already in build form passes through."""
-    model_meta = dict(model_meta or {})
-    if "fss_name" not in model_meta and not isinstance(model_meta.get("fss"), dict):
-        return model_meta
-    cfg = {"fss": model_meta.get("fss_name", "asgnet"), "fss_overrides": dict(model_meta.get("fss") or {})}
-    for part in ("backbone", "angle", "width", "quality"):
-        if model_meta.get(part):
-            cfg[part] = dict(model_meta[part])
-    return cfg
-
-
-def _workdir_modules(path: str) -> tuple[dict, dict] | None:
-    """({module: variables}, meta) of a `fsg-jax train` work dir (best/ then ckpt/), None if `path` is not one."""
-    for sub in ("best", "ckpt"):
-        d = os.path.join(path, sub)
-        if os.path.isdir(d):
-            try:
-                from fsg_jax.train import checkpoint as ckpt  # the train branch's layout
-            except ImportError as err:
-                raise ValueError(f"{path} is a train work dir, reading it needs fsg_jax.train (the train branch): {err}") from err
-
-            m = ckpt.manager(d, None)
-            if m.latest_step() is not None:
-                r = ckpt.restore(m, with_opt=False)
-                return dict(r["params"]), dict(r["meta"])
-    return None
-
-
-def load_fsgnet_checkpoint(paths) -> tuple[dict, dict]:
-    """(FSGNet variables, build config) from one checkpoint directory or several (a list or a comma-separated
-    string; later ones override earlier ones module by module). Accepted layouts:
-
-    * `fsg-jax train` work dirs (`W/best/<step>/`, else `W/ckpt/<step>/`; items params = {module:
-      {'params', 'batch_stats'}} and meta['model'] = the build config): the joint stage's alone, or e.g. the
-      quality stage's plus the angle and width stages' (`runs/quality,runs/angle,runs/width`);
-    * an orbax variables directory of the whole FSG-Net, {'params', 'batch_stats'} as written by
-      `fsg_jax.models.import_cli.save_variables` (no config inside: give `model_config`).
-    """
-    import json
-
-    if isinstance(paths, str):
-        paths = [p for p in paths.split(",") if p]
-    modules, config = {}, {}
-    for path in paths:
-        if not os.path.exists(path):
-            raise FileNotFoundError(f"{path} (--checkpoint) does not exist — a `fsg-jax train` work dir or an "
+def checkpoint_paths(checkpoint) -> list[str]:
+    """One path, a list, or a comma-separated string -> existing paths (a clear error for a missing one)."""
+    paths = [p for p in checkpoint.split(",") if p] if isinstance(checkpoint, str) else [os.fspath(p) for p in checkpoint]
+    if not paths:
+        raise ValueError("--checkpoint is empty: give a `fsg-jax train` work dir (or several, comma-separated)")
+    for p in paths:
+        if not os.path.exists(p):
+            raise FileNotFoundError(f"{p} (--checkpoint) does not exist — a `fsg-jax train` work dir or an "
                                     "orbax variables directory is expected")
-        cfg_file = os.path.join(path, "config.json")
-        if os.path.isfile(cfg_file):
-            with open(cfg_file) as f:
-                config = {**config, **fsgnet_build_config(json.load(f).get("model", {}))}
-        found = _workdir_modules(path)
-        if found is None:
-            if len(paths) != 1:
-                raise ValueError(f"{path} is not a train work dir; an orbax FSG-Net variables dir must come alone")
-            from fsg_jax.models.import_cli import load_variables
-
-            return load_variables(path), config
-        params, meta = found
-        modules.update(params)
-        config = {**config, **fsgnet_build_config(meta.get("model", {}))}
-    missing = [m for m in FSGNET_MODULES if m not in modules]
-    if missing:
-        raise ValueError(f"{','.join(paths)}: the checkpoints hold modules {sorted(modules)}, FSG-Net also needs {missing} "
-                         "(give the joint stage's work dir, or several work dirs separated by commas)")
-    return fsgnet_variables_from_modules({m: modules[m] for m in FSGNET_MODULES}), config
+    return paths
 
 
-FULL_FRAME_WIDTH = 1280  # the dataset frames' width: a config's crop_size is in these pixels
+class RunnerPolicy:
+    """A model through the rectangle evaluation's own code path (`fsg_jax.eval.evaluate`): the jitted
+    `make_runner` of its kind, the evaluation's deterministic model view (centred square crop, resized to
+    `spec.image_size`; supports by `augment_support`, ASGNet seeds by `place_seed_points` when
+    `spec.asgnet_seeds`), and `decode_grasp` with the evaluation's border exclusion (`spec.border`). So a
+    simulated attempt sees exactly what a Table II episode sees, except that the frame is rendered live.
 
-
-class ModelPolicy:
-    """A trained model as a policy. Two back ends, chosen by what this checkout has:
-
-    * the evaluation runners (`fsg_jax.eval.evaluate.make_runner`, on the evalrun branch): every `--model`
-      (fsgnet, backbone_fss, ggcnn_fss, grconvnet_fss) exactly as the rectangle evaluation decodes it, on
-      the evaluation's model view — the centred square crop (`data.crop_size` frame pixels, scaled from
-      the 1280-wide dataset frames to the rendered width; None = min(H, W)) resized to `data.image_size`,
-      supports by `augment_support`, ASGNet seeds by `place_seed_points`. `checkpoint` is one work dir or
-      several, comma-separated (e.g. the joint stage's, or a baseline's plus the fss stage's), loaded by
-      `evaluate.load_modules`;
-    * otherwise `fsg_jax.inference.Predictor` (fsgnet only) on the full rendered image, from
-      `load_fsgnet_checkpoint`'s layouts (a quality/joint work dir, or an orbax FSG-Net variables dir).
-    """
+    `frame_width`: the width of the frames the model was trained on; `spec.crop_size` (in those frames'
+    pixels) is rescaled to the rendered width (None: no crop size, min(H, W) as in the evaluation)."""
 
     uses_truth = False
     needs_supports = True
 
-    def __init__(self, checkpoint: str, model: str = "fsgnet", model_config: dict | None = None, variables=None,
-                 backend: str | None = None):
-        paths = [p for p in os.fspath(checkpoint).split(",") if p]
-        for p in paths:
-            if not os.path.exists(p):
-                raise FileNotFoundError(f"{p} (--checkpoint) does not exist — a `fsg-jax train` work dir or an "
-                                        "orbax variables directory is expected")
-        self.name = model
-        self._codes: dict = {}
-        self.backend = backend or ("runner" if variables is None and _evaluate_module() is not None else "predictor")
-        if self.backend == "runner":
-            self._init_runner(paths, model)
-            return
-        if model != "fsgnet":
-            raise ValueError(f"--model {model} needs the evaluation runners (fsg_jax.eval.evaluate.make_runner, evalrun "
-                             "branch); this checkout only has the Predictor, which runs fsgnet")
-        if variables is None:
-            variables, found = load_fsgnet_checkpoint(paths)
-            model_config = {**found, **(model_config or {})}
-        from fsg_jax.inference import Predictor
+    def __init__(self, runner, spec, name: str = "model", frame_width: int | None = None):
+        self.runner, self.spec, self.name = runner, spec, name
+        self.frame_width = frame_width
 
-        cfg = {k: v for k, v in dict(model_config or {}).items() if k != "name"}
-        self.predictor = Predictor.from_config({"name": "fsgnet", **cfg}, variables, batch_size=1)
+    @classmethod
+    def from_workdirs(cls, checkpoint, model: str = "fsgnet", frame_width: int | None = KINECT_FRAME_WIDTH) -> "RunnerPolicy":
+        """Load `model`'s modules from work dirs exactly as `fsg-jax tables` loads a Table II row
+        (`evaluate.load_modules`, later dirs override earlier ones) and build its runner."""
+        from fsg_jax.eval import evaluate
 
-    # ---- evaluation-runner back end ----
-    def _init_runner(self, paths, model):
-        evaluate = _evaluate_module()
-        needed = {"fsgnet": ("fss", "backbone", "angle", "width", "quality"), "backbone_fss": ("fss", "backbone", "angle", "width"),
-                  "ggcnn_fss": ("fss", "ggcnn"), "grconvnet_fss": ("fss", "grconvnet")}[model]
-        models, variables, meta = evaluate.load_modules(paths, needed)
-        self.runner = evaluate.make_runner(model, models, variables)
-        data = meta.get("data", {}) or {}
-        self.image_size = int(data.get("image_size") or 0) or None
-        if self.image_size is None:
-            raise ValueError(f"{paths}: the work dirs' config.json has no data.image_size (the model's input side)")
-        self.crop_size = data.get("crop_size")
-        self.max_sp = int(data.get("max_sp", 5))
+        if model not in MODULES_OF_KIND:
+            raise ValueError(f"--model {model!r}: a model kind is one of {', '.join(MODULES_OF_KIND)}")
+        paths = checkpoint_paths(checkpoint)
+        models, variables, meta = evaluate.load_modules(paths, MODULES_OF_KIND[model])
+        return cls(evaluate.make_runner(model, models, variables), view_spec(meta, paths), model, frame_width)
 
-    def _view(self, shape):
-        evaluate = _evaluate_module()
+    def view(self, shape: tuple[int, int]):
+        from fsg_jax.eval.evaluate import ViewGeometry
+
         h, w = shape
-        crop = None if self.crop_size is None else max(1, int(round(self.crop_size * w / FULL_FRAME_WIDTH)))
-        return evaluate.ViewGeometry.of_frame((h, w), self.image_size, crop)
+        crop = self.spec.crop_size
+        if crop is not None and self.frame_width:
+            crop = max(1, int(round(crop * w / self.frame_width)))
+        return ViewGeometry.of_frame((h, w), self.spec.image_size, crop)
 
-    def _runner_grasp(self, query_rgb, query_depth_mm, camk, supports, masks) -> PixelGrasp:
+    def batch(self, query_rgb, query_depth_mm, supports, masks, geom) -> dict:
+        """The runner's inputs (batch of one), built like `EpisodeSampler.make_item` without augmentation."""
         from fsg_jax.data import augment
         from fsg_jax.data.seeds import feature_grid_size, place_seed_points
 
-        evaluate = _evaluate_module()
-        geom = self._view(query_depth_mm.shape)
+        size = self.spec.image_size
         q = augment.augment_query({"rgb": np.asarray(query_rgb), "depth": np.asarray(query_depth_mm, np.float32)}, None,
-                                  geom.crop, self.image_size, None, 0)
-        views = [augment.augment_support(r, m, self.image_size, None) for r, m in zip(supports, masks)]
-        s_rgb = np.stack([v[0] for v in views])
+                                  geom.crop, size, None)
+        views = [augment.augment_support(r, m, size, None) for r, m in zip(supports, masks)]
         s_mask = np.stack([v[1] for v in views])
-        grid = feature_grid_size(self.image_size)
-        seeds = np.stack([place_seed_points(m, grid, self.max_sp) for m in s_mask]).astype(np.int32)
-        batch = {"query_rgb": q["rgb"][None], "query_depth_mm": q["depth"][None].astype(np.float32), "supports": s_rgb[None],
-                 "support_masks": s_mask[None], "seeds": seeds[None]}
-        maps = {k: np.asarray(v)[0] for k, v in self.runner(batch).items()}
-        g = evaluate.decode_grasp(maps, geom, np.asarray(query_depth_mm, np.float32), camk, q["depth"])
+        if self.spec.asgnet_seeds:
+            seeds = np.stack([place_seed_points(m, feature_grid_size(size), self.spec.max_sp) for m in s_mask])
+        else:
+            seeds = np.zeros((len(views), self.spec.max_sp, 2), np.int32)
+        return {"query_rgb": q["rgb"][None].astype(np.uint8), "query_depth_mm": q["depth"][None].astype(np.float32),
+                "supports": np.stack([v[0] for v in views])[None], "support_masks": s_mask[None],
+                "seeds": seeds[None].astype(np.int32)}
+
+    def __call__(self, query_rgb, query_depth_mm, camk, supports, masks) -> PixelGrasp:
+        from fsg_jax.eval.evaluate import decode_grasp
+
+        depth = np.asarray(query_depth_mm, np.float32)
+        geom = self.view(depth.shape)
+        b = self.batch(query_rgb, depth, np.asarray(supports), np.asarray(masks), geom)
+        maps = {k: np.asarray(v)[0] for k, v in self.runner(b).items()}
+        g = decode_grasp(maps, geom, depth, camk, b["query_depth_mm"][0], self.spec.border)
         return PixelGrasp(float(g["x"]), float(g["y"]), float(g["theta"]), width_px=float(g["width_px"]))
 
-    # ---- Predictor back end ----
+
+def view_spec(meta: dict, paths=()):
+    """The evaluation's `EvalSpec` view settings from work-dir meta (as `fsg_jax.eval.run_tables` builds them)."""
+    from fsg_jax.eval.evaluate import EvalSpec
+
+    data = meta.get("data") or {}
+    if not data.get("image_size"):
+        raise ValueError(f"{list(paths)}: the work dirs' config.json has no data.image_size (the model's input side)")
+    return EvalSpec(split="sim", image_size=int(data["image_size"]), crop_size=data.get("crop_size"),
+                    shots=int(data.get("shots", 5)), max_sp=int(data.get("max_sp", 5)),
+                    asgnet_seeds=(meta.get("model") or {}).get("fss_name", "asgnet") == "asgnet")
+
+
+class PredictorPolicy:
+    """FSG-Net from an orbax variables directory (`fsg-jax import-weights` layout, e.g. converted upstream
+    weights) through `fsg_jax.inference.Predictor` on the full rendered image; `model_config` = the
+    `models.build('fsgnet', ...)` overrides (or a `config.json` with a 'model' section next to the weights)."""
+
+    uses_truth = False
+    needs_supports = True
+    name = "fsgnet"
+
+    def __init__(self, checkpoint, model_config: dict | None = None, variables=None):
+        import json
+
+        from fsg_jax.inference import Predictor
+
+        if variables is None:
+            from fsg_jax.models.import_cli import load_variables
+
+            (path,) = checkpoint_paths(checkpoint)[:1]
+            cfg_file = os.path.join(path, "config.json")
+            found = {}
+            if os.path.isfile(cfg_file):
+                with open(cfg_file) as f:
+                    found = dict(json.load(f).get("model") or {})
+            variables = load_variables(path)
+            model_config = {**found, **(model_config or {})}
+        cfg = {k: v for k, v in dict(model_config or {}).items() if k != "name"}
+        self.predictor = Predictor.from_config({"name": "fsgnet", **cfg}, variables, batch_size=1)
+        self._codes: dict = {}
+
     def _code(self, supports, masks):
         from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
 
@@ -319,21 +282,27 @@ class ModelPolicy:
         return self._codes[key]
 
     def __call__(self, query_rgb, query_depth_mm, camk, supports, masks) -> PixelGrasp | None:
-        if self.backend == "runner":
-            return self._runner_grasp(query_rgb, query_depth_mm, camk, np.asarray(supports), np.asarray(masks))
         code = self._code(np.asarray(supports), np.asarray(masks))
         out = self.predictor.predict(np.asarray(query_rgb)[None], np.asarray(query_depth_mm, np.float32)[None], code, camk)
         g = {k: np.asarray(v)[0] for k, v in out["grasp"].items()}
         return PixelGrasp(float(g["u"]), float(g["v"]), float(g["angle_rad"]), width_m=float(g["width_mm"]) / 1000.0)
 
 
-def _evaluate_module():
-    """`fsg_jax.eval.evaluate` when this checkout has the evaluation runners (imports JAX lazily), else None."""
-    import importlib.util
+def is_workdir(path: str) -> bool:
+    """Whether `path` is a `fsg-jax train` work dir (best/ or ckpt/ with a saved step)."""
+    from fsg_jax.train.checkpoint import find_module_checkpoint
 
-    if importlib.util.find_spec("fsg_jax.eval.evaluate") is None:
-        return None
-    import importlib
+    return find_module_checkpoint(path)[0] == "workdir"
 
-    mod = importlib.import_module("fsg_jax.eval.evaluate")
-    return mod if hasattr(mod, "make_runner") else None
+
+def model_policy(checkpoint, model: str = "fsgnet", frame_width: int | None = KINECT_FRAME_WIDTH,
+                 model_config: dict | None = None):
+    """A policy for `--model` from `--checkpoint`: work dirs (every model kind) -> `RunnerPolicy`; an orbax
+    FSG-Net variables directory (fsgnet only) -> `PredictorPolicy`."""
+    paths = checkpoint_paths(checkpoint)
+    if all(is_workdir(p) for p in paths):
+        return RunnerPolicy.from_workdirs(paths, model, frame_width)
+    if model != "fsgnet" or len(paths) != 1:
+        raise ValueError(f"--checkpoint {','.join(paths)}: --model {model} needs `fsg-jax train` work dirs (with best/ or "
+                         "ckpt/); only fsgnet also runs from a single orbax variables directory")
+    return PredictorPolicy(paths[0], model_config)

@@ -1,12 +1,22 @@
 """The paper's real-robot protocol (§VI-C) in simulation, its report, and `fsg-jax sim-trials`.
 
-    fsg-jax sim-trials --checkpoint W [--model fsgnet] [--trials 10] [--objects 10] [--seed S] --out DIR
+    fsg-jax sim-trials --checkpoint W[,W2,...] [--model fsgnet|backbone_fss|ggcnn_fss|grconvnet_fss]
+        [--synthetic-root ROOT] [--trials 10] [--objects 10] [--seed S] --out DIR
     fsg-jax sim-trials --model oracle --out DIR          # ground-truth mask + antipodal rule (upper bound)
     fsg-jax sim-trials --model random --out DIR          # a random object of the scene (lower bound)
 
+Models. `--checkpoint` = the work dirs of the model's Table II row (experiments/table2.py: fsgnet and
+backbone_fss = quality,angle,width; ggcnn_fss = fss_fold3,ggcnn; grconvnet_fss = fss_fold3,grconvnet),
+loaded and run exactly as `fsg-jax tables` does (`fsg_jax.sim.policies.RunnerPolicy`).
+
+Matching the training data. The trials are only meaningful when they look like the frames the model was
+trained on: the same class library (else the "novel" objects are other shapes and textures), resolution
+and camera. `--synthetic-root ROOT` takes them from the `fsg-jax synth` root (`synthetic_settings`);
+otherwise `--classes` / `--library-seed` / `--resolution` must be given to match (defaults 88 / 0 like
+`fsg-jax synth`, 640 x 360 for speed).
+
 Protocol. Each trial drops `objects` objects of distinct NOVEL classes (the synthetic library's novel group,
-never in training scenes; `--classes` / `--library-seed` must match the synthetic dataset the model was
-trained on, default 88 / 0 like `fsg-jax synth`) on a disc of radius `spread_m` and lets them settle; like
+never in training scenes) on a disc of radius `spread_m` and lets them settle; like
 an operator arranging the table, a layout is drawn again (up to `layout_tries` times) while some object shows
 fewer than `min_visible_fraction` of the query's pixels. An overhead camera `camera_height_m` above the
 table (optionally tilted by `camera_tilt_deg`; Azure Kinect intrinsics scaled to `--resolution`, as
@@ -29,6 +39,9 @@ wall per attempt, layouts and query renders ~1 s per trial); a model policy adds
 sets (4.8 s) and its own inference. Oracle: A_Sem 95 %, A_SemGR 79 %, A_AgnGR 79 %; random object: 11 %,
 9 %, 79 % (seed 0).
 
+On the demo data (`make demo` phase 4: 32 classes, 4 novel, 320 x 180, camera 0.36 m / 20 deg, 25 trials x
+4 objects) a model takes ~35-50 s wall for 100 attempts on 2 loaded cores, of which ~10-15 s load + compile.
+
 Determinism: every random draw comes from SeedSequence([seed, ...]); pybullet runs in DIRECT mode with
 deterministic overlapping pairs, so the same seed gives the same outcomes.
 """
@@ -36,6 +49,7 @@ deterministic overlapping pairs, so the same seed gives the same outcomes.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import math
@@ -72,6 +86,7 @@ class TrialConfig:
     layout_tries: int = 8
     strip_attempts: int = 4
     strip_resolution: tuple[int, int] = (256, 144)  # 16:9 like the Kinect, so the scaled camK stays isotropic
+    frame_width: int = 1280  # the training frames' width (a work dir's data.crop_size is in those pixels)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
 
     @property
@@ -231,18 +246,47 @@ def call_policy(policy, rgb, depth_mm, camk, supports, masks, truth):
 
 
 def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress: bool = True) -> dict:
-    """All trials of one policy: {'config', 'attempts', 'summary', 'timing_s', 'strip'} (strip = frames)."""
+    """All trials of one policy: {'config', 'attempts', 'summary', 'timing_s', 'strip'} (strip = frames).
+
+    The class textures go to a temporary directory (pybullet reads them when a body is created) that is
+    removed however the run ends: normally, on an exception, on Ctrl-C, and on SIGTERM (turned into
+    SystemExit while the protocol runs, when this is the main thread and nobody else handles SIGTERM)."""
     import tempfile
 
+    with _sigterm_as_exit(), tempfile.TemporaryDirectory(prefix="fsg_sim_textures_") as texture_dir:
+        return _run_protocol(policy, cfg, texture_dir, progress)
+
+
+@contextlib.contextmanager
+def _sigterm_as_exit():
+    """SIGTERM -> SystemExit inside the block (so `finally` / `with` clean-up runs, e.g. on `timeout`)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        yield
+        return
+
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _run_protocol(policy, cfg: TrialConfig, texture_dir: str, progress: bool) -> dict:
     import pybullet as pb
+    from tqdm import tqdm
 
     from fsg_jax.data import synthetic
     from fsg_jax.sim.policies import QueryTruth
 
     t_start = time.perf_counter()
     timing = {"settle": 0.0, "supports": 0.0, "policy": 0.0, "physics": 0.0}
-    texture_dir = tempfile.TemporaryDirectory(prefix="fsg_sim_textures_")  # pybullet reads them at body creation
-    library = Library(cfg.num_classes, cfg.library_seed, texture_dir.name)
+    library = Library(cfg.num_classes, cfg.library_seed, texture_dir)
     if cfg.objects > len(library.novel):
         raise ValueError(f"--objects {cfg.objects} > the {len(library.novel)} novel classes of a {cfg.num_classes}-class "
                          "library (each object of a trial has its own class)")
@@ -251,6 +295,8 @@ def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress:
     attempts, strip = [], []
     camk = cfg.camk
     query_cam = geometry.tilted_camera(cfg.camera_height_m, cfg.camera_tilt_deg)
+    bar = tqdm(total=cfg.trials * cfg.objects, desc=f"sim {getattr(policy, 'name', 'policy')}", unit="grasp", mininterval=1.0,
+               disable=not progress, dynamic_ncols=True, file=sys.stderr)
     client = pb.connect(pb.DIRECT)
     try:
         for trial in range(cfg.trials):
@@ -298,13 +344,12 @@ def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress:
                 if want_strip:
                     strip.append({"query": draw_grasp(rgb, grasp, camk, depth_m), **frames,
                                   "title": f"trial {trial} target {c}: {result.outcome}"})
-            if progress:
-                done = [a for a in attempts if a["trial"] == trial]
-                print(f"sim-trials: trial {trial + 1}/{cfg.trials}: " + " ".join(a["outcome"][0] for a in done)
-                      + f"  ({time.perf_counter() - t_start:.0f} s)", file=sys.stderr, flush=True)
+                counts = {o: sum(a["outcome"] == o for a in attempts) for o in OUTCOMES}
+                bar.set_postfix_str(f"trial {trial + 1}/{cfg.trials} " + " ".join(f"{o[0]}{n}" for o, n in counts.items()))
+                bar.update(1)
     finally:
+        bar.close()
         pb.disconnect(client)
-        texture_dir.cleanup()
     timing["total"] = time.perf_counter() - t_start
     return {"config": config_dict(cfg), "attempts": attempts, "summary": summarize(attempts),
             "timing_s": {k: round(v, 2) for k, v in timing.items()}, "strip": strip}
@@ -514,8 +559,9 @@ BUILTIN_POLICIES = ("oracle", "random")
 MODELS = ("fsgnet", "ggcnn_fss", "grconvnet_fss", "backbone_fss")
 
 
-def make_policy(policy_or_checkpoint, model_name: str, seed: int = 0):
-    """A policy from a callable (returned as is), a built-in name ('oracle' / 'random') or a checkpoint path."""
+def make_policy(policy_or_checkpoint, model_name: str, seed: int = 0, frame_width: int = 1280):
+    """A policy from a callable (returned as is), a built-in name ('oracle' / 'random') or a checkpoint: work
+    dirs for every model kind, or an orbax FSG-Net variables dir (`fsg_jax.sim.policies.model_policy`)."""
     from fsg_jax.sim import policies
 
     if callable(policy_or_checkpoint):
@@ -524,25 +570,64 @@ def make_policy(policy_or_checkpoint, model_name: str, seed: int = 0):
         return policies.OraclePolicy()
     if model_name == "random" or policy_or_checkpoint == "random":
         return policies.RandomObjectPolicy(seed)
+    if model_name not in MODELS:
+        raise ValueError(f"--model {model_name!r}: expected one of {', '.join(MODELS + BUILTIN_POLICIES)}")
     if not policy_or_checkpoint:
-        raise ValueError(f"--model {model_name} needs --checkpoint (a `fsg-jax train` work dir or an orbax variables dir)")
-    return policies.ModelPolicy(os.fspath(policy_or_checkpoint), model_name)
+        raise ValueError(f"--model {model_name} needs --checkpoint: the work dir(s) of its Table II row, e.g. "
+                         f"{ROW_CHECKPOINTS[model_name]}")
+    return policies.model_policy(policy_or_checkpoint, model_name, frame_width)
+
+
+# the work dirs of each Table II row (experiments/table2.py), for the --checkpoint help and errors
+ROW_CHECKPOINTS = {"fsgnet": "runs/quality,runs/angle,runs/width (or an exported runs/fsgnet)",
+                   "backbone_fss": "runs/quality,runs/angle,runs/width",
+                   "ggcnn_fss": "runs/fss_fold3,runs/ggcnn", "grconvnet_fss": "runs/fss_fold3,runs/grconvnet"}
 
 
 def run_trials(policy_or_checkpoint, model_name: str = "fsgnet", trials: int = 10, objects: int = 10, seed: int = 0,
                out_dir: str | None = None, progress: bool = True, **config) -> dict:
     """The demo's entry point: run the protocol for one policy / checkpoint and write its report to `out_dir`.
 
-    `policy_or_checkpoint`: a policy callable, 'oracle' / 'random', or a checkpoint directory (see
-    `fsg_jax.sim.policies.load_fsgnet_checkpoint`). Extra keywords override `TrialConfig` fields
-    (`physics=PhysicsConfig(...)`, `resolution=(W, H)`, ...). Returns the results dict (summary, attempts,
+    `policy_or_checkpoint`: a policy callable, 'oracle' / 'random', or checkpoint work dir(s) (see
+    `make_policy`). Extra keywords override `TrialConfig` fields (`physics=PhysicsConfig(...)`,
+    `resolution=(W, H)`, `**synthetic_settings(root)`, ...). Returns the results dict (summary, attempts,
     timings, config) with 'paths' of the written files when `out_dir` is given."""
     cfg = TrialConfig(trials=trials, objects=objects, seed=seed, **config)
-    policy = make_policy(policy_or_checkpoint, model_name, seed)
+    policy = make_policy(policy_or_checkpoint, model_name, seed, cfg.frame_width)
     results = run_protocol(policy, cfg, out_dir, progress)
     if out_dir:
         results["paths"] = write_report(results, model_name, out_dir)
     return results
+
+
+def synthetic_settings(root: str) -> dict:
+    """`TrialConfig` fields that make the trials look like a `fsg-jax synth` dataset (ROOT/synthetic.json):
+    its class library (classes, seed), resolution (hence camK) and frame width, and its scenes' geometry —
+    the camera at the middle of the generator's 0.32-0.40 m / 5-35 deg views, objects dropped on its
+    0.08 m disc (`synthetic.settle_objects`' default)."""
+    from fsg_jax.data import synthetic
+
+    path = os.path.join(root, "synthetic.json")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} (--synthetic-root) is missing — give the root `fsg-jax synth --out` wrote")
+    with open(path) as f:
+        meta = json.load(f)
+    try:
+        w, h = (int(v) for v in meta["resolution"])
+        out = {"num_classes": int(meta["classes"]), "library_seed": int(meta["seed"]), "resolution": (w, h),
+               "frame_width": w}
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{path}: no usable classes / seed / resolution ({err!r}) — not written by `fsg-jax synth`?") from None
+    written = [c.get("mesh") for c in meta.get("class_specs", [])]
+    rebuilt = [c.mesh for c in synthetic.build_class_specs(out["num_classes"], out["library_seed"])]
+    if written and written != rebuilt:
+        raise ValueError(f"{path}: its class library differs from the one this checkout builds for --classes "
+                         f"{out['num_classes']} --seed {out['library_seed']} (generator changed since?); the trials' "
+                         "objects would not be the classes the model saw")
+    out["camera_height_m"] = round(float(np.mean(synthetic.CAMERA_DISTANCE_M)), 3)
+    out["camera_tilt_deg"] = 20.0
+    out["spread_m"] = 0.08
+    return out
 
 
 def _parse_resolution(text: str) -> tuple[int, int]:
@@ -554,28 +639,46 @@ def _parse_resolution(text: str) -> tuple[int, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", default=None, help="model checkpoint: `fsg-jax train` work dir(s), comma-separated "
-                        "(e.g. the joint stage's, or runs/fss,runs/ggcnn for ggcnn_fss), or an orbax FSG-Net variables "
-                        "dir (fsgnet); not needed for --model oracle/random")
+    parser.add_argument("--checkpoint", default=None, help="model checkpoint: the `fsg-jax train` work dir(s) of the "
+                        "model's Table II row, comma-separated, later ones overriding earlier ones module by module: "
+                        + "; ".join(f"{m}: {p}" for m, p in ROW_CHECKPOINTS.items())
+                        + "; fsgnet also takes an orbax FSG-Net variables dir. Not needed for --model oracle/random")
     parser.add_argument("--model", default="fsgnet", choices=MODELS + BUILTIN_POLICIES,
-                        help="policy: a model (fsgnet; the baselines need fsg_jax.eval.evaluate from the evalrun branch) or "
-                        "oracle / random (default fsgnet)")
+                        help="policy: a model, run through the same runners as `fsg-jax tables` "
+                        "(fsg_jax.eval.evaluate.make_runner), or oracle / random (default fsgnet)")
+    parser.add_argument("--synthetic-root", default=None, help="the `fsg-jax synth` root the model was trained on: "
+                        "take its class library, resolution and scene geometry (camera 0.36 m / 20 deg, 0.08 m "
+                        "spread) from ROOT/synthetic.json; the flags below override it")
     parser.add_argument("--trials", type=int, default=10, help="trials (scenes), default 10")
     parser.add_argument("--objects", type=int, default=10, help="novel objects per trial, each grasped once (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="random seed; same seed, same outcomes (default 0)")
-    parser.add_argument("--classes", type=int, default=88, help="class library size, as `fsg-jax synth --classes` (default 88)")
-    parser.add_argument("--library-seed", type=int, default=0, help="the synthetic dataset's --seed (its class library; default 0)")
-    parser.add_argument("--resolution", type=_parse_resolution, default=(640, 360),
+    parser.add_argument("--classes", type=int, default=None, help="class library size, as `fsg-jax synth --classes` (default 88)")
+    parser.add_argument("--library-seed", type=int, default=None, help="the synthetic dataset's --seed (its class library; default 0)")
+    parser.add_argument("--resolution", type=_parse_resolution, default=None,
                         help="query / support image size WxH, Kinect camK scaled to it (default 640x360)")
-    parser.add_argument("--camera-tilt", type=float, default=0.0,
+    parser.add_argument("--camera-height", type=float, default=None,
+                        help="query camera distance from the table centre along its axis, m (default 0.40)")
+    parser.add_argument("--camera-tilt", type=float, default=None,
                         help="query camera tilt from the vertical in degrees (default 0 = overhead; the grasp still "
                         "approaches along the camera axis)")
+    parser.add_argument("--spread", type=float, default=None, help="radius of the disc the objects are dropped on, m (default 0.15)")
     parser.add_argument("--depth-noise", action="store_true", help="Azure-Kinect-like depth noise on the query")
     parser.add_argument("--strip-attempts", type=int, default=4, help="attempts drawn in strip.png (default 4)")
     parser.add_argument("--physics", action="append", default=[], metavar="KEY=VALUE",
                         help="a PhysicsConfig override, e.g. grip_force_n=20 or object_mass_kg=0.3; repeatable")
     parser.add_argument("--out", required=True, help="report directory (table.md/.csv, results.json, attempts.csv, strip.png)")
-    parser.add_argument("--no-progress", action="store_true", help="no per-trial progress lines")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def config_overrides(args: argparse.Namespace) -> dict:
+    """`TrialConfig` keywords from the CLI: --synthetic-root's settings, then the explicit flags."""
+    out = synthetic_settings(args.synthetic_root) if args.synthetic_root else {}
+    for key, value in (("num_classes", args.classes), ("library_seed", args.library_seed),
+                       ("resolution", args.resolution), ("camera_height_m", args.camera_height),
+                       ("camera_tilt_deg", args.camera_tilt), ("spread_m", args.spread)):
+        if value is not None:
+            out[key] = tuple(value) if key == "resolution" else value
+    return out
 
 
 def physics_config(overrides: list[str]) -> PhysicsConfig:
@@ -601,9 +704,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--trials and --objects must be >= 1, got {args.trials}, {args.objects}")
     results = run_trials(args.checkpoint, args.model, args.trials, args.objects, args.seed, args.out,
                          progress=not args.no_progress, physics=physics_config(args.physics),
-                         num_classes=args.classes, library_seed=args.library_seed,
-                         resolution=tuple(args.resolution), depth_noise=args.depth_noise,
-                         camera_tilt_deg=args.camera_tilt, strip_attempts=args.strip_attempts)
+                         depth_noise=args.depth_noise, strip_attempts=args.strip_attempts, **config_overrides(args))
     print(table_markdown({args.model: results}), end="")
     t = results["timing_s"]
     print(f"wall {t['total']:.1f} s (scene layout + query render {t['settle']:.1f}, supports {t['supports']:.1f}, "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -152,6 +153,43 @@ def test_model_policy_needs_a_checkpoint():
         trials.make_policy(None, "fsgnet")
     with pytest.raises(FileNotFoundError, match="does not exist"):
         trials.make_policy("/nonexistent/ckpt", "fsgnet")
+    with pytest.raises(ValueError, match="runs/fss_fold3,runs/ggcnn"):
+        trials.make_policy("", "ggcnn_fss")
+
+
+def _texture_dirs(root):
+    return sorted(p.name for p in root.iterdir() if p.name.startswith("fsg_sim_textures_"))
+
+
+def test_texture_dir_removed_on_errors_and_interrupts(tmp_path, monkeypatch):
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    with pytest.raises(ValueError, match="novel classes"):  # raised after the texture dir exists
+        trials.run_trials("oracle", "oracle", trials=1, objects=5, num_classes=32, progress=False)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    interrupted.needs_supports = False
+    with pytest.raises(KeyboardInterrupt):  # in the middle of a trial: textures written, scene built
+        trials.run_trials(interrupted, "stub", trials=1, objects=2, num_classes=32, resolution=(160, 90), progress=False)
+    assert _texture_dirs(tmp_path) == []
+
+
+def test_texture_dir_removed_on_sigterm(tmp_path):
+    """`timeout` / kill sends SIGTERM: the run exits (status 143) and still removes its texture dir."""
+    code = ("import os, signal, sys\n"
+            "from fsg_jax.sim import trials\n"
+            "def policy(*a, **k):\n"
+            "    assert any(n.startswith('fsg_sim_textures_') for n in os.listdir(sys.argv[1]))\n"
+            "    os.kill(os.getpid(), signal.SIGTERM)\n"
+            "policy.needs_supports = False\n"
+            "trials.run_trials(policy, 'stub', trials=1, objects=1, num_classes=32, resolution=(160, 90), progress=False)\n")
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120, env=env)
+    assert res.returncode == 143, res.stderr
+    assert _texture_dirs(tmp_path) == []
 
 
 def test_model_policy_runs_a_tiny_fsgnet(tmp_path):
@@ -159,14 +197,14 @@ def test_model_policy_runs_a_tiny_fsgnet(tmp_path):
     from fsg_jax import models
     from fsg_jax.models import torch_import
     from fsg_jax.models.import_cli import save_variables
-    from fsg_jax.sim.policies import ModelPolicy
+    from fsg_jax.sim.policies import PredictorPolicy
     from fsg_jax.testing.random_variables import random_like
 
     small = dict(fss="prototype_fss", fss_overrides={"filters": 8}, internal_size=27, backbone={"filters": (2, 4, 8, 16, 32)},
                  angle={"filters": (2, 4, 8, 16, 32)}, width={"filters": (2, 4, 8, 16, 32)})
     template, _ = torch_import.template("fsgnet", models.build("fsgnet", **small))
     ckpt_dir = save_variables(str(tmp_path / "tiny"), random_like(template, seed=0))
-    policy = ModelPolicy(ckpt_dir, "fsgnet", model_config=small, backend="predictor")
+    policy = PredictorPolicy(ckpt_dir, model_config=small)
     r = trials.run_trials(policy, "fsgnet", trials=1, objects=2, seed=0, resolution=(160, 96), strip_attempts=0, progress=False)
     assert len(r["attempts"]) == 2 and all(a["pixel_grasp"] is not None for a in r["attempts"])
     g = r["attempts"][0]["pixel_grasp"]
