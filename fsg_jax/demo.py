@@ -14,7 +14,16 @@ from its checkpoint or an interrupted evaluation from its episode files):
 3. evaluate test_similar and test_novel (``--episodes`` per split) for the four Table II rows, write the
    tables (Markdown / CSV / JSON / bar chart) and Fig. 3-style pictures, export the full FSG-Net to
    ``OUT/runs/fsgnet`` (for `fsg-jax predict`) and print Table II with the checks of the issue (FSG-Net's
-   A_SemGR above every baseline; A_Sem above the random-object reference).
+   A_SemGR above every baseline; A_Sem above the random-object reference);
+4. simulate (`simulate`, skipped with ``--skip-sim``): the paper's robot protocol (§VI-C) in pybullet
+   (`fsg_jax.sim`) for FSG-Net and the best baseline — the baseline row with the highest A_SemGR on
+   test_novel in this run's Table II (ties: higher A_Sem, then table order), since the trials use novel
+   objects — from the same work dirs as their Table II rows. The trials copy the demo data's look
+   (`sim.trials.synthetic_settings`: its 32-class library and seed, 320 x 180 Kinect camK, camera 0.36 m /
+   20 deg, objects on a 0.08 m disc). That library has only 4 novel classes (28-31, the test_novel scenes'
+   objects), so every trial places all 4 and the demo runs 25 trials: 100 attempts per model like the
+   paper's 10 x 10. Per model ``OUT/sim/<model>/`` (table.md/.csv, results.json, attempts.csv, strip.png),
+   and ``OUT/sim/sim_table.{md,csv,json}``, printed after Table II.
 """
 
 from __future__ import annotations
@@ -33,6 +42,7 @@ DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 1
 DEMO_MAX_APPROACH_ANGLE = 0.5
 STAGES = ("backbone", "angle", "width", "fss_fold3", "quality")
 BASELINES = ("ggcnn", "grconvnet")
+DEMO_SIM_TRIALS = 25  # x the library's 4 novel classes = 100 attempts per model, as the paper's 10 x 10
 
 
 def _phase(name: str):
@@ -130,6 +140,64 @@ def checks(results: dict) -> list[str]:
     return lines
 
 
+def best_baseline(table2: dict, split: str = "test_novel") -> str | None:
+    """The baseline row (not fsgnet) with the highest A_SemGR on `split`; ties: higher A_Sem, then row order."""
+    rows = [r for r in table2 if r != "fsgnet" and split in table2[r]]
+    if not rows:
+        return None
+    key = lambda r: (table2[r][split]["A_SemGR"]["accuracy"], table2[r][split]["A_Sem"]["accuracy"])  # noqa: E731
+    return max(rows, key=key)  # max keeps the first of equal keys
+
+
+def simulate(out: str, root: str, rows: dict, table2: dict, trials: int = DEMO_SIM_TRIALS, seed: int = 0,
+             progress: bool = True, **overrides) -> dict:
+    """Phase 4: the simulated trials of FSG-Net and `best_baseline(table2)` (work dirs from `rows`, {row:
+    [work dir, ...]} as in the Table II config), every novel class of `root`'s library in each trial.
+
+    Resumable: a model whose ``OUT/sim/<model>/results.json`` exists is reloaded, not rerun; a model's report
+    is written to ``<model>.partial`` and renamed when complete. `overrides`: `TrialConfig` fields (tests use
+    a smaller resolution). Returns {'results': {model: results}, 'paths', 'markdown', 'seconds': {model: s}}."""
+    import shutil
+
+    from fsg_jax.data.synthetic import class_groups
+    from fsg_jax.sim import trials as sim
+
+    sim_dir = os.path.join(out, "sim")
+    settings = {**sim.synthetic_settings(root), **overrides}
+    objects = len(class_groups(settings["num_classes"])["novel"])
+    base = best_baseline(table2)
+    print(f"models: fsgnet and the best baseline on test_novel A_SemGR ({base or 'none evaluated'}); {trials} trials "
+          f"x {objects} novel objects, {settings['resolution'][0]}x{settings['resolution'][1]}", flush=True)
+    results, seconds = {}, {}
+    for model in ["fsgnet"] + ([base] if base else []):
+        final = os.path.join(sim_dir, model)
+        if os.path.isfile(os.path.join(final, "results.json")):
+            with open(os.path.join(final, "results.json")) as f:
+                results[model] = json.load(f)
+            seconds[model] = results[model]["timing_s"]["total"]
+            print(f"{model}: done (kept {final})")
+            continue
+        workdirs = list(rows.get(model) or [])
+        missing = [p for p in workdirs if not os.path.isdir(p)]
+        if not workdirs or missing:
+            print(f"{model}: skipped, work dir(s) {missing or workdirs} missing")
+            continue
+        partial = final + ".partial"
+        shutil.rmtree(partial, ignore_errors=True)
+        t = time.perf_counter()
+        results[model] = sim.run_trials(",".join(workdirs), model, trials, objects, seed, partial, progress, **settings)
+        seconds[model] = time.perf_counter() - t  # with loading and compiling the model
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(partial, final)
+        print(f"{model}: {seconds[model]:.0f} s -> {final}", flush=True)
+    if not results:
+        return {"results": {}, "paths": {}, "markdown": "", "seconds": {}}
+    paths = sim.write_tables(results, sim_dir)
+    with open(paths["markdown"]) as f:
+        markdown = f.read()
+    return {"results": results, "paths": paths, "markdown": markdown, "seconds": seconds}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="fsg_jax synthetic end-to-end demo")
     ap.add_argument("--out", default="demo_out")
@@ -138,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=96, help="evaluation episodes per split and row")
     ap.add_argument("--fss-folds", default="3", help="few-shot folds to train (3 is needed; '0,1,2,3' fills the FSS table)")
     ap.add_argument("--skip-train", action="store_true", help="only data + evaluation of existing work dirs")
+    ap.add_argument("--skip-sim", action="store_true", help="no simulated robot trials (phase 4)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--strict", action="store_true", help="exit 1 when a Table II check fails")
     args = ap.parse_args(argv)
@@ -145,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     root, data, runs = (os.path.join(args.out, x) for x in ("graspnet", "dataset", "runs"))
     progress = not args.no_progress
 
-    t = _phase("1/3 data: synthetic GraspNet-format scenes -> offline dataset")
+    t = _phase("1/4 data: synthetic GraspNet-format scenes -> offline dataset")
     generate(root, args.seed, args.workers)
     from fsg_jax.data.convert import ConvertParams, convert
     from fsg_jax.data.dataset import dataset_dir
@@ -159,12 +228,12 @@ def main(argv: list[str] | None = None) -> int:
     folds = demo_folds(data)
     print(f"data ready ({time.perf_counter() - t:.0f} s); few-shot folds {folds}")
 
-    t = _phase("2/3 train: every stage + baselines (:quick configs)")
+    t = _phase("2/4 train: every stage + baselines (:quick configs)")
     if not args.skip_train:
         train_all(data, runs, folds, [int(f) for f in args.fss_folds.split(",") if f.strip()], progress)
     print(f"training done ({time.perf_counter() - t:.0f} s)")
 
-    t = _phase("3/3 evaluate: Table II rows on test_similar + test_novel, tables, pictures")
+    t = _phase("3/4 evaluate: Table II rows on test_similar + test_novel, tables, pictures")
     from fsg_jax.eval.evaluate import export_modules
     from fsg_jax.eval.run_tables import load_table_config, run_tables
 
@@ -180,11 +249,19 @@ def main(argv: list[str] | None = None) -> int:
     if all(os.path.isdir(p) for p in cfg.rows.fsgnet.workdirs) and not os.path.isdir(os.path.join(fsg, "best")):
         export_modules(fsg, list(cfg.rows.fsgnet.workdirs), ["fss", "backbone", "angle", "width", "quality"])
     print(f"evaluation done ({time.perf_counter() - t:.0f} s)\n")
+    sim = None
+    if not args.skip_sim:
+        t = _phase("4/4 simulate: robot trials in pybullet for FSG-Net + the best baseline")
+        sim = simulate(args.out, root, {k: list(v.workdirs) for k, v in cfg.rows.items()}, r["results"]["table2"],
+                       seed=args.seed, progress=progress)
+        print(f"simulated trials done ({time.perf_counter() - t:.0f} s)\n")
     from fsg_jax.eval.tables import table2_markdown
 
     print(table2_markdown(r["results"]))
     lines = checks(r["results"])
     print("\n".join(lines))
+    if sim and sim["markdown"]:
+        print(f"\n### Simulated robot trials (pybullet, novel objects; {os.path.join(args.out, 'sim')})\n\n{sim['markdown']}")
     print(f"\ndemo done in {time.perf_counter() - t_all:.0f} s: tables in {tables_dir} (tables.md, table2.png), "
           f"pictures in {os.path.join(tables_dir, 'pictures')}, FSG-Net for `fsg-jax predict` in {fsg}")
     return 1 if args.strict and any(x.endswith("FAIL") for x in lines) else 0

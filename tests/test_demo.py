@@ -1,0 +1,81 @@
+"""`make demo`'s phase 4 (simulated trials): baseline choice, the trials' settings from the synthetic root,
+outputs and resuming."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import pytest
+
+pytest.importorskip("pybullet")
+
+from fsg_jax import demo  # noqa: E402
+from fsg_jax.eval.metrics import accuracy_cell  # noqa: E402
+from fsg_jax.sim import trials as sim  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(__file__))
+import test_predict_cli  # noqa: E402
+
+
+def table2(**semgr_sem):
+    return {row: {"test_novel": {"A_SemGR": accuracy_cell(a, 10), "A_Sem": accuracy_cell(b, 10)},
+                  "test_similar": {"A_SemGR": accuracy_cell(10 - a, 10), "A_Sem": accuracy_cell(b, 10)}}
+            for row, (a, b) in semgr_sem.items()}
+
+
+def test_best_baseline_is_the_highest_novel_a_semgr():
+    t = table2(fsgnet=(9, 9), ggcnn_fss=(3, 5), grconvnet_fss=(4, 1), backbone_fss=(4, 2))
+    assert demo.best_baseline(t) == "backbone_fss"  # tie on A_SemGR with grconvnet_fss: higher A_Sem wins
+    assert demo.best_baseline(t, "test_similar") == "ggcnn_fss"
+    assert demo.best_baseline(table2(fsgnet=(1, 1))) is None
+
+
+def write_root(root, classes=32, seed=0, resolution=(160, 90), meshes=None):
+    from fsg_jax.data.synthetic import build_class_specs
+
+    os.makedirs(root, exist_ok=True)
+    specs = [{"mesh": m} for m in (meshes or [c.mesh for c in build_class_specs(classes, seed)])]
+    with open(os.path.join(root, "synthetic.json"), "w") as f:
+        json.dump({"classes": classes, "seed": seed, "resolution": list(resolution), "class_specs": specs}, f)
+    return str(root)
+
+
+def test_synthetic_settings_follow_the_dataset(tmp_path):
+    s = sim.synthetic_settings(write_root(tmp_path / "a", seed=3))
+    assert (s["num_classes"], s["library_seed"], s["resolution"], s["frame_width"]) == (32, 3, (160, 90), 160)
+    assert 0.32 <= s["camera_height_m"] <= 0.40 and 5 <= s["camera_tilt_deg"] <= 35
+    cfg = sim.TrialConfig(**s)
+    assert cfg.camk[0, 2] == pytest.approx(638.43517329 * 160 / 1280)  # Kinect camK scaled like `synth --resolution`
+    with pytest.raises(ValueError, match="class library differs"):
+        sim.synthetic_settings(write_root(tmp_path / "b", meshes=["x.obj"] * 32))
+    with pytest.raises(FileNotFoundError, match="--synthetic-root"):
+        sim.synthetic_settings(str(tmp_path / "nowhere"))
+
+
+def test_sim_phase_runs_fsgnet_and_the_best_baseline_and_resumes(tmp_path, tmp_path_factory, monkeypatch):
+    wd = test_predict_cli.workdir.__wrapped__(tmp_path_factory)
+    root = write_root(tmp_path / "graspnet")
+    out = str(tmp_path / "out")
+    rows = {"fsgnet": [wd], "backbone_fss": [wd], "ggcnn_fss": [str(tmp_path / "missing"), wd]}
+    t2 = table2(fsgnet=(5, 5), backbone_fss=(4, 4), ggcnn_fss=(2, 9))
+    r = demo.simulate(out, root, rows, t2, trials=1, progress=False, strip_attempts=1)
+    assert set(r["results"]) == {"fsgnet", "backbone_fss"}
+    for model, res in r["results"].items():
+        assert res["summary"]["A_Sem"]["n"] == 4  # one trial with all 4 novel classes of the 32-class library
+        assert sorted(a["target_class"] for a in res["attempts"]) == [28, 29, 30, 31]
+        assert res["config"]["resolution"] == [160, 90] and res["config"]["num_classes"] == 32
+        for name in ("table.md", "table.csv", "results.json", "attempts.csv", "strip.png"):
+            assert os.path.isfile(os.path.join(out, "sim", model, name)), (model, name)
+    assert sorted(os.listdir(os.path.join(out, "sim"))) == ["backbone_fss", "fsgnet", "sim_table.csv", "sim_table.json",
+                                                           "sim_table.md"]  # no .partial left
+    assert "| fsgnet | 4 |" in r["markdown"] and "| backbone_fss | 4 |" in r["markdown"]
+
+    def no_rerun(*args, **kwargs):
+        raise AssertionError("a finished model was simulated again")
+
+    monkeypatch.setattr(sim, "run_trials", no_rerun)
+    again = demo.simulate(out, root, rows, t2, trials=1, progress=False, strip_attempts=1)
+    assert again["markdown"] == r["markdown"]
+    assert again["results"]["fsgnet"]["summary"] == json.loads(json.dumps(r["results"]["fsgnet"]["summary"]))
