@@ -79,3 +79,26 @@ def test_sim_phase_runs_fsgnet_and_the_best_baseline_and_resumes(tmp_path, tmp_p
     again = demo.simulate(out, root, rows, t2, trials=1, progress=False, strip_attempts=1)
     assert again["markdown"] == r["markdown"]
     assert again["results"]["fsgnet"]["summary"] == json.loads(json.dumps(r["results"]["fsgnet"]["summary"]))
+
+
+def test_demo_folds_cover_every_train_class_and_each_fold_can_validate(monkeypatch):
+    import fsg_jax.data.dataset as dataset
+
+    frames = {"train": {c: list(range(6)) for c in range(10)},
+              "test_seen": {0: list(range(6)), 3: list(range(7)), 5: list(range(6)), 8: list(range(6)), 9: [0, 1]}}
+
+    class FakeDataset:
+        def __init__(self, path):
+            self.path = path
+
+        def class_frames(self, split):
+            return frames[split]
+
+    monkeypatch.setattr(dataset, "OfflineDataset", FakeDataset)
+    folds = demo.demo_folds("somewhere")
+    assert sorted(c for f in folds for c in f) == list(range(10))  # every train class, once
+    assert [f[0] for f in folds] == [0, 3, 5, 8]  # each fold leads with a class test_seen validates (>= 6 frames)
+    assert folds == [[0, 1, 7], [3, 2, 9], [5, 4], [8, 6]]  # validated first, then the rest dealt round-robin
+    frames["test_seen"] = {0: list(range(6)), 3: list(range(6)), 9: [0]}
+    with pytest.raises(ValueError, match="too few to validate four folds"):
+        demo.demo_folds("somewhere")
