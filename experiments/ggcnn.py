@@ -1,10 +1,11 @@
 """GG-CNN baseline (Table II "GGCNN + FSS"): class-agnostic depth -> pos / cos 2θ / sin 2θ / width maps.
 
-Trained on the same frames as the Backbone stage (every train frame, no supports), MSE per head, Adam.
+The `ggcnn` stage (`fsg_jax.train.stages`): the same frames as the Backbone stage (every train frame, no
+supports), MSE per map, Adam.
 The few-shot mask is applied at evaluation (`fsg_jax.eval.evaluate`, kind 'ggcnn_fss').
 
-    fsg-jax train-baseline --config experiments/ggcnn.py --workdir runs/ggcnn --config.data.path=/data/graspnet_offline
-    fsg-jax train-baseline --config experiments/ggcnn.py:quick --workdir runs/ggcnn_quick
+    fsg-jax train --config experiments/ggcnn.py --workdir runs/ggcnn --config.data.path=/data/graspnet_offline
+    fsg-jax train --config experiments/ggcnn.py:quick --workdir runs/ggcnn_quick
 """
 
 from __future__ import annotations
@@ -20,8 +21,7 @@ from fsg_jax.train.config import base_config  # noqa: E402
 
 def get_config(arg=None):
     variant, _ = parse_arg(arg)
-    config = base_config("backbone", variant)  # class-agnostic data + Adam as the grasp stages
-    config.baseline = "ggcnn"
+    config = base_config("ggcnn", variant)  # the ggcnn stage: class-agnostic data + Adam as the grasp stages
     config.model.ggcnn = {}  # upstream GG-CNN (62k parameters) at both sizes
     if variant == "quick":
         config.optimizer.lr = 3e-3

@@ -1,10 +1,11 @@
 """GR-ConvNet baseline (Table II "GR-ConvNet + FSS"): class-agnostic RGB-D -> pos / cos 2θ / sin 2θ / width.
 
-Same data as the Backbone stage, smooth L1 per head (upstream GR-ConvNet), Adam. The few-shot mask is
-applied at evaluation (`fsg_jax.eval.evaluate`, kind 'grconvnet_fss').
+The `grconvnet` stage (`fsg_jax.train.stages`): the same data as the Backbone stage, smooth L1 per map
+(upstream GR-ConvNet), Adam. The few-shot mask is applied at evaluation (`fsg_jax.eval.evaluate`, kind
+'grconvnet_fss').
 
-    fsg-jax train-baseline --config experiments/grconvnet.py --workdir runs/grconvnet --config.data.path=/data/graspnet_offline
-    fsg-jax train-baseline --config experiments/grconvnet.py:quick --workdir runs/grconvnet_quick
+    fsg-jax train --config experiments/grconvnet.py --workdir runs/grconvnet --config.data.path=/data/graspnet_offline
+    fsg-jax train --config experiments/grconvnet.py:quick --workdir runs/grconvnet_quick
 """
 
 from __future__ import annotations
@@ -20,8 +21,7 @@ from fsg_jax.train.config import base_config  # noqa: E402
 
 def get_config(arg=None):
     variant, _ = parse_arg(arg)
-    config = base_config("backbone", variant)
-    config.baseline = "grconvnet"
+    config = base_config("grconvnet", variant)
     config.model.grconvnet = {"filters": 8} if variant == "quick" else {}  # upstream channel_size 32
     config.optimizer.lr = 3e-3 if variant == "quick" else 1e-3
     return config

@@ -83,7 +83,6 @@ def _done(workdir: str) -> bool:
 
 
 def train_all(data: str, runs: str, folds, fss_folds=(3,), progress: bool = True) -> dict:
-    from fsg_jax.eval.baselines import train_baseline
     from fsg_jax.train.trainer import train
 
     times = {}
@@ -96,7 +95,7 @@ def train_all(data: str, runs: str, folds, fss_folds=(3,), progress: bool = True
         print(f"[{i + 1}/{len(names)}] {name} -> {wd}", flush=True)
         t = time.perf_counter()
         cfg = stage_config(name, data, runs, folds)
-        out = (train_baseline if name in BASELINES else train)(cfg, wd, progress=progress)
+        out = train(cfg, wd, progress=progress)
         times[name] = time.perf_counter() - t
         last = ", ".join(f"{k} {v:.3g}" for k, v in out["last_metrics"].items() if k in ("loss", "acc", "iou"))
         val = out.get("val") or {}

@@ -45,7 +45,7 @@ TABLE_I_FOLDS: tuple[tuple[int, ...], ...] = (
     (27, 29, 30, 38, 41, 48, 51),
     (52, 58, 60, 61, 62, 63, 66),
 )
-CLASS_AGNOSTIC_STAGES = ("backbone", "angle", "width")
+CLASS_AGNOSTIC_STAGES = ("backbone", "angle", "width", "ggcnn", "grconvnet")  # the last two: Table II baselines
 
 
 def stage_classes(stage: str, folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int = 0) -> dict:

@@ -12,7 +12,8 @@ Model kinds (one predicted grasp per episode):
 * ``backbone_fss``: the backbone's graspable probability softmax(B)[1] restricted to the few-shot mask
   (argmax of the FSS logits == target); no Quality module; angle / width from the same heads.
 * ``ggcnn_fss`` / ``grconvnet_fss``: class-agnostic GG-CNN (depth) / GR-ConvNet (RGB-D) pos map restricted to
-  the few-shot mask; angle = atan2(sin, cos) / 2, width = 150 mm x width head (`fsg_jax.eval.baselines`).
+  the few-shot mask; angle = atan2(sin, cos) / 2, width = 150 mm x width map (their training stages and
+  targets: `fsg_jax.train.stages`, `fsg_jax.train.losses.grasp_map_targets`).
 
 "Restricted to the mask": pixels outside the mask get -inf. When the few-shot mask is empty the map is
 weighted by the few-shot foreground probability instead (so the argmax still prefers the likeliest target
@@ -48,7 +49,6 @@ from fsg_jax.eval.metrics import AccuracyTable, SegmentationIoU, grasp_outcomes,
 
 KINDS = ("fsgnet", "backbone_fss", "ggcnn_fss", "grconvnet_fss")
 FSS_KIND = "fss"  # the few-shot module alone (the FSS table): score = foreground probability, no grasp heads
-BASELINE_WIDTH_SCALE_MM = 150.0  # GG-CNN-style width head: width_mm / 150
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,8 +229,8 @@ def make_runner(kind: str, models: Mapping[str, Any], variables: Mapping[str, An
     import jax.numpy as jnp
 
     from fsg_jax.inference import angle_bin_centres, width_bin_centres_mm
-    from fsg_jax.models.ggcnn import normalize_depth_ggcnn
-    from fsg_jax.train.stages import normalize_depth, normalize_rgb
+    from fsg_jax.train.losses import GRASP_MAP_WIDTH_SCALE_MM
+    from fsg_jax.train.stages import baseline_inputs, normalize_depth, normalize_rgb, resize_grasp_maps
 
     if kind not in KINDS + (FSS_KIND,):
         raise ValueError(f"unknown model kind {kind!r}; known: {KINDS + (FSS_KIND,)}")
@@ -272,18 +272,12 @@ def make_runner(kind: str, models: Mapping[str, Any], variables: Mapping[str, An
                 out["quality"] = graspable
                 out["score"], out["fss_fg"], out["fss_mask"] = _mask_score(jnp, graspable, fss.astype(jnp.float32))
         else:
-            d = normalize_depth_ggcnn(batch["query_depth_mm"])[..., None]
-            if kind == "grconvnet_fss":
-                x = jnp.concatenate([d, batch["query_rgb"].astype(jnp.float32) / 255.0 - 0.5], -1)
-                g = run("grconvnet", x)
-            else:
-                g = run("ggcnn", d)
-            h, wd = batch["query_depth_mm"].shape[1:3]
-            g = {k: jax.image.resize(v.astype(jnp.float32), (v.shape[0], h, wd, v.shape[-1]), "bilinear")[..., 0]
-                 for k, v in g.items()}
+            net = kind[:-len("_fss")]  # the same inputs and resize as its training stage
+            x = baseline_inputs(batch["query_depth_mm"], batch["query_rgb"], net)
+            g = resize_grasp_maps(run(net, x), x.shape[1:3])
             out["quality"] = g["pos"]
             out["angle_rad"] = 0.5 * jnp.arctan2(g["sin"], g["cos"])
-            out["width_mm"] = g["width"] * BASELINE_WIDTH_SCALE_MM
+            out["width_mm"] = g["width"] * GRASP_MAP_WIDTH_SCALE_MM
             out["score"], out["fss_fg"], out["fss_mask"] = _mask_score(jnp, g["pos"], fss.astype(jnp.float32))
         return out
 

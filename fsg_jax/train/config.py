@@ -2,7 +2,7 @@
 
 Keys (all overridable with ``--config.key=value``):
 
-  stage                          fss | backbone | angle | width | quality | joint
+  stage                          fss | backbone | angle | width | quality | joint | ggcnn | grconvnet
   seed                           data order, augmentation, init and dropout all derive from it
   data.path                      offline dataset folder (`fsg-jax convert --out`)
   data.train_split / val_split   'train' / 'test_seen' (SPEC §3.5)

@@ -8,7 +8,11 @@
   background labelled as angle bin 9 / width bin 0 and down-weighted by w[9] = 0.2 / w[0] = 0.1: that mixes
   "no grasp" with real grasps in those bins. `background_bin` reproduces it;
 * quality: smooth L1 (beta 1) = `optax.huber_loss(delta=1)`, mean over pixels, on the blurred 1 / 0.25 / 0
-  target.
+  target;
+* GG-CNN / GR-ConvNet baselines: GG-CNN's maps from our labels (`grasp_map_targets`): pos = 1 on grasp
+  pixels (owner > 0), 0 elsewhere; cos 2θ / sin 2θ of the angle bin's centre and width = width bin centre /
+  150 mm on grasp pixels, 0 elsewhere; MSE (GG-CNN) or smooth L1 (GR-ConvNet) per map, mean over pixels,
+  summed over the four maps.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ IGNORE_LABEL = 255
 # upstream train.py weights (angle: 1 everywhere but the background bin 9; width: its 16-class list)
 UPSTREAM_ANGLE_WEIGHTS = tuple(0.2 if b == 9 else 1.0 for b in range(18))
 UPSTREAM_WIDTH_WEIGHTS_16 = (0.1, 2, 2, 2, 2, 2, 2, 1.5, 1, 1, 1, 1, 0.8, 0.8, 0.8, 0.3)
+GRASP_MAP_WIDTH_SCALE_MM = 150.0  # GG-CNN-style width map: width_mm / 150
 
 
 def _nll(logits: jnp.ndarray, labels: jnp.ndarray) -> jnp.ndarray:
@@ -97,3 +102,24 @@ def quality_loss(pred: jnp.ndarray, target: jnp.ndarray, pos_weight: float | Non
         return jnp.mean(err)
     w = 1.0 + float(pos_weight) * target.astype(jnp.float32)
     return jnp.sum(w * err) / jnp.sum(w)
+
+
+def grasp_map_targets(batch: dict) -> dict:
+    """GG-CNN's pos / cos / sin / width maps (B, H, W) from the batch's grasp, angle-bin and width-bin maps."""
+    from fsg_jax.inference import angle_bin_centres, width_bin_centres_mm
+
+    on = (batch["grasp"] > 0).astype(jnp.float32)
+    theta = angle_bin_centres(18)[batch["angle"].astype(jnp.int32)]
+    width = width_bin_centres_mm(15)[jnp.clip(batch["width"].astype(jnp.int32), 0, 14)] / GRASP_MAP_WIDTH_SCALE_MM
+    return {"pos": on, "cos": jnp.cos(2 * theta) * on, "sin": jnp.sin(2 * theta) * on, "width": width * on}
+
+
+def grasp_map_loss(pred: dict, target: dict, kind: str = "mse") -> tuple[jnp.ndarray, dict]:
+    """Sum over the maps of the per-map mean error, 'mse' or 'smooth_l1' (beta 1); metrics '<map>_loss'."""
+    if kind not in ("mse", "smooth_l1"):
+        raise ValueError(f"grasp map loss kind must be 'mse' or 'smooth_l1', got {kind!r}")
+    per = {}
+    for k, p in pred.items():
+        d = p.astype(jnp.float32) - target[k]
+        per[k] = jnp.mean(optax.huber_loss(d, delta=1.0)) if kind == "smooth_l1" else jnp.mean(d * d)
+    return sum(per.values()), {f"{k}_loss": v for k, v in per.items()}

@@ -8,6 +8,15 @@
 | width    | backbone, width              | width            | backbone                      | weighted CE (grasp pixels)    |
 | quality  | fss, backbone, quality       | quality          | fss, backbone                 | smooth L1 vs blurred target   |
 | joint    | fss, backbone, angle, width, quality | backbone, angle, width, quality | fss   | sum of the grasp losses       |
+| ggcnn    | ggcnn                        | ggcnn            | -                             | MSE per map (GG-CNN)          |
+| grconvnet| grconvnet                    | grconvnet        | -                             | smooth L1 per map (GR-ConvNet)|
+
+The last two are the class-agnostic Table II baselines (GG-CNN on depth, GR-ConvNet on RGB-D): the same
+frames as the backbone stage (no supports), regressing GG-CNN's pos / cos 2θ / sin 2θ / width maps
+(`losses.grasp_map_targets`); the few-shot mask is applied to their pos map at evaluation only
+(`fsg_jax.eval.evaluate`, kinds 'ggcnn_fss' / 'grconvnet_fss'). Their outputs are resized (bilinear) to the
+input size before the loss and at evaluation (GG-CNN's transposed convolutions give other sizes for
+inputs other than 300 px).
 
 A module with any trainable leaf runs in training mode (batch statistics, dropout) and its *trainable*
 batch_stats are updated; a fully frozen module runs with `train=False` (running averages, no dropout),
@@ -27,6 +36,7 @@ import jax.numpy as jnp
 from fsg_jax.train import losses
 
 MODULE_ORDER = ("fss", "backbone", "angle", "width", "quality")
+BASELINE_MODULES = ("ggcnn", "grconvnet")  # class-agnostic Table II baselines, each its own stage
 IMAGENET_MEAN_255 = jnp.array([0.485, 0.456, 0.406]) * 255.0
 IMAGENET_STD_255 = jnp.array([0.229, 0.224, 0.225]) * 255.0
 DEPTH_SCALE_MM = 256.0  # upstream NormalizeGrasp (fsg_jax.models.fsgnet.normalize_depth)
@@ -52,7 +62,13 @@ STAGES: dict[str, Stage] = {
     "width": Stage("width", ("backbone", "width"), ("width",)),
     "quality": Stage("quality", ("fss", "backbone", "quality"), ("quality",), needs_supports=True),
     "joint": Stage("joint", MODULE_ORDER, ("backbone", "angle", "width", "quality"), needs_supports=True),
+    **{b: Stage(b, (b,), (b,)) for b in BASELINE_MODULES},
 }
+
+
+def module_index(name: str) -> int:
+    """A module's fixed index (its init and dropout rngs are folded in with it)."""
+    return (MODULE_ORDER + BASELINE_MODULES).index(name)
 
 
 def get_stage(name: str) -> Stage:
@@ -67,6 +83,22 @@ def normalize_rgb(rgb_255: jnp.ndarray) -> jnp.ndarray:
 
 def normalize_depth(depth_mm: jnp.ndarray) -> jnp.ndarray:
     return (depth_mm.astype(jnp.float32) / DEPTH_SCALE_MM)[..., None]
+
+
+def baseline_inputs(depth_mm: jnp.ndarray, rgb_255: jnp.ndarray, name: str) -> jnp.ndarray:
+    """GG-CNN's input: its normalised depth (B, H, W, 1); GR-ConvNet's: [depth, RGB / 255 - 0.5] (B, H, W, 4)."""
+    from fsg_jax.models.ggcnn import normalize_depth_ggcnn
+
+    d = normalize_depth_ggcnn(depth_mm.astype(jnp.float32))[..., None]
+    if name == "grconvnet":
+        return jnp.concatenate([d, rgb_255.astype(jnp.float32) / 255.0 - 0.5], -1)
+    return d
+
+
+def resize_grasp_maps(maps: dict, hw: tuple[int, int]) -> dict:
+    """{head: (B, h, w, 1)} -> {head: (B, H, W)} float32, bilinear."""
+    return {k: jax.image.resize(v.astype(jnp.float32), (v.shape[0], *hw, v.shape[-1]), "bilinear")[..., 0]
+            for k, v in maps.items()}
 
 
 def supports_aux(model) -> bool:
@@ -84,7 +116,7 @@ class Runner:
         model, v = self.models[name], self.variables[name]
         if name not in self.train_modules:
             return model.apply(v, *inputs, train=False, **kwargs)
-        rng = jax.random.fold_in(self.rng, MODULE_ORDER.index(name))
+        rng = jax.random.fold_in(self.rng, module_index(name))
         out, updates = model.apply(v, *inputs, train=True, rngs={"dropout": rng}, mutable=["batch_stats"], **kwargs)
         if updates.get("batch_stats"):
             self.batch_stats[name] = updates["batch_stats"]
@@ -112,6 +144,13 @@ def stage_loss(stage: str, models: dict, variables: dict, batch: dict, rng, trai
         valid = batch["fss_label"] != losses.IGNORE_LABEL
         m["inter"] = jnp.sum((pred == 1) & (batch["fss_label"] == 1) & valid)
         m["union"] = jnp.sum(((pred == 1) | (batch["fss_label"] == 1)) & valid)
+        return loss, m, run.batch_stats
+    if stage in BASELINE_MODULES:
+        x = baseline_inputs(batch["query_depth_mm"], batch["query_rgb"], stage)
+        maps = resize_grasp_maps(run(stage, x), x.shape[1:3])
+        # GR-ConvNet upstream trains with smooth L1, GG-CNN with MSE
+        loss, m = losses.grasp_map_loss(maps, losses.grasp_map_targets(batch),
+                                        "smooth_l1" if stage == "grconvnet" else "mse")
         return loss, m, run.batch_stats
     depth = normalize_depth(batch["query_depth_mm"])
     back = run("backbone", depth)

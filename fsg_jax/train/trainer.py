@@ -39,7 +39,7 @@ import optax
 
 from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import partition
-from fsg_jax.train.stages import MODULE_ORDER, Stage, get_stage, stage_loss
+from fsg_jax.train.stages import Stage, get_stage, module_index, stage_loss
 
 # ----------------------------------------------------------------------------------------------------
 # models
@@ -65,6 +65,8 @@ def dummy_inputs(name: str, size: int, shots: int, max_sp: int) -> tuple:
         return (z(1, size, size, 1),)
     if name in ("angle", "width"):
         return (z(1, size, size, 1), z(1, size, size, 2))
+    if name in ("ggcnn", "grconvnet"):  # stages.baseline_inputs: depth, or [depth, RGB]
+        return (z(1, size, size, 1 if name == "ggcnn" else 4),)
     return (z(1, size, size, 2), z(1, size, size, 2))
 
 
@@ -88,7 +90,7 @@ def init_variables(models: dict, config) -> dict:
     d = config.data
     out = {}
     for name, model in models.items():
-        k = jax.random.fold_in(key, MODULE_ORDER.index(name))
+        k = jax.random.fold_in(key, module_index(name))
         init = _cached(("init", repr(model)), lambda model=model: jax.jit(
             lambda k, *x: model.init(k, *x, train=False), compiler_options=FAST_COMPILE))
         v = init(k, *dummy_inputs(name, d.image_size, d.shots, d.max_sp))

@@ -86,3 +86,24 @@ def test_fss_fg_weight_is_class_weighted_ce():
     assert np.isclose(m["ce"], main) and np.isclose(got, main + 0.5 * losses.weighted_cross_entropy(aux[0], lab, (1.0, 3.0)))
     plain, _ = losses.fss_loss(logits, lab, aux, aux_weight=0.5)
     assert not np.isclose(got, plain)
+
+
+def test_grasp_map_targets_and_losses():
+    from fsg_jax.inference import angle_bin_centres
+
+    grasp = jnp.array([[[1, 0]]])
+    batch = {"grasp": grasp, "angle": jnp.array([[[4, 4]]]), "width": jnp.array([[[20, 3]]])}
+    t = losses.grasp_map_targets(batch)
+    theta = float(angle_bin_centres(18)[4])
+    np.testing.assert_allclose(t["pos"], [[[1, 0]]])
+    np.testing.assert_allclose(t["cos"], [[[np.cos(2 * theta), 0]]], atol=1e-6)
+    np.testing.assert_allclose(t["sin"], [[[np.sin(2 * theta), 0]]], atol=1e-6)
+    np.testing.assert_allclose(t["width"], [[[145 / 150, 0]]], atol=1e-6)  # bin clipped to 14: 145 mm
+    pred = {k: v + jnp.array([[[2.0, 0.5]]]) for k, v in t.items()}  # errors 2 and 0.5 on every map
+    mse, m = losses.grasp_map_loss(pred, t, "mse")
+    np.testing.assert_allclose(mse, 4 * (4 + 0.25) / 2, rtol=1e-6)
+    np.testing.assert_allclose(m["pos_loss"], (4 + 0.25) / 2, rtol=1e-6)
+    sl1, _ = losses.grasp_map_loss(pred, t, "smooth_l1")
+    np.testing.assert_allclose(sl1, 4 * (1.5 + 0.125) / 2, rtol=1e-6)
+    with pytest.raises(ValueError, match="'mse' or 'smooth_l1'"):
+        losses.grasp_map_loss(pred, t, "l1")

@@ -1,5 +1,6 @@
-"""Every stage trains on the toy dataset in order (module-scoped: compiled once), frozen trees stay put,
-optimizer state holds only trainable leaves, kill-and-resume is bit-identical, bad configs fail clearly."""
+"""Every stage (the GG-CNN / GR-ConvNet baselines included) trains on the toy dataset in order
+(module-scoped: compiled once), frozen trees stay put, optimizer state holds only trainable leaves,
+kill-and-resume is bit-identical, bad configs fail clearly, baseline work dirs load for evaluation."""
 
 import json
 import os
@@ -16,7 +17,7 @@ from fsg_jax.train.config import load_config  # noqa: E402
 from fsg_jax.train.trainer import train  # noqa: E402
 
 TINY = os.path.join(os.path.dirname(__file__), "tiny_experiment.py")
-ORDER = ("backbone", "angle", "width", "fss", "quality", "joint")
+ORDER = ("backbone", "angle", "width", "fss", "quality", "joint", "ggcnn", "grconvnet")
 
 
 def tiny(stage, *overrides):
@@ -105,8 +106,9 @@ def test_best_checkpoint_and_layout(runs):
     assert [r["step"] for r in rows if r["split"] == "val"] == [3, 6]
 
 
-def test_kill_and_resume_is_bit_identical(tmp_path):
-    cfg = tiny("backbone")
+@pytest.mark.parametrize("stage", ["backbone", "grconvnet"])  # grconvnet: BatchNorm running stats resume too
+def test_kill_and_resume_is_bit_identical(tmp_path, stage):
+    cfg = tiny(stage)
     full = train(cfg, str(tmp_path / "full"), progress=False)
     part = train(cfg, str(tmp_path / "killed"), stop_after=4, progress=False)  # killed after step 4, ckpt at 3
     assert part["step"] == 4
@@ -163,3 +165,24 @@ def test_fsgnet_variables_from_stage_workdirs(runs):
     assert sorted(v["params"]) == ["angle", "backbone", "fss", "quality", "width"]
     assert sorted(v["batch_stats"]) == ["angle", "backbone", "quality", "width"]  # prototype_fss has no BN
     assert_trees_equal(v["params"]["angle"], out["angle"]["vars"]["angle"]["params"])
+
+
+def test_baseline_workdirs_load_for_evaluation(runs):
+    """What `fsg-jax tables` does for the ggcnn_fss / grconvnet_fss rows: modules rebuilt from the work dirs'
+    meta, the baseline's pos map restricted to the few-shot mask, angle / width decoded from its maps."""
+    from fsg_jax.eval import evaluate as ev
+    from fsg_jax.train.stages import get_stage
+    from fsg_jax.train.trainer import make_sampler, open_dataset
+
+    w, out = runs
+    cfg = tiny("fss")
+    batch = make_sampler(open_dataset(cfg), cfg, get_stage("fss"), "train", train=True).batch(0, 0)  # tiny: no augmentation
+    for name in ("ggcnn", "grconvnet"):
+        models, variables, meta = ev.load_modules([w["fss"], w[name]], ["fss", name])
+        assert meta["stage"] == name and type(models[name]).__name__ == {"ggcnn": "GGCNN", "grconvnet": "GRConvNet"}[name]
+        assert_trees_equal(variables[name], out[name]["vars"][name])
+        maps = ev.make_runner(f"{name}_fss", models, variables)(batch)
+        assert maps["score"].shape == maps["fss_mask"].shape == batch["fss_label"].shape
+        assert np.all(np.abs(maps["angle_rad"]) <= np.pi / 2 + 1e-6) and np.isfinite(maps["width_mm"]).all()
+        for score, mask in zip(maps["score"], maps["fss_mask"]):  # outside a non-empty mask: -inf
+            assert not mask.any() or np.all(np.isneginf(score[~mask])) and np.isfinite(score[mask]).all()

@@ -24,6 +24,8 @@ def get_config(arg=None):
     c.model.angle = {"filters": [4, 4, 4, 4, 4]}
     c.model.width = {"filters": [4, 4, 4, 4, 4]}
     c.model.quality = {"filters": [4, 4, 4], "internal_size": 16}
+    c.model.ggcnn = {}  # upstream GG-CNN (62k parameters)
+    c.model.grconvnet = {"filters": 4}
     c.optimizer.lr = 0.1 if stage == "fss" else 1e-2
     c.train.batch_size = 4
     c.train.num_steps = 6
