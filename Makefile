@@ -35,7 +35,9 @@ quick-data: $(STAMP)
 	    convert('synthetic_root', '$(QUICK_DATA)', params=ConvertParams(min_class_pixels=256), progress=False)" )
 
 quick-train: quick-data
-	for s in backbone angle width fss_fold3 quality; do \
+	$(VENV)/bin/fsg-jax train --config experiments/fss_asgnet.py:quick,fold=3 --workdir runs/fss_fold3_quick \
+	  --config.data.path=$(QUICK_DATA)
+	for s in backbone angle width quality; do \
 	  $(VENV)/bin/fsg-jax train --config experiments/$$s.py:quick --workdir runs/$${s}_quick \
 	    --config.data.path=$(QUICK_DATA) || exit 1; done
 	$(VENV)/bin/fsg-jax plot runs/backbone_quick runs/angle_quick runs/width_quick runs/fss_fold3_quick \

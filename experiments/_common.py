@@ -1,4 +1,5 @@
-"""Shared helper of the experiment configs (not a config itself): the variant parser."""
+"""Shared helpers of the experiment configs (not a config itself): the variant parser and the few-shot
+fine-tune recipe shared by `fss_asgnet.py`, `fss_pfenet.py` and `fss_scl.py`."""
 
 from __future__ import annotations
 
@@ -13,3 +14,29 @@ def parse_arg(arg: str | None) -> tuple[str | None, dict]:
         else:
             variant = part.strip()
     return variant, kv
+
+
+def fss_config(arg: str | None, fss_name: str, quick_model: dict | None, what: str):
+    """The few-shot fine-tune (stage 1) of module `fss_name` on the fold of ``arg`` ('quick,fold=2'; fold
+    3 by default, the fold FSG-Net's later stages use): trains on the other folds' classes, validates on
+    the fold's (test_seen). Every module gets the same recipe (`base_config('fss')`: SGD momentum 0.9, wd
+    1e-4, poly 0.9), so the few-shot table compares modules, not optimisers. `quick_model` replaces
+    ``config.model.fss`` in the quick variant (None keeps base_config's quick ASGNet)."""
+    from fsg_jax.train.config import base_config
+
+    variant, kv = parse_arg(arg)
+    unknown = sorted(set(kv) - {"fold"})
+    if unknown:
+        raise ValueError(f"{what}: unknown argument(s) {unknown}; it takes e.g. ':quick,fold=3'")
+    config = base_config("fss", variant)
+    try:
+        fold = int(kv.get("fold", 3))
+    except ValueError:
+        raise ValueError(f"{what}: fold must be an integer, got {kv['fold']!r}") from None
+    if not 0 <= fold < len(config.data.folds):
+        raise ValueError(f"{what}: fold must be in 0..{len(config.data.folds) - 1}, got {fold}")
+    config.data.fold = fold
+    config.model.fss_name = fss_name
+    if variant == "quick" and quick_model is not None:
+        config.model.fss = dict(quick_model)
+    return config

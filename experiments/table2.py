@@ -34,7 +34,8 @@ def get_config(arg=None):
     c = ml_collections.ConfigDict(type_safe=False)
     c.data_path = "synthetic_out" if quick else "graspnet_offline"
     c.splits = ["test_similar", "test_novel"]
-    c.eval = dict(episodes=96 if quick else 1000, fss_episodes=48 if quick else 1000, seed=1234,
+    # fss_shots: the few-shot table's protocol for every module (SCL trains 1-shot, is tested 5-shot)
+    c.eval = dict(episodes=96 if quick else 1000, fss_episodes=48 if quick else 1000, fss_shots=5, seed=1234,
                   batch_size=4, image_size=None, crop_size=None, min_support_frames=None)
     c.rows = dict(
         ggcnn_fss=dict(kind="ggcnn_fss", workdirs=[w("fss_fold3"), w("ggcnn")]),
@@ -43,6 +44,7 @@ def get_config(arg=None):
         fsgnet=dict(kind="fsgnet", workdirs=[w("quality"), w("angle"), w("width")]),
     )
     # FSS table: module -> {fold: work dir of that fold's fss stage}; evaluated on test_seen, fold's classes.
+    # Configs: experiments/fss_asgnet.py, fss_pfenet.py, fss_scl.py with ':[quick,]fold=N'.
     c.fss = dict(asgnet={str(f): w(f"fss_fold{f}") for f in range(4)},
                  pfenet={str(f): w(f"fss_pfenet_fold{f}") for f in range(4)},
                  scl_pfenet={str(f): w(f"fss_scl_fold{f}") for f in range(4)})

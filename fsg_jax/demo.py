@@ -1,6 +1,6 @@
 """`make demo`: the synthetic end-to-end demo — data, every training stage and baseline, Table II.
 
-    python -m fsg_jax.demo --out demo_out [--skip-train] [--episodes 96] [--fss-folds 3]
+    python -m fsg_jax.demo --out demo_out [--skip-train] [--episodes 96] [--fss-folds 3] [--fss-modules asgnet,pfenet,scl]
 
 Phases (each resumable: rerunning the command skips finished phases and resumes an interrupted stage
 from its checkpoint or an interrupted evaluation from its episode files):
@@ -10,7 +10,8 @@ from its checkpoint or an interrupted evaluation from its episode files):
    160-161; the similar / novel splits hold 4 classes each) and its conversion to the offline dataset;
 2. train, with the `:quick` configs: backbone, angle, width, the few-shot module (fold 3, plus the folds of
    ``--fss-folds``), quality, and the GG-CNN / GR-ConvNet baselines; the few-shot folds are the seen classes of
-   test_seen split into four (the quick configs' default folds assume `fsg-jax synth --classes 12`);
+   test_seen split into four (the quick configs' default folds assume `fsg-jax synth --classes 12`); with
+   ``--fss-modules``, PFENet / SCL-PFENet at fold 3 too, for the few-shot table;
 3. evaluate test_similar and test_novel (``--episodes`` per split) for the four Table II rows, write the
    tables (Markdown / CSV / JSON / bar chart) and Fig. 3-style pictures, export the full FSG-Net to
    ``OUT/runs/fsgnet`` (for `fsg-jax predict`) and print Table II with the checks of the issue (FSG-Net's
@@ -33,6 +34,8 @@ DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 1
 DEMO_MAX_APPROACH_ANGLE = 0.5
 STAGES = ("backbone", "angle", "width", "fss_fold3", "quality")
 BASELINES = ("ggcnn", "grconvnet")
+# few-shot module -> its work dirs' prefix (+ fold), as experiments/table2.py names them; config fss_<module>.py
+FSS_MODULES = {"asgnet": "fss_fold", "pfenet": "fss_pfenet_fold", "scl": "fss_scl_fold"}
 
 
 def _phase(name: str):
@@ -65,11 +68,22 @@ def demo_folds(data: str, shots: int = 5) -> list[list[int]]:
     return [classes[i::4] for i in range(4)]
 
 
+def config_spec(name: str) -> tuple[str, str]:
+    """Work-dir name -> (experiments file, its quick argument): 'fss_pfenet_fold3' -> ('fss_pfenet.py',
+    'quick,fold=3'), 'backbone' -> ('backbone.py', 'quick')."""
+    for module, prefix in FSS_MODULES.items():
+        if name.startswith(prefix) and name[len(prefix):].isdigit():
+            return f"fss_{module}.py", f"quick,fold={name[len(prefix):]}"
+    return f"{name}.py", "quick"
+
+
 def stage_config(name: str, data: str, runs: str, folds):
     from fsg_jax.train.config import load_config
 
-    cfg = load_config(f"experiments/{name}.py:quick" if os.path.isfile(f"experiments/{name}.py")
-                      else os.path.join(os.path.dirname(__file__), "..", "experiments", f"{name}.py") + ":quick")
+    file, arg = config_spec(name)
+    path = f"experiments/{file}" if os.path.isfile(f"experiments/{file}") else os.path.join(
+        os.path.dirname(__file__), "..", "experiments", file)
+    cfg = load_config(f"{path}:{arg}")
     cfg.data.path = data
     cfg.data.folds = [list(f) for f in folds]
     for module in list((cfg.get("init") or {}).keys()):
@@ -82,11 +96,14 @@ def _done(workdir: str) -> bool:
     return os.path.isfile(os.path.join(workdir, "DONE"))
 
 
-def train_all(data: str, runs: str, folds, fss_folds=(3,), progress: bool = True) -> dict:
+def train_all(data: str, runs: str, folds, fss_folds=(3,), progress: bool = True, fss_modules=("asgnet",)) -> dict:
+    """Train every demo stage into `runs`; `fss_modules` other than ASGNet (FSG-Net's) are trained at fold 3
+    after everything else, for the few-shot table only."""
     from fsg_jax.train.trainer import train
 
     times = {}
     names = list(STAGES[:3]) + [f"fss_fold{f}" for f in sorted(set(fss_folds) | {3})] + ["quality"] + list(BASELINES)
+    names += [f"{FSS_MODULES[m]}3" for m in fss_modules if m != "asgnet"]
     for i, name in enumerate(names):
         wd = os.path.join(runs, name)
         if _done(wd):
@@ -136,10 +153,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--episodes", type=int, default=96, help="evaluation episodes per split and row")
     ap.add_argument("--fss-folds", default="3", help="few-shot folds to train (3 is needed; '0,1,2,3' fills the FSS table)")
+    ap.add_argument("--fss-modules", default="asgnet",
+                    help="few-shot modules for the few-shot table, comma-separated from asgnet,pfenet,scl; the "
+                         "extra ones are trained at fold 3 after the Table II stages")
     ap.add_argument("--skip-train", action="store_true", help="only data + evaluation of existing work dirs")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--strict", action="store_true", help="exit 1 when a Table II check fails")
     args = ap.parse_args(argv)
+    fss_modules = [m.strip() for m in args.fss_modules.split(",") if m.strip()]
+    unknown = sorted(set(fss_modules) - set(FSS_MODULES))
+    if unknown:
+        ap.error(f"--fss-modules: unknown module(s) {unknown}; known: {', '.join(FSS_MODULES)}")
     t_all = time.perf_counter()
     root, data, runs = (os.path.join(args.out, x) for x in ("graspnet", "dataset", "runs"))
     progress = not args.no_progress
@@ -160,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t = _phase("2/3 train: every stage + baselines (:quick configs)")
     if not args.skip_train:
-        train_all(data, runs, folds, [int(f) for f in args.fss_folds.split(",") if f.strip()], progress)
+        train_all(data, runs, folds, [int(f) for f in args.fss_folds.split(",") if f.strip()], progress, fss_modules)
     print(f"training done ({time.perf_counter() - t:.0f} s)")
 
     t = _phase("3/3 evaluate: Table II rows on test_similar + test_novel, tables, pictures")

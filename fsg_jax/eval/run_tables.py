@@ -5,7 +5,8 @@ For each Table II row of the config (``config.rows.<key> = {kind, workdirs}``) a
 `evaluate.evaluate` runs (or resumes, or just reloads) ``config.eval.episodes`` episodes; per-episode
 outcomes go to ``DIR/episodes/<row>__<split>.jsonl``. For each few-shot module of ``config.fss``
 (``{module: {fold: workdir}}``) the fold's work dir is evaluated on ``config.fss_split`` (test_seen) with
-the fold's held-out classes (``data.folds[fold]`` of that work dir's config.json) as targets.
+the fold's held-out classes (``data.folds[fold]`` of that work dir's config.json) as targets, with
+``config.eval.fss_shots`` support shots (None = the work dir's training shots).
 A row or fold whose work dir does not exist is skipped with a note and printed as "—".
 
 Outputs (DIR): ``results.json`` (the `fsg_jax.eval.tables` input + per-row summaries), the files of
@@ -111,7 +112,8 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
                 continue
             runner = ev.make_runner(ev.FSS_KIND, models, variables)
             spec = _spec(config, config.fss_split, meta, classes)
-            spec = type(spec)(**{**spec.__dict__, "episodes": int(config.eval.fss_episodes)})
+            shots = config.eval.get("fss_shots") or spec.shots  # one protocol for every module (SCL trains 1-shot)
+            spec = type(spec)(**{**spec.__dict__, "episodes": int(config.eval.fss_episodes), "shots": int(shots)})
             s = ev.evaluate(ds, runner, spec, out_dir=ep_dir, row=f"fss_{module}_fold{fold}", progress=progress)
             entry["fold_miou"][str(fold)] = s["fss"]["miou"]
             entry["fold_fb_iou"][str(fold)] = s["fss"]["fb_iou"]

@@ -12,7 +12,8 @@ Data flow (`../shared/reference/asgnet-pfenet-scl.md` §5.1):
 The `seeds` argument of the common few-shot interface is accepted and ignored (PFENet has no seeds), so
 the three models are interchangeable: `model.apply(v, query, supports, support_masks, seeds)`.
 Gradients flow into `down_supp` through the prototype (upstream only runs the trunk under no_grad;
-freezing the trunk is the trainer's job).
+freezing the trunk is the trainer's job); none flows through the prior (`shot_priors`), so layer4 gets
+no gradient at all (a trainable trunk still updates its BatchNorm running averages).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from fsg_jax.models.fewshot_common import (COSINE_EPS, FEM, check_episode, down_project, geometry_dtype, masked_average_pool,
@@ -44,7 +46,12 @@ def prior_mask(query_l4: jnp.ndarray, support_l4: jnp.ndarray) -> jnp.ndarray:
 
 
 def shot_priors(query_l4: jnp.ndarray, support_l4: jnp.ndarray) -> jnp.ndarray:
-    """Priors of every shot: (B, h, w, C), (B, K, h, w, C) -> (B, K, h, w, 1) (one (hw x hw) matrix at a time)."""
+    """Priors of every shot: (B, h, w, C), (B, K, h, w, C) -> (B, K, h, w, 1) (one (hw x hw) matrix at a time).
+
+    No gradient flows through the prior: upstream computes layer4 and the prior under `torch.no_grad()`
+    ("training-free"), and with a trainable trunk (the quick configs) the norms of the masked-out
+    (all-zero) support features would make every gradient NaN (d sqrt(x) / dx at 0)."""
+    query_l4, support_l4 = jax.lax.stop_gradient(query_l4), jax.lax.stop_gradient(support_l4)
     return jnp.stack([prior_mask(query_l4, support_l4[:, k]) for k in range(support_l4.shape[1])], 1)
 
 

@@ -1,7 +1,8 @@
 """Training losses of the five FSG-Net stages (JAX). Logits are channels-last (..., C).
 
 * few-shot fine-tune: CE with ignore label 255 (mean over non-ignored pixels) + `aux_weight` x the mean
-  of the auxiliary classifiers' CE (ASGNet / PFENet recipe);
+  of the auxiliary classifiers' CE (ASGNet / PFENet recipe); SCL adds the same for its two support passes
+  against the support mask (`scl_support_loss`);
 * backbone: unweighted 2-class CE on the "any grasp patch" target (owner > 0), mean over pixels;
 * angle / width: weighted CE with PyTorch's normalisation, sum_i w[y_i] nll_i / sum_i w[y_i]
   (`F.cross_entropy(weight=w)`), on grasp pixels only by default. Upstream computes it over every pixel,
@@ -71,6 +72,17 @@ def fss_loss(logits: jnp.ndarray, labels: jnp.ndarray, aux_logits: Sequence[jnp.
         metrics["aux_ce"] = aux
         total = main + aux_weight * aux
     return total, metrics
+
+
+def scl_support_loss(support_main: Sequence[jnp.ndarray], support_aux: Sequence[jnp.ndarray], labels: jnp.ndarray,
+                     aux_weight: float = 1.0, fg_weight: float | None = None) -> jnp.ndarray:
+    """SCL's support terms, added to the query's `fss_loss`: for each self-guided support pass, CE(pass) +
+    aux_weight x mean of its per-scale aux CEs (upstream adds the passes' CEs to the main loss and their aux
+    means to the aux loss). `support_aux` holds the passes' per-scale logits one pass after the other;
+    labels (B, H, W) = the support mask (1-shot)."""
+    per = len(support_aux) // len(support_main)
+    return sum(fss_loss(logits, labels, support_aux[i * per:(i + 1) * per], aux_weight, fg_weight)[0]
+               for i, logits in enumerate(support_main))
 
 
 def backbone_loss(logits: jnp.ndarray, grasp: jnp.ndarray) -> jnp.ndarray:

@@ -140,6 +140,11 @@ def stage_loss(stage: str, models: dict, variables: dict, batch: dict, rng, trai
         logits, aux = _fss_logits(run, batch, with_aux="fss" in train_modules)
         loss, m = losses.fss_loss(logits, batch["fss_label"], aux.get("query_aux", ()), loss_cfg["aux_weight"],
                                   loss_cfg.get("fss_fg_weight"))
+        if "support_main" in aux:  # SCL's two self-guided support passes (train, 1 shot), target = support mask
+            m["support_loss"] = losses.scl_support_loss(aux["support_main"], aux["support_aux"],
+                                                        batch["support_masks"][:, 0], loss_cfg["aux_weight"],
+                                                        loss_cfg.get("fss_fg_weight"))
+            loss = loss + m["support_loss"]
         pred = jnp.argmax(logits, -1)
         valid = batch["fss_label"] != losses.IGNORE_LABEL
         m["inter"] = jnp.sum((pred == 1) & (batch["fss_label"] == 1) & valid)

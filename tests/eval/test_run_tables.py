@@ -113,3 +113,31 @@ def test_demo_checks():
     assert lines[1].endswith("PASS")  # 60/100: CI low 50.2 > 25
     assert lines[2].endswith("FAIL")  # 20 < 25
     assert lines[3].endswith("FAIL")  # 30/100: CI low 21.9 < 25
+
+
+def test_fss_configs_match_the_table_work_dirs():
+    """Every few-shot module has one config with the fold as its argument, and the demo's work-dir names are
+    the ones experiments/table2.py reads."""
+    from fsg_jax.demo import FSS_MODULES, config_spec, main
+    from fsg_jax.eval.run_tables import load_table_config
+    from fsg_jax.train.config import load_config
+
+    exp = os.path.join(os.path.dirname(__file__), "..", "..", "experiments")
+    table = load_table_config(os.path.join(exp, "table2.py") + ":quick,runs=R")
+    table_key = {"asgnet": "asgnet", "pfenet": "pfenet", "scl": "scl_pfenet"}
+    for module, prefix in FSS_MODULES.items():
+        for fold in range(4):
+            assert table.fss[table_key[module]][str(fold)] == os.path.join("R", f"{prefix}{fold}_quick")
+            file, arg = config_spec(f"{prefix}{fold}")
+            cfg = load_config(os.path.join(exp, file) + ":" + arg)
+            assert (cfg.stage, cfg.data.fold, cfg.model.fss_name) == ("fss", fold, module)
+            assert cfg.data.shots == (1 if module == "scl" else 5)  # SCL trains 1-shot, as upstream
+            assert ("build_layer4" in cfg.model.fss) == (module == "asgnet")  # PFENet's prior needs layer4
+    assert config_spec("backbone") == ("backbone.py", "quick")
+    assert load_config(os.path.join(exp, "fss_asgnet.py")).data.fold == 3
+    with pytest.raises(ValueError, match="fold must be in 0..3, got 4"):
+        load_config(os.path.join(exp, "fss_pfenet.py") + ":quick,fold=4")
+    with pytest.raises(ValueError, match=r"fss_scl.py: unknown argument\(s\) \['flod'\]"):
+        load_config(os.path.join(exp, "fss_scl.py") + ":quick,flod=1")
+    with pytest.raises(SystemExit):
+        main(["--out", "unused", "--fss-modules", "asgnet,psp"])

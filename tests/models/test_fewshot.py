@@ -409,3 +409,16 @@ def test_normalize_rgb():
     x = np.array([[0.485, 0.456, 0.406], [0.714, 0.68, 0.631]], np.float32) * 255
     np.testing.assert_allclose(np.asarray(normalize_rgb(x)), [[0, 0, 0], [1, 1, 1]], atol=1e-5)
     assert asgnet_mod.torch_overrides() == {}
+
+
+def test_prior_passes_no_gradient():
+    # upstream computes the prior under no_grad; with the quick configs' trainable trunk, d|s|/ds at the
+    # masked-out (all-zero) support features would otherwise make every gradient NaN
+    from fsg_jax.models.pfenet import shot_priors
+
+    rng = np.random.default_rng(0)
+    q = jnp.asarray(rng.normal(size=(1, 4, 4, 8)), jnp.float32)
+    s = jnp.asarray(rng.normal(size=(1, 2, 4, 4, 8)), jnp.float32).at[:, :, :2].set(0.0)
+    gq, gs = jax.grad(lambda q, s: jnp.sum(shot_priors(q, s) ** 2), argnums=(0, 1))(q, s)
+    assert np.isfinite(np.asarray(shot_priors(q, s))).all()
+    assert not np.any(np.asarray(gq)) and not np.any(np.asarray(gs))

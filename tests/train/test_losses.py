@@ -88,6 +88,16 @@ def test_fss_fg_weight_is_class_weighted_ce():
     assert not np.isclose(got, plain)
 
 
+def test_scl_support_loss_sums_each_pass_with_its_own_aux_mean():
+    rng = np.random.default_rng(0)
+    labels = jnp.asarray(rng.integers(0, 2, (2, 5, 5)))
+    logits = [jnp.asarray(rng.normal(size=(2, 5, 5, 2)), jnp.float32) for _ in range(6)]
+    main, aux = logits[:2], logits[2:]  # pass 1: aux[0:2], pass 2: aux[2:4]
+    ce = [losses.weighted_cross_entropy(x, labels) for x in logits]
+    want = ce[0] + 0.5 * (ce[2] + ce[3]) / 2 + ce[1] + 0.5 * (ce[4] + ce[5]) / 2
+    np.testing.assert_allclose(losses.scl_support_loss(main, aux, labels, aux_weight=0.5), want, rtol=1e-6)
+
+
 def test_grasp_map_targets_and_losses():
     from fsg_jax.inference import angle_bin_centres
 
