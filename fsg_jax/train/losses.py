@@ -1,14 +1,19 @@
 """Training losses of the five FSG-Net stages (JAX). Logits are channels-last (..., C).
 
 * few-shot fine-tune: CE with ignore label 255 (mean over non-ignored pixels) + `aux_weight` x the mean
-  of the auxiliary classifiers' CE (ASGNet / PFENet recipe);
+  of the auxiliary classifiers' CE (ASGNet / PFENet recipe); SCL adds the same for its two support passes
+  against the support mask (`scl_support_loss`);
 * backbone: unweighted 2-class CE on the "any grasp patch" target (owner > 0), mean over pixels;
 * angle / width: weighted CE with PyTorch's normalisation, sum_i w[y_i] nll_i / sum_i w[y_i]
   (`F.cross_entropy(weight=w)`), on grasp pixels only by default. Upstream computes it over every pixel,
   background labelled as angle bin 9 / width bin 0 and down-weighted by w[9] = 0.2 / w[0] = 0.1: that mixes
   "no grasp" with real grasps in those bins. `background_bin` reproduces it;
 * quality: smooth L1 (beta 1) = `optax.huber_loss(delta=1)`, mean over pixels, on the blurred 1 / 0.25 / 0
-  target.
+  target;
+* GG-CNN / GR-ConvNet baselines: GG-CNN's maps from our labels (`grasp_map_targets`): pos = 1 on grasp
+  pixels (owner > 0), 0 elsewhere; cos 2θ / sin 2θ of the angle bin's centre and width = width bin centre /
+  150 mm on grasp pixels, 0 elsewhere; MSE (GG-CNN) or smooth L1 (GR-ConvNet) per map, mean over pixels,
+  summed over the four maps.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ IGNORE_LABEL = 255
 # upstream train.py weights (angle: 1 everywhere but the background bin 9; width: its 16-class list)
 UPSTREAM_ANGLE_WEIGHTS = tuple(0.2 if b == 9 else 1.0 for b in range(18))
 UPSTREAM_WIDTH_WEIGHTS_16 = (0.1, 2, 2, 2, 2, 2, 2, 1.5, 1, 1, 1, 1, 0.8, 0.8, 0.8, 0.3)
+GRASP_MAP_WIDTH_SCALE_MM = 150.0  # GG-CNN-style width map: width_mm / 150
 
 
 def _nll(logits: jnp.ndarray, labels: jnp.ndarray) -> jnp.ndarray:
@@ -68,6 +74,17 @@ def fss_loss(logits: jnp.ndarray, labels: jnp.ndarray, aux_logits: Sequence[jnp.
     return total, metrics
 
 
+def scl_support_loss(support_main: Sequence[jnp.ndarray], support_aux: Sequence[jnp.ndarray], labels: jnp.ndarray,
+                     aux_weight: float = 1.0, fg_weight: float | None = None) -> jnp.ndarray:
+    """SCL's support terms, added to the query's `fss_loss`: for each self-guided support pass, CE(pass) +
+    aux_weight x mean of its per-scale aux CEs (upstream adds the passes' CEs to the main loss and their aux
+    means to the aux loss). `support_aux` holds the passes' per-scale logits one pass after the other;
+    labels (B, H, W) = the support mask (1-shot)."""
+    per = len(support_aux) // len(support_main)
+    return sum(fss_loss(logits, labels, support_aux[i * per:(i + 1) * per], aux_weight, fg_weight)[0]
+               for i, logits in enumerate(support_main))
+
+
 def backbone_loss(logits: jnp.ndarray, grasp: jnp.ndarray) -> jnp.ndarray:
     """2-class CE on the union of grasp patches (grasp = owner > 0), mean over every pixel."""
     return weighted_cross_entropy(logits, (grasp > 0).astype(jnp.int32), ignore_label=None)
@@ -97,3 +114,24 @@ def quality_loss(pred: jnp.ndarray, target: jnp.ndarray, pos_weight: float | Non
         return jnp.mean(err)
     w = 1.0 + float(pos_weight) * target.astype(jnp.float32)
     return jnp.sum(w * err) / jnp.sum(w)
+
+
+def grasp_map_targets(batch: dict) -> dict:
+    """GG-CNN's pos / cos / sin / width maps (B, H, W) from the batch's grasp, angle-bin and width-bin maps."""
+    from fsg_jax.inference import angle_bin_centres, width_bin_centres_mm
+
+    on = (batch["grasp"] > 0).astype(jnp.float32)
+    theta = angle_bin_centres(18)[batch["angle"].astype(jnp.int32)]
+    width = width_bin_centres_mm(15)[jnp.clip(batch["width"].astype(jnp.int32), 0, 14)] / GRASP_MAP_WIDTH_SCALE_MM
+    return {"pos": on, "cos": jnp.cos(2 * theta) * on, "sin": jnp.sin(2 * theta) * on, "width": width * on}
+
+
+def grasp_map_loss(pred: dict, target: dict, kind: str = "mse") -> tuple[jnp.ndarray, dict]:
+    """Sum over the maps of the per-map mean error, 'mse' or 'smooth_l1' (beta 1); metrics '<map>_loss'."""
+    if kind not in ("mse", "smooth_l1"):
+        raise ValueError(f"grasp map loss kind must be 'mse' or 'smooth_l1', got {kind!r}")
+    per = {}
+    for k, p in pred.items():
+        d = p.astype(jnp.float32) - target[k]
+        per[k] = jnp.mean(optax.huber_loss(d, delta=1.0)) if kind == "smooth_l1" else jnp.mean(d * d)
+    return sum(per.values()), {f"{k}_loss": v for k, v in per.items()}
