@@ -67,13 +67,14 @@ def bench_jax(stage_name: str, config, steps: int, seed: int = 0) -> dict:
     import jax.numpy as jnp
 
     from fsg_jax.train import partition, trainer
-    from fsg_jax.train.stages import get_stage
+    from fsg_jax.train.stages import get_stage, mark_frozen_trunk
 
     stage = get_stage(stage_name)
     models = trainer.build_models(config, stage)
     variables = trainer.init_variables(models, config)
     mask = partition.frozen_mask(variables, stage.frozen, stage.freeze_patterns)
     train_modules = {p[0] for p, fz in mask.items() if not fz}
+    models = mark_frozen_trunk(models, mask)  # as the trainer: the frozen trunk on running averages
     tv, frozen = partition.split(variables, mask)
     tx = trainer.make_optimizer(config.optimizer, 10_000)
     state = {"vars": tv, "opt": tx.init(partition.params_of(tv)), "step": jnp.int32(0)}

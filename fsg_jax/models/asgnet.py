@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from fsg_jax.models.fewshot_common import (FEM, check_episode, down_project, geometry_dtype, masked_average_pool,
-                                           support_mask_on_grid, unit, upsample_logits)
+                                           support_mask_on_grid, trunk_train, unit, upsample_logits)
 from fsg_jax.models.resnet import ResNet, conv
 
 SPATIAL_WEIGHT = 1.0 / 100.0  # ||xy_p - xy_i||^2 / 100 in the SGC distance
@@ -112,7 +112,9 @@ class ASGNet(nn.Module):
     `num_classes` (2: background, target), `ppm_scales` (FEM bins; <= 1.0 = fraction of the feature
     height, > 1 = absolute), `max_sp` (prototype slots per shot, 5), `train_iter`/`eval_iter` (SGC
     iterations, 10/5), `build_layer4` (create layer4's parameters at init so upstream checkpoints load
-    strictly; it is never run), `dtype`.
+    strictly; it is never run), `frozen_trunk` (the ResNet trunk runs with train=False, BatchNorm on its
+    running averages, even when the module is called with train=True: the fss stage sets it when it
+    freezes the trunk; the head keeps dropout and the training SGC iterations), `dtype`.
 
     Inputs (every method): RGB normalised with `fewshot_common.normalize_rgb` (ImageNet mean/std x 255 on
     0..255 RGB), NHWC, sides with (size - 1) % 8 == 0. `support_masks` are labels: 1 = target, 0 =
@@ -137,6 +139,7 @@ class ASGNet(nn.Module):
     train_iter: int = 10
     eval_iter: int = 5
     build_layer4: bool = True
+    frozen_trunk: bool = False
     dtype: Any = jnp.float32
 
     def setup(self):
@@ -149,9 +152,10 @@ class ASGNet(nn.Module):
         nn.share_scope(self, self.fem)
 
     def _features(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:
-        feats = self.trunk(x, train, last_layer=3)
+        t = trunk_train(train, self.frozen_trunk)
+        feats = self.trunk(x, t, last_layer=3)
         if self.build_layer4 and self.is_initializing():
-            self.trunk.stage(4, feats["layer3"], train)  # only to create layer4's (unused) parameters
+            self.trunk.stage(4, feats["layer3"], t)  # only to create layer4's (unused) parameters
         return down_project(getattr(self, "down_conv.0"), self.feat_dropout, feats["layer2"], feats["layer3"],
                             relu=False, train=train)
 

@@ -5,6 +5,7 @@
 * `FEM`: PFENet's Feature Enrichment Module with its inter-scale merge and auxiliary classifiers; ASGNet
   uses it as its context module. Its submodule names are the PyTorch ones (`beta_conv.0.2`, ...), and it
   is meant to be `nn.share_scope`-d into the model so that those names sit at the top of the tree.
+* `trunk_train`: the mode of the ResNet trunk given the module's `train` and its `frozen_trunk` field.
 * input validation with errors that name the argument.
 
 Geometry (cosine similarities, clustering distances, priors) is computed in `geometry_dtype(dtype)`, at
@@ -39,6 +40,16 @@ def normalize_rgb(rgb_0_255: jnp.ndarray) -> jnp.ndarray:
     """RGB (not BGR) in 0..255, any leading shape (..., 3) -> (x - mean*255) / (std*255), float32."""
     x = jnp.asarray(rgb_0_255, jnp.float32)
     return (x - IMAGENET_MEAN_255) / IMAGENET_STD_255
+
+
+def trunk_train(train: bool, frozen_trunk: bool) -> bool:
+    """The `train` flag of the ResNet trunk: False (BatchNorm on running averages) when the trunk is frozen.
+
+    A frozen trunk inside a module that trains (the fss fine-tune) must normalise as at inference; the
+    head keeps `train` (dropout, SGC iterations). Upstream leaves its frozen trunk in train mode, so its
+    BatchNorm uses batch statistics during the fine-tune; we do not copy that (STYLE.md, "frozen means frozen").
+    """
+    return bool(train) and not frozen_trunk
 
 
 def feature_size(size: int) -> int:

@@ -23,7 +23,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from fsg_jax.models.fewshot_common import (COSINE_EPS, FEM, check_episode, down_project, geometry_dtype, masked_average_pool,
-                                           support_mask_on_grid, upsample_logits)
+                                           support_mask_on_grid, trunk_train, upsample_logits)
 from fsg_jax.models.resnet import ResNet, conv
 
 
@@ -51,7 +51,7 @@ def shot_priors(query_l4: jnp.ndarray, support_l4: jnp.ndarray) -> jnp.ndarray:
 class PFENet(nn.Module):
     """PFENet with the deep-stem ResNet trunk; parameter names = upstream `PFENet` state_dict keys.
 
-    Fields as `ASGNet` (minus the clustering ones). Inputs: normalised RGB (`fewshot_common.normalize_rgb`),
+    Fields as `ASGNet` (minus the clustering ones; `frozen_trunk` included). Inputs: normalised RGB (`fewshot_common.normalize_rgb`),
     sides with (size - 1) % 8 == 0, support labels (1 = target, 255 = ignore).
 
       __call__(query (B,H,W,3), supports (B,K,H,W,3), support_masks (B,K,H,W), seeds=None, train=False,
@@ -69,6 +69,7 @@ class PFENet(nn.Module):
     reduce_dim: int = 256
     num_classes: int = 2
     ppm_scales: Sequence[float] = (1.0, 0.5, 0.25, 0.125)
+    frozen_trunk: bool = False  # trunk (layer0..4) on BatchNorm running averages even when train=True
     dtype: Any = jnp.float32
 
     def setup(self):
@@ -82,7 +83,7 @@ class PFENet(nn.Module):
         nn.share_scope(self, self.fem)
 
     def _query_features(self, query, train):
-        feats = self.trunk(query, train, last_layer=4)
+        feats = self.trunk(query, trunk_train(train, self.frozen_trunk), last_layer=4)
         fq = down_project(getattr(self, "down_query.0"), self.feat_dropout, feats["layer2"], feats["layer3"],
                           relu=True, train=train)
         return fq, feats["layer4"]
@@ -90,10 +91,11 @@ class PFENet(nn.Module):
     def _support_features(self, supports, support_masks, train):
         """(B, K, H, W, 3) -> Fs (B*K, h, w, C), masked layer4 (B*K, h, w, C4), grid mask (B*K, h, w)."""
         b, k, h, w, _ = supports.shape
-        feats = self.trunk(supports.reshape(b * k, h, w, 3), train, last_layer=3)
+        t = trunk_train(train, self.frozen_trunk)
+        feats = self.trunk(supports.reshape(b * k, h, w, 3), t, last_layer=3)
         mask = support_mask_on_grid(support_masks.reshape(b * k, h, w), feats["layer3"].shape[1:3])
         m = mask[..., None].astype(feats["layer3"].dtype)
-        l4 = self.trunk.stage(4, feats["layer3"] * m, train) * m
+        l4 = self.trunk.stage(4, feats["layer3"] * m, t) * m
         fs = down_project(getattr(self, "down_supp.0"), self.feat_dropout, feats["layer2"], feats["layer3"],
                           relu=True, train=train)
         return fs, l4, mask

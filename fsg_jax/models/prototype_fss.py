@@ -40,6 +40,7 @@ class PrototypeFSS(nn.Module):
 
     filters: int = 16
     num_classes: int = 2
+    frozen_trunk: bool = False  # the few-shot modules' common field; no-op here (no BatchNorm, no dropout)
     dtype: Any = jnp.float32
 
     def setup(self):

@@ -17,8 +17,9 @@ Parameter names follow the PyTorch modules one-to-one (see `torch_import.py`), i
   `pspnet_to_sequential_keys` renames a ``resnet50_v2.pth`` state_dict into this layout.
 
 BatchNorm: eps 1e-5, PyTorch momentum 0.1 == Flax momentum 0.9. ``train=True`` normalises with batch
-statistics and updates ``batch_stats`` (mutable), as upstream's never-``eval()``-ed trunk does; whether
-the trunk is frozen is the trainer's decision, not this module's.
+statistics and updates ``batch_stats`` (mutable), as upstream's never-``eval()``-ed trunk does. A frozen
+trunk is called with ``train=False`` by its few-shot module (their `frozen_trunk` field,
+`fewshot_common.trunk_train`), which the fss stage sets when it freezes the trunk.
 """
 
 from __future__ import annotations

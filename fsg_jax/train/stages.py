@@ -11,20 +11,25 @@
 
 A module with any trainable leaf runs in training mode (batch statistics, dropout) and its *trainable*
 batch_stats are updated; a fully frozen module runs with `train=False` (running averages, no dropout),
-which fixes upstream's frozen-but-train-mode modules. Partially frozen ASGNet (the fss stage) has one
-`train` flag for the whole module, so its frozen trunk normalises with batch statistics during the
-fine-tune (as upstream ASGNet does); its running averages are not updated (they are frozen leaves).
+which fixes upstream's frozen-but-train-mode modules. A partially frozen few-shot module (the fss stage
+with `train.freeze_trunk`, the paper setting) gets `frozen_trunk=True` from `mark_frozen_trunk`: inside
+the train-mode step its frozen ResNet trunk (`layer0`-`layer4`) runs with `train=False`, i.e. BatchNorm
+on its running averages, exactly the eval-mode features, while the head keeps dropout and the training
+SGC iterations. Upstream ASGNet normalises its frozen trunk with batch statistics during the fine-tune;
+we do not. With the trunk trainable (`freeze_trunk=False`, the quick setting) the whole module trains
+with batch statistics and its running averages are updated, as before.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import inspect
+import re
 
 import jax
 import jax.numpy as jnp
 
-from fsg_jax.train import losses
+from fsg_jax.train import losses, partition
 
 MODULE_ORDER = ("fss", "backbone", "angle", "width", "quality")
 IMAGENET_MEAN_255 = jnp.array([0.485, 0.456, 0.406]) * 255.0
@@ -59,6 +64,21 @@ def get_stage(name: str) -> Stage:
     if name not in STAGES:
         raise ValueError(f"unknown stage {name!r}; known stages: {', '.join(STAGES)}")
     return STAGES[name]
+
+
+def mark_frozen_trunk(models: dict, mask: dict) -> dict:
+    """`models` with `frozen_trunk=True` on the few-shot module when every trunk leaf of it is frozen.
+
+    `mask` is the trainer's {flat path: frozen} (`partition.frozen_mask`); the trunk is what the fss
+    stage's freeze pattern names (`fss/layer0`..`layer4`). A fully frozen fss module runs with
+    `train=False` anyway, so this only changes the fss fine-tune with a frozen trunk.
+    """
+    trunk = [re.compile(p) for p in STAGES["fss"].freeze_patterns]
+    leaves = [fz for p, fz in mask.items() if p[0] == "fss" and any(r.search(partition.leaf_name(p)) for r in trunk)]
+    model = models.get("fss")
+    if model is None or not leaves or not all(leaves) or not hasattr(model, "frozen_trunk"):
+        return models
+    return {**models, "fss": model.clone(frozen_trunk=True)}
 
 
 def normalize_rgb(rgb_255: jnp.ndarray) -> jnp.ndarray:

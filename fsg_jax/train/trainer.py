@@ -39,7 +39,7 @@ import optax
 
 from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import partition
-from fsg_jax.train.stages import MODULE_ORDER, Stage, get_stage, stage_loss
+from fsg_jax.train.stages import MODULE_ORDER, Stage, get_stage, mark_frozen_trunk, stage_loss
 
 # ----------------------------------------------------------------------------------------------------
 # models
@@ -309,6 +309,7 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     if missing_train:
         raise ValueError(f"modules {missing_train} are declared trainable but every leaf is frozen")
     assert train_modules | set(frozen_modules) == set(stage.modules), "partition does not cover the stage"
+    models = mark_frozen_trunk(models, mask)  # a frozen fss trunk normalises on running averages
 
     total_steps = int(tc.num_steps)
     tx = make_optimizer(config.optimizer, total_steps)

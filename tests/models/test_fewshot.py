@@ -409,3 +409,92 @@ def test_normalize_rgb():
     x = np.array([[0.485, 0.456, 0.406], [0.714, 0.68, 0.631]], np.float32) * 255
     np.testing.assert_allclose(np.asarray(normalize_rgb(x)), [[0, 0, 0], [1, 1, 1]], atol=1e-5)
     assert asgnet_mod.torch_overrides() == {}
+
+
+def _trunk_outputs(intermediates) -> list:
+    """Every captured ResNet `__call__` output (a feature dict per call) of a `capture_intermediates` tree."""
+    found = []
+
+    def walk(node):
+        for k, sub in node.items():
+            if k == "__call__" and isinstance(sub, tuple):
+                found.extend(x for x in sub if isinstance(x, dict) and "layer0" in x)
+            elif isinstance(sub, dict):
+                walk(sub)
+
+    walk(intermediates)
+    return found
+
+
+def test_asgnet_frozen_trunk_runs_on_running_averages(episode, flax_variables):
+    # The fss stage's frozen trunk: inside a train-mode call (dropout on, SGC train iterations) the trunk
+    # must produce the eval-mode features and leave its batch_stats as they were; unfrozen, it trains
+    # with batch statistics as before.
+    v = flax_variables["asgnet"]
+    args = args_of("asgnet", episode)
+    q, s = args[0], args[1]
+    is_trunk = lambda mdl, method: isinstance(mdl, ResNet) and method == "__call__"  # noqa: E731
+
+    @jax.jit
+    def run(v, key):
+        out = {}
+        for frozen in (True, False):
+            model = ASGNet(**TINY, reduce_dim=RD, frozen_trunk=frozen)
+            out[frozen] = model.apply(v, *args, train=True, rngs={"dropout": key}, capture_intermediates=is_trunk,
+                                      mutable=["batch_stats", "intermediates"])
+        ref = ASGNet(**TINY, reduce_dim=RD)
+        eval_q = ref.apply(v, q, False, method=lambda m, x, t: m.trunk(x, t, last_layer=3))
+        eval_s = ref.apply(v, s.reshape((-1,) + s.shape[2:]), False, method=lambda m, x, t: m.trunk(x, t, last_layer=3))
+        return out, eval_q, eval_s
+
+    out, eval_q, eval_s = run(v, jax.random.PRNGKey(0))
+    out2, _, _ = run(v, jax.random.PRNGKey(1))
+    (logits, state), (logits_free, state_free) = out[True], out[False]
+    feats = _trunk_outputs(state["intermediates"])
+    assert len(feats) == 2  # train mode: supports and query through the trunk separately
+    support_feats, query_feats = feats
+    for name in ("layer0", "layer1", "layer2", "layer3"):
+        np.testing.assert_allclose(query_feats[name], eval_q[name], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(support_feats[name], eval_s[name], rtol=1e-6, atol=1e-6)
+    assert_trees_equal_np(state["batch_stats"], v["batch_stats"])  # running averages untouched
+    assert not np.allclose(logits, out2[True][0])  # the head still drops out
+    # trunk trainable: batch statistics, running averages updated (the behaviour before frozen_trunk)
+    free_query = _trunk_outputs(state_free["intermediates"])[1]
+    assert not np.allclose(free_query["layer3"], eval_q["layer3"], atol=1e-3)
+    old = np.asarray(v["batch_stats"]["layer1"]["0"]["bn1"]["mean"])
+    assert not np.allclose(old, np.asarray(state_free["batch_stats"]["layer1"]["0"]["bn1"]["mean"]))
+
+
+def test_pfenet_scl_frozen_trunk_runs_on_running_averages(episode, flax_variables):
+    # PFENet's query layer4 (for the prior) and masked support layer4 come from the trunk only; SCL
+    # inherits both methods and the field.
+    v = flax_variables["pfenet"]
+    q, s, sm = args_of("pfenet", episode)
+
+    @jax.jit
+    def run(v, key):
+        out = {}
+        for frozen, train in ((True, True), (False, False), (False, True)):
+            model = PFENet(**TINY, reduce_dim=RD, frozen_trunk=frozen)
+            kw = dict(rngs={"dropout": key}, mutable=["batch_stats"]) if train else {}
+            out[frozen, train] = (model.apply(v, q, train, method=PFENet._query_features, **kw),
+                                  model.apply(v, s, sm, train, method=PFENet._support_features, **kw))
+        return out
+
+    out = run(v, jax.random.PRNGKey(0))
+    ((_, q4_frozen), q_state), ((_, l4_frozen, _), s_state) = out[True, True]
+    (_, q4_eval), (_, l4_eval, _) = out[False, False]
+    ((_, q4_free), _), _ = out[False, True]
+    np.testing.assert_allclose(q4_frozen, q4_eval, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(l4_frozen, l4_eval, rtol=1e-6, atol=1e-6)
+    assert_trees_equal_np(q_state["batch_stats"], v["batch_stats"])
+    assert_trees_equal_np(s_state["batch_stats"], v["batch_stats"])
+    assert not np.allclose(q4_free, q4_eval, atol=1e-3)
+    assert SCLPFENet(**TINY, frozen_trunk=True).frozen_trunk
+
+
+def assert_trees_equal_np(a, b):
+    la, lb = jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves_with_path(b)
+    assert [p for p, _ in la] == [p for p, _ in lb]
+    for (p, x), (_, y) in zip(la, lb):
+        assert np.array_equal(np.asarray(x), np.asarray(y)), p

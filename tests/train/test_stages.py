@@ -163,3 +163,32 @@ def test_fsgnet_variables_from_stage_workdirs(runs):
     assert sorted(v["params"]) == ["angle", "backbone", "fss", "quality", "width"]
     assert sorted(v["batch_stats"]) == ["angle", "backbone", "quality", "width"]  # prototype_fss has no BN
     assert_trees_equal(v["params"]["angle"], out["angle"]["vars"]["angle"]["params"])
+
+
+TINY_ASGNET = ("--config.model.fss_name=asgnet", "--config.data.image_size=57", "--config.train.num_steps=2",
+               "--config.train.ckpt_every=2",
+               "--config.model.fss={'layers': [1, 1, 1, 1], 'width': 8, 'stem_width': 8, 'reduce_dim': 16, "
+               "'build_layer4': False}")
+
+
+@pytest.mark.parametrize("freeze_trunk", [True, False])
+def test_fss_trunk_batchnorm(tmp_path, freeze_trunk):
+    # A frozen ASGNet trunk runs on its running averages inside the train step (mark_frozen_trunk) and
+    # keeps its batch_stats bit-identical; a trainable trunk updates them with batch statistics.
+    from fsg_jax.train import partition
+    from fsg_jax.train.stages import STAGES, get_stage, mark_frozen_trunk
+    from fsg_jax.train.trainer import build_models, init_variables
+
+    cfg = tiny("fss", *TINY_ASGNET, f"--config.train.freeze_trunk={freeze_trunk}")
+    models = build_models(cfg, get_stage("fss"))
+    init = init_variables(models, cfg)
+    mask = partition.frozen_mask(init, [], STAGES["fss"].freeze_patterns if freeze_trunk else ())
+    assert mark_frozen_trunk(models, mask)["fss"].frozen_trunk is freeze_trunk
+    out = train(cfg, str(tmp_path / "w"), progress=False)
+    before, after = _flat(init["fss"]["batch_stats"]), _flat(out["vars"]["fss"]["batch_stats"])
+    trunk = [k for k in before if k.startswith("layer")]
+    assert trunk and before.keys() == after.keys()
+    unchanged = [np.array_equal(before[k], after[k]) for k in trunk]
+    assert all(unchanged) if freeze_trunk else not any(unchanged)
+    head = _flat(init["fss"]["params"])["cls.3/kernel"]
+    assert not np.array_equal(head, _flat(out["vars"]["fss"]["params"])["cls.3/kernel"])
