@@ -56,6 +56,12 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
                    # quick UNets keep upstream's doubling (f, 2f, 4f, 8f, 16f) so the PyTorch reference
                    # of benchmarks/train_step.py can build the same network
                    backbone=dict(filters=[4, 8, 16, 32, 64], internal_size=64) if quick else {},
+                   # quick angle / width learn only their bins' marginal on the demo data (measured: angle CE
+                   # 2.88 = the marginal entropy 2.882, ~ln 18; width 1.61 vs its marginal 1.544, acc 0.49 vs
+                   # majority 0.43). Not a target / loss / wiring bug: 600 steps, lr 1e-2 or 16x the filters
+                   # stay at val CE 2.88, and the painted angle is ~independent of the visible shape (kNN on
+                   # depth patches and the object's shortest chord: acc30 0.41-0.43 vs chance 0.39). An
+                   # oracle angle moves demo A_SemGR by <= 3 points (192 episodes), so no recipe change here
                    angle=dict(filters=[4, 8, 16, 32, 64]) if quick else {},
                    width=dict(filters=[4, 8, 16, 32, 64]) if quick else {},
                    # quick quality: at 97 px the 97 -> 64 -> 97 round trip of [4, 4, 4] left border artefacts
