@@ -5,13 +5,18 @@
 Phases (each resumable: rerunning the command skips finished phases and resumes an interrupted stage
 from its checkpoint or an interrupted evaluation from its episode files):
 
-1. data: a small synthetic GraspNet-format dataset (pybullet clutter, 14 scenes x 6 views at 320 x 180,
-   4 objects per scene, 32 classes: train 0-7, test_seen 100-101, test_similar 130-131, test_novel
+1. data: a small synthetic GraspNet-format dataset (pybullet clutter, 18 scenes x 6 views at 320 x 180,
+   4 objects per scene, 32 classes: train 0-11, test_seen 100-101, test_similar 130-131, test_novel
    160-161; the similar / novel splits hold 4 classes each) and its conversion to the offline dataset;
 2. train, with the `:quick` configs: backbone, angle, width, the few-shot module (fold 3, plus the folds of
-   ``--fss-folds``), quality, and the GG-CNN / GR-ConvNet baselines; the few-shot folds are the seen classes of
-   test_seen split into four (the quick configs' default folds assume `fsg-jax synth --classes 12`); with
-   ``--fss-modules``, PFENet / SCL-PFENet at fold 3 too, for the few-shot table;
+   ``--fss-folds``), quality, and the GG-CNN / GR-ConvNet baselines; the few-shot folds deal every train
+   class into four (`demo_folds`); with ``--fss-modules``, PFENet / SCL-PFENet at fold 3 too, for the
+   few-shot table. The few-shot module trains on train scenes 0-5 and the Quality module on scenes 6-11
+   (`FSS_SCENES` / `QUALITY_SCENES`, each holding all 24 train classes once): the quick few-shot module
+   trains its trunk from scratch and fits its own frames far better than new ones (foreground-argmax
+   A_Sem 85 % on them vs 64-68 % on test frames), so a Quality module trained on those frames learnt to
+   trust the few-shot logits only as much as the backbone's and, on test frames, picked the target less
+   often than the few-shot argmax alone;
 3. evaluate test_similar and test_novel (``--episodes`` per split) for the four Table II rows, write the
    tables (Markdown / CSV / JSON / bar chart) and Fig. 3-style pictures, export the full FSG-Net to
    ``OUT/runs/fsgnet`` (for `fsg-jax predict`) and print Table II with the checks of the issue (FSG-Net's
@@ -35,7 +40,9 @@ import os
 import sys
 import time
 
-DEMO_SCENES = [0, 1, 2, 3, 4, 5, 6, 7, 100, 101, 130, 131, 160, 161]
+TRAIN_SCENES = list(range(12))  # the synthetic generator cycles 6 groups of 4 train classes over scene ids
+FSS_SCENES, QUALITY_SCENES = TRAIN_SCENES[:6], TRAIN_SCENES[6:]  # disjoint, every train class in each
+DEMO_SCENES = TRAIN_SCENES + [100, 101, 130, 131, 160, 161]
 DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 180))
 # Demo conversion setting (the paper default stays 0.1 rad): with 16 grasp points per synthetic model, the 0.1 rad
 # approach cone keeps grasps on ~2/3 of the objects and 0.5 % of the pixels of a frame, too few to learn from
@@ -107,6 +114,8 @@ def stage_config(name: str, data: str, runs: str, folds):
     for module in list((cfg.get("init") or {}).keys()):
         src = {"backbone": "backbone", "fss": "fss_fold3"}.get(module, module)
         cfg.init[module] = os.path.join(runs, src)
+    if cfg.stage in ("fss", "quality"):
+        cfg.data.train_scenes = list(FSS_SCENES if cfg.stage == "fss" else QUALITY_SCENES)
     return cfg
 
 

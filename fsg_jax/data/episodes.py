@@ -82,6 +82,7 @@ class EpisodeSpec:
     depth_span_mm: int = 400
     seed: int = 0
     min_support_frames: int | None = None  # None = shots (distinct); fewer allows repeats (tiny datasets)
+    scenes: tuple[int, ...] | None = None  # only frames of these scene ids (queries and supports); None = all
 
 
 def _num_records(ds, split: str) -> int:
@@ -94,13 +95,21 @@ class EpisodeSampler:
     def __init__(self, ds, spec: EpisodeSpec):
         self.ds, self.spec = ds, spec
         index = {int(c): sorted(map(int, v)) for c, v in ds.class_frames(spec.split).items()}
+        frames = range(_num_records(ds, spec.split))
+        if spec.scenes is not None:
+            keep = set(map(int, spec.scenes))
+            frames = [i for i, (scene, _) in enumerate(ds.frames(spec.split)) if int(scene) in keep]
+            if not frames:
+                raise ValueError(f"split {spec.split!r} has no frame of scenes {sorted(keep)} (data.train_scenes)")
+            inside = set(frames)
+            index = {c: [f for f in v if f in inside] for c, v in index.items()}
         allowed = set(index) if spec.classes is None else set(map(int, spec.classes))
         allowed -= set(map(int, spec.exclude_classes))
         need = spec.shots if spec.min_support_frames is None else spec.min_support_frames
         # a class can be a target only if enough *other* frames show it
         self.class_index = {c: v for c, v in index.items() if c in allowed and len(v) - 1 >= max(1, need)}
         if spec.class_agnostic:
-            self.queries = [(i, ()) for i in range(_num_records(ds, spec.split))]
+            self.queries = [(i, ()) for i in frames]
         else:
             per_frame = collections.defaultdict(list)
             for c, frames in sorted(self.class_index.items()):

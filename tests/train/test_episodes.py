@@ -77,6 +77,26 @@ def test_quality_sampler_excludes_fss_training_classes():
     assert set(sp.target_classes) <= {3, 4, 5}
 
 
+@pytest.mark.parametrize("agnostic", [False, True])
+def test_scene_filter_keeps_queries_and_supports_inside_the_scenes(ds, agnostic):
+    keep = (0, 2, 3, 5, 7, 8, 9, 11)  # toy frames (scene, ann): two views per scene
+    scene_of = [s for s, _ in ds.frames("train")]
+    spec = EpisodeSpec("train", 2, 17, shots=1, class_agnostic=agnostic, with_supports=not agnostic, seeds=False,
+                       scenes=keep)
+    sp = EpisodeSampler(ds, spec)
+    assert {scene_of[f] for f, _ in sp.queries} == set(keep)  # every kept scene serves queries, no other
+    everything = EpisodeSampler(ds, EpisodeSpec("train", 2, 17, shots=1, class_agnostic=agnostic,
+                                                with_supports=not agnostic, seeds=False))
+    assert len(sp.queries) < len(everything.queries)
+    for step in range(sp.steps_per_epoch):
+        b = sp.batch(0, step)
+        assert {scene_of[int(f)] for f in b["frame"]} <= set(keep)
+        if not agnostic:
+            assert {scene_of[int(f)] for f in b["support_frames"].ravel()} <= set(keep)
+    with pytest.raises(ValueError, match="no frame of scenes"):
+        EpisodeSampler(ds, EpisodeSpec("train", 2, 17, seeds=False, scenes=(99,)))
+
+
 def test_eval_views_are_deterministic(ds):
     sp = EpisodeSampler(ds, EpisodeSpec("test_seen", 2, 33, augment=False, min_support_frames=2))
     a = sp.make_item(0, [int(ds.example("test_seen", 0)["object_ids"][0])], np.random.default_rng(0))
