@@ -5,14 +5,14 @@
 Phases (each resumable: rerunning the command skips finished phases and resumes an interrupted stage
 from its checkpoint or an interrupted evaluation from its episode files):
 
-1. data: a small synthetic GraspNet-format dataset (pybullet clutter, 18 scenes x 6 views at 320 x 180,
-   4 objects per scene, 32 classes: train 0-11, test_seen 100-101, test_similar 130-131, test_novel
+1. data: a small synthetic GraspNet-format dataset (pybullet clutter, 30 scenes x 6 views at 320 x 180,
+   4 objects per scene, 32 classes: train 0-23, test_seen 100-101, test_similar 130-131, test_novel
    160-161; the similar / novel splits hold 4 classes each) and its conversion to the offline dataset;
 2. train, with the `:quick` configs: backbone, angle, width, the few-shot module (fold 3, plus the folds of
    ``--fss-folds``), quality, and the GG-CNN / GR-ConvNet baselines; the few-shot folds deal every train
    class into four (`demo_folds`); with ``--fss-modules``, PFENet / SCL-PFENet at fold 3 too, for the
-   few-shot table. The few-shot module trains on train scenes 0-5 and the Quality module on scenes 6-11
-   (`FSS_SCENES` / `QUALITY_SCENES`, each holding all 24 train classes once): the quick few-shot module
+   few-shot table. The few-shot module trains on train scenes 0-11 and the Quality module on scenes 12-23
+   (`FSS_SCENES` / `QUALITY_SCENES`, each holding all 24 train classes twice): the quick few-shot module
    trains its trunk from scratch and fits its own frames far better than new ones (foreground-argmax
    A_Sem 85 % on them vs 64-68 % on test frames), so a Quality module trained on those frames learnt to
    trust the few-shot logits only as much as the backbone's and, on test frames, picked the target less
@@ -40,8 +40,8 @@ import os
 import sys
 import time
 
-TRAIN_SCENES = list(range(12))  # the synthetic generator cycles 6 groups of 4 train classes over scene ids
-FSS_SCENES, QUALITY_SCENES = TRAIN_SCENES[:6], TRAIN_SCENES[6:]  # disjoint, every train class in each
+TRAIN_SCENES = list(range(24))  # the synthetic generator cycles 6 groups of 4 train classes over scene ids
+FSS_SCENES, QUALITY_SCENES = TRAIN_SCENES[:12], TRAIN_SCENES[12:]  # disjoint, every train class twice in each
 DEMO_SCENES = TRAIN_SCENES + [100, 101, 130, 131, 160, 161]
 DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 180))
 # Demo conversion setting (the paper default stays 0.1 rad): with 16 grasp points per synthetic model, the 0.1 rad
