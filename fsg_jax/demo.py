@@ -5,8 +5,8 @@
 Phases (each resumable: rerunning the command skips finished phases and resumes an interrupted stage
 from its checkpoint or an interrupted evaluation from its episode files):
 
-1. data: a small synthetic GraspNet-format dataset (pybullet clutter, 30 scenes x 6 views at 320 x 180,
-   4 objects per scene, 32 classes: train 0-23, test_seen 100-101, test_similar 130-131, test_novel
+1. data: a small synthetic GraspNet-format dataset (pybullet clutter, 34 scenes x 6 views at 320 x 180,
+   4 objects per scene, 32 classes: train 0-23, test_seen 100-105, test_similar 130-131, test_novel
    160-161; the similar / novel splits hold 4 classes each) and its conversion to the offline dataset;
 2. train, with the `:quick` configs: backbone, angle, width, the few-shot module (fold 3, plus the folds of
    ``--fss-folds``), quality, and the GG-CNN / GR-ConvNet baselines; the few-shot folds deal every train
@@ -42,7 +42,12 @@ import time
 
 TRAIN_SCENES = list(range(24))  # the synthetic generator cycles 6 groups of 4 train classes over scene ids
 FSS_SCENES, QUALITY_SCENES = TRAIN_SCENES[:12], TRAIN_SCENES[12:]  # disjoint, every train class twice in each
-DEMO_SCENES = TRAIN_SCENES + [100, 101, 130, 131, 160, 161]
+# test_seen 100-105 show every train class once (6 frames each), so every fold can be validated and the
+# few-shot checkpoint is chosen on 6 classes, not on the 1 class that 2 scenes left a fold (with 2 scenes,
+# --seed 1's fold-3 best checkpoint was step 100 of 600: test mIoU 17 % vs 34-37 % for its last one)
+TEST_SEEN_SCENES = [100, 101, 102, 103, 104, 105]
+DEMO_SCENES = TRAIN_SCENES + TEST_SEEN_SCENES + [130, 131, 160, 161]
+FSS_VAL_STEPS = 12  # 48 validation episodes over the held-out fold's classes (quick default: 3 = 12)
 DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 180))
 # Demo conversion setting (the paper default stays 0.1 rad): with 16 grasp points per synthetic model, the 0.1 rad
 # approach cone keeps grasps on ~2/3 of the objects and 0.5 % of the pixels of a frame, too few to learn from
@@ -116,6 +121,8 @@ def stage_config(name: str, data: str, runs: str, folds):
         cfg.init[module] = os.path.join(runs, src)
     if cfg.stage in ("fss", "quality"):
         cfg.data.train_scenes = list(FSS_SCENES if cfg.stage == "fss" else QUALITY_SCENES)
+    if cfg.stage == "fss":
+        cfg.train.val_steps = FSS_VAL_STEPS
     return cfg
 
 
