@@ -17,7 +17,7 @@ Keys (all overridable with ``--config.key=value``):
   data.workers, data.prefetch    loader threads and batches in flight
   model.fss_name                 asgnet | pfenet | scl | prototype_fss
   model.<module>                 overrides of `fsg_jax.models.build(module, **overrides)`
-  optimizer.name/lr/weight_decay/momentum/schedule/power/decoupled
+  optimizer.name/lr/weight_decay/momentum/schedule/power/decoupled, optimizer.clip_norm (global; None = none)
   loss.aux_weight, loss.angle_weights, loss.width_weights, loss.background_bins
   train.num_steps, batch_size, log_every, val_every, val_steps, ckpt_every, max_to_keep
   train.trainable                modules to train (default: the stage's), train.freeze (extra regexes)
@@ -75,11 +75,13 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
                    # that won the argmax (FSG-Net A_AgnGR 7 %); [8, 8, 8] at the view's own size does not
                    quality=dict(filters=[8, 8, 8], internal_size=None) if quick else {})
     if stage == "fss":  # ASGNet recipe: SGD momentum 0.9, wd 1e-4, poly 0.9, effective lr 10 x 0.005
+        # quick: the trunk trains from scratch at the head's lr; on --seed 1 demo data SGD diverged at step 17-23
+        # (grad norm 18 -> 287 -> 2.5e6, loss NaN) while the steady norm is 1-2.5, so the quick recipe clips at 5
         c.optimizer = dict(name="sgd", lr=0.05, momentum=0.9, weight_decay=1e-4,
-                           schedule="poly", power=0.9, decoupled=False)
+                           schedule="poly", power=0.9, decoupled=False, clip_norm=5.0 if quick else None)
     else:  # upstream grasp stages: Adam lr 1e-4, weight decay 1e-5 (coupled L2, as torch.optim.Adam)
         c.optimizer = dict(name="adam", lr=3e-3 if quick else 1e-4, momentum=0.0, weight_decay=1e-5,
-                           schedule="constant", power=0.9, decoupled=False)
+                           schedule="constant", power=0.9, decoupled=False, clip_norm=None)
     c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
                   fss_fg_weight=None, quality_pos_weight=None)
     if quick:

@@ -117,13 +117,20 @@ def make_optimizer(oc, total_steps: int) -> optax.GradientTransformation:
     lr = poly_schedule(oc.lr, total_steps, oc.power) if oc.schedule == "poly" else optax.constant_schedule(oc.lr)
     if oc.name == "adam":
         if oc.get("decoupled", False):
-            return optax.adamw(lr, weight_decay=oc.weight_decay)
-        return optax.chain(optax.add_decayed_weights(oc.weight_decay), optax.scale_by_adam(),
-                           optax.scale_by_learning_rate(lr))
-    if oc.name == "sgd":
-        return optax.chain(optax.add_decayed_weights(oc.weight_decay),
-                           optax.sgd(lr, momentum=oc.momentum or None))
-    raise ValueError(f"config.optimizer.name must be 'adam' or 'sgd', got {oc.name!r}")
+            tx = optax.adamw(lr, weight_decay=oc.weight_decay)
+        else:
+            tx = optax.chain(optax.add_decayed_weights(oc.weight_decay), optax.scale_by_adam(),
+                             optax.scale_by_learning_rate(lr))
+    elif oc.name == "sgd":
+        tx = optax.chain(optax.add_decayed_weights(oc.weight_decay), optax.sgd(lr, momentum=oc.momentum or None))
+    else:
+        raise ValueError(f"config.optimizer.name must be 'adam' or 'sgd', got {oc.name!r}")
+    clip = oc.get("clip_norm")
+    if clip is None:  # upstream: no clipping
+        return tx
+    if not clip > 0:
+        raise ValueError(f"config.optimizer.clip_norm must be > 0 or None, got {clip!r}")
+    return optax.chain(optax.clip_by_global_norm(float(clip)), tx)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -117,3 +117,25 @@ def test_grasp_map_targets_and_losses():
     np.testing.assert_allclose(sl1, 4 * (1.5 + 0.125) / 2, rtol=1e-6)
     with pytest.raises(ValueError, match="'mse' or 'smooth_l1'"):
         losses.grasp_map_loss(pred, t, "l1")
+
+
+def test_optimizer_clip_norm_bounds_the_update():
+    import jax.numpy as jnp
+    import ml_collections
+
+    from fsg_jax.train.trainer import make_optimizer
+
+    def sgd(clip):
+        return ml_collections.ConfigDict(dict(name="sgd", lr=0.1, momentum=0.0, weight_decay=0.0,
+                                              schedule="constant", power=0.9, clip_norm=clip))
+
+    params = {"a": jnp.zeros(3), "b": jnp.zeros(4)}
+    grads = {"a": jnp.full(3, 30.0), "b": jnp.full(4, 40.0)}  # global norm sqrt(3 * 900 + 4 * 1600) = 95.4
+    norm = float(np.sqrt(3 * 900 + 4 * 1600))
+    for clip, scale in ((None, 1.0), (5.0, 5.0 / norm), (1000.0, 1.0)):
+        tx = make_optimizer(sgd(clip), 10)
+        updates, _ = tx.update(grads, tx.init(params), params)
+        np.testing.assert_allclose(updates["a"], -0.1 * 30.0 * scale, rtol=1e-5)
+        np.testing.assert_allclose(updates["b"], -0.1 * 40.0 * scale, rtol=1e-5)
+    with pytest.raises(ValueError, match="clip_norm"):
+        make_optimizer(sgd(0.0), 10)
