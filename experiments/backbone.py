@@ -15,12 +15,8 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import parse_arg  # noqa: E402
-
-from fsg_jax.train.config import base_config  # noqa: E402
+from _common import stage_config  # noqa: E402
 
 
 def get_config(arg=None):
-    variant, _ = parse_arg(arg)
-    config = base_config("backbone", variant)
-    return config
+    return stage_config(arg, "backbone", __file__)[0]

@@ -14,17 +14,11 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import parse_arg  # noqa: E402
-
-from fsg_jax.train.config import base_config  # noqa: E402
+from _common import stage_config  # noqa: E402
 
 
 def get_config(arg=None):
-    variant, _ = parse_arg(arg)
-    config = base_config("ggcnn", variant)  # the ggcnn stage: class-agnostic data + Adam as the grasp stages
+    config, variant, _ = stage_config(arg, "ggcnn", __file__)  # class-agnostic data + Adam as the grasp stages
     config.model.ggcnn = {}  # upstream GG-CNN (62k parameters) at both sizes
-    if variant == "quick":
-        config.optimizer.lr = 3e-3
-    else:
-        config.optimizer.lr = 1e-3  # GG-CNN's Adam default
+    config.optimizer.lr = 3e-3 if variant == "quick" else 1e-3  # paper setting: GG-CNN's Adam default
     return config

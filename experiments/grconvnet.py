@@ -14,14 +14,11 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import parse_arg  # noqa: E402
-
-from fsg_jax.train.config import base_config  # noqa: E402
+from _common import stage_config  # noqa: E402
 
 
 def get_config(arg=None):
-    variant, _ = parse_arg(arg)
-    config = base_config("grconvnet", variant)
+    config, variant, _ = stage_config(arg, "grconvnet", __file__)
     config.model.grconvnet = {"filters": 8} if variant == "quick" else {}  # upstream channel_size 32
     config.optimizer.lr = 3e-3 if variant == "quick" else 1e-3
     return config

@@ -16,18 +16,13 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import parse_arg  # noqa: E402
-
-from fsg_jax.train.config import base_config  # noqa: E402
+from _common import stage_config  # noqa: E402
 
 
 def get_config(arg=None):
-    variant, _ = parse_arg(arg)
-    config = base_config("joint", variant)
+    config, _, _ = stage_config(arg, "joint", __file__, init={"fss": "fss_fold3", "backbone": "backbone",
+                                                              "angle": "angle", "width": "width",
+                                                              "quality": "quality"})
     config.data.fold = 3
-    suffix = "_quick" if variant == "quick" else ""
-    for module, stage in (("fss", "fss_fold3"), ("backbone", "backbone"), ("angle", "angle"), ("width", "width"),
-                          ("quality", "quality")):
-        config.init[module] = f"runs/{stage}{suffix}"
     config.optimizer.lr = config.optimizer.lr / 10  # a fine-tune of trained modules
     return config

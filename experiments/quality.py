@@ -17,17 +17,11 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import parse_arg  # noqa: E402
-
-from fsg_jax.train.config import base_config  # noqa: E402
+from _common import stage_config  # noqa: E402
 
 
 def get_config(arg=None):
-    variant, _ = parse_arg(arg)
-    config = base_config("quality", variant)
-    suffix = '_quick' if variant == 'quick' else ''
-    config.init.backbone = 'runs/backbone' + suffix
-    config.init.fss = 'runs/fss_fold3' + suffix
-    if variant == 'quick':
+    config, variant, _ = stage_config(arg, "quality", __file__, init={"backbone": "backbone", "fss": "fss_fold3"})
+    if variant == "quick":
         config.train.num_steps = 1000  # 150 steps left the quality map's maximum on border artefacts (demo)
     return config
