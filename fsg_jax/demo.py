@@ -167,11 +167,12 @@ def checks(results: dict) -> list[str]:
             lines.append(f"{split}: FSG-Net row missing")
             continue
         ours = t2["fsgnet"][split]
-        best_base = max((t2[r][split]["A_SemGR"]["accuracy"], r) for r in t2 if r != "fsgnet") if len(t2) > 1 else None
-        if best_base is not None:
-            ok = ours["A_SemGR"]["accuracy"] > best_base[0]
+        base = best_baseline(t2, split)
+        if base is not None:
+            theirs = t2[base][split]["A_SemGR"]["accuracy"]
+            ok = ours["A_SemGR"]["accuracy"] > theirs
             lines.append(f"{split}: FSG-Net A_SemGR {100 * ours['A_SemGR']['accuracy']:.1f} % vs best baseline "
-                         f"{best_base[1]} {100 * best_base[0]:.1f} % -> {'PASS' if ok else 'FAIL'}")
+                         f"{base} {100 * theirs:.1f} % -> {'PASS' if ok else 'FAIL'}")
         rnd = meta.get(f"random_object_A_Sem_{split}_pct")
         lo = 100 * ours["A_Sem"]["ci_low"]
         ok = rnd is not None and lo > rnd
@@ -232,10 +233,8 @@ def simulate(out: str, root: str, rows: dict, table2: dict, trials: int = DEMO_S
         print(f"{model}: {seconds[model]:.0f} s -> {final}", flush=True)
     if not results:
         return {"results": {}, "paths": {}, "markdown": "", "seconds": {}}
-    paths = sim.write_tables(results, sim_dir)
-    with open(paths["markdown"]) as f:
-        markdown = f.read()
-    return {"results": results, "paths": paths, "markdown": markdown, "seconds": seconds}
+    return {"results": results, "paths": sim.write_tables(results, sim_dir), "markdown": sim.table_markdown(results),
+            "seconds": seconds}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -95,13 +95,13 @@ class EpisodeSampler:
     def __init__(self, ds, spec: EpisodeSpec):
         self.ds, self.spec = ds, spec
         index = {int(c): sorted(map(int, v)) for c, v in ds.class_frames(spec.split).items()}
-        frames = range(_num_records(ds, spec.split))
+        frame_ids = range(_num_records(ds, spec.split))
         if spec.scenes is not None:
             keep = set(map(int, spec.scenes))
-            frames = [i for i, (scene, _) in enumerate(ds.frames(spec.split)) if int(scene) in keep]
-            if not frames:
+            frame_ids = [i for i, (scene, _) in enumerate(ds.frames(spec.split)) if int(scene) in keep]
+            if not frame_ids:
                 raise ValueError(f"split {spec.split!r} has no frame of scenes {sorted(keep)} (data.train_scenes)")
-            inside = set(frames)
+            inside = set(frame_ids)
             index = {c: [f for f in v if f in inside] for c, v in index.items()}
         allowed = set(index) if spec.classes is None else set(map(int, spec.classes))
         allowed -= set(map(int, spec.exclude_classes))
@@ -109,7 +109,7 @@ class EpisodeSampler:
         # a class can be a target only if enough *other* frames show it
         self.class_index = {c: v for c, v in index.items() if c in allowed and len(v) - 1 >= max(1, need)}
         if spec.class_agnostic:
-            self.queries = [(i, ()) for i in frames]
+            self.queries = [(i, ()) for i in frame_ids]
         else:
             per_frame = collections.defaultdict(list)
             for c, frames in sorted(self.class_index.items()):

@@ -460,9 +460,9 @@ def oracle_runner(batch: dict) -> dict:
     model view's resolution): score = the target's Quality target, angle / width = centres of the GT bins,
     few-shot mask = the GT target mask."""
     from fsg_jax.data.augment import NUM_ANGLE_BINS
+    from fsg_jax.inference import angle_bin_centres, width_bin_centres_mm
 
-    centres_a = -np.pi / 2 + (np.arange(NUM_ANGLE_BINS) + 0.5) * np.pi / NUM_ANGLE_BINS
-    centres_w = (np.arange(15) + 0.5) * 10.0
+    centres_a, centres_w = np.asarray(angle_bin_centres(NUM_ANGLE_BINS)), np.asarray(width_bin_centres_mm(15))
     label = np.asarray(batch["fss_label"])
     return {"score": np.asarray(batch["quality"], np.float32), "angle_rad": centres_a[np.asarray(batch["angle"])],
             "width_mm": centres_w[np.clip(np.asarray(batch["width"]), 0, 14)], "fss_mask": label == 1,
