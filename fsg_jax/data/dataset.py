@@ -83,6 +83,11 @@ def _builder_class():
 
     from fsg_jax.data.convert import iter_shard_examples
 
+    class LocalInfo(tfds.core.DatasetInfo):
+        def initialize_from_bucket(self) -> None:
+            """Our datasets are never on the TFDS bucket: tfds's version asks GCS over the network and
+            leaves an empty ``/tmp/tmp*tfds`` folder behind for every new builder."""
+
     class GraspnetPlanar(tfds.core.GeneratorBasedBuilder):
         """GraspNet-format frames with their planar grasp rects and owner/angle/width maps."""
 
@@ -95,7 +100,7 @@ def _builder_class():
             super().__init__(**kwargs)
 
         def _info(self):
-            return tfds.core.DatasetInfo(
+            return LocalInfo(
                 builder=self,
                 features=_features(),
                 metadata=tfds.core.MetadataDict(self._metadata),

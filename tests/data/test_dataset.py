@@ -112,3 +112,18 @@ def test_cli_reports_bad_root(tmp_path, capsys):
     rc = main(["convert", "--root", str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
     assert rc == 2
     assert "GraspNet root" in capsys.readouterr().err
+
+
+def test_builder_leaves_no_temp_dir_and_asks_no_bucket(tmp_path, monkeypatch):
+    # tfds's DatasetInfo.initialize_from_bucket (run for every builder without dataset_info.json) queries
+    # GCS and leaves an empty /tmp/tmp*tfds folder each time; our builder's info skips it
+    import tempfile
+
+    from fsg_jax.data.dataset import make_builder
+
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    builder = make_builder(str(tmp_path / "out"), {"train": []}, {"note": "test"})
+    assert builder.info.metadata["note"] == "test"
+    assert os.listdir(scratch) == []
