@@ -213,3 +213,43 @@ def test_fss_trunk_batchnorm(tmp_path, freeze_trunk):
     assert all(unchanged) if freeze_trunk else not any(unchanged)
     head = _flat(init["fss"]["params"])["cls.3/kernel"]
     assert not np.array_equal(head, _flat(out["vars"]["fss"]["params"])["cls.3/kernel"])
+
+
+def test_out_of_fold_quality_runs_each_folds_module(runs, tmp_path):
+    # train.out_of_fold_fss: step s samples targets of fold s mod n and runs that fold's few-shot module;
+    # the checkpoint keeps config.init.fss. Two folds, modules A (init.fss) and B (another seed).
+    from fsg_jax.data.episodes import CycleSampler
+    from fsg_jax.train.stages import get_stage
+    from fsg_jax.train.trainer import make_sampler, open_dataset
+
+    w, out = runs
+    b = str(tmp_path / "fss_b")
+    train(tiny("fss", "--config.seed=1"), b, progress=False)
+    a_vars = ckpt.load_module_variables(w["fss"], "fss")[0]
+    assert not np.array_equal(_flat(a_vars)["params/cls/kernel"], _flat(ckpt.load_module_variables(b, "fss")[0])["params/cls/kernel"])
+    base = (f"--config.init.backbone={w['backbone']}", f"--config.init.fss={w['fss']}",
+            "--config.data.folds=[[0, 1, 2], [3, 4, 5]]", "--config.data.toy_frames={'train': 12, 'test_seen': 4}")
+
+    def quality(dirs, name, stop_after=None):
+        cfg = tiny("quality", *base, f"--config.train.out_of_fold_fss={dirs}")
+        return train(cfg, str(tmp_path / name), stop_after=stop_after, progress=False)
+
+    cfg = tiny("quality", *base, f"--config.train.out_of_fold_fss={[w['fss'], b]}")
+    sampler = make_sampler(open_dataset(cfg), cfg, get_stage("quality"), "train", train=True)
+    assert isinstance(sampler, CycleSampler)
+    for g in range(4):  # targets of fold g mod 2 only, and the batch is that fold's sampler's
+        batch = sampler.batch(g)
+        assert int(batch["cycle"]) == g % 2 and set(batch["target_id"].tolist()) <= ({0, 1, 2}, {3, 4, 5})[g % 2]
+        np.testing.assert_array_equal(batch["query_rgb"], sampler.samplers[g % 2].batch(0, g // 2)["query_rgb"])
+    ab, aa = quality([w["fss"], b], "ab"), quality([w["fss"], w["fss"]], "aa")
+    for r in (ab, aa):
+        assert_trees_equal(r["vars"]["fss"], a_vars)  # the saved module is init.fss
+        assert np.isfinite(r["last_metrics"]["loss"])
+    # step 0 is fold 0 (module A in both runs): identical; step 1 runs B in one of them only
+    assert_trees_equal(quality([w["fss"], b], "ab1", 1)["vars"]["quality"], quality([w["fss"], w["fss"]], "aa1", 1)["vars"]["quality"])
+    assert not np.array_equal(_flat(ab["vars"]["quality"])["params/outc/conv/kernel"], _flat(aa["vars"]["quality"])["params/outc/conv/kernel"])
+    with pytest.raises(ValueError, match="one few-shot work dir per fold"):
+        quality([w["fss"]], "bad")
+    with pytest.raises(ValueError, match="quality-stage option"):
+        train(tiny("angle", f"--config.init.backbone={w['backbone']}", f"--config.train.out_of_fold_fss={[b, b]}"),
+              str(tmp_path / "angle"), progress=False)
