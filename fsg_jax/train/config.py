@@ -23,6 +23,8 @@ Keys (all overridable with ``--config.key=value``):
   train.trainable                modules to train (default: the stage's), train.freeze (extra regexes)
   train.freeze_trunk             the fss stage's frozen ResNet trunk (stage regex); False trains all of it
   train.data_parallel            shard the batch over the local devices
+  train.best_metric              validation metric of the best/ checkpoint (what `init` loads): 'iou' (max) for
+                                 fss, as upstream ASGNet / PFENet keep their best val mIoU; 'loss' (min) otherwise
   train.out_of_fold_fss          quality only: one few-shot work dir per fold (fold k's module never trained on
                                  fold k); step s then draws targets of fold s mod n and runs that fold's module,
                                  so the Quality module learns on few-shot logits of classes their module never
@@ -100,6 +102,7 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
                    ckpt_every=50 if quick else 2000, max_to_keep=2, trainable=None, freeze=[],
                    # the fss stage freezes the (pretrained) ResNet trunk; the quick trunk is random, so train it
                    freeze_trunk=not quick, data_parallel=True, out_of_fold_fss=[],
+                   best_metric="iou" if stage == "fss" else "loss",
                    fast_compile=False)
     if quick and stage == "fss":
         c.train.num_steps = 600  # demo: val IoU still rose between 300 and 600 steps (0.11 -> 0.21)

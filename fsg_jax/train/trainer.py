@@ -191,6 +191,9 @@ def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, s
 # data
 
 
+HIGHER_IS_BETTER = ("iou", "acc")  # train.best_metric values maximised; any other (loss, ce, ...) minimised
+
+
 def out_of_fold_dirs(config, stage: Stage) -> list[str]:
     """`config.train.out_of_fold_fss`: one few-shot work dir per fold (checked), or [] when off."""
     dirs = list(config.train.get("out_of_fold_fss") or [])
@@ -351,6 +354,8 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     mngr = ckpt.manager(os.path.join(workdir, "ckpt"), tc.max_to_keep)
     best_mngr = ckpt.manager(os.path.join(workdir, "best"), 1, items=("params", "meta"))
     meta_model = json.loads(config.model.to_json_best_effort())
+    best_key = tc.get("best_metric") or "loss"
+    sign = -1.0 if best_key in HIGHER_IS_BETTER else 1.0  # `best` holds sign * metric: lower is better
     start_step, best = 0, math.inf
     opt_leaves = None
     if mngr.latest_step() is not None:
@@ -452,8 +457,11 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
             if val_sampler is not None and (step % tc.val_every == 0 or step == total_steps):
                 val = _validate(eval_step, state["vars"], frozen, val_sampler, tc.val_steps, sharding)
                 writer.write(step, "val", val)
-                if val["loss"] < best:
-                    best = val["loss"]
+                if best_key not in val:
+                    raise ValueError(f"config.train.best_metric {best_key!r} is not a validation metric of stage "
+                                     f"{stage.name!r} ({sorted(val)})")
+                if sign * val[best_key] < best:
+                    best = sign * val[best_key]
                     ckpt.save(best_mngr, step, partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen)),
                               meta(step, {"val": val}))
             if step % tc.ckpt_every == 0 or step == total_steps:

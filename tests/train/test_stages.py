@@ -215,6 +215,31 @@ def test_fss_trunk_batchnorm(tmp_path, freeze_trunk):
     assert not np.array_equal(head, _flat(out["vars"]["fss"]["params"])["cls.3/kernel"])
 
 
+def test_best_checkpoint_follows_best_metric(tmp_path):
+    # fss keeps its best val IoU (upstream ASGNet / PFENet model selection), other stages their lowest loss
+    cfg = tiny("fss", "--config.train.val_every=1", "--config.train.val_steps=1",
+               "--config.data.toy_frames={'train': 4, 'test_seen': 12}", "--config.train.freeze_trunk=False",
+               "--config.train.num_steps=10", "--config.optimizer.lr=0.5")  # val loss rises while IoU peaks
+    assert cfg.train.best_metric == "iou" and tiny("backbone").train.best_metric == "loss"
+    train(cfg, str(tmp_path / "iou"), progress=False)
+    rows = [json.loads(line) for line in open(tmp_path / "iou" / "metrics.jsonl")]
+    val = [r for r in rows if r["split"] == "val"]
+    best = max(val, key=lambda r: (r["iou"], -r["step"]))  # the first step reaching the maximum
+    mngr = ckpt.manager(str(tmp_path / "iou" / "best"), None, items=("params", "meta"))
+    assert mngr.latest_step() == best["step"]
+    mngr.close()
+    cfg.train.best_metric = "loss"
+    lowest = min(val, key=lambda r: (r["loss"], r["step"]))
+    assert lowest["step"] != best["step"]  # the two rules pick different checkpoints here
+    train(cfg, str(tmp_path / "loss"), progress=False)
+    mngr = ckpt.manager(str(tmp_path / "loss" / "best"), None, items=("params", "meta"))
+    assert mngr.latest_step() == lowest["step"]
+    mngr.close()
+    cfg.train.best_metric = "nope"
+    with pytest.raises(ValueError, match="best_metric 'nope' is not a validation metric"):
+        train(cfg, str(tmp_path / "bad"), progress=False)
+
+
 def test_out_of_fold_quality_runs_each_folds_module(runs, tmp_path):
     # train.out_of_fold_fss: step s samples targets of fold s mod n and runs that fold's few-shot module;
     # the checkpoint keeps config.init.fss. Two folds, modules A (init.fss) and B (another seed).
