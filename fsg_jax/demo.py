@@ -1,6 +1,6 @@
 """`make demo`: the synthetic end-to-end demo — data, every training stage and baseline, Table II.
 
-    python -m fsg_jax.demo --out demo_out [--skip-train] [--episodes 96] [--fss-modules asgnet,pfenet,scl]
+    python -m fsg_jax.demo --out demo_out [--skip-train] [--episodes 96] [--fss-folds 3] [--fss-modules asgnet,pfenet,scl]
 
 Phases (each resumable: rerunning the command skips finished phases and resumes an interrupted stage
 from its checkpoint or an interrupted evaluation from its episode files):
@@ -8,17 +8,10 @@ from its checkpoint or an interrupted evaluation from its episode files):
 1. data: a small synthetic GraspNet-format dataset (pybullet clutter, 34 scenes x 6 views at 320 x 180,
    4 objects per scene, 32 classes: train 0-23, test_seen 100-105, test_similar 130-131, test_novel
    160-161; the similar / novel splits hold 4 classes each) and its conversion to the offline dataset;
-2. train, with the `:quick` configs: backbone, angle, width, the few-shot module at all four folds,
-   quality, and the GG-CNN / GR-ConvNet baselines; the few-shot folds deal every train class into four
-   (`demo_folds`); with ``--fss-modules``, PFENet / SCL-PFENet at fold 3 too, for the few-shot table.
-   The Quality module trains out of fold (``train.out_of_fold_fss``): step s draws targets of fold s mod 4
-   and runs that fold's few-shot module, which never trained on them, while FSG-Net keeps the fold-3
-   module. Measured on `--seed 0` data: trained on the fold-3 classes alone (6 classes, the rule of
-   SPEC 3.5 once every train class is in a fold) it learnt those classes, not the task: its argmax found
-   the target less often than the few-shot argmax on every other class (A_Sem 63.5 % vs 82.3 % on the
-   few-shot module's own classes, 50.0 % vs 71.9 % on test_novel; on its 6 classes 74.0 % vs 72.9 %);
-   out of fold it reaches 65.6 % on test_novel and 72.9 % on test_similar (test_novel A_SemGR 39.6 ->
-   58.3 %). The few-shot module trains on train scenes 0-11 and the Quality module on scenes 12-23
+2. train, with the `:quick` configs: backbone, angle, width, the few-shot module (fold 3, plus the folds of
+   ``--fss-folds``), quality, and the GG-CNN / GR-ConvNet baselines; the few-shot folds deal every train
+   class into four (`demo_folds`); with ``--fss-modules``, PFENet / SCL-PFENet at fold 3 too, for the
+   few-shot table. The few-shot module trains on train scenes 0-11 and the Quality module on scenes 12-23
    (`FSS_SCENES` / `QUALITY_SCENES`, each holding all 24 train classes twice): the quick few-shot module
    trains its trunk from scratch and fits its own frames far better than new ones (foreground-argmax
    A_Sem 85 % on them vs 64-68 % on test frames), so a Quality module trained on those frames learnt to
@@ -60,8 +53,7 @@ DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 1
 # approach cone keeps grasps on ~2/3 of the objects and 0.5 % of the pixels of a frame, too few to learn from
 # in minutes; 0.5 rad keeps grasps on every object and ~3.5 % of the pixels.
 DEMO_MAX_APPROACH_ANGLE = 0.5
-FSS_FOLDS = (0, 1, 2, 3)  # all four: the Quality module trains out of fold
-STAGES = ("backbone", "angle", "width", *(f"fss_fold{k}" for k in FSS_FOLDS), "quality")
+STAGES = ("backbone", "angle", "width", "fss_fold3", "quality")
 BASELINES = ("ggcnn", "grconvnet")
 DEMO_SIM_TRIALS = 25  # x the library's 4 novel classes = 100 attempts per model, as the paper's 10 x 10
 # few-shot module -> its work dirs' prefix (+ fold), as experiments/table2.py names them; config fss_<module>.py
@@ -91,8 +83,7 @@ def demo_folds(data: str, shots: int = 5) -> list[list[int]]:
     held-out classes include some that the few-shot stage can validate on; the other train classes follow
     round-robin. With all train classes in folds the fold-3 few-shot module learns from three quarters of
     them (the demo's first folds held only the 8 test_seen classes: 6 training classes left its novel-class
-    IoU at 16 %), and the out-of-fold Quality module sees every train class through a few-shot module
-    that never trained on it.
+    IoU at 16 %), and the Quality module trains on the fold-3 quarter, which that module never saw.
     """
     from fsg_jax.data.dataset import OfflineDataset
 
@@ -132,8 +123,6 @@ def stage_config(name: str, data: str, runs: str, folds):
         cfg.data.train_scenes = list(FSS_SCENES if cfg.stage == "fss" else QUALITY_SCENES)
     if cfg.stage == "fss":
         cfg.train.val_steps = FSS_VAL_STEPS
-    if cfg.stage == "quality":
-        cfg.train.out_of_fold_fss = [os.path.join(runs, f"fss_fold{k}") for k in FSS_FOLDS]
     return cfg
 
 
@@ -141,13 +130,13 @@ def _done(workdir: str) -> bool:
     return os.path.isfile(os.path.join(workdir, "DONE"))
 
 
-def train_all(data: str, runs: str, folds, progress: bool = True, fss_modules=("asgnet",)) -> dict:
+def train_all(data: str, runs: str, folds, fss_folds=(3,), progress: bool = True, fss_modules=("asgnet",)) -> dict:
     """Train every demo stage into `runs`; `fss_modules` other than ASGNet (FSG-Net's) are trained at fold 3
     after everything else, for the few-shot table only."""
     from fsg_jax.train.trainer import train
 
     times = {}
-    names = list(STAGES) + list(BASELINES)
+    names = list(STAGES[:3]) + [f"fss_fold{f}" for f in sorted(set(fss_folds) | {3})] + ["quality"] + list(BASELINES)
     names += [f"{FSS_MODULES[m]}3" for m in fss_modules if m != "asgnet"]
     for i, name in enumerate(names):
         wd = os.path.join(runs, name)
@@ -254,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--episodes", type=int, default=96, help="evaluation episodes per split and row")
+    ap.add_argument("--fss-folds", default="3", help="few-shot folds to train (3 is needed; '0,1,2,3' fills the FSS table)")
     ap.add_argument("--fss-modules", default="asgnet",
                     help="few-shot modules for the few-shot table, comma-separated from asgnet,pfenet,scl; the "
                          "extra ones are trained at fold 3 after the Table II stages")
@@ -286,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t = _phase("2/4 train: every stage + baselines (:quick configs)")
     if not args.skip_train:
-        train_all(data, runs, folds, progress, fss_modules)
+        train_all(data, runs, folds, [int(f) for f in args.fss_folds.split(",") if f.strip()], progress, fss_modules)
     print(f"training done ({time.perf_counter() - t:.0f} s)")
 
     t = _phase("3/4 evaluate: Table II rows on test_similar + test_novel, tables, pictures")

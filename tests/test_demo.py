@@ -104,16 +104,12 @@ def test_demo_folds_cover_every_train_class_and_each_fold_can_validate(monkeypat
         demo.demo_folds("somewhere")
 
 
-def test_demo_stage_configs_wire_scenes_folds_and_the_out_of_fold_quality():
+def test_demo_stage_configs_wire_scenes_folds_and_checkpoint_rules():
     folds = [[0, 4], [1, 5], [2, 6], [3, 7]]
-    runs = "/r"
-    q = demo.stage_config("quality", "/data", runs, folds)
-    assert q.train.out_of_fold_fss == [f"/r/fss_fold{k}" for k in range(4)]
-    assert q.init.fss == "/r/fss_fold3" and q.init.backbone == "/r/backbone"  # FSG-Net keeps the fold-3 module
+    q = demo.stage_config("quality", "/data", "/r", folds)
+    assert q.init.fss == "/r/fss_fold3" and q.init.backbone == "/r/backbone"
     assert q.data.train_scenes == demo.QUALITY_SCENES and q.data.folds == folds
-    f = demo.stage_config("fss_fold1", "/data", runs, folds)
+    f = demo.stage_config("fss_fold1", "/data", "/r", folds)
     assert f.data.fold == 1 and f.data.train_scenes == demo.FSS_SCENES and f.train.best_metric == "iou"
     assert not set(demo.FSS_SCENES) & set(demo.QUALITY_SCENES)
-    order = list(demo.STAGES)
-    assert all(order.index(f"fss_fold{k}") < order.index("quality") for k in range(4))
-    assert demo.stage_config("backbone", "/data", runs, folds).train.best_metric == "loss"
+    assert demo.stage_config("backbone", "/data", "/r", folds).train.best_metric == "loss"
