@@ -11,8 +11,14 @@ from its checkpoint or an interrupted evaluation from its episode files):
 2. train, with the `:quick` configs: backbone, angle, width, the few-shot module (fold 3, plus the folds of
    ``--fss-folds``), quality, and the GG-CNN / GR-ConvNet baselines; the few-shot folds deal every train
    class into four (`demo_folds`); with ``--fss-modules``, PFENet / SCL-PFENet at fold 3 too, for the
-   few-shot table. The few-shot module trains on train scenes 0-11 and the Quality module on scenes 12-23
-   (`FSS_SCENES` / `QUALITY_SCENES`, each holding all 24 train classes twice): the quick few-shot module
+   few-shot table. The Quality module trains on every train class (``data.quality_classes='all'``):
+   SPEC 3.5's rule (classes no few-shot fold uses, plus fold 3) leaves it the 6 fold-3 classes here, since
+   the demo's folds hold every train class, and it learnt those classes instead of the task (measured on
+   `--seed 0` data: its argmax beat the few-shot argmax on them, A_Sem 74.0 vs 72.9 %, and lost on every
+   other class, 63.5 vs 82.3 % on the few-shot module's own classes and 50.0 vs 71.9 % on test_novel; over
+   Quality training seeds 0 / 1 / 2 test_novel A_SemGR stayed at 39.6 / 37.5 / 39.6 %, with every class
+   59.4 / 61.5 % for seeds 0 / 1). The few-shot module trains on train scenes 0-11 and the Quality
+   module on scenes 12-23 (`FSS_SCENES` / `QUALITY_SCENES`, each holding all 24 train classes twice): the quick few-shot module
    trains its trunk from scratch and fits its own frames far better than new ones (foreground-argmax
    A_Sem 85 % on them vs 64-68 % on test frames), so a Quality module trained on those frames learnt to
    trust the few-shot logits only as much as the backbone's and, on test frames, picked the target less
@@ -83,7 +89,7 @@ def demo_folds(data: str, shots: int = 5) -> list[list[int]]:
     held-out classes include some that the few-shot stage can validate on; the other train classes follow
     round-robin. With all train classes in folds the fold-3 few-shot module learns from three quarters of
     them (the demo's first folds held only the 8 test_seen classes: 6 training classes left its novel-class
-    IoU at 16 %), and the Quality module trains on the fold-3 quarter, which that module never saw.
+    IoU at 16 %).
     """
     from fsg_jax.data.dataset import OfflineDataset
 
@@ -123,6 +129,8 @@ def stage_config(name: str, data: str, runs: str, folds):
         cfg.data.train_scenes = list(FSS_SCENES if cfg.stage == "fss" else QUALITY_SCENES)
     if cfg.stage == "fss":
         cfg.train.val_steps = FSS_VAL_STEPS
+    if cfg.stage == "quality":
+        cfg.data.quality_classes = "all"  # see the module doc: 6 classes taught it the classes, not the task
     return cfg
 
 

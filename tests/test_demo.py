@@ -108,7 +108,7 @@ def test_demo_stage_configs_wire_scenes_folds_and_checkpoint_rules():
     folds = [[0, 4], [1, 5], [2, 6], [3, 7]]
     q = demo.stage_config("quality", "/data", "/r", folds)
     assert q.init.fss == "/r/fss_fold3" and q.init.backbone == "/r/backbone"
-    assert q.data.train_scenes == demo.QUALITY_SCENES and q.data.folds == folds
+    assert q.data.train_scenes == demo.QUALITY_SCENES and q.data.folds == folds and q.data.quality_classes == "all"
     f = demo.stage_config("fss_fold1", "/data", "/r", folds)
     assert f.data.fold == 1 and f.data.train_scenes == demo.FSS_SCENES and f.train.best_metric == "iou"
     assert not set(demo.FSS_SCENES) & set(demo.QUALITY_SCENES)

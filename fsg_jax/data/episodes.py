@@ -9,7 +9,8 @@ ids: `EpisodeSpec.classes` (the target classes a stage may draw; None = every in
 minus `exclude_classes`. `stage_classes` derives them from the Table I folds for each stage:
 
   fss fold f    train: the folds' classes except fold f          val (test_seen): fold f
-  quality, joint  train: every class except folds 0-2 (those the fold-3 FSS fine-tune trained on)
+  quality, joint  train: every class except folds 0-2 (those the fold-3 FSS fine-tune trained on); with
+                  ``data.quality_classes='all'`` every class (the demo: its folds hold every train class)
   quality out-of-fold (`out_of_fold_classes`): step s draws from fold s mod n (+ classes of no fold) and runs
                   that fold's few-shot module, which never trained on them
   backbone / angle / width: class-agnostic (any frame; targets are all grasp patches)
@@ -50,8 +51,14 @@ TABLE_I_FOLDS: tuple[tuple[int, ...], ...] = (
 CLASS_AGNOSTIC_STAGES = ("backbone", "angle", "width", "ggcnn", "grconvnet")  # the last two: Table II baselines
 
 
-def stage_classes(stage: str, folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int = 0) -> dict:
-    """{'train': (classes, exclude), 'val': (classes, exclude)} of a stage (None = any class; see module doc)."""
+QUALITY_CLASS_RULES = ("unused", "all")
+
+
+def stage_classes(stage: str, folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int = 0,
+                  quality_classes: str = "unused") -> dict:
+    """{'train': (classes, exclude), 'val': (classes, exclude)} of a stage (None = any class; see module doc).
+
+    `quality_classes` (quality / joint): 'unused' = SPEC 3.5, every class but folds 0-2; 'all' = every class."""
     folds = [list(map(int, f)) for f in folds]
     every = sorted({c for f in folds for c in f})
     if stage == "fss":
@@ -60,7 +67,9 @@ def stage_classes(stage: str, folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fo
         held = folds[fold]
         return {"train": ([c for c in every if c not in held], held), "val": (held, [])}
     if stage in ("quality", "joint"):  # joint trains the quality module too
-        used = sorted({c for f in folds[:3] for c in f})
+        if quality_classes not in QUALITY_CLASS_RULES:
+            raise ValueError(f"data.quality_classes must be one of {QUALITY_CLASS_RULES}, got {quality_classes!r}")
+        used = sorted({c for f in folds[:3] for c in f}) if quality_classes == "unused" else []
         return {"train": (None, used), "val": (None, used)}
     if stage in CLASS_AGNOSTIC_STAGES:
         return {"train": (None, []), "val": (None, [])}

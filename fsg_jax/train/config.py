@@ -10,6 +10,7 @@ Keys (all overridable with ``--config.key=value``):
   data.shots, data.max_sp        5 supports, 5 ASGNet seeds per support
   data.folds, data.fold          few-shot folds (Table I by default) and the held-out fold of the fss stage
   data.classes / exclude_classes extra class rules on top of the stage's (None / [])
+  data.quality_classes           quality / joint targets: 'unused' (SPEC 3.5: every class but folds 0-2) | 'all'
   data.min_support_frames        None = `shots` distinct frames; smaller allows repeats on tiny datasets
   data.train_scenes              None = every scene of train_split; a list = only those scenes' frames (the
                                  demo trains the few-shot module and the Quality module on disjoint scenes)
@@ -56,7 +57,8 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
     c.data = dict(path=QUICK_DATA if quick else "graspnet_offline", train_split="train", val_split="test_seen",
                   image_size=97 if quick else 721, crop_size=None if quick else 721, shots=5, max_sp=5,
                   folds=[list(f) for f in (QUICK_FOLDS if quick else TABLE_I_FOLDS)], fold=3 if stage == "quality" else 0,
-                  classes=None, exclude_classes=[], min_support_frames=None, train_scenes=None, augment=True,
+                  classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
+                  train_scenes=None, augment=True,
                   depth_span_mm=50 if quick else 400, workers=2 if quick else 4, prefetch=2, toy=False,
                   toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
     c.model = dict(fss_name="asgnet",

@@ -213,7 +213,8 @@ def make_sampler(ds, config, stage: Stage, split: str, train: bool):
     from fsg_jax.data.episodes import CycleSampler, out_of_fold_classes, stage_classes
 
     d = config.data
-    rules = stage_classes(stage.name, [tuple(f) for f in d.folds], d.fold)["train" if train else "val"]
+    rules = stage_classes(stage.name, [tuple(f) for f in d.folds], d.fold,
+                          d.get("quality_classes") or "unused")["train" if train else "val"]
     if train and out_of_fold_dirs(config, stage):
         return CycleSampler([_sampler(ds, config, stage, split, train, rule)
                              for rule in out_of_fold_classes(d.folds)])

@@ -75,6 +75,12 @@ def test_quality_sampler_excludes_fss_training_classes():
     classes, exclude = stage_classes("quality", folds)["train"]
     sp = EpisodeSampler(ds, EpisodeSpec("train", 2, 17, classes=classes, exclude_classes=tuple(exclude), seeds=False))
     assert set(sp.target_classes) <= {3, 4, 5}
+    classes, exclude = stage_classes("quality", folds, quality_classes="all")["train"]
+    assert classes is None and exclude == []
+    sp = EpisodeSampler(ds, EpisodeSpec("train", 2, 17, classes=classes, exclude_classes=tuple(exclude), seeds=False))
+    assert set(sp.target_classes) == set(range(6))
+    with pytest.raises(ValueError, match="data.quality_classes must be one of"):
+        stage_classes("quality", folds, quality_classes="seen")
 
 
 @pytest.mark.parametrize("agnostic", [False, True])
