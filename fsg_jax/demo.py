@@ -18,11 +18,11 @@ from its checkpoint or an interrupted evaluation from its episode files):
    other class, 63.5 vs 82.3 % on the few-shot module's own classes and 50.0 vs 71.9 % on test_novel; over
    Quality training seeds 0 / 1 / 2 test_novel A_SemGR stayed at 39.6 / 37.5 / 39.6 %, with every class
    59.4 / 61.5 % for seeds 0 / 1). The few-shot module trains on train scenes 0-11 and the Quality
-   module on scenes 12-23 (`FSS_SCENES` / `QUALITY_SCENES`, each holding all 24 train classes twice): the quick few-shot module
-   trains its trunk from scratch and fits its own frames far better than new ones (foreground-argmax
-   A_Sem 85 % on them vs 64-68 % on test frames), so a Quality module trained on those frames learnt to
-   trust the few-shot logits only as much as the backbone's and, on test frames, picked the target less
-   often than the few-shot argmax alone;
+   module on scenes 12-23 (`FSS_SCENES` / `QUALITY_SCENES`, each holding all 24 train classes twice): the
+   quick few-shot module trains its trunk from scratch and fits its own frames far better than new ones
+   (foreground-argmax A_Sem 85 % on them vs 64-68 % on test frames), so a Quality module trained on those
+   frames learnt to trust the few-shot logits only as much as the backbone's and, on test frames, picked
+   the target less often than the few-shot argmax alone;
 3. evaluate test_similar and test_novel (``--episodes`` per split) for the four Table II rows, write the
    tables (Markdown / CSV / JSON / bar chart) and Fig. 3-style pictures, export the full FSG-Net to
    ``OUT/runs/fsgnet`` (for `fsg-jax predict`) and print Table II with the checks of the issue (FSG-Net's

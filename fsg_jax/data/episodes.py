@@ -11,8 +11,6 @@ minus `exclude_classes`. `stage_classes` derives them from the Table I folds for
   fss fold f    train: the folds' classes except fold f          val (test_seen): fold f
   quality, joint  train: every class except folds 0-2 (those the fold-3 FSS fine-tune trained on); with
                   ``data.quality_classes='all'`` every class (the demo: its folds hold every train class)
-  quality out-of-fold (`out_of_fold_classes`): step s draws from fold s mod n (+ classes of no fold) and runs
-                  that fold's few-shot module, which never trained on them
   backbone / angle / width: class-agnostic (any frame; targets are all grasp patches)
 
 Determinism and resumption. The epoch's query order is a permutation drawn from (seed, epoch); item i of
@@ -74,14 +72,6 @@ def stage_classes(stage: str, folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fo
     if stage in CLASS_AGNOSTIC_STAGES:
         return {"train": (None, []), "val": (None, [])}
     raise ValueError(f"unknown stage {stage!r}")
-
-
-def out_of_fold_classes(folds: Sequence[Sequence[int]]) -> list[tuple[None, list[int]]]:
-    """Per fold k, the (classes, exclude) rule of an out-of-fold Quality step: any class except those of the
-    other folds, i.e. fold k's classes and the classes of no fold."""
-    folds = [list(map(int, f)) for f in folds]
-    return [(None, sorted({c for j, f in enumerate(folds) if j != k for c in f} - set(folds[k])))
-            for k in range(len(folds))]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,26 +209,10 @@ class EpisodeSampler:
         return divmod(int(global_step), self.steps_per_epoch)
 
 
-class CycleSampler:
-    """Global step g is step g // n of sampler g mod n (its batch gains ``'cycle': g mod n``): the
-    out-of-fold Quality stage cycles over one sampler per few-shot fold. Resumable like one sampler."""
-
-    def __init__(self, samplers: Sequence[EpisodeSampler]):
-        self.samplers = list(samplers)
-
-    def position(self, global_step: int) -> tuple[int, int]:
-        return int(global_step), 0
-
-    def batch(self, global_step: int, _unused: int = 0, pool: concurrent.futures.Executor | None = None) -> dict:
-        k, sub = global_step % len(self.samplers), global_step // len(self.samplers)
-        sampler = self.samplers[k]
-        return {**sampler.batch(*sampler.position(sub), pool), "cycle": np.int32(k)}
-
-
 class BatchLoader:
     """Batches for global steps start, start+1, ... with `workers` threads and `prefetch` batches in flight."""
 
-    def __init__(self, sampler: EpisodeSampler | CycleSampler, start_step: int = 0, workers: int = 2, prefetch: int = 2):
+    def __init__(self, sampler: EpisodeSampler, start_step: int = 0, workers: int = 2, prefetch: int = 2):
         self.sampler, self.next_step = sampler, int(start_step)
         self.pool = concurrent.futures.ThreadPoolExecutor(max(1, workers)) if workers > 0 else None
         self.prefetch = max(1, prefetch)

@@ -26,10 +26,6 @@ Keys (all overridable with ``--config.key=value``):
   train.data_parallel            shard the batch over the local devices
   train.best_metric              validation metric of the best/ checkpoint (what `init` loads): 'iou' (max) for
                                  fss, as upstream ASGNet / PFENet keep their best val mIoU; 'loss' (min) otherwise
-  train.out_of_fold_fss          quality only: one few-shot work dir per fold (fold k's module never trained on
-                                 fold k); step s then draws targets of fold s mod n and runs that fold's module,
-                                 so the Quality module learns on few-shot logits of classes their module never
-                                 saw (as at test time); [] = every step on config.init.fss (upstream)
   train.fast_compile             XLA -O0 for the steps (compile 5x faster, run slower: tests / tiny runs)
   init.<module>                  an earlier stage's work dir (or an import-weights dir) to load that module from
 """
@@ -103,7 +99,7 @@ def base_config(stage: str, variant: str | None = None) -> ml_collections.Config
                    log_every=5 if quick else 50, val_every=50 if quick else 2000, val_steps=3 if quick else 200,
                    ckpt_every=50 if quick else 2000, max_to_keep=2, trainable=None, freeze=[],
                    # the fss stage freezes the (pretrained) ResNet trunk; the quick trunk is random, so train it
-                   freeze_trunk=not quick, data_parallel=True, out_of_fold_fss=[],
+                   freeze_trunk=not quick, data_parallel=True,
                    best_metric="iou" if stage == "fss" else "loss",
                    fast_compile=False)
     if quick and stage == "fss":

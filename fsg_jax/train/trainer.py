@@ -194,38 +194,12 @@ def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, s
 HIGHER_IS_BETTER = ("iou", "acc")  # train.best_metric values maximised; any other (loss, ce, ...) minimised
 
 
-def out_of_fold_dirs(config, stage: Stage) -> list[str]:
-    """`config.train.out_of_fold_fss`: one few-shot work dir per fold (checked), or [] when off."""
-    dirs = list(config.train.get("out_of_fold_fss") or [])
-    if not dirs:
-        return []
-    if stage.name != "quality":
-        raise ValueError(f"config.train.out_of_fold_fss is a quality-stage option, not one of stage {stage.name!r}")
-    if len(dirs) != len(config.data.folds) or not all(dirs):
-        raise ValueError(f"config.train.out_of_fold_fss needs one few-shot work dir per fold of data.folds "
-                         f"({len(config.data.folds)}), got {dirs}")
-    return dirs
-
-
 def make_sampler(ds, config, stage: Stage, split: str, train: bool):
-    """The stage's episode sampler; with out-of-fold few-shot modules (quality, training) a `CycleSampler`
-    whose step s draws its targets from fold s mod n only."""
-    from fsg_jax.data.episodes import CycleSampler, out_of_fold_classes, stage_classes
+    from fsg_jax.data.episodes import CLASS_AGNOSTIC_STAGES, EpisodeSampler, EpisodeSpec, stage_classes
 
     d = config.data
-    rules = stage_classes(stage.name, [tuple(f) for f in d.folds], d.fold,
-                          d.get("quality_classes") or "unused")["train" if train else "val"]
-    if train and out_of_fold_dirs(config, stage):
-        return CycleSampler([_sampler(ds, config, stage, split, train, rule)
-                             for rule in out_of_fold_classes(d.folds)])
-    return _sampler(ds, config, stage, split, train, rules)
-
-
-def _sampler(ds, config, stage: Stage, split: str, train: bool, rules):
-    from fsg_jax.data.episodes import CLASS_AGNOSTIC_STAGES, EpisodeSampler, EpisodeSpec
-
-    d = config.data
-    classes, exclude = rules
+    classes, exclude = stage_classes(stage.name, [tuple(f) for f in d.folds], d.fold,
+                                     d.get("quality_classes") or "unused")["train" if train else "val"]
     if d.get("classes") is not None and train:
         classes = tuple(d.classes)
     exclude = tuple(exclude) + tuple(d.get("exclude_classes") or ())
@@ -382,13 +356,6 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     print(parameter_overview(variables, mask), file=sys.stderr)
 
     train_vars, frozen = partition.split(variables, mask)
-    # out-of-fold Quality: step s runs fold (s mod n)'s few-shot module; the saved fss stays config.init.fss
-    cycle_frozen = []
-    for k, path in enumerate(out_of_fold_dirs(config, stage)):
-        loaded, meta_k = ckpt.load_module_variables(path, "fss")
-        ckpt.check_same_tree(variables["fss"], loaded, f"config.train.out_of_fold_fss[{k}]={path}")
-        cycle_frozen.append(partition.split({**variables, "fss": {**variables["fss"], **loaded}}, mask)[1])
-        print(f"out-of-fold fss {k} (targets of fold {k}) from {path} (step {meta_k.get('step', '?')})", file=sys.stderr)
     opt_state = tx.init(partition.params_of(train_vars))
     if opt_leaves is not None:
         opt_state = ckpt.rebuild_opt_state(opt_state, opt_leaves)
@@ -405,9 +372,9 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
         mesh = Mesh(np.array(devices), ("data",))
         sharding = NamedSharding(mesh, P("data"))
         replicated = NamedSharding(mesh, P())
-        state, frozen, cycle_frozen = jax.device_put((state, frozen, cycle_frozen), replicated)
+        state, frozen = jax.device_put((state, frozen), replicated)
     else:
-        state, frozen, cycle_frozen = jax.device_put((state, frozen, cycle_frozen))
+        state, frozen = jax.device_put((state, frozen))
 
     # ---- data ----
     from fsg_jax.data.episodes import BatchLoader
@@ -419,6 +386,12 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     train_step, eval_step = _cached(step_key, lambda: make_steps(stage, models, tx, train_modules,
                                                                  loss_config(config), config.seed,
                                                                  bool(tc.fast_compile)))
+    if val_sampler is not None:  # a wrong train.best_metric fails now, not at the first validation
+        shapes = jax.eval_shape(eval_step, state["vars"], frozen, device_batch(val_sampler.batch(0, 0), sharding))
+        names = sorted({k for k in shapes if k not in ("inter", "union")} | ({"iou"} if "inter" in shapes else set()))
+        if best_key not in names:
+            raise ValueError(f"config.train.best_metric {best_key!r} is not a validation metric of stage "
+                             f"{stage.name!r} ({names})")
     writer = MetricsWriter(workdir, start_step)
 
     def meta(step, extra=None):
@@ -436,9 +409,8 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     step, ran, t0 = start_step, 0, time.perf_counter()
     try:
         while step < total_steps:
-            batch = next(loader)
-            step_frozen = cycle_frozen[int(batch.pop("cycle"))] if cycle_frozen else frozen
-            state, metrics = train_step(state, step_frozen, device_batch(batch, sharding))
+            batch = device_batch(next(loader), sharding)
+            state, metrics = train_step(state, frozen, batch)
             metrics = jax.device_get(metrics)
             step += 1
             ran += 1
@@ -458,9 +430,6 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
             if val_sampler is not None and (step % tc.val_every == 0 or step == total_steps):
                 val = _validate(eval_step, state["vars"], frozen, val_sampler, tc.val_steps, sharding)
                 writer.write(step, "val", val)
-                if best_key not in val:
-                    raise ValueError(f"config.train.best_metric {best_key!r} is not a validation metric of stage "
-                                     f"{stage.name!r} ({sorted(val)})")
                 if sign * val[best_key] < best:
                     best = sign * val[best_key]
                     ckpt.save(best_mngr, step, partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen)),

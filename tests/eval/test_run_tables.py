@@ -135,9 +135,6 @@ def test_fss_configs_match_the_table_work_dirs():
             assert ("build_layer4" in cfg.model.fss) == (module == "asgnet")  # PFENet's prior needs layer4
     assert config_spec("backbone") == ("backbone.py", "quick")
     assert load_config(os.path.join(exp, "fss_asgnet.py")).data.fold == 3
-    oof = load_config(os.path.join(exp, "quality.py") + ":quick,out_of_fold=1")  # the demo's Quality recipe
-    assert oof.train.out_of_fold_fss == [f"runs/fss_fold{k}_quick" for k in range(4)] and oof.init.fss == "runs/fss_fold3_quick"
-    assert load_config(os.path.join(exp, "quality.py") + ":quick").train.out_of_fold_fss == []
     with pytest.raises(ValueError, match="fold must be in 0..3, got 4"):
         load_config(os.path.join(exp, "fss_pfenet.py") + ":quick,fold=4")
     with pytest.raises(ValueError, match=r"fss_scl.py: unknown argument\(s\) \['flod'\]"):
