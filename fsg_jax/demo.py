@@ -1,13 +1,13 @@
 """`make demo`: the synthetic end-to-end demo — data, every training stage and baseline, Table II.
 
-    python -m fsg_jax.demo --out demo_out [--skip-train] [--episodes 96] [--fss-folds 3] [--fss-modules asgnet,pfenet,scl]
+    python -m fsg_jax.demo --out demo_out [--skip-train] [--episodes 384] [--fss-folds 3] [--fss-modules asgnet,pfenet,scl]
 
 Phases (each resumable: rerunning the command skips finished phases and resumes an interrupted stage
 from its checkpoint or an interrupted evaluation from its episode files):
 
-1. data: a small synthetic GraspNet-format dataset (pybullet clutter, 34 scenes x 6 views at 320 x 180,
-   4 objects per scene, 32 classes: train 0-23, test_seen 100-105, test_similar 130-131, test_novel
-   160-161; the similar / novel splits hold 4 classes each) and its conversion to the offline dataset;
+1. data: a small synthetic GraspNet-format dataset (pybullet clutter, 46 scenes x 6 views at 320 x 180,
+   4 objects per scene, 32 classes: train 0-23, test_seen 100-105, test_similar 130-137, test_novel
+   160-167; the similar / novel splits hold 4 classes each) and its conversion to the offline dataset;
 2. train, with the `:quick` configs: backbone, angle, width, the few-shot module (fold 3, plus the folds of
    ``--fss-folds``), quality, and the GG-CNN / GR-ConvNet baselines; the few-shot folds deal every train
    class into four (`demo_folds`); with ``--fss-modules``, PFENet / SCL-PFENet at fold 3 too, for the
@@ -52,7 +52,14 @@ FSS_SCENES, QUALITY_SCENES = TRAIN_SCENES[:12], TRAIN_SCENES[12:]  # disjoint, e
 # few-shot checkpoint is chosen on 6 classes, not on the 1 class that 2 scenes left a fold (with 2 scenes,
 # --seed 1's fold-3 best checkpoint was step 100 of 600: test mIoU 17 % vs 34-37 % for its last one)
 TEST_SEEN_SCENES = [100, 101, 102, 103, 104, 105]
-DEMO_SCENES = TRAIN_SCENES + TEST_SEEN_SCENES + [130, 131, 160, 161]
+# 8 scenes per test split (48 frames, ~190 query-target pairs; 384 episodes draw each about twice with other
+# supports). The first demo had 2 (12 frames): its 96 episodes drew the same 48 pairs twice, and the Table II
+# checks came down to a couple of episodes: on seed-0 models, test_novel A_SemGR FSG-Net vs Backbone + FSS
+# was 59.4 vs 61.5 % there and 70.3 vs 67.7 % on these 8 scenes (seeds 1 / 2: 65.1 vs 39.6, 46.1 vs 36.2 %
+# against the best baseline).
+TEST_SIMILAR_SCENES, TEST_NOVEL_SCENES = list(range(130, 138)), list(range(160, 168))
+DEMO_SCENES = TRAIN_SCENES + TEST_SEEN_SCENES + TEST_SIMILAR_SCENES + TEST_NOVEL_SCENES
+DEMO_EPISODES = 384  # per split and row: 95 % Wilson intervals of about +-5 points
 FSS_VAL_STEPS = 12  # 48 validation episodes over the held-out fold's classes (quick default: 3 = 12)
 DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 180))
 # Demo conversion setting (the paper default stays 0.1 rad): with 16 grasp points per synthetic model, the 0.1 rad
@@ -250,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="demo_out")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--episodes", type=int, default=96, help="evaluation episodes per split and row")
+    ap.add_argument("--episodes", type=int, default=DEMO_EPISODES, help="evaluation episodes per split and row")
     ap.add_argument("--fss-folds", default="3", help="few-shot folds to train (3 is needed; '0,1,2,3' fills the FSS table)")
     ap.add_argument("--fss-modules", default="asgnet",
                     help="few-shot modules for the few-shot table, comma-separated from asgnet,pfenet,scl; the "
