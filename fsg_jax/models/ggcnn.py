@@ -18,7 +18,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from fsg_jax.models.conv_transpose import ConvTranspose2d
-from fsg_jax.models.layers import resize_bilinear
+from fsg_jax.models.layers import max_pool_2x2, resize_bilinear
 
 _XAVIER = nn.initializers.xavier_uniform()  # upstream initialises every conv with xavier_uniform_
 HEAD_NAMES = ("pos", "cos", "sin", "width")
@@ -96,10 +96,10 @@ class GGCNN2(nn.Module):
         x = _check_in(x, self.in_channels, "GGCNN2").astype(d)
         x = nn.relu(_conv(f[0], 11, 1, 5, dtype=d, name="features.0")(x))
         x = nn.relu(_conv(f[0], 5, 1, 2, dtype=d, name="features.2")(x))
-        x = nn.max_pool(x, (2, 2), strides=(2, 2), padding="VALID")
+        x = max_pool_2x2(x)
         x = nn.relu(_conv(f[1], 5, 1, 2, dtype=d, name="features.5")(x))
         x = nn.relu(_conv(f[1], 5, 1, 2, dtype=d, name="features.7")(x))
-        x = nn.max_pool(x, (2, 2), strides=(2, 2), padding="VALID")
+        x = max_pool_2x2(x)
         d0, d1 = self.dilations
         x = nn.relu(_conv(f[2], k3, 1, k3 // 2 * d0, d0, dtype=d, name="features.10")(x))
         x = nn.relu(_conv(f[2], k3, 1, k3 // 2 * d1, d1, dtype=d, name="features.12")(x))

@@ -1,4 +1,4 @@
-"""Exact PyTorch-semantics resampling helpers (NHWC).
+"""Exact PyTorch-semantics resampling and pooling helpers (NHWC).
 
 `jax.image.resize` differs from PyTorch's `F.interpolate` (it antialiases when downsampling and has no
 align-corners mode), and PyTorch's adaptive pooling uses overlapping bins. These helpers build the
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -94,3 +95,51 @@ def resize_nearest(x: jnp.ndarray, size: tuple[int, int]) -> jnp.ndarray:
     rows = np.minimum((np.arange(size[0]) * h) // size[0], h - 1)
     cols = np.minimum((np.arange(size[1]) * w) // size[1], w - 1)
     return x[:, rows][:, :, cols]
+
+
+def _pool_windows(x: jnp.ndarray) -> jnp.ndarray:
+    """(B, H, W, C) -> (B, H//2, 2, W//2, 2, C): the 2x2 windows of a floor-mode stride-2 pool."""
+    b, h, w, c = x.shape
+    return x[:, : h // 2 * 2, : w // 2 * 2].reshape(b, h // 2, 2, w // 2, 2, c)
+
+
+def _reduce_window_max_2x2(x: jnp.ndarray) -> jnp.ndarray:
+    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
+
+
+@jax.custom_vjp
+def max_pool_2x2(x: jnp.ndarray) -> jnp.ndarray:
+    """`nn.MaxPool2d(2)` on NHWC: 2x2 windows, stride 2, odd sizes floored (last row / column dropped).
+
+    The forward pass is XLA's reduce_window. The gradient is PyTorch's: each window's gradient goes to its
+    first maximum in row-major order, the dropped row / column get zero. It is a one-hot of the argmax
+    that the forward pass saves, because the reduce_window gradient (select_and_scatter) is slow on XLA:CPU:
+    4-12x slower on (4, 65..512, 65..512, 8..32) inputs. (The index is saved rather than found again from
+    ``x == max`` in the backward pass: XLA may recompute ``x`` there with other rounding, and then no
+    element equals the saved maximum.)
+    """
+    return _reduce_window_max_2x2(x)
+
+
+def _window_values(x: jnp.ndarray) -> jnp.ndarray:
+    """(B, H, W, C) -> (B, H//2, W//2, C, 4): each window's values in row-major order."""
+    w = _pool_windows(x)
+    return jnp.stack([w[:, :, 0, :, 0], w[:, :, 0, :, 1], w[:, :, 1, :, 0], w[:, :, 1, :, 1]], axis=-1)
+
+
+def _max_pool_fwd(x):
+    values = _window_values(x)
+    index = jnp.argmax(values, axis=-1).astype(jnp.int8)  # first maximum, as PyTorch
+    m = jnp.take_along_axis(values, index[..., None].astype(jnp.int32), axis=-1)[..., 0]
+    return m, (index, x.shape)
+
+
+def _max_pool_bwd(res, g):
+    index, (b, h, w, c) = res
+    onehot = index[..., None] == jnp.arange(4, dtype=jnp.int8)
+    gx = jnp.where(onehot, g[..., None], jnp.zeros((), g.dtype))  # (B, H2, W2, C, 4)
+    gx = gx.reshape(b, h // 2, w // 2, c, 2, 2).transpose(0, 1, 4, 2, 5, 3).reshape(b, h // 2 * 2, w // 2 * 2, c)
+    return (jnp.pad(gx, ((0, 0), (0, h - gx.shape[1]), (0, w - gx.shape[2]), (0, 0))),)
+
+
+max_pool_2x2.defvjp(_max_pool_fwd, _max_pool_bwd)

@@ -17,7 +17,7 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
-from fsg_jax.models.layers import resize_bilinear
+from fsg_jax.models.layers import max_pool_2x2, resize_bilinear
 
 # PyTorch BatchNorm2d defaults: momentum 0.1 (running = 0.9 running + 0.1 batch) and eps 1e-5.
 BN_MOMENTUM = 0.9
@@ -28,11 +28,6 @@ def batch_norm(train: bool, dtype: Any, name: str) -> nn.BatchNorm:
     """`nn.BatchNorm2d` with PyTorch's defaults; running averages unless `train`."""
     return nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, dtype=dtype,
                         name=name)
-
-
-def max_pool_2x2(x: jnp.ndarray) -> jnp.ndarray:
-    """`nn.MaxPool2d(2)`: 2x2 windows, stride 2, odd sizes floored (the last row/column is dropped)."""
-    return nn.max_pool(x, (2, 2), strides=(2, 2), padding="VALID")
 
 
 def pad_to(x: jnp.ndarray, height: int, width: int) -> jnp.ndarray:

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from fsg_jax.models.layers import (adaptive_avg_pool, adaptive_pool_matrix, bilinear_matrix, resize_bilinear,
-                                   resize_nearest)
+from fsg_jax.models.layers import (adaptive_avg_pool, adaptive_pool_matrix, bilinear_matrix, max_pool_2x2,
+                                   resize_bilinear, resize_nearest)
 
 
 def test_bilinear_matrix_hand_values():
@@ -91,3 +91,65 @@ def test_size_errors():
         bilinear_matrix(0, 3, True)
     with pytest.raises(ValueError, match="sizes must be >= 1"):
         adaptive_pool_matrix(4, 0)
+
+
+def test_max_pool_2x2_hand_case_first_maximum_takes_the_gradient():
+    import jax
+    import jax.numpy as jnp
+
+    # one 3x5 channel: windows [[1,3],[3,0]] and [[2,2],[2,2]] (ties), the last row / column dropped
+    x = jnp.array([[1, 3, 2, 2, 9], [3, 0, 2, 2, 9], [9, 9, 9, 9, 9]], jnp.float32)[None, :, :, None]
+    np.testing.assert_array_equal(np.asarray(max_pool_2x2(x))[0, :, :, 0], [[3, 2]])
+    g = jax.grad(lambda v: (max_pool_2x2(v)[..., 0] * jnp.array([[[10.0, 20.0]]])).sum())(x)
+    np.testing.assert_array_equal(np.asarray(g)[0, :, :, 0],
+                                  [[0, 10, 20, 0, 0], [0, 0, 0, 0, 0], [0, 0, 0, 0, 0]])
+
+
+@pytest.mark.parametrize("shape", [(2, 9, 7, 3), (1, 16, 16, 4)])
+def test_max_pool_2x2_equals_torch_forward_and_gradient(shape):
+    torch = pytest.importorskip("torch")
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(0)
+    x = rng.integers(0, 4, shape).astype(np.float32)  # few values: many ties inside windows
+    w = rng.standard_normal((shape[0], shape[1] // 2, shape[2] // 2, shape[3])).astype(np.float32)
+    xt = torch.from_numpy(x.transpose(0, 3, 1, 2).copy()).requires_grad_(True)
+    yt = torch.nn.functional.max_pool2d(xt, 2)
+    (yt * torch.from_numpy(w.transpose(0, 3, 1, 2).copy())).sum().backward()
+    y, vjp = jax.vjp(max_pool_2x2, jnp.asarray(x))
+    np.testing.assert_array_equal(np.asarray(y), yt.detach().numpy().transpose(0, 2, 3, 1))
+    np.testing.assert_array_equal(np.asarray(vjp(jnp.asarray(w))[0]), xt.grad.numpy().transpose(0, 2, 3, 1))
+    yb = max_pool_2x2(jnp.asarray(x, jnp.bfloat16))
+    assert yb.dtype == jnp.bfloat16 and np.array_equal(np.asarray(yb, np.float32), np.asarray(y))
+
+
+def test_max_pool_2x2_gradient_inside_a_jitted_unet_equals_reduce_window_autodiff(monkeypatch):
+    """Regression: the first version found the argmax again in the backward pass from ``x == max``; inside
+    a jitted UNet, XLA recomputed ``x`` there with other rounding and the gradients were 30 % off."""
+    import flax.linen as nn
+    import jax
+    import jax.numpy as jnp
+
+    from fsg_jax.models import fsgnet, unet
+
+    model = fsgnet.Angle(filters=(4, 8, 8, 8, 8), num_classes=3)
+    rng = np.random.default_rng(0)
+    depth = jnp.asarray(rng.uniform(1, 3, (2, 37, 37, 1)), jnp.float32)
+    back = jnp.asarray(rng.standard_normal((2, 37, 37, 2)), jnp.float32)
+    w = jnp.asarray(rng.standard_normal((2, 37, 37, 3)), jnp.float32)
+    v = model.init(jax.random.PRNGKey(0), depth, back)
+
+    def grads():
+        def loss(p):
+            out, _ = model.apply({"params": p, "batch_stats": v["batch_stats"]}, depth, back, train=True,
+                                 mutable=["batch_stats"])
+            return (out * w).sum()
+        return jax.jit(jax.grad(loss))(v["params"])
+
+    ours = grads()
+    monkeypatch.setattr(unet, "max_pool_2x2", lambda x: nn.max_pool(x, (2, 2), strides=(2, 2), padding="VALID"))
+    ref = grads()
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(ours), jax.tree_util.tree_leaves(ref)):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        assert np.linalg.norm(a - b) <= 1e-5 * np.linalg.norm(b) + 1e-12, jax.tree_util.keystr(path)
