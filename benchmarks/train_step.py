@@ -9,8 +9,9 @@ right shapes, so the numbers measure the step, not the loader.
 
 The PyTorch step is what upstream's train.py does per batch for the same module and batch, but with the
 frozen modules in eval mode (as ours): frozen forward under no_grad, trainable forward + loss + backward +
-Adam(lr, weight_decay) step. fss has no PyTorch counterpart here (ASGNet's torch reference lives in the
-tests) and is reported for JAX only.
+Adam(lr, weight_decay) step. For quality the frozen forward is the backbone and the few-shot module (ASGNet,
+`fsg_jax.testing.torch_fewshot.ASGNetRef` at the config's trunk size, written like upstream with Python loops
+over episodes and shots), as in ours. The fss stage has no PyTorch step here and is reported for JAX only.
 
 Memory: device `memory_stats()['peak_bytes_in_use']` where the backend has it (GPU); on a CPU the
 process's peak RSS (`ru_maxrss`), which includes everything loaded so far (so it only grows over a run).
@@ -136,7 +137,17 @@ def bench_torch(stage: str, config, steps: int, seed: int = 0) -> dict | None:
     trainable.train()
     opt = torch.optim.Adam(trainable.parameters(), lr=config.optimizer.lr, weight_decay=config.optimizer.weight_decay)
     target = torch.from_numpy(batch[stage].astype(np.int64)) if stage in heads else None
-    fss_logits = torch.randn(b, 2, size, size)
+    fss = None
+    if stage == "quality":
+        from fsg_jax.testing.torch_fewshot import ASGNetRef
+
+        f = dict(mc.get("fss") or {})
+        fss = ASGNetRef(tuple(f.get("layers", (3, 4, 6, 3))), f.get("width", 64), f.get("stem_width", 64),
+                        rd=f.get("reduce_dim", 256)).eval()
+        rgb = torch.from_numpy(batch["query_rgb"]).permute(0, 3, 1, 2).float() / 255.0
+        supports = torch.from_numpy(batch["supports"]).permute(0, 1, 4, 2, 3).float() / 255.0
+        support_masks = torch.from_numpy(batch["support_masks"]).float()
+        seeds = torch.from_numpy(batch["seeds"]).long()
     quality = torch.from_numpy(batch["quality"])
 
     def one_step():
@@ -150,6 +161,8 @@ def bench_torch(stage: str, config, steps: int, seed: int = 0) -> dict | None:
                 logits = trainable(torch.cat([depth, back], 1))
                 loss = F.cross_entropy(logits, torch.where(grasp > 0, target, -100), ignore_index=-100)
             else:
+                with torch.no_grad():
+                    fss_logits = fss(rgb, supports, support_masks, seeds)
                 loss = F.smooth_l1_loss(trainable(back, fss_logits)[:, 0], quality)
         loss.backward()
         opt.step()
