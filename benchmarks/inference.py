@@ -37,6 +37,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from fsg_jax import models  # noqa: E402
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch  # noqa: E402
+from fsg_jax.inference import COMPILER_OPTIONS  # noqa: E402
 from fsg_jax.models import torch_import  # noqa: E402
 from fsg_jax.testing.random_variables import random_like  # noqa: E402
 
@@ -98,9 +99,10 @@ def bench_jax(args, dtype: str, x: dict) -> dict:
     template, _ = torch_import.template("fsgnet", model, inputs=(
         x["rgb"][:1], x["depth"][:1], x["supports"][:1], x["masks"][:1], x["seeds"][:1]))
     variables = jax.device_put(random_like(template))
-    full = jax.jit(lambda v, *a: model.apply(v, *a, train=False))
-    encode = jax.jit(lambda v, *a: model.apply(v, *a, method=model.encode_support))
-    query = jax.jit(lambda v, *a: model.apply(v, *a, method=model.predict_with_support))
+    opts = COMPILER_OPTIONS  # the Predictor's
+    full = jax.jit(lambda v, *a: model.apply(v, *a, train=False), compiler_options=opts)
+    encode = jax.jit(lambda v, *a: model.apply(v, *a, method=model.encode_support), compiler_options=opts)
+    query = jax.jit(lambda v, *a: model.apply(v, *a, method=model.predict_with_support), compiler_options=opts)
     ep_args = (x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"])
     t0 = time.perf_counter()
     full_c = full.lower(variables, *ep_args).compile()
@@ -113,6 +115,7 @@ def bench_jax(args, dtype: str, x: dict) -> dict:
                     args.min_runs, args.min_seconds, "query")
     b = x["rgb"].shape[0]
     return {"framework": "jax", "dtype": dtype, "compile_s": compile_s, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "compiler_options": dict(opts),
             "episode_cpu_s": CPU_TIMES["full"] / b, "cached_query_cpu_s": CPU_TIMES["query"] / b,
             "episode_per_s": b / t_full, "cached_query_per_s": b / t_query, "cached_over_full": t_query / t_full,
             "episode_mem_mb": jax_memory_mb(full_c), "cached_query_mem_mb": jax_memory_mb(query_c)}

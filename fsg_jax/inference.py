@@ -106,6 +106,13 @@ def _pad_rows(x: np.ndarray, batch: int) -> np.ndarray:
     return np.concatenate([x, np.repeat(x[-1:], batch - n, axis=0)], axis=0)
 
 
+# XLA:CPU hands convolutions and elementwise fusions to YNNPACK by default; for these models its
+# convolutions are slower than XLA's own (benchmarks/inference.py, 2 cores, batch 1, float32: 721 px episode
+# 0.07 -> 0.11 /s, cached query 0.27 -> 0.30 /s; 65 px episode 9.6 -> 12.0 /s). Per compilation, so the
+# caller's other programs keep their flags; backends other than the CPU ignore it.
+COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
 class Predictor:
     """Fixed-batch jitted FSG-Net inference.
 
@@ -135,9 +142,9 @@ class Predictor:
         self.batch_size = int(batch_size)
         self.width_bin_mm = float(width_bin_mm)
         self.trace_counts: collections.Counter = collections.Counter()
-        self._encode = jax.jit(self._encode_fn)
-        self._predict = jax.jit(self._predict_fn)
-        self._episode = jax.jit(self._episode_fn)
+        self._encode = jax.jit(self._encode_fn, compiler_options=COMPILER_OPTIONS)
+        self._predict = jax.jit(self._predict_fn, compiler_options=COMPILER_OPTIONS)
+        self._episode = jax.jit(self._episode_fn, compiler_options=COMPILER_OPTIONS)
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any], variables, batch_size: int, **kwargs) -> "Predictor":
