@@ -139,11 +139,11 @@ def bench_torch(stage: str, config, steps: int, seed: int = 0) -> dict | None:
     target = torch.from_numpy(batch[stage].astype(np.int64)) if stage in heads else None
     fss = None
     if stage == "quality":
+        from fsg_jax.models import build
         from fsg_jax.testing.torch_fewshot import ASGNetRef
 
-        f = dict(mc.get("fss") or {})
-        fss = ASGNetRef(tuple(f.get("layers", (3, 4, 6, 3))), f.get("width", 64), f.get("stem_width", 64),
-                        rd=f.get("reduce_dim", 256)).eval()
+        ours = build("asgnet", **dict(mc.get("fss") or {}))  # the trunk / reduce sizes of the JAX side
+        fss = ASGNetRef(tuple(ours.layers), ours.width, ours.stem_width, rd=ours.reduce_dim).eval()
         rgb = torch.from_numpy(batch["query_rgb"]).permute(0, 3, 1, 2).float() / 255.0
         supports = torch.from_numpy(batch["supports"]).permute(0, 1, 4, 2, 3).float() / 255.0
         support_masks = torch.from_numpy(batch["support_masks"]).float()

@@ -97,12 +97,6 @@ def resize_nearest(x: jnp.ndarray, size: tuple[int, int]) -> jnp.ndarray:
     return x[:, rows][:, :, cols]
 
 
-def _pool_windows(x: jnp.ndarray) -> jnp.ndarray:
-    """(B, H, W, C) -> (B, H//2, 2, W//2, 2, C): the 2x2 windows of a floor-mode stride-2 pool."""
-    b, h, w, c = x.shape
-    return x[:, : h // 2 * 2, : w // 2 * 2].reshape(b, h // 2, 2, w // 2, 2, c)
-
-
 def _reduce_window_max_2x2(x: jnp.ndarray) -> jnp.ndarray:
     return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
 
@@ -122,16 +116,16 @@ def max_pool_2x2(x: jnp.ndarray) -> jnp.ndarray:
 
 
 def _window_values(x: jnp.ndarray) -> jnp.ndarray:
-    """(B, H, W, C) -> (B, H//2, W//2, C, 4): each window's values in row-major order."""
-    w = _pool_windows(x)
-    return jnp.stack([w[:, :, 0, :, 0], w[:, :, 0, :, 1], w[:, :, 1, :, 0], w[:, :, 1, :, 1]], axis=-1)
+    """(B, H, W, C) -> (B, H//2, W//2, C, 4): each 2x2 window's values in row-major order (odd sizes floored)."""
+    b, h, w, c = x.shape
+    x = x[:, : h // 2 * 2, : w // 2 * 2].reshape(b, h // 2, 2, w // 2, 2, c)
+    return jnp.stack([x[:, :, 0, :, 0], x[:, :, 0, :, 1], x[:, :, 1, :, 0], x[:, :, 1, :, 1]], axis=-1)
 
 
 def _max_pool_fwd(x):
     values = _window_values(x)
     index = jnp.argmax(values, axis=-1).astype(jnp.int8)  # first maximum, as PyTorch
-    m = jnp.take_along_axis(values, index[..., None].astype(jnp.int32), axis=-1)[..., 0]
-    return m, (index, x.shape)
+    return values.max(axis=-1), (index, x.shape)
 
 
 def _max_pool_bwd(res, g):

@@ -284,6 +284,11 @@ def _validate(eval_step, state_vars, frozen, sampler, steps: int, sharding) -> d
         m = jax.device_get(eval_step(state_vars, frozen, device_batch(sampler.batch(0, s), sharding)))
         for k, v in m.items():
             acc.setdefault(k, []).append(float(v))
+    return _summarise(acc)
+
+
+def _summarise(acc: dict) -> dict:
+    """Per-batch validation metrics {name: [values]} -> their means; inter / union sums become 'iou'."""
     out = {k: float(np.mean(v)) for k, v in acc.items() if k not in ("inter", "union")}
     if "inter" in acc:
         out["iou"] = float(np.sum(acc["inter"]) / max(1.0, np.sum(acc["union"])))
@@ -388,7 +393,7 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
                                                                  bool(tc.fast_compile)))
     if val_sampler is not None:  # a wrong train.best_metric fails now, not at the first validation
         shapes = jax.eval_shape(eval_step, state["vars"], frozen, device_batch(val_sampler.batch(0, 0), sharding))
-        names = sorted({k for k in shapes if k not in ("inter", "union")} | ({"iou"} if "inter" in shapes else set()))
+        names = sorted(_summarise({k: [0.0] for k in shapes}))
         if best_key not in names:
             raise ValueError(f"config.train.best_metric {best_key!r} is not a validation metric of stage "
                              f"{stage.name!r} ({names})")
