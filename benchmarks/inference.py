@@ -12,7 +12,9 @@ like upstream: Python loops over episodes and shots, data-dependent prototype co
 `TorchPrototypeFSS`; pfenet/scl have no PyTorch column. Supports are K rectangles (realistic superpixel
 seeds from `place_seed_points`, `--avg-sp-area` scaled to the feature grid so that the quick size gets
 ~5 seeds per shot like 721 px does with upstream's 100). "episode" = supports + query from scratch;
-"cached query" = query with a precomputed support code. Memory: JAX = XLA's buffer estimate of the
+"cached query" = query with a precomputed support code. The calls of both frameworks are timed round-robin
+(one of each per round), so a shared machine's slow phases hit every side alike; the speed-up is printed
+for the best and for the median runs. Memory: JAX = XLA's buffer estimate of the
 compiled program (arguments + outputs + temporaries, `memory_analysis()`); PyTorch = growth of the process
 max-RSS while running it (coarse, includes allocator caching; 0 once an earlier run reached that peak).
 PyTorch runs at each `--threads` count (default 1 and all cpus: on a loaded machine one thread is often
@@ -42,27 +44,26 @@ from fsg_jax.models import torch_import  # noqa: E402
 from fsg_jax.testing.random_variables import random_like  # noqa: E402
 
 
-CPU_TIMES: dict = {}
-
-
-def timed(fn, min_runs=3, min_seconds=2.0, key=None) -> float:
-    """Best (minimum) wall seconds per call after one warm-up call: on a shared CPU the minimum is the
-    least contended run, which makes the JAX/PyTorch comparison fairer than a median. The minimum process
-    CPU seconds per call (all threads) is recorded in CPU_TIMES[key]: with one thread it is the work
-    itself, nearly independent of the machine's load."""
-    fn()
-    times, cpu = [], []
-    start = time.perf_counter()
-    while len(times) < min_runs or time.perf_counter() - start < min_seconds:
-        t, c = time.perf_counter(), time.process_time()
+def timed_interleaved(fns: dict, min_rounds=3, min_seconds=2.0) -> tuple[dict, dict, dict]:
+    """Wall and process-CPU seconds per call of each function, called round-robin (one warm-up call each,
+    then rounds of one call per function) so that a shared machine's slow phases hit every side alike.
+    Returns ({name: min wall s}, {name: median wall s}, {name: min cpu s}): the minimum is the least
+    contended run; the CPU seconds (all threads) are, with one thread per side, the work itself."""
+    for fn in fns.values():
         fn()
-        times.append(time.perf_counter() - t)
-        cpu.append(time.process_time() - c)
-        if len(times) >= 50:
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    start = time.perf_counter()
+    while len(next(iter(wall.values()))) < min_rounds or time.perf_counter() - start < min_seconds:
+        for k, fn in fns.items():
+            t, c = time.perf_counter(), time.process_time()
+            fn()
+            wall[k].append(time.perf_counter() - t)
+            cpu[k].append(time.process_time() - c)
+        if len(wall[k]) >= 50:
             break
-    if key is not None:
-        CPU_TIMES[key] = float(np.min(cpu))
-    return float(np.min(times))
+    return ({k: float(np.min(v)) for k, v in wall.items()}, {k: float(np.median(v)) for k, v in wall.items()},
+            {k: float(np.min(v)) for k, v in cpu.items()})
 
 
 def jax_memory_mb(compiled) -> float | None:
@@ -93,7 +94,8 @@ def make_inputs(batch, size, shots, avg_sp_area, seed=0):
         seeds=place_seed_points_batch(masks, feature_grid_size(size), avg_sp_area=avg_sp_area))
 
 
-def bench_jax(args, dtype: str, x: dict) -> dict:
+def setup_jax(args, dtype: str, x: dict) -> tuple[dict, dict]:
+    """(row metadata, {"full": call, "query": call}) of the compiled JAX episode and cached-support query."""
     model = models.build("fsgnet", fss=args.fss, dtype=dtype, internal_size=args.internal_size,
                          width_classes=args.width_classes)
     template, _ = torch_import.template("fsgnet", model, inputs=(
@@ -109,19 +111,15 @@ def bench_jax(args, dtype: str, x: dict) -> dict:
     code = encode(variables, x["supports"], x["masks"], x["seeds"])
     query_c = query.lower(variables, x["rgb"], x["depth"], code).compile()
     compile_s = time.perf_counter() - t0
-    t_full = timed(lambda: jax.block_until_ready(full_c(variables, *ep_args)), args.min_runs, args.min_seconds,
-                   "full")
-    t_query = timed(lambda: jax.block_until_ready(query_c(variables, x["rgb"], x["depth"], code)),
-                    args.min_runs, args.min_seconds, "query")
-    b = x["rgb"].shape[0]
-    return {"framework": "jax", "dtype": dtype, "compile_s": compile_s, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    meta = {"framework": "jax", "dtype": dtype, "compile_s": compile_s, "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "compiler_options": dict(opts),
-            "episode_cpu_s": CPU_TIMES["full"] / b, "cached_query_cpu_s": CPU_TIMES["query"] / b,
-            "episode_per_s": b / t_full, "cached_query_per_s": b / t_query, "cached_over_full": t_query / t_full,
             "episode_mem_mb": jax_memory_mb(full_c), "cached_query_mem_mb": jax_memory_mb(query_c)}
+    return meta, {"full": lambda: jax.block_until_ready(full_c(variables, *ep_args)),
+                  "query": lambda: jax.block_until_ready(query_c(variables, x["rgb"], x["depth"], code))}
 
 
-def bench_torch(args, dtype: str, x: dict, threads: int) -> dict | None:
+def setup_torch(args, dtype: str, x: dict, threads: int) -> tuple[dict, dict] | None:
+    """As `setup_jax` for the PyTorch modules at `threads` intra-op threads (set before every call)."""
     if args.fss not in ("prototype_fss", "asgnet"):
         return None
     try:
@@ -147,17 +145,36 @@ def bench_torch(args, dtype: str, x: dict, threads: int) -> dict | None:
     rgb, depth = t(np.moveaxis(x["rgb"], -1, 1)), t(np.moveaxis(x["depth"], -1, 1))
     sup, masks = t(np.moveaxis(x["supports"], -1, 2)), t(x["masks"])
     support_args = (sup, masks) + ((torch.from_numpy(x["seeds"]).long(),) if args.fss == "asgnet" else ())
+
+    def call(fn, *a):
+        def run():
+            torch.set_num_threads(threads)
+            with torch.inference_mode():
+                return fn(*a)
+        return run
+
     rss0 = max_rss_mb()
-    with torch.inference_mode():
-        t_full = timed(lambda: m(rgb, depth, *support_args), args.min_runs, args.min_seconds, "full")
-        rss1 = max_rss_mb()
-        proto = m.fss.encode_support(*support_args)
-        t_query = timed(lambda: m.predict_with_support(rgb, depth, proto), args.min_runs, args.min_seconds, "query")
-    b = x["rgb"].shape[0]
-    return {"framework": f"torch/{threads}t", "threads": threads, "dtype": dtype, "compile_s": 0.0,
-            "episode_cpu_s": CPU_TIMES["full"] / b, "cached_query_cpu_s": CPU_TIMES["query"] / b,
-            "episode_per_s": b / t_full, "cached_query_per_s": b / t_query, "cached_over_full": t_query / t_full,
+    call(m, rgb, depth, *support_args)()
+    rss1 = max_rss_mb()
+    proto = call(m.fss.encode_support, *support_args)()
+    meta = {"framework": f"torch/{threads}t", "threads": threads, "dtype": dtype, "compile_s": 0.0,
             "episode_mem_mb": rss1 - rss0, "cached_query_mem_mb": None}
+    return meta, {"full": call(m, rgb, depth, *support_args), "query": call(m.predict_with_support, rgb, depth, proto)}
+
+
+def measure(sides: list, args, batch: int) -> list[dict]:
+    """Time every side's full episode and cached query round-robin; one result row per side."""
+    fns = {(i, k): fn for i, (_, calls) in enumerate(sides) for k, fn in calls.items()}
+    best, median, cpu = timed_interleaved(fns, args.min_runs, args.min_seconds)
+    rows = []
+    for i, (meta, _) in enumerate(sides):
+        full, query = best[(i, "full")], best[(i, "query")]
+        rows.append({**meta, "episode_per_s": batch / full, "cached_query_per_s": batch / query,
+                     "episode_per_s_median": batch / median[(i, "full")],
+                     "cached_query_per_s_median": batch / median[(i, "query")],
+                     "cached_over_full": query / full,
+                     "episode_cpu_s": cpu[(i, "full")] / batch, "cached_query_cpu_s": cpu[(i, "query")] / batch})
+    return rows
 
 
 def main(argv=None) -> int:
@@ -198,30 +215,34 @@ def main(argv=None) -> int:
             json.dump({"config": vars(args), "device": device, "partial": True, "rows": rows}, f, indent=2)
 
     for dtype in args.dtypes.split(","):
-        add(bench_jax(args, dtype, x))
+        sides = [setup_jax(args, dtype, x)]
         for n in ([] if args.no_torch else threads):
-            r = bench_torch(args, dtype, x, n)
-            if r is not None:
-                add(r)
+            side = setup_torch(args, dtype, x, n)
+            if side is not None:
+                sides.append(side)
+        for row in measure(sides, args, args.batch):
+            add(row)
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     print(f"FSG-Net inference, query {args.size}x{args.size}, internal {args.internal_size}, K={args.shots}, "
           f"batch {args.batch}, fss={args.fss}, {device}, load average {load}")
     fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
-    print(f"{'framework':9} {'dtype':9} {'episodes/s':>10} {'cached q/s':>10} {'cached/full':>11} "
-          f"{'ep cpu s':>8} {'q cpu s':>8} {'ep MB':>8} {'q MB':>8} {'compile s':>9}")
+    print(f"{'framework':9} {'dtype':9} {'episodes/s':>10} {'(median)':>8} {'cached q/s':>10} {'(median)':>8} "
+          f"{'cached/full':>11} {'ep cpu s':>8} {'q cpu s':>8} {'ep MB':>8} {'q MB':>8} {'compile s':>9}")
     for r in rows:
-        print(f"{r['framework']:9} {r['dtype']:9} {r['episode_per_s']:10.2f} {r['cached_query_per_s']:10.2f} "
+        print(f"{r['framework']:9} {r['dtype']:9} {r['episode_per_s']:10.3f} {r['episode_per_s_median']:8.3f} "
+              f"{r['cached_query_per_s']:10.3f} {r['cached_query_per_s_median']:8.3f} "
               f"{r['cached_over_full']:11.2f} {r['episode_cpu_s']:8.3f} {r['cached_query_cpu_s']:8.3f} "
               f"{fmt(r['episode_mem_mb'], '8.1f')} {fmt(r['cached_query_mem_mb'], '8.1f')} {r['compile_s']:9.1f}")
     for dtype in args.dtypes.split(","):
         j = [r for r in rows if r["framework"] == "jax" and r["dtype"] == dtype]
         t = [r for r in rows if r["framework"].startswith("torch") and r["dtype"] == dtype]
         if j and t:
-            best_ep = max(t, key=lambda r: r["episode_per_s"])
-            best_q = max(t, key=lambda r: r["cached_query_per_s"])
-            print(f"jax/torch speed-up ({dtype}, vs the fastest torch thread count): episode "
-                  f"{j[0]['episode_per_s'] / best_ep['episode_per_s']:.2f}x ({best_ep['framework']}), cached query "
-                  f"{j[0]['cached_query_per_s'] / best_q['cached_query_per_s']:.2f}x ({best_q['framework']})")
+            for stat in ("", "_median"):
+                ep, q = f"episode_per_s{stat}", f"cached_query_per_s{stat}"
+                best_ep, best_q = max(t, key=lambda r: r[ep]), max(t, key=lambda r: r[q])
+                print(f"jax/torch speed-up ({dtype}, {'best' if not stat else 'median'} runs, vs the fastest torch "
+                      f"thread count): episode {j[0][ep] / best_ep[ep]:.2f}x ({best_ep['framework']}), "
+                      f"cached query {j[0][q] / best_q[q]:.2f}x ({best_q['framework']})")
     with open(args.out, "w") as f:
         json.dump({"config": vars(args), "device": device, "load_average": load, "rows": rows}, f, indent=2)
     print(f"wrote {args.out}")

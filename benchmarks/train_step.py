@@ -1,11 +1,13 @@
 """Steps/s and peak memory of each stage's jitted train step, vs the equivalent PyTorch step (if installed).
 
     python benchmarks/train_step.py [--paper] [--stages backbone,angle,width,quality,fss] [--steps 10]
-                                    [--batch 4] [--json out.json]
+                                    [--rounds 5] [--batch 4] [--json out.json]
 
 Quick size (default): the `:quick` configs (65 px, small UNets, tiny ASGNet). `--paper`: the paper
 setting (721 px crops, batch 4, upstream filters; very slow on a CPU). The batch is random data of the
-right shapes, so the numbers measure the step, not the loader.
+right shapes, so the numbers measure the step, not the loader. The two frameworks' steps are timed in
+alternating rounds (steps/rounds steps of each per round), so that a shared machine's slow phases hit both
+alike; steps/s are reported for the best and the median round.
 
 The PyTorch step is what upstream's train.py does per batch for the same module and batch, but with the
 frozen modules in eval mode (as ours): frozen forward under no_grad, trainable forward + loss + backward +
@@ -63,7 +65,8 @@ def stage_config(stage: str, paper: bool, batch: int):
     return c
 
 
-def bench_jax(stage_name: str, config, steps: int, seed: int = 0) -> dict:
+def setup_jax(stage_name: str, config, seed: int = 0):
+    """(metadata, run(n): n train steps, current loss) for our jitted step, compiled and warmed up."""
     import jax
     import jax.numpy as jnp
 
@@ -89,16 +92,21 @@ def bench_jax(stage_name: str, config, steps: int, seed: int = 0) -> dict:
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
     state, m = step(state, frozen, batch)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        state, m = step(state, frozen, batch)
-    jax.block_until_ready((state, m))
-    dt = time.perf_counter() - t0
-    return {"steps_per_s": steps / dt, "first_step_s": compile_s, "loss": float(m["loss"]),
-            "peak_mb": peak_memory_mb(jax.devices()[0])}
+    box = {"state": state, "m": m}
+
+    def run(n):
+        st, mm = box["state"], box["m"]
+        for _ in range(n):
+            st, mm = step(st, frozen, batch)
+        jax.block_until_ready((st, mm))
+        box["state"], box["m"] = st, mm
+
+    meta = {"first_step_s": compile_s, "peak_mb": peak_memory_mb(jax.devices()[0])}
+    return meta, run, lambda: float(box["m"]["loss"])
 
 
-def bench_torch(stage: str, config, steps: int, seed: int = 0) -> dict | None:
+def setup_torch(stage: str, config, seed: int = 0):
+    """As `setup_jax` for the equivalent PyTorch step (None without torch)."""
     try:
         import torch
     except ImportError:
@@ -172,19 +180,37 @@ def bench_torch(stage: str, config, steps: int, seed: int = 0) -> dict | None:
     one_step()
     first = time.perf_counter() - t0
     one_step()  # oneDNN picks its kernels on the first calls of a shape
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        loss = one_step()
-    dt = time.perf_counter() - t0
-    return {"steps_per_s": steps / dt, "first_step_s": first, "loss": loss, "threads": torch.get_num_threads(),
+    box = {"loss": float("nan")}
+
+    def run(n):
+        for _ in range(n):
+            box["loss"] = one_step()
+
+    meta = {"first_step_s": first, "threads": torch.get_num_threads(),
             "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    return meta, run, lambda: box["loss"]
+
+
+def timed_interleaved(runs: dict, steps: int, rounds: int) -> dict:
+    """Steps/s of each side: `rounds` rounds, each running `steps` steps of every side in turn (so that a
+    shared machine's slow phases hit every side alike); best and median round."""
+    times = {k: [] for k in runs}
+    for _ in range(rounds):
+        for k, run in runs.items():
+            t0 = time.perf_counter()
+            run(steps)
+            times[k].append(time.perf_counter() - t0)
+    return {k: {"steps_per_s": steps / min(v), "steps_per_s_median": steps / float(np.median(v))}
+            for k, v in times.items()}
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--paper", action="store_true", help="paper sizes (721 px, upstream filters)")
     p.add_argument("--stages", default="backbone,angle,width,quality,fss")
-    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--steps", type=int, default=10, help="steps per side, split over --rounds")
+    p.add_argument("--rounds", type=int, default=5,
+                   help="rounds of steps/rounds steps of each side in turn; steps/s from the best and the median")
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--no-torch", action="store_true")
     p.add_argument("--torch-threads", type=int, default=None,
@@ -204,19 +230,29 @@ def main(argv=None) -> int:
     rows = []
     for stage in args.stages.split(","):
         cfg = stage_config(stage, args.paper, args.batch)
+        sides = {"jax": setup_jax(stage, cfg)}
+        if not args.no_torch and stage in GRASP_STAGES:
+            side = setup_torch(stage, cfg)
+            if side is not None:
+                sides["torch"] = side
+        rounds = max(1, args.rounds)
+        per_round = max(1, args.steps // rounds)
+        rates = timed_interleaved({k: s[1] for k, s in sides.items()}, per_round, rounds)
         row = {"stage": stage, "size": cfg.data.image_size, "batch": args.batch, "device": str(jax.devices()[0]),
-               "jax": bench_jax(stage, cfg, args.steps)}
-        row["torch"] = None if (args.no_torch or stage not in GRASP_STAGES) else bench_torch(stage, cfg, args.steps)
+               "rounds": rounds, "steps_per_round": per_round, "torch": None}
+        for k, (meta, _, loss) in sides.items():
+            row[k] = {**meta, **rates[k], "loss": loss()}
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     print(f"{'stage':<9} {'size':>5} {'batch':>5} {'jax steps/s':>12} {'torch steps/s':>14} {'speed-up':>9} "
-          f"{'jax 1st step s':>15} {'peak MB':>8}")
+          f"{'(median)':>9} {'jax 1st step s':>15} {'peak MB':>8}")
     for r in rows:
         t = r["torch"]
         ratio = f"{r['jax']['steps_per_s'] / t['steps_per_s']:.2f}x" if t else "-"
+        ratio_med = f"{r['jax']['steps_per_s_median'] / t['steps_per_s_median']:.2f}x" if t else "-"
         print(f"{r['stage']:<9} {r['size']:>5} {r['batch']:>5} {r['jax']['steps_per_s']:>12.2f} "
-              f"{(t['steps_per_s'] if t else float('nan')):>14.2f} {ratio:>9} {r['jax']['first_step_s']:>15.1f} "
-              f"{r['jax']['peak_mb']:>8.0f}")
+              f"{(t['steps_per_s'] if t else float('nan')):>14.2f} {ratio:>9} {ratio_med:>9} "
+              f"{r['jax']['first_step_s']:>15.1f} {r['jax']['peak_mb']:>8.0f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

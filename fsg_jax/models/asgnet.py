@@ -105,6 +105,10 @@ def allocate_prototypes(query_feat: jnp.ndarray, prototypes: jnp.ndarray, valid:
     return guide, prob
 
 
+# Eval trunk passes over images of at least this many pixels run one image at a time (see `_features`).
+PER_IMAGE_MIN_PIXELS = 361 * 361
+
+
 class ASGNet(nn.Module):
     """ASGNet with a deep-stem ResNet trunk; parameter names = upstream `asgnet.Model` state_dict keys.
 
@@ -155,6 +159,17 @@ class ASGNet(nn.Module):
         nn.share_scope(self, self.fem)
 
     def _features(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:
+        if (not train and not self.is_initializing() and x.shape[0] > 1
+                and x.shape[1] * x.shape[2] >= PER_IMAGE_MIN_PIXELS):
+            # Eval on large images: one image at a time (a sequential scan; the same function). On XLA:CPU
+            # a batch of 6 images at 721 x 721 runs ~20 % slower per image than single images; at 65 x 65
+            # the batch is 1.5x faster, and they break even near 361 x 361.
+            scan = nn.scan(lambda m, c, xi: (c, m._features_one(xi[None], False)[0]),
+                           variable_broadcast=["params", "batch_stats"], split_rngs={"params": False})
+            return scan(self, None, x)[1]
+        return self._features_one(x, train)
+
+    def _features_one(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:
         t = trunk_train(train, self.frozen_trunk)
         feats = self.trunk(x, t, last_layer=3)
         if self.build_layer4 and self.is_initializing():

@@ -18,7 +18,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from fsg_jax.models.conv_transpose import ConvTranspose2d
-from fsg_jax.models.layers import max_pool_2x2, resize_bilinear
+from fsg_jax.models.layers import conv_general_dilated, max_pool_2x2, resize_bilinear
 
 _XAVIER = nn.initializers.xavier_uniform()  # upstream initialises every conv with xavier_uniform_
 HEAD_NAMES = ("pos", "cos", "sin", "width")
@@ -36,7 +36,8 @@ def normalize_depth_ggcnn(depth_mm: jnp.ndarray) -> jnp.ndarray:
 
 def _conv(features, kernel, stride=1, padding=0, dilation=1, dtype=jnp.float32, name=None):
     return nn.Conv(features, (kernel, kernel), strides=stride, padding=padding, kernel_dilation=dilation,
-                   use_bias=True, kernel_init=_XAVIER, dtype=dtype, name=name)
+                   use_bias=True, kernel_init=_XAVIER, dtype=dtype, name=name,
+                   conv_general_dilated=conv_general_dilated)
 
 
 def grasp_heads(x: jnp.ndarray, kernel: int, dtype: Any) -> dict:

@@ -1,9 +1,13 @@
 """Exact PyTorch-semantics resampling and pooling helpers (NHWC).
 
 `jax.image.resize` differs from PyTorch's `F.interpolate` (it antialiases when downsampling and has no
-align-corners mode), and PyTorch's adaptive pooling uses overlapping bins. These helpers build the
-interpolation / pooling matrices on the host (shapes are static) and apply them as two small matmuls, which
-XLA turns into fast dot products and which are exact to float32 rounding.
+align-corners mode), and PyTorch's adaptive pooling uses overlapping bins. These helpers build the 1-D
+interpolation / pooling matrices on the host (shapes are static) and apply them along the width, then the
+height axis. A matrix with few non-zeros per row (bilinear: 2) is applied as that many static gathers and a
+weighted sum, with the transposed matrix's gathers as its gradient (`_sparse_axis_op`): a dense matmul
+would multiply mostly zeros (a 360 -> 720 upsample of 32 channels: 9 GMACs, 152 ms, against 18 ms), and the
+gather's own gradient is a slow scatter on XLA:CPU. Wider matrices (adaptive pooling to few bins) stay
+dense matmuls. Both are exact to float32 rounding.
 """
 
 from __future__ import annotations
@@ -62,16 +66,77 @@ def adaptive_pool_matrix(in_size: int, out_size: int) -> np.ndarray:
     return m.astype(np.float32)
 
 
-def _apply_separable(x: jnp.ndarray, mh: np.ndarray, mw: np.ndarray) -> jnp.ndarray:
+# Matrices with at most this many non-zeros per row (and per column, for the gradient) are applied as
+# gathers; wider ones as dense matmuls.
+MAX_SPARSE_TAPS = 4
+
+
+def matrix_taps(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(out, in) matrix -> (index, weight), each (K, out), K = most non-zeros in a row: row r of `m` @ v
+    equals sum_k weight[k, r] * v[index[k, r]]. Missing taps have weight 0 and repeat a used index."""
+    nonzero = m != 0
+    k = max(1, int(nonzero.sum(1).max()))
+    index = np.zeros((k, m.shape[0]), np.int32)
+    weight = np.zeros((k, m.shape[0]), m.dtype)
+    for r in range(m.shape[0]):
+        cols = np.nonzero(nonzero[r])[0]
+        index[:, r] = cols[-1] if len(cols) else 0
+        index[: len(cols), r] = cols
+        weight[: len(cols), r] = m[r, cols]
+    return index, weight
+
+
+def _gather_sum(x: jnp.ndarray, axis: int, index: np.ndarray, weight: np.ndarray) -> jnp.ndarray:
+    shape = [1] * x.ndim
+    shape[axis] = -1
+    out = None
+    for idx, w in zip(index, weight):
+        term = jnp.take(x, jnp.asarray(idx), axis=axis, unique_indices=False, indices_are_sorted=True) \
+            * jnp.asarray(w, x.dtype).reshape(shape)
+        out = term if out is None else out + term
+    return out
+
+
+_SPARSE_OPS: dict = {}
+
+
+def _sparse_axis_op(m: np.ndarray, key: tuple, axis: int):
+    """`x -> m @ x` along `axis` as gathers, with the transpose's gathers as its (custom) gradient."""
+    op = _SPARSE_OPS.get((key, axis))
+    if op is not None:
+        return op
+    fwd_taps, bwd_taps = matrix_taps(m), matrix_taps(np.ascontiguousarray(m.T))
+
+    @jax.custom_vjp
+    def op(x):
+        return _gather_sum(x, axis, *fwd_taps)
+
+    def op_fwd(x):
+        return op(x), None
+
+    def op_bwd(_, g):
+        return (_gather_sum(g, axis, *bwd_taps),)
+
+    op.defvjp(op_fwd, op_bwd)
+    _SPARSE_OPS[(key, axis)] = op
+    return op
+
+
+def _apply_axis(x: jnp.ndarray, m: np.ndarray, key: tuple, axis: int) -> jnp.ndarray:
+    nonzero = m != 0
+    if max(nonzero.sum(1).max(), nonzero.sum(0).max()) <= MAX_SPARSE_TAPS:
+        return _sparse_axis_op(m, key, axis)(x)
+    spec = {1: "oh,bhwc->bowc", 2: "ow,bhwc->bhoc"}[axis]
+    return jnp.einsum(spec, jnp.asarray(m, x.dtype), x, precision="highest")
+
+
+def _apply_separable(x: jnp.ndarray, mh: np.ndarray, mw: np.ndarray, key: tuple) -> jnp.ndarray:
     """Apply (Wo,W) along axis 2, then (Ho,H) along axis 1 of an NHWC array, keeping its dtype.
 
     Width first, as ATen's separable CPU kernel nests it (h-weights outside, w-weights inside), so that
-    bilinear resizes round like torch's.
+    bilinear resizes round like torch's. `key` names the matrices (they are built from it, so it caches).
     """
-    mh = jnp.asarray(mh, x.dtype)
-    mw = jnp.asarray(mw, x.dtype)
-    y = jnp.einsum("pw,bhwc->bhpc", mw, x, precision="highest")
-    return jnp.einsum("oh,bhpc->bopc", mh, y, precision="highest")
+    return _apply_axis(_apply_axis(x, mw, key + ("w",), 2), mh, key + ("h",), 1)
 
 
 def resize_bilinear(x: jnp.ndarray, size: tuple[int, int], align_corners: bool) -> jnp.ndarray:
@@ -80,13 +145,15 @@ def resize_bilinear(x: jnp.ndarray, size: tuple[int, int], align_corners: bool) 
     oh, ow = int(size[0]), int(size[1])
     if (oh, ow) == (h, w):
         return x
-    return _apply_separable(x, bilinear_matrix(h, oh, align_corners), bilinear_matrix(w, ow, align_corners))
+    return _apply_separable(x, bilinear_matrix(h, oh, align_corners), bilinear_matrix(w, ow, align_corners),
+                            ("bilinear", h, oh, w, ow, bool(align_corners)))
 
 
 def adaptive_avg_pool(x: jnp.ndarray, size: tuple[int, int]) -> jnp.ndarray:
     """`nn.AdaptiveAvgPool2d(size)` for NHWC `x`, with PyTorch's (possibly overlapping) bins."""
     h, w = x.shape[1], x.shape[2]
-    return _apply_separable(x, adaptive_pool_matrix(h, int(size[0])), adaptive_pool_matrix(w, int(size[1])))
+    oh, ow = int(size[0]), int(size[1])
+    return _apply_separable(x, adaptive_pool_matrix(h, oh), adaptive_pool_matrix(w, ow), ("pool", h, oh, w, ow))
 
 
 def resize_nearest(x: jnp.ndarray, size: tuple[int, int]) -> jnp.ndarray:
@@ -137,3 +204,76 @@ def _max_pool_bwd(res, g):
 
 
 max_pool_2x2.defvjp(_max_pool_fwd, _max_pool_bwd)
+
+
+# Convolutions with at most this many input channels (and kernels of at most 3 x 3) run as an unrolled
+# sum of shifted, broadcast multiplies (one XLA loop fusion) instead of XLA:CPU's convolution, which is slow
+# on them: a 3x3 conv 1 -> 8 channels at 512 x 512 takes 8.7 ms as a convolution and 0.6 ms as
+# multiply-adds (PyTorch: 1.3 ms); 4 -> 8: 8.4 vs 2.1 ms; 3 -> 16 at 721 x 721: 14.7 vs 3.5 ms. Wider
+# inputs stay convolutions (the unrolled form is slower from about 8 input channels on).
+MAX_FMA_CHANNELS = 4
+MAX_FMA_TAPS = 9
+
+
+def _conv_fma(lhs, rhs, strides, padding, dilation):
+    """NHWC x HWIO convolution as sum over taps and input channels of strided slices x kernel rows."""
+    kh, kw, cin, _ = rhs.shape
+    (sh, sw), (dh, dw) = strides, dilation
+    out_dtype = lhs.dtype
+    x = jnp.pad(lhs.astype(jnp.float32), ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
+    w = rhs.astype(jnp.float32)
+    oh = (x.shape[1] - dh * (kh - 1) - 1) // sh + 1
+    ow = (x.shape[2] - dw * (kw - 1) - 1) // sw + 1
+    out = None
+    for i in range(kh):
+        for j in range(kw):
+            window = jax.lax.slice(x, (0, i * dh, j * dw, 0),
+                                   (x.shape[0], i * dh + sh * (oh - 1) + 1, j * dw + sw * (ow - 1) + 1, cin),
+                                   (1, sh, sw, 1))
+            for c in range(cin):
+                term = window[..., c:c + 1] * w[i, j, c]
+                out = term if out is None else out + term
+    return out.astype(out_dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _small_conv(lhs, rhs, strides, padding, dilation):
+    return _conv_fma(lhs, rhs, strides, padding, dilation)
+
+
+def _lax_conv(lhs, rhs, strides, padding, dilation):
+    return jax.lax.conv_general_dilated(lhs, rhs, strides, padding, rhs_dilation=dilation,
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def _small_conv_fwd(lhs, rhs, strides, padding, dilation):
+    return _small_conv(lhs, rhs, strides, padding, dilation), (lhs, rhs)
+
+
+def _small_conv_bwd(strides, padding, dilation, res, g):
+    # The gradient of XLA's convolution (its transposes are ordinary, well-shaped convolutions).
+    _, vjp = jax.vjp(lambda a, b: _lax_conv(a, b, strides, padding, dilation), *res)
+    return vjp(g.astype(res[0].dtype))
+
+
+_small_conv.defvjp(_small_conv_fwd, _small_conv_bwd)
+
+
+def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                         dimension_numbers=None, feature_group_count=1, batch_group_count=1, precision=None,
+                         preferred_element_type=None):
+    """Drop-in for `jax.lax.conv_general_dilated` (as `nn.Conv(conv_general_dilated=...)`): the same
+    function, computed as multiply-adds when the input has few channels (see MAX_FMA_CHANNELS)."""
+    rank_ok = lhs.ndim == 4 and rhs.ndim == 4 and not isinstance(padding, str)
+    nhwc = rank_ok and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape,
+                                                                         ("NHWC", "HWIO", "NHWC"))
+    dilation = tuple(rhs_dilation or (1, 1))
+    if (nhwc and tuple(lhs_dilation or (1, 1)) == (1, 1) and feature_group_count == 1 and batch_group_count == 1
+            and preferred_element_type is None and rhs.shape[2] <= MAX_FMA_CHANNELS
+            and rhs.shape[0] * rhs.shape[1] <= MAX_FMA_TAPS):
+        pads = tuple(tuple(int(v) for v in p) for p in padding)
+        return _small_conv(lhs, rhs, tuple(int(s) for s in window_strides), pads, tuple(int(d) for d in dilation))
+    return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
+                                        rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
+                                        feature_group_count=feature_group_count, batch_group_count=batch_group_count,
+                                        precision=precision, preferred_element_type=preferred_element_type)

@@ -29,6 +29,8 @@ from typing import Any, Mapping, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
+from fsg_jax.models.layers import conv_general_dilated
+
 _STEM_NAMES = {
     # (conv1, bn1, conv2, bn2, conv3, bn3)
     "pspnet": ("conv1", "bn1", "conv2", "bn2", "conv3", "bn3"),
@@ -41,7 +43,7 @@ def conv(features: int, kernel: int, *, stride: int = 1, dilation: int = 1, padd
     """`nn.Conv2d(..., padding=padding)` with PyTorch's explicit symmetric padding (HWIO kernel)."""
     return nn.Conv(features, (kernel, kernel), strides=(stride, stride), kernel_dilation=(dilation, dilation),
                    padding=((padding, padding), (padding, padding)), use_bias=use_bias, dtype=dtype,
-                   param_dtype=jnp.float32, name=name)
+                   param_dtype=jnp.float32, name=name, conv_general_dilated=conv_general_dilated)
 
 
 def batch_norm(train: bool | None, dtype: Any, name: str | None = None) -> nn.BatchNorm:

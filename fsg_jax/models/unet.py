@@ -17,7 +17,7 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
-from fsg_jax.models.layers import max_pool_2x2, resize_bilinear
+from fsg_jax.models.layers import conv_general_dilated, max_pool_2x2, resize_bilinear
 
 # PyTorch BatchNorm2d defaults: momentum 0.1 (running = 0.9 running + 0.1 batch) and eps 1e-5.
 BN_MOMENTUM = 0.9
@@ -48,9 +48,11 @@ class DoubleConv(nn.Module):
     @nn.compact
     def __call__(self, x: jnp.ndarray, train: bool = False) -> jnp.ndarray:
         mid = self.mid_features or self.features
-        x = nn.Conv(mid, (3, 3), padding=1, use_bias=False, dtype=self.dtype, name="double_conv.0")(x)
+        x = nn.Conv(mid, (3, 3), padding=1, use_bias=False, dtype=self.dtype, name="double_conv.0",
+                    conv_general_dilated=conv_general_dilated)(x)
         x = nn.relu(batch_norm(train, self.dtype, "double_conv.1")(x))
-        x = nn.Conv(self.features, (3, 3), padding=1, use_bias=False, dtype=self.dtype, name="double_conv.3")(x)
+        x = nn.Conv(self.features, (3, 3), padding=1, use_bias=False, dtype=self.dtype, name="double_conv.3",
+                    conv_general_dilated=conv_general_dilated)(x)
         return nn.relu(batch_norm(train, self.dtype, "double_conv.4")(x))
 
 

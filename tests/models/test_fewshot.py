@@ -509,3 +509,23 @@ def assert_trees_equal_np(a, b):
     assert [p for p, _ in la] == [p for p, _ in lb]
     for (p, x), (_, y) in zip(la, lb):
         assert np.array_equal(np.asarray(x), np.asarray(y)), p
+
+
+def test_asgnet_per_image_trunk_passes_equal_the_batched_pass(episode, flax_variables, monkeypatch):
+    """Large eval images run the trunk one image at a time (a scan): the same logits and support code."""
+    model = ASGNet(**TINY, reduce_dim=RD)
+    v, args = flax_variables["asgnet"], args_of("asgnet", episode)
+
+    def run():
+        out = model.apply(v, *args)
+        code = model.apply(v, *args[1:], method=ASGNet.encode_support)
+        return np.asarray(out), jax.tree_util.tree_map(np.asarray, code)
+
+    monkeypatch.setattr(asgnet_mod, "PER_IMAGE_MIN_PIXELS", 10**9)
+    batched, code_b = run()
+    monkeypatch.setattr(asgnet_mod, "PER_IMAGE_MIN_PIXELS", 1)
+    assert "scan" in str(jax.make_jaxpr(lambda *a: model.apply(v, *a))(*args))
+    per_image, code_p = run()
+    np.testing.assert_allclose(per_image, batched, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(code_p["prototypes"], code_b["prototypes"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(code_p["valid"], code_b["valid"])

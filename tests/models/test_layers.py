@@ -153,3 +153,95 @@ def test_max_pool_2x2_gradient_inside_a_jitted_unet_equals_reduce_window_autodif
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(ours), jax.tree_util.tree_leaves(ref)):
         a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
         assert np.linalg.norm(a - b) <= 1e-5 * np.linalg.norm(b) + 1e-12, jax.tree_util.keystr(path)
+
+
+def test_matrix_taps_reproduce_the_matrix():
+    from fsg_jax.models.layers import matrix_taps
+
+    for m in (bilinear_matrix(7, 13, True), bilinear_matrix(721, 512, False), adaptive_pool_matrix(5, 3),
+              np.zeros((3, 4), np.float32)):
+        index, weight = matrix_taps(m)
+        dense = np.zeros_like(m)
+        for k in range(index.shape[0]):
+            np.add.at(dense, (np.arange(m.shape[0]), index[k]), weight[k])
+        np.testing.assert_array_equal(dense, m)
+    index, weight = matrix_taps(bilinear_matrix(2, 3, True))  # rows [1,0], [.5,.5], [0,1]
+    assert index.shape == (2, 3) and weight[:, 1].tolist() == [0.5, 0.5] and weight[1, 0] == 0
+
+
+@pytest.mark.parametrize("shape,size,align_corners", [((2, 9, 7, 3), (18, 14), True), ((1, 23, 23, 2), (16, 16), False),
+                                                      ((1, 11, 91, 2), (721, 45), True), ((2, 5, 6, 1), (1, 1), False)])
+def test_resize_gradient_is_the_transposed_interpolation(shape, size, align_corners):
+    """The gathers' custom gradient equals the dense formulation's: M_h^T G M_w per channel (float64)."""
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal(shape).astype(np.float32)
+    g = rng.standard_normal((shape[0], size[0], size[1], shape[3])).astype(np.float32)
+    mh = bilinear_matrix(shape[1], size[0], align_corners).astype(np.float64)
+    mw = bilinear_matrix(shape[2], size[1], align_corners).astype(np.float64)
+    y, vjp = jax.vjp(lambda v: resize_bilinear(v, size, align_corners), jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(y), np.einsum("oh,pw,bhwc->bopc", mh, mw, x), atol=2e-6)
+    np.testing.assert_allclose(np.asarray(vjp(jnp.asarray(g))[0]), np.einsum("oh,pw,bopc->bhwc", mh, mw, g),
+                               atol=1e-5)
+    # and inside jit (the cached custom_vjp function is shared between traces)
+    gj = jax.jit(jax.grad(lambda v: (resize_bilinear(v, size, align_corners) * g).sum()))(jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(gj), np.einsum("oh,pw,bopc->bhwc", mh, mw, g), atol=1e-5)
+
+
+CONV_CASES = [  # (input shape, kernel shape, strides, padding, dilation)
+    ((2, 13, 11, 1), (3, 3, 1, 8), (1, 1), ((1, 1), (1, 1)), (1, 1)),
+    ((1, 17, 16, 3), (3, 3, 3, 5), (2, 2), ((1, 1), (1, 1)), (1, 1)),
+    ((1, 15, 15, 4), (3, 3, 4, 6), (1, 1), ((2, 2), (2, 2)), (2, 2)),
+    ((2, 9, 10, 2), (1, 3, 2, 3), (1, 2), ((0, 0), (1, 0)), (1, 1)),
+    ((1, 8, 8, 4), (1, 1, 4, 7), (1, 1), ((0, 0), (0, 0)), (1, 1)),
+]
+
+
+@pytest.mark.parametrize("xs,ws,strides,padding,dilation", CONV_CASES)
+def test_small_channel_convolution_equals_xla_convolution_and_its_gradient(xs, ws, strides, padding, dilation):
+    """`conv_general_dilated` computes few-channel convolutions as multiply-adds: same values (float32
+    rounding) and the same gradients as lax.conv_general_dilated, strided, dilated and asymmetric padding."""
+    import jax
+    import jax.numpy as jnp
+
+    from fsg_jax.models import layers
+
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.standard_normal(xs), jnp.float32)
+    w = jnp.asarray(rng.standard_normal(ws), jnp.float32)
+    dn = jax.lax.conv_dimension_numbers(xs, ws, ("NHWC", "HWIO", "NHWC"))
+    ours = lambda a, b: layers.conv_general_dilated(a, b, strides, padding, rhs_dilation=dilation,  # noqa: E731
+                                                    dimension_numbers=dn)
+    ref = lambda a, b: jax.lax.conv_general_dilated(a, b, strides, padding, rhs_dilation=dilation,  # noqa: E731
+                                                    dimension_numbers=dn, precision="highest")
+    y, want = jax.jit(ours)(x, w), ref(x, w)
+    np.testing.assert_allclose(np.asarray(y), np.asarray(want), atol=1e-5, rtol=1e-5)
+    g = jnp.asarray(rng.standard_normal(y.shape), jnp.float32)
+    got = jax.jit(jax.grad(lambda a, b: (ours(a, b) * g).sum(), (0, 1)))(x, w)
+    exp = jax.grad(lambda a, b: (ref(a, b) * g).sum(), (0, 1))(x, w)
+    for a, b in zip(got, exp):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4, rtol=1e-5)
+    yb = layers.conv_general_dilated(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), strides, padding,
+                                     rhs_dilation=dilation, dimension_numbers=dn)
+    assert yb.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(yb, np.float32), np.asarray(want), atol=0.1, rtol=0.02)
+
+
+def test_conv_dispatch_uses_multiply_adds_only_for_few_input_channels():
+    import jax
+    import jax.numpy as jnp
+
+    from fsg_jax.models import layers
+
+    def primitives(cin, k=3):
+        x, w = jnp.zeros((1, 8, 8, cin)), jnp.zeros((k, k, cin, 4))
+        dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
+        jaxpr = jax.make_jaxpr(lambda a, b: layers.conv_general_dilated(a, b, (1, 1), ((1, 1), (1, 1)),
+                                                                       dimension_numbers=dn))(x, w)
+        return {e.primitive.name for e in jaxpr.eqns}
+
+    assert "custom_vjp_call" in primitives(layers.MAX_FMA_CHANNELS)
+    assert primitives(layers.MAX_FMA_CHANNELS + 1) == {"conv_general_dilated"}
+    assert primitives(2, k=5) == {"conv_general_dilated"}  # 25 taps > MAX_FMA_TAPS
