@@ -6,8 +6,8 @@
 Quick size (default): the `:quick` configs (65 px, small UNets, tiny ASGNet). `--paper`: the paper
 setting (721 px crops, batch 4, upstream filters; very slow on a CPU). The batch is random data of the
 right shapes, so the numbers measure the step, not the loader. The two frameworks' steps are timed in
-alternating rounds (steps/rounds steps of each per round), so that a shared machine's slow phases hit both
-alike; steps/s are reported for the best and the median round.
+alternating rounds (one untimed step, then steps/rounds timed steps of each per round), so that a shared
+machine's slow phases hit both alike; steps/s are reported for the best and the median round.
 
 The PyTorch step is what upstream's train.py does per batch for the same module and batch, but with the
 frozen modules in eval mode (as ours): frozen forward under no_grad, trainable forward + loss + backward +
@@ -193,10 +193,13 @@ def setup_torch(stage: str, config, seed: int = 0):
 
 def timed_interleaved(runs: dict, steps: int, rounds: int) -> dict:
     """Steps/s of each side: `rounds` rounds, each running `steps` steps of every side in turn (so that a
-    shared machine's slow phases hit every side alike); best and median round."""
+    shared machine's slow phases hit every side alike); best and median round. Each side's round starts
+    with one untimed step: the first step after the other framework ran is slower (measured at the paper
+    size: 2.45 vs 1.65 s for our backbone step), and a training loop runs one framework's steps back to back."""
     times = {k: [] for k in runs}
     for _ in range(rounds):
         for k, run in runs.items():
+            run(1)
             t0 = time.perf_counter()
             run(steps)
             times[k].append(time.perf_counter() - t0)
