@@ -53,15 +53,14 @@ def timed_interleaved(fns: dict, min_rounds=3, min_seconds=2.0) -> tuple[dict, d
         fn()
     wall = {k: [] for k in fns}
     cpu = {k: [] for k in fns}
-    start = time.perf_counter()
-    while len(next(iter(wall.values()))) < min_rounds or time.perf_counter() - start < min_seconds:
+    start, rounds = time.perf_counter(), 0
+    while rounds < 50 and (rounds < min_rounds or time.perf_counter() - start < min_seconds):
         for k, fn in fns.items():
             t, c = time.perf_counter(), time.process_time()
             fn()
             wall[k].append(time.perf_counter() - t)
             cpu[k].append(time.process_time() - c)
-        if len(wall[k]) >= 50:
-            break
+        rounds += 1
     return ({k: float(np.min(v)) for k, v in wall.items()}, {k: float(np.median(v)) for k, v in wall.items()},
             {k: float(np.min(v)) for k, v in cpu.items()})
 

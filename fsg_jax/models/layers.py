@@ -4,7 +4,7 @@
 align-corners mode), and PyTorch's adaptive pooling uses overlapping bins. These helpers build the 1-D
 interpolation / pooling matrices on the host (shapes are static) and apply them along the width, then the
 height axis. A matrix with few non-zeros per row (bilinear: 2) is applied as that many static gathers and a
-weighted sum, with the transposed matrix's gathers as its gradient (`_sparse_axis_op`): a dense matmul
+weighted sum, with the transposed matrix's gathers as its gradient (`_axis_op`): a dense matmul
 would multiply mostly zeros (a 360 -> 720 upsample of 32 channels: 9 GMACs, 152 ms, against 18 ms), and the
 gather's own gradient is a slow scatter on XLA:CPU. Wider matrices (adaptive pooling to few bins) stay
 dense matmuls. Both are exact to float32 rounding.
@@ -67,7 +67,7 @@ def adaptive_pool_matrix(in_size: int, out_size: int) -> np.ndarray:
 
 
 # Matrices with at most this many non-zeros per row (and per column, for the gradient) are applied as
-# gathers; wider ones as dense matmuls.
+# gathers; wider ones as dense matmuls (read when an operator is first built).
 MAX_SPARSE_TAPS = 4
 
 
@@ -91,20 +91,25 @@ def _gather_sum(x: jnp.ndarray, axis: int, index: np.ndarray, weight: np.ndarray
     shape[axis] = -1
     out = None
     for idx, w in zip(index, weight):
-        term = jnp.take(x, jnp.asarray(idx), axis=axis, unique_indices=False, indices_are_sorted=True) \
-            * jnp.asarray(w, x.dtype).reshape(shape)
+        term = jnp.take(x, jnp.asarray(idx), axis=axis, indices_are_sorted=True)
+        term = term * jnp.asarray(w, x.dtype).reshape(shape)
         out = term if out is None else out + term
     return out
 
 
-_SPARSE_OPS: dict = {}
+def _matrix(kind: str, n_in: int, n_out: int, align_corners: bool) -> np.ndarray:
+    return bilinear_matrix(n_in, n_out, align_corners) if kind == "bilinear" else adaptive_pool_matrix(n_in, n_out)
 
 
-def _sparse_axis_op(m: np.ndarray, key: tuple, axis: int):
-    """`x -> m @ x` along `axis` as gathers, with the transpose's gathers as its (custom) gradient."""
-    op = _SPARSE_OPS.get((key, axis))
-    if op is not None:
-        return op
+@functools.lru_cache(maxsize=None)
+def _axis_op(kind: str, n_in: int, n_out: int, align_corners: bool, axis: int):
+    """`x -> m @ x` along `axis` of an NHWC array for the (n_out, n_in) matrix m of `kind`: gathers with the
+    transpose's gathers as their (custom) gradient when m is sparse enough, else a dense matmul."""
+    m = _matrix(kind, n_in, n_out, align_corners)
+    nonzero = m != 0
+    if max(nonzero.sum(1).max(), nonzero.sum(0).max()) > MAX_SPARSE_TAPS:
+        spec = {1: "oh,bhwc->bowc", 2: "ow,bhwc->bhoc"}[axis]
+        return lambda x: jnp.einsum(spec, jnp.asarray(m, x.dtype), x, precision="highest")
     fwd_taps, bwd_taps = matrix_taps(m), matrix_taps(np.ascontiguousarray(m.T))
 
     @jax.custom_vjp
@@ -118,25 +123,18 @@ def _sparse_axis_op(m: np.ndarray, key: tuple, axis: int):
         return (_gather_sum(g, axis, *bwd_taps),)
 
     op.defvjp(op_fwd, op_bwd)
-    _SPARSE_OPS[(key, axis)] = op
     return op
 
 
-def _apply_axis(x: jnp.ndarray, m: np.ndarray, key: tuple, axis: int) -> jnp.ndarray:
-    nonzero = m != 0
-    if max(nonzero.sum(1).max(), nonzero.sum(0).max()) <= MAX_SPARSE_TAPS:
-        return _sparse_axis_op(m, key, axis)(x)
-    spec = {1: "oh,bhwc->bowc", 2: "ow,bhwc->bhoc"}[axis]
-    return jnp.einsum(spec, jnp.asarray(m, x.dtype), x, precision="highest")
-
-
-def _apply_separable(x: jnp.ndarray, mh: np.ndarray, mw: np.ndarray, key: tuple) -> jnp.ndarray:
-    """Apply (Wo,W) along axis 2, then (Ho,H) along axis 1 of an NHWC array, keeping its dtype.
+def _apply_separable(x: jnp.ndarray, kind: str, size: tuple[int, int], align_corners: bool = False) -> jnp.ndarray:
+    """Apply the (Wo,W) matrix along axis 2, then the (Ho,H) one along axis 1 of an NHWC array, keeping its dtype.
 
     Width first, as ATen's separable CPU kernel nests it (h-weights outside, w-weights inside), so that
-    bilinear resizes round like torch's. `key` names the matrices (they are built from it, so it caches).
+    bilinear resizes round like torch's.
     """
-    return _apply_axis(_apply_axis(x, mw, key + ("w",), 2), mh, key + ("h",), 1)
+    (h, w), (oh, ow) = x.shape[1:3], (int(size[0]), int(size[1]))
+    y = _axis_op(kind, w, ow, align_corners, 2)(x)
+    return _axis_op(kind, h, oh, align_corners, 1)(y)
 
 
 def resize_bilinear(x: jnp.ndarray, size: tuple[int, int], align_corners: bool) -> jnp.ndarray:
@@ -145,15 +143,12 @@ def resize_bilinear(x: jnp.ndarray, size: tuple[int, int], align_corners: bool) 
     oh, ow = int(size[0]), int(size[1])
     if (oh, ow) == (h, w):
         return x
-    return _apply_separable(x, bilinear_matrix(h, oh, align_corners), bilinear_matrix(w, ow, align_corners),
-                            ("bilinear", h, oh, w, ow, bool(align_corners)))
+    return _apply_separable(x, "bilinear", (oh, ow), bool(align_corners))
 
 
 def adaptive_avg_pool(x: jnp.ndarray, size: tuple[int, int]) -> jnp.ndarray:
     """`nn.AdaptiveAvgPool2d(size)` for NHWC `x`, with PyTorch's (possibly overlapping) bins."""
-    h, w = x.shape[1], x.shape[2]
-    oh, ow = int(size[0]), int(size[1])
-    return _apply_separable(x, adaptive_pool_matrix(h, oh), adaptive_pool_matrix(w, ow), ("pool", h, oh, w, ow))
+    return _apply_separable(x, "pool", size)
 
 
 def resize_nearest(x: jnp.ndarray, size: tuple[int, int]) -> jnp.ndarray:
