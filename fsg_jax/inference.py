@@ -33,6 +33,7 @@ import numpy as np
 
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
 from fsg_jax.models.fsgnet import normalize_depth
+from fsg_jax.xla_options import RUN_FAST
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32) * 255.0
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32) * 255.0
@@ -106,11 +107,7 @@ def _pad_rows(x: np.ndarray, batch: int) -> np.ndarray:
     return np.concatenate([x, np.repeat(x[-1:], batch - n, axis=0)], axis=0)
 
 
-# XLA:CPU hands convolutions and elementwise fusions to YNNPACK by default; for these models its
-# convolutions are slower than XLA's own (benchmarks/inference.py, 2 cores, batch 1, float32: 721 px episode
-# 0.07 -> 0.11 /s, cached query 0.27 -> 0.30 /s; 65 px episode 9.6 -> 12.0 /s). Per compilation, so the
-# caller's other programs keep their flags; backends other than the CPU ignore it.
-COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+COMPILER_OPTIONS = RUN_FAST  # YNNPACK off (see fsg_jax.xla_options)
 
 
 class Predictor:

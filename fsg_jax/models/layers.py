@@ -185,9 +185,14 @@ def _window_values(x: jnp.ndarray) -> jnp.ndarray:
 
 
 def _max_pool_fwd(x):
-    values = _window_values(x)
-    index = jnp.argmax(values, axis=-1).astype(jnp.int8)  # first maximum, as PyTorch
-    return values.max(axis=-1), (index, x.shape)
+    v = _window_values(x)
+    v0, v1, v2, v3 = v[..., 0], v[..., 1], v[..., 2], v[..., 3]
+    m01, m23 = jnp.maximum(v0, v1), jnp.maximum(v2, v3)
+    # first maximum in row-major order, as PyTorch: strict comparisons keep the earlier of equal values.
+    # Elementwise selects, not jnp.argmax: XLA:CPU's (value, index) reduction is slower, fused with the
+    # BN + ReLU before it: (4, 97, 97, 4) 0.22 vs 0.07 ms, (4, 721, 721, 16) 31 vs 12 ms
+    index = jnp.where(m23 > m01, jnp.where(v3 > v2, 3, 2), jnp.where(v1 > v0, 1, 0)).astype(jnp.int8)
+    return jnp.maximum(m01, m23), (index, x.shape)
 
 
 def _max_pool_bwd(res, g):
@@ -210,25 +215,38 @@ MAX_FMA_CHANNELS = 4
 MAX_FMA_TAPS = 9
 
 
+def _windows(x, kh, kw, strides, dilation):
+    """The (kh * kw) strided slices of padded NHWC `x` that a convolution's taps read, in (i, j) order."""
+    (sh, sw), (dh, dw) = strides, dilation
+    oh = (x.shape[1] - dh * (kh - 1) - 1) // sh + 1
+    ow = (x.shape[2] - dw * (kw - 1) - 1) // sw + 1
+    return [jax.lax.slice(x, (0, i * dh, j * dw, 0),
+                          (x.shape[0], i * dh + sh * (oh - 1) + 1, j * dw + sw * (ow - 1) + 1, x.shape[3]),
+                          (1, sh, sw, 1)) for i in range(kh) for j in range(kw)]
+
+
 def _conv_fma(lhs, rhs, strides, padding, dilation):
     """NHWC x HWIO convolution as sum over taps and input channels of strided slices x kernel rows."""
     kh, kw, cin, _ = rhs.shape
-    (sh, sw), (dh, dw) = strides, dilation
-    out_dtype = lhs.dtype
     x = jnp.pad(lhs.astype(jnp.float32), ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
-    w = rhs.astype(jnp.float32)
-    oh = (x.shape[1] - dh * (kh - 1) - 1) // sh + 1
-    ow = (x.shape[2] - dw * (kw - 1) - 1) // sw + 1
+    w = rhs.astype(jnp.float32).reshape(kh * kw, cin, -1)
     out = None
-    for i in range(kh):
-        for j in range(kw):
-            window = jax.lax.slice(x, (0, i * dh, j * dw, 0),
-                                   (x.shape[0], i * dh + sh * (oh - 1) + 1, j * dw + sw * (ow - 1) + 1, cin),
-                                   (1, sh, sw, 1))
-            for c in range(cin):
-                term = window[..., c:c + 1] * w[i, j, c]
-                out = term if out is None else out + term
-    return out.astype(out_dtype)
+    for t, window in enumerate(_windows(x, kh, kw, strides, dilation)):
+        for c in range(cin):
+            term = window[..., c:c + 1] * w[t, c]
+            out = term if out is None else out + term
+    return out.astype(lhs.dtype)
+
+
+def _conv_im2col(lhs, rhs, strides, padding, dilation):
+    """NHWC x HWIO convolution as one matmul of the taps' slices, concatenated along channels in HWIO order,
+    with the kernel reshaped to (kh * kw * cin, cout). Autodiff gives its gradient (slices, pads, dots)."""
+    kh, kw, cin, cout = rhs.shape
+    x = jnp.pad(lhs, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
+    cols = jnp.concatenate(_windows(x, kh, kw, strides, dilation), axis=-1)
+    out = jnp.dot(cols.reshape(-1, kh * kw * cin), rhs.reshape(kh * kw * cin, cout),
+                  preferred_element_type=jnp.float32)
+    return out.reshape(*cols.shape[:3], cout).astype(jnp.result_type(lhs, rhs))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
@@ -258,16 +276,25 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
                          dimension_numbers=None, feature_group_count=1, batch_group_count=1, precision=None,
                          preferred_element_type=None):
     """Drop-in for `jax.lax.conv_general_dilated` (as `nn.Conv(conv_general_dilated=...)`): the same
-    function, computed as multiply-adds when the input has few channels (see MAX_FMA_CHANNELS)."""
+    function, computed as multiply-adds when the input has few channels (see MAX_FMA_CHANNELS), and as one
+    matmul of the taps' slices when the input is smaller than the (dilated) kernel. XLA:CPU is slow on the
+    latter (e.g. ASGNet's 3x3 convs on the 2x2 pyramid bin: 256 -> 256 channels, 0.73 ms forward and 2.4 ms
+    with the gradient as a convolution, 0.07 and 0.8 ms as a matmul; at 3x3 and larger inputs the two are
+    within 20 % of each other, so those stay convolutions)."""
     rank_ok = lhs.ndim == 4 and rhs.ndim == 4 and not isinstance(padding, str)
     nhwc = rank_ok and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape,
                                                                          ("NHWC", "HWIO", "NHWC"))
     dilation = tuple(rhs_dilation or (1, 1))
-    if (nhwc and tuple(lhs_dilation or (1, 1)) == (1, 1) and feature_group_count == 1 and batch_group_count == 1
-            and preferred_element_type is None and rhs.shape[2] <= MAX_FMA_CHANNELS
-            and rhs.shape[0] * rhs.shape[1] <= MAX_FMA_TAPS):
+    plain = (nhwc and tuple(lhs_dilation or (1, 1)) == (1, 1) and feature_group_count == 1
+             and batch_group_count == 1 and preferred_element_type is None)
+    if plain:
         pads = tuple(tuple(int(v) for v in p) for p in padding)
-        return _small_conv(lhs, rhs, tuple(int(s) for s in window_strides), pads, tuple(int(d) for d in dilation))
+        strides = tuple(int(s) for s in window_strides)
+        dilation = tuple(int(d) for d in dilation)
+        if rhs.shape[2] <= MAX_FMA_CHANNELS and rhs.shape[0] * rhs.shape[1] <= MAX_FMA_TAPS:
+            return _small_conv(lhs, rhs, strides, pads, dilation)
+        if any(lhs.shape[1 + a] < dilation[a] * (rhs.shape[a] - 1) + 1 for a in (0, 1)):
+            return _conv_im2col(lhs, rhs, strides, pads, dilation)
     return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
                                         rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
                                         feature_group_count=feature_group_count, batch_group_count=batch_group_count,

@@ -34,7 +34,10 @@ GRASP_MAP_WIDTH_SCALE_MM = 150.0  # GG-CNN-style width map: width_mm / 150
 def _nll(logits: jnp.ndarray, labels: jnp.ndarray) -> jnp.ndarray:
     logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
     safe = jnp.clip(labels, 0, logits.shape[-1] - 1).astype(jnp.int32)
-    return -jnp.take_along_axis(logp, safe[..., None], axis=-1)[..., 0]
+    # the label's log-probability picked by a one-hot select, not take_along_axis: same values, and its
+    # gradient is a select where take_along_axis's is a scatter-add (slow on XLA:CPU; value and gradient of
+    # a (4, 97, 97, 18) CE: 3.0 -> 1.7 ms)
+    return -jnp.sum(jnp.where(jnp.arange(logits.shape[-1]) == safe[..., None], logp, 0.0), axis=-1)
 
 
 def weighted_cross_entropy(logits: jnp.ndarray, labels: jnp.ndarray, weights: Sequence[float] | jnp.ndarray | None = None,

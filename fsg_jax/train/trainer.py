@@ -40,6 +40,7 @@ import optax
 from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import partition
 from fsg_jax.train.stages import Stage, get_stage, mark_frozen_trunk, module_index, stage_loss
+from fsg_jax.xla_options import FAST_COMPILE, RUN_FAST
 
 # ----------------------------------------------------------------------------------------------------
 # models
@@ -73,9 +74,6 @@ def dummy_inputs(name: str, size: int, shots: int, max_sp: int) -> tuple:
 # Compiled functions shared by every `train` call of a process with the same settings (tests and
 # benchmarks run several short trainings; JAX compile time dominates them on a CPU).
 _CACHE: dict = {}
-# XLA CPU options for programs where compile time matters more than run time: init runs once (20 s -> 3 s
-# for a small UNet on a busy CPU); `config.train.fast_compile` applies them to the steps too (tests).
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 def _cached(key, make):
@@ -182,7 +180,7 @@ def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, s
         loss, metrics, _ = stage_loss(stage.name, models, variables, batch, base, set(), lcfg)
         return {**metrics, "loss": loss}
 
-    opts = FAST_COMPILE if fast_compile else None
+    opts = FAST_COMPILE if fast_compile else RUN_FAST
     return (jax.jit(train_step, donate_argnums=(0,), compiler_options=opts),
             jax.jit(eval_step, compiler_options=opts))
 

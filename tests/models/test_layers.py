@@ -196,13 +196,19 @@ CONV_CASES = [  # (input shape, kernel shape, strides, padding, dilation)
     ((1, 15, 15, 4), (3, 3, 4, 6), (1, 1), ((2, 2), (2, 2)), (2, 2)),
     ((2, 9, 10, 2), (1, 3, 2, 3), (1, 2), ((0, 0), (1, 0)), (1, 1)),
     ((1, 8, 8, 4), (1, 1, 4, 7), (1, 1), ((0, 0), (0, 0)), (1, 1)),
+    # wider inputs smaller than the (dilated) kernel: one matmul of the taps' slices
+    ((2, 2, 2, 6), (3, 3, 6, 5), (1, 1), ((1, 1), (1, 1)), (1, 1)),
+    ((1, 1, 1, 8), (3, 3, 8, 4), (1, 1), ((1, 1), (1, 1)), (1, 1)),
+    ((1, 4, 5, 6), (3, 3, 6, 3), (1, 1), ((2, 2), (2, 2)), (2, 2)),
+    ((1, 2, 7, 5), (3, 3, 5, 4), (2, 1), ((1, 1), (0, 2)), (1, 1)),
 ]
 
 
 @pytest.mark.parametrize("xs,ws,strides,padding,dilation", CONV_CASES)
-def test_small_channel_convolution_equals_xla_convolution_and_its_gradient(xs, ws, strides, padding, dilation):
-    """`conv_general_dilated` computes few-channel convolutions as multiply-adds: same values (float32
-    rounding) and the same gradients as lax.conv_general_dilated, strided, dilated and asymmetric padding."""
+def test_rewritten_convolution_equals_xla_convolution_and_its_gradient(xs, ws, strides, padding, dilation):
+    """`conv_general_dilated` computes few-channel convolutions as multiply-adds and convolutions of inputs
+    smaller than the kernel as a matmul: same values (float32 rounding) and the same gradients as
+    lax.conv_general_dilated, strided, dilated and asymmetric padding, and bfloat16 in, bfloat16 out."""
     import jax
     import jax.numpy as jnp
 
@@ -229,14 +235,14 @@ def test_small_channel_convolution_equals_xla_convolution_and_its_gradient(xs, w
     np.testing.assert_allclose(np.asarray(yb, np.float32), np.asarray(want), atol=0.1, rtol=0.02)
 
 
-def test_conv_dispatch_uses_multiply_adds_only_for_few_input_channels():
+def test_conv_dispatch_rewrites_only_few_channel_and_smaller_than_kernel_inputs():
     import jax
     import jax.numpy as jnp
 
     from fsg_jax.models import layers
 
-    def primitives(cin, k=3):
-        x, w = jnp.zeros((1, 8, 8, cin)), jnp.zeros((k, k, cin, 4))
+    def primitives(cin, k=3, size=8):
+        x, w = jnp.zeros((1, size, size, cin)), jnp.zeros((k, k, cin, 4))
         dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
         jaxpr = jax.make_jaxpr(lambda a, b: layers.conv_general_dilated(a, b, (1, 1), ((1, 1), (1, 1)),
                                                                        dimension_numbers=dn))(x, w)
@@ -245,3 +251,6 @@ def test_conv_dispatch_uses_multiply_adds_only_for_few_input_channels():
     assert "custom_vjp_call" in primitives(layers.MAX_FMA_CHANNELS)
     assert primitives(layers.MAX_FMA_CHANNELS + 1) == {"conv_general_dilated"}
     assert primitives(2, k=5) == {"conv_general_dilated"}  # 25 taps > MAX_FMA_TAPS
+    small = primitives(layers.MAX_FMA_CHANNELS + 1, size=2)  # 2x2 input, 3x3 kernel
+    assert "dot_general" in small and "conv_general_dilated" not in small
+    assert primitives(layers.MAX_FMA_CHANNELS + 1, size=3) == {"conv_general_dilated"}
