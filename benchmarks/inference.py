@@ -39,7 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from fsg_jax import models  # noqa: E402
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch  # noqa: E402
-from fsg_jax.inference import COMPILER_OPTIONS  # noqa: E402
+from fsg_jax.xla_options import RUN_FAST  # noqa: E402
 from fsg_jax.models import torch_import  # noqa: E402
 from fsg_jax.testing.random_variables import random_like  # noqa: E402
 
@@ -100,7 +100,7 @@ def setup_jax(args, dtype: str, x: dict) -> tuple[dict, dict]:
     template, _ = torch_import.template("fsgnet", model, inputs=(
         x["rgb"][:1], x["depth"][:1], x["supports"][:1], x["masks"][:1], x["seeds"][:1]))
     variables = jax.device_put(random_like(template))
-    opts = COMPILER_OPTIONS  # the Predictor's
+    opts = RUN_FAST  # the Predictor's
     full = jax.jit(lambda v, *a: model.apply(v, *a, train=False), compiler_options=opts)
     encode = jax.jit(lambda v, *a: model.apply(v, *a, method=model.encode_support), compiler_options=opts)
     query = jax.jit(lambda v, *a: model.apply(v, *a, method=model.predict_with_support), compiler_options=opts)

@@ -3,7 +3,7 @@
     python benchmarks/train_step.py [--paper] [--stages backbone,angle,width,quality,fss] [--steps 10]
                                     [--rounds 5] [--batch 4] [--json out.json]
 
-Quick size (default): the `:quick` configs (65 px, small UNets, tiny ASGNet). `--paper`: the paper
+Quick size (default): the `:quick` configs (97 px, small UNets, tiny ASGNet). `--paper`: the paper
 setting (721 px crops, batch 4, upstream filters; very slow on a CPU). The batch is random data of the
 right shapes, so the numbers measure the step, not the loader. The two frameworks' steps are timed in
 alternating rounds (one untimed step, then steps/rounds timed steps of each per round), so that a shared

@@ -107,9 +107,6 @@ def _pad_rows(x: np.ndarray, batch: int) -> np.ndarray:
     return np.concatenate([x, np.repeat(x[-1:], batch - n, axis=0)], axis=0)
 
 
-COMPILER_OPTIONS = RUN_FAST  # YNNPACK off (see fsg_jax.xla_options)
-
-
 class Predictor:
     """Fixed-batch jitted FSG-Net inference.
 
@@ -139,9 +136,9 @@ class Predictor:
         self.batch_size = int(batch_size)
         self.width_bin_mm = float(width_bin_mm)
         self.trace_counts: collections.Counter = collections.Counter()
-        self._encode = jax.jit(self._encode_fn, compiler_options=COMPILER_OPTIONS)
-        self._predict = jax.jit(self._predict_fn, compiler_options=COMPILER_OPTIONS)
-        self._episode = jax.jit(self._episode_fn, compiler_options=COMPILER_OPTIONS)
+        self._encode = jax.jit(self._encode_fn, compiler_options=RUN_FAST)
+        self._predict = jax.jit(self._predict_fn, compiler_options=RUN_FAST)
+        self._episode = jax.jit(self._episode_fn, compiler_options=RUN_FAST)
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any], variables, batch_size: int, **kwargs) -> "Predictor":

@@ -284,13 +284,11 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     rank_ok = lhs.ndim == 4 and rhs.ndim == 4 and not isinstance(padding, str)
     nhwc = rank_ok and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape,
                                                                          ("NHWC", "HWIO", "NHWC"))
-    dilation = tuple(rhs_dilation or (1, 1))
-    plain = (nhwc and tuple(lhs_dilation or (1, 1)) == (1, 1) and feature_group_count == 1
-             and batch_group_count == 1 and preferred_element_type is None)
-    if plain:
+    if (nhwc and tuple(lhs_dilation or (1, 1)) == (1, 1) and feature_group_count == 1 and batch_group_count == 1
+            and preferred_element_type is None):
         pads = tuple(tuple(int(v) for v in p) for p in padding)
         strides = tuple(int(s) for s in window_strides)
-        dilation = tuple(int(d) for d in dilation)
+        dilation = tuple(int(d) for d in (rhs_dilation or (1, 1)))
         if rhs.shape[2] <= MAX_FMA_CHANNELS and rhs.shape[0] * rhs.shape[1] <= MAX_FMA_TAPS:
             return _small_conv(lhs, rhs, strides, pads, dilation)
         if any(lhs.shape[1 + a] < dilation[a] * (rhs.shape[a] - 1) + 1 for a in (0, 1)):

@@ -62,6 +62,30 @@ def test_against_torch():
     assert np.isclose(losses.quality_loss(q, t), ref.item(), rtol=1e-5)
 
 
+def test_ce_gradient_equals_torch():
+    """The CE's gradient (the label's log-probability is picked by a one-hot select, whose gradient is a
+    select) equals torch autograd's, weighted, masked and with ignored labels."""
+    torch = pytest.importorskip("torch")
+    import jax
+
+    F = torch.nn.functional
+    logits = _rand(10, 2, 5, 6, 18)
+    labels = np.random.default_rng(11).integers(0, 18, (2, 5, 6))
+    grasp = np.random.default_rng(12).random((2, 5, 6)) < 0.4
+    w = losses.UPSTREAM_ANGLE_WEIGHTS
+    tl = torch.from_numpy(logits).permute(0, 3, 1, 2).requires_grad_(True)
+    F.cross_entropy(tl, torch.from_numpy(np.where(grasp, labels, -100)), weight=torch.tensor(w),
+                    ignore_index=-100).backward()
+    got = jax.grad(lambda x: losses.bins_loss(x, labels, grasp, w))(jnp.asarray(logits))
+    np.testing.assert_allclose(np.asarray(got), tl.grad.permute(0, 2, 3, 1).numpy(), rtol=1e-5, atol=1e-7)
+    lab = np.random.default_rng(13).choice([0, 1, 255], (2, 5, 6))
+    l2 = _rand(14, 2, 5, 6, 2)
+    t2 = torch.from_numpy(l2).permute(0, 3, 1, 2).requires_grad_(True)
+    F.cross_entropy(t2, torch.from_numpy(lab), ignore_index=255).backward()
+    got = jax.grad(lambda x: losses.weighted_cross_entropy(x, lab))(jnp.asarray(l2))
+    np.testing.assert_allclose(np.asarray(got), t2.grad.permute(0, 2, 3, 1).numpy(), rtol=1e-5, atol=1e-7)
+
+
 def test_quality_hand_computed():
     pred = np.array([0.0, 0.5, 3.0], np.float32)
     target = np.zeros(3, np.float32)
