@@ -12,6 +12,12 @@ def _rand(seed, *shape):
     return np.random.default_rng(seed).normal(size=shape).astype(np.float32)
 
 
+def _angle_case(seed):
+    """(logits (2, 5, 6, 18), labels, grasp mask, upstream angle weights)."""
+    r = np.random.default_rng(seed)
+    return _rand(seed, 2, 5, 6, 18), r.integers(0, 18, (2, 5, 6)), r.random((2, 5, 6)) < 0.4, losses.UPSTREAM_ANGLE_WEIGHTS
+
+
 def test_weighted_ce_hand_computed():
     logits = np.log(np.array([[[0.5, 0.25, 0.25], [0.1, 0.8, 0.1]]], np.float32))  # (1, 2, 3)
     labels = np.array([[0, 1]])
@@ -29,10 +35,7 @@ def test_weighted_ce_hand_computed():
 def test_against_torch():
     torch = pytest.importorskip("torch")
     F = torch.nn.functional
-    logits = _rand(0, 2, 5, 6, 18)
-    labels = np.random.default_rng(1).integers(0, 18, (2, 5, 6))
-    grasp = np.random.default_rng(2).random((2, 5, 6)) < 0.4
-    w = losses.UPSTREAM_ANGLE_WEIGHTS
+    logits, labels, grasp, w = _angle_case(0)
     t_logits = torch.from_numpy(logits).permute(0, 3, 1, 2)
     # upstream: every pixel, background = bin 9
     up_labels = np.where(grasp, labels, 9)
@@ -69,10 +72,7 @@ def test_ce_gradient_equals_torch():
     import jax
 
     F = torch.nn.functional
-    logits = _rand(10, 2, 5, 6, 18)
-    labels = np.random.default_rng(11).integers(0, 18, (2, 5, 6))
-    grasp = np.random.default_rng(12).random((2, 5, 6)) < 0.4
-    w = losses.UPSTREAM_ANGLE_WEIGHTS
+    logits, labels, grasp, w = _angle_case(10)
     tl = torch.from_numpy(logits).permute(0, 3, 1, 2).requires_grad_(True)
     F.cross_entropy(tl, torch.from_numpy(np.where(grasp, labels, -100)), weight=torch.tensor(w),
                     ignore_index=-100).backward()
