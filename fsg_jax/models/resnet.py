@@ -29,6 +29,7 @@ from typing import Any, Mapping, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
+from fsg_jax.models.batchnorm import BatchNorm
 from fsg_jax.models.layers import conv_general_dilated
 
 _STEM_NAMES = {
@@ -46,9 +47,9 @@ def conv(features: int, kernel: int, *, stride: int = 1, dilation: int = 1, padd
                    param_dtype=jnp.float32, name=name, conv_general_dilated=conv_general_dilated)
 
 
-def batch_norm(train: bool | None, dtype: Any, name: str | None = None) -> nn.BatchNorm:
+def batch_norm(train: bool | None, dtype: Any, name: str | None = None) -> BatchNorm:
     """`nn.BatchNorm2d` defaults (eps 1e-5, momentum 0.1 in PyTorch's convention == 0.9 in Flax's)."""
-    return nn.BatchNorm(use_running_average=None if train is None else not train, momentum=0.9, epsilon=1e-5,
+    return BatchNorm(use_running_average=None if train is None else not train, momentum=0.9, epsilon=1e-5,
                         dtype=dtype, param_dtype=jnp.float32, name=name)
 
 

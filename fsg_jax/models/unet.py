@@ -17,6 +17,7 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
+from fsg_jax.models.batchnorm import BatchNorm
 from fsg_jax.models.layers import conv_general_dilated, max_pool_2x2, resize_bilinear
 
 # PyTorch BatchNorm2d defaults: momentum 0.1 (running = 0.9 running + 0.1 batch) and eps 1e-5.
@@ -24,9 +25,9 @@ BN_MOMENTUM = 0.9
 BN_EPSILON = 1e-5
 
 
-def batch_norm(train: bool, dtype: Any, name: str) -> nn.BatchNorm:
+def batch_norm(train: bool, dtype: Any, name: str) -> BatchNorm:
     """`nn.BatchNorm2d` with PyTorch's defaults; running averages unless `train`."""
-    return nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, dtype=dtype,
+    return BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, dtype=dtype,
                         name=name)
 
 
