@@ -159,22 +159,27 @@ def resize_nearest(x: jnp.ndarray, size: tuple[int, int]) -> jnp.ndarray:
     return x[:, rows][:, :, cols]
 
 
-def _reduce_window_max_2x2(x: jnp.ndarray) -> jnp.ndarray:
-    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
+def _max_of_strided_slices_2x2(x: jnp.ndarray) -> jnp.ndarray:
+    b, h, w, c = x.shape
+    x = x[:, : h // 2 * 2, : w // 2 * 2]
+    rows = jnp.maximum(x[:, 0::2], x[:, 1::2])
+    return jnp.maximum(rows[:, :, 0::2], rows[:, :, 1::2])
 
 
 @jax.custom_vjp
 def max_pool_2x2(x: jnp.ndarray) -> jnp.ndarray:
     """`nn.MaxPool2d(2)` on NHWC: 2x2 windows, stride 2, odd sizes floored (last row / column dropped).
 
-    The forward pass is XLA's reduce_window. The gradient is PyTorch's: each window's gradient goes to its
+    The forward pass is the maximum of the four strided slices, one XLA loop fusion: XLA:CPU's reduce_window
+    is slower on wide inputs (1 x 721 x 721 x 32, the Angle head's first pool: 6.3 vs 1.8 ms; 4 x 512 x 512
+    x 8: 1.9 vs 1.7 ms). The gradient is PyTorch's: each window's gradient goes to its
     first maximum in row-major order, the dropped row / column get zero. It is a one-hot of the argmax
     that the forward pass saves, because the reduce_window gradient (select_and_scatter) is slow on XLA:CPU:
     4-12x slower on (4, 65..512, 65..512, 8..32) inputs. (The index is saved rather than found again from
     ``x == max`` in the backward pass: XLA may recompute ``x`` there with other rounding, and then no
     element equals the saved maximum.)
     """
-    return _reduce_window_max_2x2(x)
+    return _max_of_strided_slices_2x2(x)
 
 
 def _window_values(x: jnp.ndarray) -> jnp.ndarray:

@@ -124,6 +124,23 @@ def test_max_pool_2x2_equals_torch_forward_and_gradient(shape):
     assert yb.dtype == jnp.bfloat16 and np.array_equal(np.asarray(yb, np.float32), np.asarray(y))
 
 
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_max_pool_2x2_forward_equals_reduce_window(dtype):
+    """The inference path (strided-slice maxima, no gradient) under jit equals XLA's 2x2 reduce_window,
+    with odd sizes, -inf entries and ties."""
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(1)
+    x = rng.integers(-3, 3, (2, 13, 11, 5)).astype(np.float32)
+    x[0, :2, :2, 0] = -np.inf  # an all -inf window
+    x = jnp.asarray(x, dtype)
+    want = jax.lax.reduce_window(x, jnp.array(-jnp.inf, dtype), jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
+    got = jax.jit(max_pool_2x2)(x)
+    assert got.dtype == want.dtype
+    np.testing.assert_array_equal(np.asarray(got, np.float32), np.asarray(want, np.float32))
+
+
 def test_max_pool_2x2_gradient_inside_a_jitted_unet_equals_reduce_window_autodiff(monkeypatch):
     """Regression: the first version found the argmax again in the backward pass from ``x == max``; inside
     a jitted UNet, XLA recomputed ``x`` there with other rounding and the gradients were 30 % off."""
