@@ -18,8 +18,9 @@ and `torch_import` are unchanged. Two differences from Flax's module:
     otherwise the row sums of the centred products, (x - mean)² and g * (x - mean);
   - the gradient is the closed form, dx = scale * rstd * (g - mean(g) - x-hat * mean(g * x-hat)).
 
-  Forward + gradient, with the ReLU after it, batch 4 (2 cores, ms): 64² x 4: 0.48 -> 0.30; 128² x 32:
-  13.3 -> 6.0; 256² x 16: 46 -> 18; 512² x 8: 77 -> 51; and closer to float64 than Flax's.
+  Forward + gradient, with the ReLU after it, batch 4, Flax's module -> this one (2 cores, ms): 64² x 4:
+  0.46 -> 0.29; 64² x 64: 5.8 -> 1.9; 128² x 32: 13.3 -> 4.6; 256² x 16: 37 -> 21; 512² x 8: 70 -> 45
+  (memory-bound there). The centred sums are closer to float64 than Flax's (tests/models/test_batchnorm.py).
 """
 
 from __future__ import annotations
