@@ -78,7 +78,7 @@ def _phase(name: str):
     return time.perf_counter()
 
 
-def generate(root: str, seed: int, workers: int) -> None:
+def generate(root: str, seed: int, workers: int, progress: bool = True) -> None:
     from fsg_jax.data import synthetic
 
     if os.path.isfile(os.path.join(root, "synthetic.json")):
@@ -86,7 +86,7 @@ def generate(root: str, seed: int, workers: int) -> None:
         return
     synthetic.generate(root, DEMO_SCENES, seed=seed, workers=workers, force=True, frames=DEMO_SYNTH["frames"],
                        objects=DEMO_SYNTH["objects"], num_classes=DEMO_SYNTH["classes"],
-                       points=DEMO_SYNTH["points"], resolution=DEMO_SYNTH["resolution"])
+                       points=DEMO_SYNTH["points"], resolution=DEMO_SYNTH["resolution"], progress=progress)
 
 
 def demo_folds(data: str, shots: int = 5) -> list[list[int]]:
@@ -276,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     progress = not args.no_progress
 
     t = _phase("1/4 data: synthetic GraspNet-format scenes -> offline dataset")
-    generate(root, args.seed, args.workers)
+    generate(root, args.seed, args.workers, progress)
     from fsg_jax.data.convert import ConvertParams, convert
     from fsg_jax.data.dataset import dataset_dir
 
