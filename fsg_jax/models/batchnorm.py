@@ -39,10 +39,9 @@ DIAG_MIN_ELEMENTS = 1 << 22
 
 
 def channel_sums(v: jnp.ndarray) -> jnp.ndarray:
-    """Per-channel (last axis) float32 sum of `v` over every other axis."""
+    """Per-channel (last axis) float32 sum of `v` (rank >= 2) over every other axis."""
     c = v.shape[-1]
-    rows = v.astype(jnp.float32).reshape(-1, v.shape[-2] * c if v.ndim >= 2 else c)
-    return rows.sum(0).reshape(-1, c).sum(0)
+    return v.astype(jnp.float32).reshape(-1, v.shape[-2] * c).sum(0).reshape(-1, c).sum(0)
 
 
 def _diagonal_sums(v: jnp.ndarray) -> bool:

@@ -159,11 +159,11 @@ def resize_nearest(x: jnp.ndarray, size: tuple[int, int]) -> jnp.ndarray:
     return x[:, rows][:, :, cols]
 
 
-def _max_of_strided_slices_2x2(x: jnp.ndarray) -> jnp.ndarray:
-    b, h, w, c = x.shape
-    x = x[:, : h // 2 * 2, : w // 2 * 2]
-    rows = jnp.maximum(x[:, 0::2], x[:, 1::2])
-    return jnp.maximum(rows[:, :, 0::2], rows[:, :, 1::2])
+def _window_corners(x: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
+    """The four (B, H//2, W//2, C) strided slices of NHWC `x` holding each 2x2 window's values in row-major
+    order (odd sizes floored)."""
+    h, w = x.shape[1] // 2 * 2, x.shape[2] // 2 * 2
+    return x[:, 0:h:2, 0:w:2], x[:, 0:h:2, 1:w:2], x[:, 1:h:2, 0:w:2], x[:, 1:h:2, 1:w:2]
 
 
 @jax.custom_vjp
@@ -179,19 +179,12 @@ def max_pool_2x2(x: jnp.ndarray) -> jnp.ndarray:
     ``x == max`` in the backward pass: XLA may recompute ``x`` there with other rounding, and then no
     element equals the saved maximum.)
     """
-    return _max_of_strided_slices_2x2(x)
-
-
-def _window_values(x: jnp.ndarray) -> jnp.ndarray:
-    """(B, H, W, C) -> (B, H//2, W//2, C, 4): each 2x2 window's values in row-major order (odd sizes floored)."""
-    b, h, w, c = x.shape
-    x = x[:, : h // 2 * 2, : w // 2 * 2].reshape(b, h // 2, 2, w // 2, 2, c)
-    return jnp.stack([x[:, :, 0, :, 0], x[:, :, 0, :, 1], x[:, :, 1, :, 0], x[:, :, 1, :, 1]], axis=-1)
+    v0, v1, v2, v3 = _window_corners(x)
+    return jnp.maximum(jnp.maximum(v0, v1), jnp.maximum(v2, v3))
 
 
 def _max_pool_fwd(x):
-    v = _window_values(x)
-    v0, v1, v2, v3 = v[..., 0], v[..., 1], v[..., 2], v[..., 3]
+    v0, v1, v2, v3 = _window_corners(x)
     m01, m23 = jnp.maximum(v0, v1), jnp.maximum(v2, v3)
     # first maximum in row-major order, as PyTorch: strict comparisons keep the earlier of equal values.
     # Elementwise selects, not jnp.argmax: XLA:CPU's (value, index) reduction is slower, fused with the

@@ -48,9 +48,8 @@ def conv(features: int, kernel: int, *, stride: int = 1, dilation: int = 1, padd
 
 
 def batch_norm(train: bool | None, dtype: Any, name: str | None = None) -> BatchNorm:
-    """`nn.BatchNorm2d` defaults (eps 1e-5, momentum 0.1 in PyTorch's convention == 0.9 in Flax's)."""
-    return BatchNorm(use_running_average=None if train is None else not train, momentum=0.9, epsilon=1e-5,
-                        dtype=dtype, param_dtype=jnp.float32, name=name)
+    """`nn.BatchNorm2d` (PyTorch's defaults are BatchNorm's); `train=None`: the mode is given at call time."""
+    return BatchNorm(use_running_average=None if train is None else not train, dtype=dtype, name=name)
 
 
 class Bottleneck(nn.Module):

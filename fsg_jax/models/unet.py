@@ -20,15 +20,10 @@ import jax.numpy as jnp
 from fsg_jax.models.batchnorm import BatchNorm
 from fsg_jax.models.layers import conv_general_dilated, max_pool_2x2, resize_bilinear
 
-# PyTorch BatchNorm2d defaults: momentum 0.1 (running = 0.9 running + 0.1 batch) and eps 1e-5.
-BN_MOMENTUM = 0.9
-BN_EPSILON = 1e-5
-
 
 def batch_norm(train: bool, dtype: Any, name: str) -> BatchNorm:
-    """`nn.BatchNorm2d` with PyTorch's defaults; running averages unless `train`."""
-    return BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, dtype=dtype,
-                        name=name)
+    """`nn.BatchNorm2d` (PyTorch's defaults are BatchNorm's); running averages unless `train`."""
+    return BatchNorm(use_running_average=not train, dtype=dtype, name=name)
 
 
 def pad_to(x: jnp.ndarray, height: int, width: int) -> jnp.ndarray:

@@ -102,10 +102,9 @@ def test_variables_and_eval_mode_equal_flax_batchnorm():
          "batch_stats": {"mean": r.standard_normal(6), "var": r.uniform(0.5, 2.0, 6)}}
     v = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), v)
     np.testing.assert_array_equal(np.asarray(ours.apply(v, x)), np.asarray(theirs.apply(v, x)))
-    for dtype in (jnp.bfloat16,):  # a bfloat16 module: bfloat16 out, close to the float32 result
-        y = BatchNorm(use_running_average=True, dtype=dtype).apply(v, x.astype(dtype))
-        assert y.dtype == dtype
-        assert tr.relative_l2(np.asarray(y, np.float32), np.asarray(theirs.apply(v, x))) < 1e-2
+    y = BatchNorm(use_running_average=True, dtype=jnp.bfloat16).apply(v, x.astype(jnp.bfloat16))
+    assert y.dtype == jnp.bfloat16  # a bfloat16 module: bfloat16 out, close to the float32 result
+    assert tr.relative_l2(np.asarray(y, np.float32), np.asarray(theirs.apply(v, x))) < 1e-2
 
 
 def test_bfloat16_train_mode_close_to_float32():
