@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fsg_jax.models import winograd
+
 
 @functools.lru_cache(maxsize=None)
 def bilinear_matrix(in_size: int, out_size: int, align_corners: bool) -> np.ndarray:
@@ -270,6 +272,24 @@ def _small_conv_bwd(strides, padding, dilation, res, g):
 _small_conv.defvjp(_small_conv_fwd, _small_conv_bwd)
 
 
+# Winograd F(4x4, 3x3) for 3x3 stride-1 float32 convolutions with at least this many input and output
+# channels and output sides (benchmarks/conv3x3.py, 2 cores, batch 1, direct -> Winograd, forward):
+# 91^2 256 -> 256 dilation 2: 60 -> 24 ms; 181^2 64 -> 64: 16 -> 8.4 ms; 361^2 64 -> 128: 114 -> 57 ms;
+# 45^2 256 -> 256: 15 -> 8.7 ms. Below them it does not pay: 23^2 256 -> 256 4.4 -> 5.5 ms; 16 channels
+# 0.76x; 32 channels 1.1-1.3x forward but 0.87-1.0x with the gradient. Forward + gradient (the gradient
+# stays direct): 1.05-1.23x from 64 channels.
+WINOGRAD_MIN_CHANNELS = 64
+WINOGRAD_MIN_SIDE = 32
+
+
+def _use_winograd(lhs, rhs, strides, pads, dilation, precision) -> bool:
+    out = [lhs.shape[1 + a] + sum(pads[a]) - dilation[a] * 2 for a in (0, 1)]
+    return (rhs.shape[:2] == (3, 3) and strides == (1, 1) and dilation[0] == dilation[1]
+            and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32 and precision is None
+            and min(rhs.shape[2:]) >= WINOGRAD_MIN_CHANNELS and min(out) >= WINOGRAD_MIN_SIDE
+            and min(min(p) for p in pads) >= 0)
+
+
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
                          dimension_numbers=None, feature_group_count=1, batch_group_count=1, precision=None,
                          preferred_element_type=None):
@@ -278,7 +298,9 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     matmul of the taps' slices when the input is smaller than the (dilated) kernel. XLA:CPU is slow on the
     latter (e.g. ASGNet's 3x3 convs on the 2x2 pyramid bin: 256 -> 256 channels, 0.73 ms forward and 2.4 ms
     with the gradient as a convolution, 0.07 and 0.8 ms as a matmul; at 3x3 and larger inputs the two are
-    within 20 % of each other, so those stay convolutions)."""
+    within 20 % of each other, so those stay convolutions). float32 3x3 stride-1 convolutions with at least
+    WINOGRAD_MIN_CHANNELS input and output channels and WINOGRAD_MIN_SIDE output pixels a side run by
+    Winograd's F(4x4, 3x3) (`winograd.conv3x3`, a quarter of the multiply-adds; gradient unchanged)."""
     rank_ok = lhs.ndim == 4 and rhs.ndim == 4 and not isinstance(padding, str)
     nhwc = rank_ok and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape,
                                                                          ("NHWC", "HWIO", "NHWC"))
@@ -291,6 +313,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
             return _small_conv(lhs, rhs, strides, pads, dilation)
         if any(lhs.shape[1 + a] < dilation[a] * (rhs.shape[a] - 1) + 1 for a in (0, 1)):
             return _conv_im2col(lhs, rhs, strides, pads, dilation)
+        if _use_winograd(lhs, rhs, strides, pads, dilation, precision):
+            return winograd.conv3x3(lhs, rhs, pads, dilation[0])
     return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
                                         rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
                                         feature_group_count=feature_group_count, batch_group_count=batch_group_count,

@@ -78,6 +78,26 @@ def test_angle_width_parity_odd_size(name, n):
     _parity(name, tm, [depth, back], [x3], 4, filters=filters, num_classes=n)
 
 
+def test_angle_parity_through_winograd_convolutions(monkeypatch):
+    # Filters 64-128-256-512-1024 at 73 px: the 64+ channel 3x3 convs on the 73 and 36 px levels (output
+    # side >= WINOGRAD_MIN_SIDE) run by Winograd F(4x4, 3x3); the whole head still equals PyTorch's.
+    from fsg_jax.models import layers, winograd
+
+    used = []
+    real = winograd.conv3x3
+    monkeypatch.setattr(winograd, "conv3x3", lambda x, w, *a: used.append(x.shape[1]) or real(x, w, *a))
+    assert layers.WINOGRAD_MIN_CHANNELS <= 64 and layers.WINOGRAD_MIN_SIDE <= 36
+    filters = (64, 128, 256, 512, 1024)
+    r = _rng(5)
+    depth = r.normal(size=(1, 73, 73, 1)).astype(np.float32)
+    back = r.normal(size=(1, 73, 73, 2)).astype(np.float32)
+    tm = tr.TorchDepthLogitsHead((3,) + filters + (18,))
+    _parity("angle", tm, [depth, back], [tr.nchw(np.concatenate([depth, back], -1))], 6, filters=filters)
+    # in the jitted apply (conversion may also trace the module at its own size): inc.1, up4 x 2 at 73 px;
+    # down1 x 2, up3 x 2 at 36 px
+    assert (used.count(73), used.count(36)) == (3, 4)
+
+
 @pytest.fixture(scope="module")
 def episode():
     """A tiny FSG-Net (PrototypeFSS + shrunk heads) in both frameworks, with the same random weights."""

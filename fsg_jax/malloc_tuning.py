@@ -1,0 +1,63 @@
+"""Keep freed memory in the process: glibc's malloc settings that make XLA:CPU's large buffers cheap.
+
+XLA:CPU allocates every program's temporaries and outputs afresh on each call. With glibc's defaults, a
+block above the (dynamic, at most 32 MB) mmap threshold, or any large block requested from a thread whose
+arena is not the main one, is a fresh `mmap`; its pages are zeroed by the kernel and faulted in one by
+one on first write, and `munmap`-ed again when freed. On the 2-core VM of the benchmarks that costs about
+as much as the writes themselves: a 91 x 91 x 256 Winograd convolution (three 10-20 MB temporaries) runs
+in 41 ms with the defaults and in 19 ms with the settings below, which keep every block in the main
+arena's heap and never give it back, so later calls reuse pages that are already mapped.
+
+`apply()` sets, with `mallopt`:
+
+* ``M_ARENA_MAX = 1``: every thread allocates from the main (brk) arena, whose heap can grow beyond the
+  64 MB of a thread arena (threads created before the call keep their arenas; `import fsg_jax` calls it
+  before JAX starts its thread pools);
+* ``M_MMAP_THRESHOLD = 2**31 - 1``: blocks up to 2 GiB come from the heap, not from mmap;
+* ``M_TRIM_THRESHOLD = 2**31 - 1``: freed memory at the top of the heap is not returned to the kernel.
+
+The cost: the process's resident memory stays at its peak instead of shrinking after a large call.
+Set ``FSG_JAX_MALLOC_TUNING=0`` before importing fsg_jax to keep glibc's defaults. Other C libraries
+(musl, macOS) are left alone.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import sys
+
+M_TRIM_THRESHOLD = -1
+M_MMAP_THRESHOLD = -3
+M_ARENA_MAX = -8
+_INT_MAX = 2**31 - 1  # mallopt takes an int
+
+SETTINGS = ((M_ARENA_MAX, 1), (M_MMAP_THRESHOLD, _INT_MAX), (M_TRIM_THRESHOLD, _INT_MAX))
+ENV_VAR = "FSG_JAX_MALLOC_TUNING"
+
+applied: bool = False  # whether `apply()` changed the settings in this process
+
+
+def enabled_by_env() -> bool:
+    """False when FSG_JAX_MALLOC_TUNING is '0', 'false', 'no' or 'off'."""
+    return os.environ.get(ENV_VAR, "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def apply() -> bool:
+    """Set the glibc malloc options above (once per process); True when they are in effect."""
+    global applied
+    if applied:
+        return True
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+        gnu_get_libc_version = libc.gnu_get_libc_version  # glibc only
+    except (OSError, AttributeError):
+        return False
+    del gnu_get_libc_version
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    applied = all(mallopt(param, value) == 1 for param, value in SETTINGS)
+    return applied
