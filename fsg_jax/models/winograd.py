@@ -18,7 +18,8 @@ relative L2 of the direct convolution (unit-scale data), and within 4e-6 of a fl
 direct float32 convolution is within 1e-6 (`tests/models/test_winograd.py`).
 
 `conv3x3` is the function; its gradient is the direct convolution's (`jax.lax.conv_general_dilated`'s
-VJP), which XLA:CPU runs faster than the transposed transforms would.
+VJP), which XLA:CPU runs faster than the transposed transforms would. Under differentiation its forward
+is Winograd's from GRAD_MIN_CHANNELS input and output channels, else the direct convolution.
 """
 
 from __future__ import annotations
@@ -123,8 +124,14 @@ def conv3x3(x, w, padding, dilation: int = 1):
     return winograd_conv3x3(x, w, padding, dilation)
 
 
+# The forward of a differentiated `conv3x3` is Winograd's only from this many input and output channels;
+# below, the direct one (with its gradient, Winograd's forward is no faster there; see layers.py).
+GRAD_MIN_CHANNELS = 64
+
+
 def _conv3x3_fwd(x, w, padding, dilation):
-    return winograd_conv3x3(x, w, padding, dilation), (x, w)
+    conv = winograd_conv3x3 if min(w.shape[2:]) >= GRAD_MIN_CHANNELS else direct_conv3x3
+    return conv(x, w, padding, dilation), (x, w)
 
 
 def _conv3x3_bwd(padding, dilation, residuals, g):

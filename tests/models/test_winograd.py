@@ -69,9 +69,17 @@ def test_gradient_is_the_direct_convolutions():
     gd = jax.jit(jax.grad(loss(winograd.direct_conv3x3), argnums=(0, 1)))(x, k)
     for a, b in zip(gw, gd):
         np.testing.assert_array_equal(a, b)
-    # the primal of the differentiated function is the Winograd one (the forward of a train step)
-    val, _ = jax.value_and_grad(loss(winograd.conv3x3))(x, k)
-    np.testing.assert_allclose(val, loss(winograd.winograd_conv3x3)(x, k), rtol=1e-6)
+    # under differentiation the forward is the direct one below GRAD_MIN_CHANNELS (8 -> 16 here) ...
+    val, _ = jax.jit(jax.value_and_grad(loss(winograd.conv3x3)))(x, k)
+    np.testing.assert_array_equal(val, jax.jit(loss(winograd.direct_conv3x3))(x, k))
+    # ... and Winograd's from there on
+    c = winograd.GRAD_MIN_CHANNELS
+    x2 = jnp.asarray(r.normal(size=(1, 9, 9, c)).astype(np.float32))
+    k2 = jnp.asarray(r.normal(size=(3, 3, c, c)).astype(np.float32))
+    ct2 = jnp.asarray(r.normal(size=(1, 9, 9, c)).astype(np.float32))
+    loss2 = lambda f: lambda a, b: jnp.sum(f(a, b, pad, 2) * ct2)  # noqa: E731
+    val2, _ = jax.jit(jax.value_and_grad(loss2(winograd.conv3x3)))(x2, k2)
+    np.testing.assert_array_equal(val2, jax.jit(loss2(winograd.winograd_conv3x3))(x2, k2))
 
 
 def test_bad_arguments_are_named():
@@ -109,3 +117,12 @@ def test_conv_dispatch_uses_winograd_only_where_it_pays(monkeypatch):
     _conv(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16))            # bfloat16 keeps the direct convolution
     _conv(x, w[:2, :2])                                              # not 3 x 3
     assert calls == []
+    # fewer channels on a large output
+    c2, big = layers.WINOGRAD_MIN_CHANNELS_LARGE, layers.WINOGRAD_LARGE_SIDE
+    xl = jnp.asarray(r.normal(size=(1, big, big, c2)).astype(np.float32))
+    wl = jnp.asarray(r.normal(size=(3, 3, c2, c2)).astype(np.float32) / np.sqrt(9 * c2))
+    assert rel_l2(_conv(xl, wl), correlate_f64(xl, wl, ((1, 1), (1, 1)), 1)) < 4e-6
+    assert calls == [(((1, 1), (1, 1)), 1)]
+    _conv(xl[:, 1:, 1:], wl)                                        # one pixel short
+    _conv(xl[..., : c2 // 2], wl[:, :, : c2 // 2])                   # too few channels even there
+    assert len(calls) == 1
