@@ -37,7 +37,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from fsg_jax import models  # noqa: E402
+from fsg_jax import malloc_tuning, models  # noqa: E402
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch  # noqa: E402
 from fsg_jax.xla_options import RUN_FAST  # noqa: E402
 from fsg_jax.models import torch_import  # noqa: E402
@@ -57,9 +57,10 @@ def timed_interleaved(fns: dict, min_rounds=3, min_seconds=2.0) -> tuple[dict, d
     while rounds < 50 and (rounds < min_rounds or time.perf_counter() - start < min_seconds):
         for k, fn in fns.items():
             t, c = time.perf_counter(), time.process_time()
-            fn()
+            out = fn()
             wall[k].append(time.perf_counter() - t)
-            cpu[k].append(time.process_time() - c)
+            # a call that runs in another process returns its own (wall, cpu) seconds
+            cpu[k].append(out[1] if getattr(fn, "remote", False) else time.process_time() - c)
         rounds += 1
     return ({k: float(np.min(v)) for k, v in wall.items()}, {k: float(np.median(v)) for k, v in wall.items()},
             {k: float(np.min(v)) for k, v in cpu.items()})
@@ -110,7 +111,7 @@ def setup_jax(args, dtype: str, x: dict) -> tuple[dict, dict]:
     code = encode(variables, x["supports"], x["masks"], x["seeds"])
     query_c = query.lower(variables, x["rgb"], x["depth"], code).compile()
     compile_s = time.perf_counter() - t0
-    meta = {"framework": "jax", "dtype": dtype, "compile_s": compile_s, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    meta = {"framework": "jax", "malloc_tuning": malloc_tuning.applied, "dtype": dtype, "compile_s": compile_s, "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "compiler_options": dict(opts),
             "episode_mem_mb": jax_memory_mb(full_c), "cached_query_mem_mb": jax_memory_mb(query_c)}
     return meta, {"full": lambda: jax.block_until_ready(full_c(variables, *ep_args)),
@@ -161,6 +162,57 @@ def setup_torch(args, dtype: str, x: dict, threads: int) -> tuple[dict, dict] | 
     return meta, {"full": call(m, rgb, depth, *support_args), "query": call(m.predict_with_support, rgb, depth, proto)}
 
 
+def _torch_worker(conn, args, dtype, x, threads):
+    """Child process: build the PyTorch side, then run 'full' / 'query' calls on request (wall, cpu s)."""
+    side = setup_torch(args, dtype, x, threads)
+    conn.send(None if side is None else side[0])
+    while side is not None:
+        what = conn.recv()
+        if what is None:
+            break
+        t, c = time.perf_counter(), time.process_time()
+        side[1][what]()
+        conn.send((time.perf_counter() - t, time.process_time() - c))
+    conn.close()
+
+
+def setup_torch_process(args, dtype: str, x: dict, threads: int):
+    """The PyTorch side in a fresh process on glibc's default malloc (FSG_JAX_MALLOC_TUNING=0), as
+    upstream runs; each call is one request over a pipe (the reply carries the child's CPU seconds)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    old = os.environ.get(malloc_tuning.ENV_VAR)
+    os.environ[malloc_tuning.ENV_VAR] = "0"  # read when the child imports fsg_jax
+    try:
+        proc = ctx.Process(target=_torch_worker, args=(child, args, dtype, x, threads), daemon=True)
+        proc.start()
+    finally:
+        if old is None:
+            del os.environ[malloc_tuning.ENV_VAR]
+        else:
+            os.environ[malloc_tuning.ENV_VAR] = old
+    meta = parent.recv()
+    if meta is None:
+        proc.join()
+        return None
+    meta = {**meta, "framework": meta["framework"] + " (own process, default malloc)", "malloc_tuning": False}
+
+    def call(what):
+        def run():
+            parent.send(what)
+            return parent.recv()
+        run.remote = True
+        return run
+
+    def close():
+        parent.send(None)
+        proc.join(timeout=30)
+
+    return meta, {"full": call("full"), "query": call("query")}, close
+
+
 def measure(sides: list, args, batch: int) -> list[dict]:
     """Time every side's full episode and cached query round-robin; one result row per side."""
     fns = {(i, k): fn for i, (_, calls) in enumerate(sides) for k, fn in calls.items()}
@@ -193,6 +245,9 @@ def main(argv=None) -> int:
                         "on a loaded machine one thread can be much faster); the speed-up uses the fastest")
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--no-torch", action="store_true")
+    p.add_argument("--torch-sides", default="shared,process",
+                   help="comma-separated: 'shared' = PyTorch in this process (with fsg_jax's malloc settings), "
+                        "'process' = PyTorch in its own process on glibc's default malloc, as upstream runs")
     p.add_argument("--min-runs", type=int, default=3)
     p.add_argument("--min-seconds", type=float, default=1.0)
     p.add_argument("--out", default="benchmarks/results/inference.json")
@@ -205,6 +260,8 @@ def main(argv=None) -> int:
     rows = []
     threads = sorted({int(t) for t in (args.threads or f"1,{os.cpu_count() or 1}").split(",")})
     device = f"{jax.devices()[0].platform} x{len(jax.devices())}, {os.cpu_count()} cpus"
+    if malloc_tuning.applied:  # the process's malloc, which the PyTorch side shares (fsg_jax.malloc_tuning)
+        device += ", fsg_jax malloc tuning on (both frameworks)"
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
 
     def add(row):  # print and save each row as soon as it is measured (long --paper runs)
@@ -213,14 +270,23 @@ def main(argv=None) -> int:
         with open(args.out, "w") as f:
             json.dump({"config": vars(args), "device": device, "partial": True, "rows": rows}, f, indent=2)
 
+    torch_sides = [] if args.no_torch else args.torch_sides.split(",")
     for dtype in args.dtypes.split(","):
-        sides = [setup_jax(args, dtype, x)]
-        for n in ([] if args.no_torch else threads):
-            side = setup_torch(args, dtype, x, n)
-            if side is not None:
-                sides.append(side)
+        sides, closers = [setup_jax(args, dtype, x)], []
+        for n in threads:
+            if "shared" in torch_sides:
+                side = setup_torch(args, dtype, x, n)
+                if side is not None:
+                    sides.append(({**side[0], "malloc_tuning": malloc_tuning.applied}, side[1]))
+            if "process" in torch_sides:
+                side = setup_torch_process(args, dtype, x, n)
+                if side is not None:
+                    sides.append(side[:2])
+                    closers.append(side[2])
         for row in measure(sides, args, args.batch):
             add(row)
+        for close in closers:
+            close()
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     print(f"FSG-Net inference, query {args.size}x{args.size}, internal {args.internal_size}, K={args.shots}, "
           f"batch {args.batch}, fss={args.fss}, {device}, load average {load}")
@@ -234,12 +300,16 @@ def main(argv=None) -> int:
               f"{fmt(r['episode_mem_mb'], '8.1f')} {fmt(r['cached_query_mem_mb'], '8.1f')} {r['compile_s']:9.1f}")
     for dtype in args.dtypes.split(","):
         j = [r for r in rows if r["framework"] == "jax" and r["dtype"] == dtype]
-        t = [r for r in rows if r["framework"].startswith("torch") and r["dtype"] == dtype]
-        if j and t:
+        for own in (False, True):
+            t = [r for r in rows if r["framework"].startswith("torch") and r["dtype"] == dtype
+                 and ("own process" in r["framework"]) == own]
+            if not (j and t):
+                continue
+            print(f"vs PyTorch {'in its own process, default malloc' if own else 'in this process'}:")
             for stat in ("", "_median"):
                 ep, q = f"episode_per_s{stat}", f"cached_query_per_s{stat}"
                 best_ep, best_q = max(t, key=lambda r: r[ep]), max(t, key=lambda r: r[q])
-                print(f"jax/torch speed-up ({dtype}, {'best' if not stat else 'median'} runs, vs the fastest torch "
+                print(f"  jax/torch speed-up ({dtype}, {'best' if not stat else 'median'} runs, vs the fastest torch "
                       f"thread count): episode {j[0][ep] / best_ep[ep]:.2f}x ({best_ep['framework']}), "
                       f"cached query {j[0][q] / best_q[q]:.2f}x ({best_q['framework']})")
     with open(args.out, "w") as f:

@@ -15,6 +15,9 @@ Adam(lr, weight_decay) step. For quality the frozen forward is the backbone and 
 `fsg_jax.testing.torch_fewshot.ASGNetRef` at the config's trunk size, written like upstream with Python loops
 over episodes and shots), as in ours. The fss stage has no PyTorch step here and is reported for JAX only.
 
+Both frameworks run in this process, so both use fsg_jax's malloc settings (`fsg_jax.malloc_tuning`;
+`FSG_JAX_MALLOC_TUNING=0` measures both on glibc's defaults).
+
 Memory: device `memory_stats()['peak_bytes_in_use']` where the backend has it (GPU); on a CPU the
 process's peak RSS (`ru_maxrss`), which includes everything loaded so far (so it only grows over a run).
 """
@@ -31,6 +34,8 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from fsg_jax import malloc_tuning  # noqa: E402  (importing fsg_jax applies it, before JAX starts)
 
 GRASP_STAGES = ("backbone", "angle", "width", "quality")
 
@@ -242,7 +247,7 @@ def main(argv=None) -> int:
         per_round = max(1, args.steps // rounds)
         rates = timed_interleaved({k: s[1] for k, s in sides.items()}, per_round, rounds)
         row = {"stage": stage, "size": cfg.data.image_size, "batch": args.batch, "device": str(jax.devices()[0]),
-               "rounds": rounds, "steps_per_round": per_round, "torch": None}
+               "malloc_tuning": malloc_tuning.applied, "rounds": rounds, "steps_per_round": per_round, "torch": None}
         for k, (meta, _, loss) in sides.items():
             row[k] = {**meta, **rates[k], "loss": loss()}
         rows.append(row)
