@@ -8,7 +8,10 @@ A direct 3x3 convolution spends 9 multiply-adds per output and input channel. F(
 so the channel contraction becomes 36 matmuls (one per tile position) for 16 outputs: 2.25 multiply-adds
 per output, a quarter of the direct ones. The transforms are sums of strided slices, done as two
 separable passes each for the input and the output (one pass per axis keeps each fusion to 6-way
-stacks; a single 36-way pass is 3-10x slower on XLA:CPU).
+stacks; a single 36-way pass was 3-12x slower on XLA:CPU), with optimization barriers between them so that
+XLA does not fuse them back into one. The speed assumes `fsg_jax.malloc_tuning` (on by default): with
+glibc's malloc defaults the transforms' fresh temporaries are page-faulted on every call, which doubles
+the time (91^2 x 256: 19 -> 41 ms).
 
 Dilation d is handled by the polyphase identity: a 3x3 convolution with dilation d is d^2 undilated ones,
 one per (row, column) phase of the padded input; the phases become extra tiles of the same matmuls.
@@ -64,7 +67,7 @@ def _combine(parts, coefficients):
 
 def transform_kernel(w: jnp.ndarray) -> jnp.ndarray:
     """HWIO (3, 3, Cin, Cout) kernel -> (36, Cin, Cout): G w G^T per channel pair, tile position major.
-    One (36, 9) x (9, Cin * Cout) matmul with kron(G, G) (compiles in ~10 ms; 36 sliced sums take ~0.6 s)."""
+    One (36, 9) x (9, Cin * Cout) matmul with kron(G, G) (compiles in ~10 ms; as 36 sliced sums, ~0.6 s)."""
     g = jnp.asarray(np.kron(G, G), w.dtype)
     return (g @ w.reshape(9, -1)).reshape(ALPHA * ALPHA, *w.shape[2:])
 
