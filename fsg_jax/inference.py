@@ -18,7 +18,11 @@ Conventions
 
 The Predictor compiles one program per (batch size, image size) and never recompiles across calls: a
 partial batch is padded (repeating its last row) and carries a row-validity mask; larger inputs are cut
-into batches. `trace_counts` counts traces per program (tests assert it stays 1).
+into batches. `trace_counts` counts traces per program (tests assert it stays 1). First calls compile: at
+721 x 721 on 2 cores, ~40 s for the episode, support-encoding and cached-query programs together (17 s
+before the Winograd convolutions of `models/winograd.py`). JAX's persistent compilation cache keeps them
+across processes on the CPU too (`jax.config.update("jax_compilation_cache_dir", DIR)`; a Winograd
+convolution's 0.5 s compile becomes a 0.06 s load).
 """
 
 from __future__ import annotations
