@@ -7,7 +7,7 @@
 Each case is a (BN-scale + ReLU) -> conv -> (scale + ReLU) block as in the models, so the transforms fuse
 with their neighbours as they do there. Times are the minimum of `--runs` calls, the two variants
 alternating. Also reports compile seconds and the relative L2 difference between the two outputs.
-This is where `layers.WINOGRAD_MIN_CHANNELS` / `WINOGRAD_MIN_SIDE` come from.
+This is where `winograd.applies`'s thresholds come from.
 """
 
 from __future__ import annotations
@@ -42,12 +42,9 @@ def parse_shape(s: str):
 
 def block(conv, grad: bool):
     def f(x, w, s1, s2):
-        return jnp.sum(jax.nn.relu(conv(jax.nn.relu(x * s1 + s1), w) * s2 + s2))
+        return jax.nn.relu(conv(jax.nn.relu(x * s1 + s1), w) * s2 + s2)
 
-    if grad:
-        return jax.jit(jax.grad(f, argnums=(0, 1)), compiler_options=RUN_FAST)
-    return jax.jit(lambda x, w, s1, s2: jax.nn.relu(conv(jax.nn.relu(x * s1 + s1), w) * s2 + s2),
-                   compiler_options=RUN_FAST)
+    return jax.jit(jax.grad(lambda *a: jnp.sum(f(*a)), argnums=(0, 1)) if grad else f, compiler_options=RUN_FAST)
 
 
 def main(argv=None) -> int:

@@ -29,6 +29,7 @@ def _applied_in_fresh_process(env_value: str) -> str:
 def test_import_applies_the_settings_unless_turned_off():
     assert _applied_in_fresh_process("1") == "True"
     assert _applied_in_fresh_process("0") == "False"
-    # applying again in a process where it is on is a no-op that reports it on
+    # in this process (imported with the switch on unless the caller turned it off) applying again is a no-op
+    assert malloc_tuning.applied is malloc_tuning.enabled_by_env()
     if malloc_tuning.applied:
         assert malloc_tuning.apply() is True

@@ -272,30 +272,6 @@ def _small_conv_bwd(strides, padding, dilation, res, g):
 _small_conv.defvjp(_small_conv_fwd, _small_conv_bwd)
 
 
-# Winograd F(4x4, 3x3) for 3x3 stride-1 float32 convolutions (benchmarks/conv3x3.py, 2 cores, batch 1,
-# forward, direct -> Winograd): from 64 input and output channels and 32 px output sides, e.g.
-# 91^2 256 -> 256 dilation 2: 60 -> 24 ms; 181^2 64 -> 64: 16 -> 8.4 ms; 361^2 64 -> 128: 114 -> 57 ms;
-# 45^2 256 -> 256: 15 -> 8.7 ms (23^2: 4.4 -> 5.5 ms, so not below 32 px); from 32 channels at 128 px
-# sides: 721^2 32 -> 32: 71 -> 57 ms; 360^2 64 -> 32: 38 -> 24 ms (90^2 32 -> 32: 1.4 -> 1.7 ms).
-# 16 channels: 0.76x. Under differentiation the gradient stays the direct convolution's, and the forward
-# is Winograd only from WINOGRAD_MIN_CHANNELS (`winograd.GRAD_MIN_CHANNELS`): forward + gradient is then
-# 1.05-1.23x, but 0.87-1.0x with 32 channels.
-WINOGRAD_MIN_CHANNELS = 64
-WINOGRAD_MIN_SIDE = 32
-WINOGRAD_MIN_CHANNELS_LARGE = 32  # ... from this many channels when the output side is at least
-WINOGRAD_LARGE_SIDE = 128
-
-
-def _use_winograd(lhs, rhs, strides, pads, dilation, precision) -> bool:
-    side = min(lhs.shape[1 + a] + sum(pads[a]) - dilation[a] * 2 for a in (0, 1))
-    channels = min(rhs.shape[2:])
-    return (rhs.shape[:2] == (3, 3) and strides == (1, 1) and dilation[0] == dilation[1]
-            and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32 and precision is None
-            and min(min(p) for p in pads) >= 0
-            and ((channels >= WINOGRAD_MIN_CHANNELS and side >= WINOGRAD_MIN_SIDE)
-                 or (channels >= WINOGRAD_MIN_CHANNELS_LARGE and side >= WINOGRAD_LARGE_SIDE)))
-
-
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
                          dimension_numbers=None, feature_group_count=1, batch_group_count=1, precision=None,
                          preferred_element_type=None):
@@ -305,7 +281,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     latter (e.g. ASGNet's 3x3 convs on the 2x2 pyramid bin: 256 -> 256 channels, 0.73 ms forward and 2.4 ms
     with the gradient as a convolution, 0.07 and 0.8 ms as a matmul; at 3x3 and larger inputs the two are
     within 20 % of each other, so those stay convolutions). float32 3x3 stride-1 convolutions with enough
-    channels and output pixels (`_use_winograd`) run by Winograd's F(4x4, 3x3) (`winograd.conv3x3`, a
+    channels and output pixels (`winograd.applies`) run by Winograd's F(4x4, 3x3) (`winograd.conv3x3`, a
     quarter of the multiply-adds; the gradient is unchanged)."""
     rank_ok = lhs.ndim == 4 and rhs.ndim == 4 and not isinstance(padding, str)
     nhwc = rank_ok and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape,
@@ -319,7 +295,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
             return _small_conv(lhs, rhs, strides, pads, dilation)
         if any(lhs.shape[1 + a] < dilation[a] * (rhs.shape[a] - 1) + 1 for a in (0, 1)):
             return _conv_im2col(lhs, rhs, strides, pads, dilation)
-        if _use_winograd(lhs, rhs, strides, pads, dilation, precision):
+        if precision is None and winograd.applies(lhs, rhs, strides, pads, dilation):
             return winograd.conv3x3(lhs, rhs, pads, dilation[0])
     return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
                                         rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,

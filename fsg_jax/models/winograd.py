@@ -22,7 +22,8 @@ direct float32 convolution is within 1e-6 (`tests/models/test_winograd.py`).
 
 `conv3x3` is the function; its gradient is the direct convolution's (`jax.lax.conv_general_dilated`'s
 VJP), which XLA:CPU runs faster than the transposed transforms would. Under differentiation its forward
-is Winograd's from GRAD_MIN_CHANNELS input and output channels, else the direct convolution.
+is Winograd's from MIN_CHANNELS input and output channels, else the direct convolution. `applies` is the
+rule `layers.conv_general_dilated` uses to send a convolution here.
 """
 
 from __future__ import annotations
@@ -52,6 +53,34 @@ A_T = np.array([[1, 1, 1, 1, 1, 0],
                 [0, 1, 1, 4, 4, 0],
                 [0, 1, -1, 8, -8, 1]], np.float64)
 ALPHA = TILE + 2  # input tile side
+
+# Where Winograd pays (benchmarks/conv3x3.py, 2 cores, batch 1, forward, direct -> Winograd): from 64 input
+# and output channels and 32 px output sides, e.g. 91^2 256 -> 256 dilation 2: 60 -> 24 ms; 181^2 64 -> 64:
+# 16 -> 8.4 ms; 361^2 64 -> 128: 114 -> 57 ms; 45^2 256 -> 256: 15 -> 8.7 ms (23^2: 4.4 -> 5.5 ms, so not
+# below 32 px); from 32 channels at 128 px sides: 721^2 32 -> 32: 71 -> 57 ms; 360^2 64 -> 32: 38 -> 24 ms
+# (90^2 32 -> 32: 1.4 -> 1.7 ms); 16 channels: 0.76x. Forward + gradient (the gradient stays direct) is
+# 1.05-1.23x from 64 channels but 0.87-1.0x with 32, so a differentiated convolution's forward is Winograd's
+# only from MIN_CHANNELS.
+MIN_CHANNELS = 64
+MIN_SIDE = 32
+MIN_CHANNELS_LARGE = 32  # ... from this many channels when the output side is at least LARGE_SIDE
+LARGE_SIDE = 128
+
+
+def _ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+def applies(x, w, strides, padding, dilation) -> bool:
+    """Whether an NHWC x HWIO convolution (strides, ((lo, hi), (lo, hi)) padding, dilation pairs) is one
+    `conv3x3` handles and is faster by: float32, 3x3, stride 1, equal dilations, enough channels and pixels."""
+    if not (w.shape[:2] == (3, 3) and tuple(strides) == (1, 1) and dilation[0] == dilation[1]
+            and x.dtype == jnp.float32 and w.dtype == jnp.float32 and min(min(p) for p in padding) >= 0):
+        return False
+    side = min(x.shape[1 + a] + sum(padding[a]) - 2 * dilation[a] for a in (0, 1))
+    channels = min(w.shape[2:])
+    return ((channels >= MIN_CHANNELS and side >= MIN_SIDE)
+            or (channels >= MIN_CHANNELS_LARGE and side >= LARGE_SIDE))
 
 
 def _combine(parts, coefficients):
@@ -86,7 +115,7 @@ def winograd_conv3x3(x: jnp.ndarray, w: jnp.ndarray, padding, dilation: int = 1)
     ho, wo = h + pt + pb - 2 * d, wd + pl + pr - 2 * d
     if ho < 1 or wo < 1:
         raise ValueError(f"input {x.shape[1:3]} with padding {padding} is smaller than the dilated kernel")
-    nth, ntw = -(-(-(-ho // d)) // m), -(-(-(-wo // d)) // m)  # tiles per phase: ceil(ceil(out / d) / m)
+    nth, ntw = (_ceil_div(_ceil_div(o, d), m) for o in (ho, wo))  # tiles per phase
     lh, lw = nth * m + 2, ntw * m + 2  # rows / columns of one phase covering all its tiles
     xp = jnp.pad(x, ((0, 0), (pt, d * lh - h - pt), (pl, d * lw - wd - pl), (0, 0)))
     if d > 1:  # phases into the batch: (n * d * d, lh, lw, Cin), phase (ry, rx) = xp[ry::d, rx::d]
@@ -127,13 +156,9 @@ def conv3x3(x, w, padding, dilation: int = 1):
     return winograd_conv3x3(x, w, padding, dilation)
 
 
-# The forward of a differentiated `conv3x3` is Winograd's only from this many input and output channels;
-# below, the direct one (with its gradient, Winograd's forward is no faster there; see layers.py).
-GRAD_MIN_CHANNELS = 64
-
-
 def _conv3x3_fwd(x, w, padding, dilation):
-    conv = winograd_conv3x3 if min(w.shape[2:]) >= GRAD_MIN_CHANNELS else direct_conv3x3
+    # differentiated: Winograd's forward only where it pays with the gradient (MIN_CHANNELS, see above)
+    conv = winograd_conv3x3 if min(w.shape[2:]) >= MIN_CHANNELS else direct_conv3x3
     return conv(x, w, padding, dilation), (x, w)
 
 

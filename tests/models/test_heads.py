@@ -80,13 +80,13 @@ def test_angle_width_parity_odd_size(name, n):
 
 def test_angle_parity_through_winograd_convolutions(monkeypatch):
     # Filters 64-128-256-512-1024 at 73 px: the 64+ channel 3x3 convs on the 73 and 36 px levels (output
-    # side >= WINOGRAD_MIN_SIDE) run by Winograd F(4x4, 3x3); the whole head still equals PyTorch's.
-    from fsg_jax.models import layers, winograd
+    # side >= winograd.MIN_SIDE) run by Winograd F(4x4, 3x3); the whole head still equals PyTorch's.
+    from fsg_jax.models import winograd
 
     used = []
     real = winograd.conv3x3
     monkeypatch.setattr(winograd, "conv3x3", lambda x, w, *a: used.append(x.shape[1]) or real(x, w, *a))
-    assert layers.WINOGRAD_MIN_CHANNELS <= 64 and layers.WINOGRAD_MIN_SIDE <= 36
+    assert winograd.MIN_CHANNELS <= 64 and winograd.MIN_SIDE <= 36
     filters = (64, 128, 256, 512, 1024)
     r = _rng(5)
     depth = r.normal(size=(1, 73, 73, 1)).astype(np.float32)

@@ -69,17 +69,21 @@ def test_gradient_is_the_direct_convolutions():
     gd = jax.jit(jax.grad(loss(winograd.direct_conv3x3), argnums=(0, 1)))(x, k)
     for a, b in zip(gw, gd):
         np.testing.assert_array_equal(a, b)
-    # under differentiation the forward is the direct one below GRAD_MIN_CHANNELS (8 -> 16 here) ...
+    # under differentiation the forward is the direct one below MIN_CHANNELS (8 -> 16 here) ...
     val, _ = jax.jit(jax.value_and_grad(loss(winograd.conv3x3)))(x, k)
-    np.testing.assert_array_equal(val, jax.jit(loss(winograd.direct_conv3x3))(x, k))
+    direct_val, winograd_val = (jax.jit(loss(f))(x, k) for f in (winograd.direct_conv3x3, winograd.winograd_conv3x3))
+    assert direct_val != winograd_val  # the two forwards round differently, so the check below can tell them apart
+    assert val == direct_val
     # ... and Winograd's from there on
-    c = winograd.GRAD_MIN_CHANNELS
+    c = winograd.MIN_CHANNELS
     x2 = jnp.asarray(r.normal(size=(1, 9, 9, c)).astype(np.float32))
     k2 = jnp.asarray(r.normal(size=(3, 3, c, c)).astype(np.float32))
     ct2 = jnp.asarray(r.normal(size=(1, 9, 9, c)).astype(np.float32))
     loss2 = lambda f: lambda a, b: jnp.sum(f(a, b, pad, 2) * ct2)  # noqa: E731
     val2, _ = jax.jit(jax.value_and_grad(loss2(winograd.conv3x3)))(x2, k2)
-    np.testing.assert_array_equal(val2, jax.jit(loss2(winograd.winograd_conv3x3))(x2, k2))
+    direct_val2, winograd_val2 = (jax.jit(loss2(f))(x2, k2) for f in (winograd.direct_conv3x3, winograd.winograd_conv3x3))
+    assert direct_val2 != winograd_val2
+    assert val2 == winograd_val2
 
 
 def test_bad_arguments_are_named():
@@ -101,8 +105,8 @@ def test_conv_dispatch_uses_winograd_only_where_it_pays(monkeypatch):
     calls = []
     real = winograd.conv3x3
     monkeypatch.setattr(winograd, "conv3x3", lambda *a: calls.append(a[2:]) or real(*a))
-    c = layers.WINOGRAD_MIN_CHANNELS
-    side = layers.WINOGRAD_MIN_SIDE
+    c = winograd.MIN_CHANNELS
+    side = winograd.MIN_SIDE
     r = np.random.default_rng(2)
     x = jnp.asarray(r.normal(size=(1, side, side, c)).astype(np.float32))
     w = jnp.asarray(r.normal(size=(3, 3, c, c)).astype(np.float32) / np.sqrt(9 * c))
@@ -118,7 +122,7 @@ def test_conv_dispatch_uses_winograd_only_where_it_pays(monkeypatch):
     _conv(x, w[:2, :2])                                              # not 3 x 3
     assert calls == []
     # fewer channels on a large output
-    c2, big = layers.WINOGRAD_MIN_CHANNELS_LARGE, layers.WINOGRAD_LARGE_SIDE
+    c2, big = winograd.MIN_CHANNELS_LARGE, winograd.LARGE_SIDE
     xl = jnp.asarray(r.normal(size=(1, big, big, c2)).astype(np.float32))
     wl = jnp.asarray(r.normal(size=(3, 3, c2, c2)).astype(np.float32) / np.sqrt(9 * c2))
     assert rel_l2(_conv(xl, wl), correlate_f64(xl, wl, ((1, 1), (1, 1)), 1)) < 4e-6
