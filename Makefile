@@ -12,6 +12,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m fsg_jax.native  # compiles the native 3x3 convolutions (or says why not; XLA's are used then)
 	touch $(STAMP)
 
 venv: $(STAMP)

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fsg_jax.models import winograd
+from fsg_jax.models import native_conv, winograd
 
 
 @functools.lru_cache(maxsize=None)
@@ -282,7 +282,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     with the gradient as a convolution, 0.07 and 0.8 ms as a matmul; at 3x3 and larger inputs the two are
     within 20 % of each other, so those stay convolutions). float32 3x3 stride-1 convolutions with enough
     channels and output pixels (`winograd.applies`) run by Winograd's F(4x4, 3x3) (`winograd.conv3x3`, a
-    quarter of the multiply-adds; the gradient is unchanged)."""
+    quarter of the multiply-adds); the other float32 3x3 "same" ones by the native CPU kernels where those
+    pay (`native_conv.applies`: forward up to 64 output channels, the gradients). Those two come first."""
     rank_ok = lhs.ndim == 4 and rhs.ndim == 4 and not isinstance(padding, str)
     nhwc = rank_ok and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape,
                                                                          ("NHWC", "HWIO", "NHWC"))
@@ -291,12 +292,14 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
         pads = tuple(tuple(int(v) for v in p) for p in padding)
         strides = tuple(int(s) for s in window_strides)
         dilation = tuple(int(d) for d in (rhs_dilation or (1, 1)))
+        if precision is None and winograd.applies(lhs, rhs, strides, pads, dilation):
+            return winograd.conv3x3(lhs, rhs, pads, dilation[0])
+        if precision is None and native_conv.applies(lhs, rhs, strides, pads, dilation):
+            return native_conv.conv3x3(lhs, rhs)
         if rhs.shape[2] <= MAX_FMA_CHANNELS and rhs.shape[0] * rhs.shape[1] <= MAX_FMA_TAPS:
             return _small_conv(lhs, rhs, strides, pads, dilation)
         if any(lhs.shape[1 + a] < dilation[a] * (rhs.shape[a] - 1) + 1 for a in (0, 1)):
             return _conv_im2col(lhs, rhs, strides, pads, dilation)
-        if precision is None and winograd.applies(lhs, rhs, strides, pads, dilation):
-            return winograd.conv3x3(lhs, rhs, pads, dilation[0])
     return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
                                         rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
                                         feature_group_count=feature_group_count, batch_group_count=batch_group_count,

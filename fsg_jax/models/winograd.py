@@ -20,9 +20,10 @@ Accuracy: with the interpolation points 0, +-1, +-2 and infinity the float32 res
 relative L2 of the direct convolution (unit-scale data), and within 4e-6 of a float64 reference where the
 direct float32 convolution is within 1e-6 (`tests/models/test_winograd.py`).
 
-`conv3x3` is the function; its gradient is the direct convolution's (`jax.lax.conv_general_dilated`'s
-VJP), which XLA:CPU runs faster than the transposed transforms would. Under differentiation its forward
-is Winograd's from MIN_CHANNELS input and output channels, else the direct convolution. `applies` is the
+`conv3x3` is the function; its gradient is the direct convolution's (`native_conv.grads`: the native
+kernels where they apply, else `jax.lax.conv_general_dilated`'s VJP), which runs faster than the transposed
+transforms would. Under differentiation its forward is Winograd's from MIN_CHANNELS input and output
+channels, else the direct convolution (native where `native_conv.applies`). `applies` is the
 rule `layers.conv_general_dilated` uses to send a convolution here.
 """
 
@@ -33,6 +34,8 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from fsg_jax.models import native_conv
 
 TILE = 4  # output tile side m of F(m x m, 3 x 3)
 # Lavin & Gray's F(4, 3) matrices (points 0, 1, -1, 2, -2, infinity).
@@ -157,15 +160,26 @@ def conv3x3(x, w, padding, dilation: int = 1):
 
 
 def _conv3x3_fwd(x, w, padding, dilation):
-    # differentiated: Winograd's forward only where it pays with the gradient (MIN_CHANNELS, see above)
-    conv = winograd_conv3x3 if min(w.shape[2:]) >= MIN_CHANNELS else direct_conv3x3
-    return conv(x, w, padding, dilation), (x, w)
+    # differentiated: Winograd's forward only where it pays with the gradient (MIN_CHANNELS, see above),
+    # else the direct one (native where it applies)
+    if min(w.shape[2:]) >= MIN_CHANNELS:
+        return winograd_conv3x3(x, w, padding, dilation), (x, w)
+    if native_conv.applies(x, w, (1, 1), padding, (dilation, dilation)) and native_conv.forward_pays(w):
+        return native_conv.conv3x3(x, w), (x, w)
+    return direct_conv3x3(x, w, padding, dilation), (x, w)
 
 
 def _conv3x3_bwd(padding, dilation, residuals, g):
+    # dx is the 3x3 convolution of g with the flipped, channel-swapped kernel and padding 2d - lo / 2d - hi:
+    # Winograd's where the forward one is (from MIN_CHANNELS both ways), else the direct one. dw: direct.
     x, w = residuals
-    _, vjp = jax.vjp(lambda a, b: direct_conv3x3(a, b, padding, dilation), x, w)
-    return vjp(g)
+    t_padding = tuple((2 * dilation - lo, 2 * dilation - hi) for lo, hi in padding)
+    wt = native_conv.transposed_kernel(w)
+    if min(w.shape[2:]) >= MIN_CHANNELS and applies(g, wt, (1, 1), t_padding, (dilation, dilation)):
+        dx = winograd_conv3x3(g, wt, t_padding, dilation)
+    else:
+        dx = native_conv.input_grad(x, w, g, padding, dilation)
+    return dx, native_conv.kernel_grad(x, w, g, padding, dilation)
 
 
 conv3x3.defvjp(_conv3x3_fwd, _conv3x3_bwd)

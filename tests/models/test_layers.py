@@ -259,9 +259,10 @@ def test_conv_dispatch_rewrites_only_few_channel_and_smaller_than_kernel_inputs(
     from fsg_jax.models import layers
 
     def primitives(cin, k=3, size=8):
+        # asymmetric padding: not the "same" convolutions of the native kernels (test_native_conv.py)
         x, w = jnp.zeros((1, size, size, cin)), jnp.zeros((k, k, cin, 4))
         dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
-        jaxpr = jax.make_jaxpr(lambda a, b: layers.conv_general_dilated(a, b, (1, 1), ((1, 1), (1, 1)),
+        jaxpr = jax.make_jaxpr(lambda a, b: layers.conv_general_dilated(a, b, (1, 1), ((1, 1), (1, 0)),
                                                                        dimension_numbers=dn))(x, w)
         return {e.primitive.name for e in jaxpr.eqns}
 

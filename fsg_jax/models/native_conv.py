@@ -1,0 +1,127 @@
+"""3x3 "same" convolutions on the native CPU kernels (`fsg_jax.native`), and their gradients.
+
+`conv3x3(x, w)` is `jax.lax.conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)))` in NHWC x HWIO, float32.
+On the CPU its forward pass and both gradients are the FFI custom calls of `fsg_jax/native/conv3x3.cc`:
+the input gradient is the forward kernel run on the output gradient with the kernel flipped and its
+channels swapped, the kernel gradient its own kernel. On other platforms (`jax.lax.platform_dependent`)
+every part is XLA's convolution, so a jitted function that uses it still runs on a GPU.
+
+The kernels hold a block of output pixels x up to 32 output channels in AVX2 registers, so the channel
+count they produce is 4 or a multiple of 8 (`kernel_channels`). Where they pay (2 cores, batch 4, ms,
+native vs XLA vs PyTorch's oneDNN; `benchmarks/native_conv.py`):
+
+- forward (and input gradient) up to MAX_FORWARD_CHANNELS = 64 channels produced: 512^2 8 -> 8 10.7 vs
+  26.7 (7.7); 128^2 64 -> 32 12.7 vs 27.8 (12.5); 64^2 64 -> 64 6.7 vs 13.5 (6.2). At 128 and more XLA's
+  (or Winograd's) is faster: 90^2 128 -> 128 77 vs 59 (49).
+- kernel gradient at every width measured: 512^2 8 -> 8 8.7 vs 53 (12.3); 180^2 64 -> 64 79 vs 922 (169);
+  90^2 256 -> 64 70 vs 310 (118); 1 x 91^2 256 -> 256 147 vs 166 (123).
+
+`applies` is the rule `layers.conv_general_dilated` uses to send a convolution here (after Winograd's);
+`input_grad` / `kernel_grad` give the two gradients of any stride-1 3x3 convolution, native where they
+apply, else XLA's (Winograd's `conv3x3` uses them too).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from fsg_jax import native
+
+SAME = ((1, 1), (1, 1))
+MAX_FORWARD_CHANNELS = 64  # forward passes producing more channels stay XLA's / Winograd's (faster there)
+
+
+def kernel_channels(c: int) -> bool:
+    """Output channel counts the kernels handle: 4 or a multiple of 8 (AVX2 vectors of 8 floats)."""
+    return c == 4 or (c > 0 and c % 8 == 0)
+
+
+def _lax_conv(x, w, padding=SAME, dilation: int = 1):
+    return jax.lax.conv_general_dilated(x, w, (1, 1), padding, rhs_dilation=(dilation, dilation),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def _native_fwd(x, w):
+    if not native.available():  # called directly (not through `applies`) where the kernels cannot load
+        return _lax_conv(x, w)
+    out = jax.ShapeDtypeStruct(x.shape[:3] + (w.shape[3],), jnp.float32)
+    return jax.ffi.ffi_call("fsg_conv3x3_fwd", out, vmap_method="sequential")(x, w)
+
+
+def _native_dw(x, g):
+    out = jax.ShapeDtypeStruct((3, 3, x.shape[3], g.shape[3]), jnp.float32)
+    return jax.ffi.ffi_call("fsg_conv3x3_dw", out, vmap_method="sequential")(x, g)
+
+
+def transposed_kernel(w):
+    """The kernel whose "same" convolution of an output gradient is the input gradient: flipped, channels swapped."""
+    return jnp.flip(w, (0, 1)).transpose(0, 1, 3, 2)
+
+
+def _on_cpu(native_fn, xla_fn, *args):
+    return jax.lax.platform_dependent(*args, cpu=native_fn, default=xla_fn)
+
+
+def _kernel_shape_ok(x, w) -> bool:
+    return (x.ndim == 4 and w.ndim == 4 and w.shape[:2] == (3, 3) and x.dtype == jnp.float32
+            and w.dtype == jnp.float32 and x.shape[3] == w.shape[2])
+
+
+def _same(x, w, padding, dilation: int) -> bool:
+    return (tuple(tuple(p) for p in padding) == SAME and int(dilation) == 1 and _kernel_shape_ok(x, w)
+            and native.available())
+
+
+def forward_pays(w) -> bool:
+    """Whether the native forward kernel computes (and is faster at) a forward pass with kernel `w`: 4 or a
+    multiple of 8 output channels, at most MAX_FORWARD_CHANNELS."""
+    return kernel_channels(w.shape[3]) and w.shape[3] <= MAX_FORWARD_CHANNELS
+
+
+def applies(x, w, strides, padding, dilation) -> bool:
+    """Whether `conv3x3` computes this NHWC x HWIO convolution: float32, 3x3, stride 1, undilated, padding 1
+    on every side, and the native kernels available. Its forward pass is then native where `forward_pays`,
+    its gradients where `input_grad` / `kernel_grad` say, the rest XLA's."""
+    return tuple(strides) == (1, 1) and tuple(dilation) == (1, 1) and _same(x, w, padding, 1)
+
+
+def input_grad(x, w, g, padding=SAME, dilation: int = 1):
+    """dx of the stride-1 3x3 convolution `_lax_conv(x, w, padding, dilation)` for the output gradient `g`:
+    the native forward kernel on `g` with `transposed_kernel(w)` where the convolution is "same", undilated
+    and its input channels are ones the kernel produces (up to MAX_FORWARD_CHANNELS), else XLA's VJP."""
+    cin = x.shape[3]
+    if _same(x, w, padding, dilation) and kernel_channels(cin) and cin <= MAX_FORWARD_CHANNELS:
+        return _on_cpu(lambda x_, w_, g_: _native_fwd(g_, transposed_kernel(w_)),
+                       lambda x_, w_, g_: jax.vjp(lambda a: _lax_conv(a, w_), x_)[1](g_)[0], x, w, g)
+    return jax.vjp(lambda a: _lax_conv(a, w, padding, dilation), x)[1](g)[0]
+
+
+def kernel_grad(x, w, g, padding=SAME, dilation: int = 1):
+    """dw of the same convolution: the native kernel-gradient kernel where the convolution is "same",
+    undilated and has 4 or a multiple of 8 output channels, else XLA's VJP."""
+    if _same(x, w, padding, dilation) and kernel_channels(w.shape[3]):
+        return _on_cpu(lambda x_, w_, g_: _native_dw(x_, g_),
+                       lambda x_, w_, g_: jax.vjp(lambda b: _lax_conv(x_, b), w_)[1](g_)[0], x, w, g)
+    return jax.vjp(lambda b: _lax_conv(x, b, padding, dilation), w)[1](g)[0]
+
+
+@jax.custom_vjp
+def conv3x3(x, w):
+    """"Same" 3x3 convolution of NHWC float32 `x` with HWIO `w`: the native forward kernel where
+    `forward_pays(w)` (on the CPU), else XLA's; the gradients by `input_grad` and `kernel_grad`."""
+    if forward_pays(w):
+        return _on_cpu(_native_fwd, _lax_conv, x, w)
+    return _lax_conv(x, w)
+
+
+def _conv3x3_fwd(x, w):
+    return conv3x3(x, w), (x, w)
+
+
+def _conv3x3_bwd(residuals, g):
+    x, w = residuals
+    return input_grad(x, w, g), kernel_grad(x, w, g)
+
+
+conv3x3.defvjp(_conv3x3_fwd, _conv3x3_bwd)
