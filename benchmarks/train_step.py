@@ -15,8 +15,10 @@ Adam(lr, weight_decay) step. For quality the frozen forward is the backbone and 
 `fsg_jax.testing.torch_fewshot.ASGNetRef` at the config's trunk size, written like upstream with Python loops
 over episodes and shots), as in ours. The fss stage has no PyTorch step here and is reported for JAX only.
 
-Both frameworks run in this process, so both use fsg_jax's malloc settings (`fsg_jax.malloc_tuning`;
-`FSG_JAX_MALLOC_TUNING=0` measures both on glibc's defaults).
+PyTorch is timed twice by default (`--torch-sides shared,process`): in this process, on fsg_jax's malloc
+settings (`fsg_jax.malloc_tuning`), and in its own spawned process on glibc's defaults, as upstream's
+train.py runs (`run(n)` is then one request over a pipe). `FSG_JAX_MALLOC_TUNING=0` puts this process on
+glibc's defaults too.
 
 Memory: device `memory_stats()['peak_bytes_in_use']` where the backend has it (GPU); on a CPU the
 process's peak RSS (`ru_maxrss`), which includes everything loaded so far (so it only grows over a run).
@@ -196,6 +198,58 @@ def setup_torch(stage: str, config, seed: int = 0):
     return meta, run, lambda: box["loss"]
 
 
+def _torch_worker(conn, stage: str, config, threads):
+    """Child process: build the PyTorch step, then run n steps per request (replies with the last loss)."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    side = setup_torch(stage, config)
+    conn.send(None if side is None else side[0])
+    while side is not None:
+        n = conn.recv()
+        if n is None:
+            break
+        side[1](n)
+        conn.send(side[2]())
+    conn.close()
+
+
+def setup_torch_process(stage: str, config, threads):
+    """The PyTorch step in a fresh process on glibc's default malloc (FSG_JAX_MALLOC_TUNING=0), as upstream
+    runs: `run(n)` is one request over a pipe. Returns (meta, run, loss, close) or None without torch."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    old = os.environ.get(malloc_tuning.ENV_VAR)
+    os.environ[malloc_tuning.ENV_VAR] = "0"  # read when the child imports fsg_jax
+    try:
+        proc = ctx.Process(target=_torch_worker, args=(child, stage, config, threads), daemon=True)
+        proc.start()
+    finally:
+        if old is None:
+            del os.environ[malloc_tuning.ENV_VAR]
+        else:
+            os.environ[malloc_tuning.ENV_VAR] = old
+    meta = parent.recv()
+    if meta is None:
+        proc.join()
+        return None
+    box = {"loss": float("nan")}
+
+    def run(n):
+        parent.send(n)
+        box["loss"] = parent.recv()
+
+    def close():
+        parent.send(None)
+        proc.join(timeout=30)
+
+    meta = {**meta, "malloc_tuning": False, "own_process": True}
+    return meta, run, lambda: box["loss"], close
+
+
 def timed_interleaved(runs: dict, steps: int, rounds: int) -> dict:
     """Steps/s of each side: `rounds` rounds, each running `steps` steps of every side in turn (so that a
     shared machine's slow phases hit every side alike); best and median round. Each side's round starts
@@ -224,8 +278,14 @@ def main(argv=None) -> int:
     p.add_argument("--torch-threads", type=int, default=None,
                    help="torch.set_num_threads (default: torch's own; on a busy machine OpenMP spinning makes "
                         "the default erratic, 1 is steadier)")
+    p.add_argument("--torch-sides", default="shared,process",
+                   help="comma-separated: 'shared' = PyTorch in this process (on fsg_jax's malloc settings), "
+                        "'process' = PyTorch in its own process on glibc's default malloc, as upstream runs")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
+    torch_sides = [t for t in args.torch_sides.split(",") if t]
+    if set(torch_sides) - {"shared", "process"}:
+        p.error(f"--torch-sides: unknown side(s) {sorted(set(torch_sides) - {'shared', 'process'})}")
     import jax
 
     if args.torch_threads and not args.no_torch:
@@ -238,29 +298,46 @@ def main(argv=None) -> int:
     rows = []
     for stage in args.stages.split(","):
         cfg = stage_config(stage, args.paper, args.batch)
-        sides = {"jax": setup_jax(stage, cfg)}
+        sides, closers = {"jax": setup_jax(stage, cfg)}, []
         if not args.no_torch and stage in GRASP_STAGES:
-            side = setup_torch(stage, cfg)
-            if side is not None:
-                sides["torch"] = side
+            if "shared" in torch_sides:
+                side = setup_torch(stage, cfg)
+                if side is not None:
+                    sides["torch"] = side
+            if "process" in torch_sides:
+                side = setup_torch_process(stage, cfg, args.torch_threads)
+                if side is not None:
+                    sides["torch_process"] = side[:3]
+                    closers.append(side[3])
         rounds = max(1, args.rounds)
         per_round = max(1, args.steps // rounds)
         rates = timed_interleaved({k: s[1] for k, s in sides.items()}, per_round, rounds)
+        for close in closers:
+            close()
         row = {"stage": stage, "size": cfg.data.image_size, "batch": args.batch, "device": str(jax.devices()[0]),
-               "malloc_tuning": malloc_tuning.applied, "rounds": rounds, "steps_per_round": per_round, "torch": None}
+               "malloc_tuning": malloc_tuning.applied, "rounds": rounds, "steps_per_round": per_round, "torch": None,
+               "torch_process": None}
         for k, (meta, _, loss) in sides.items():
             row[k] = {**meta, **rates[k], "loss": loss()}
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
-    print(f"{'stage':<9} {'size':>5} {'batch':>5} {'jax steps/s':>12} {'torch steps/s':>14} {'speed-up':>9} "
-          f"{'(median)':>9} {'jax 1st step s':>15} {'peak MB':>8}")
+
+    def ratio(r, side, key):
+        return f"{r['jax'][key] / r[side][key]:.2f}x" if r[side] else "-"
+
+    def rate(r, side):
+        return f"{r[side]['steps_per_s']:.2f}" if r[side] else "-"
+
+    print("PyTorch 'same process' runs on fsg_jax's malloc settings; 'own process' on glibc's defaults, as upstream."
+          " Speed-ups: best round (median round).")
+    print(f"{'stage':<9} {'size':>5} {'batch':>5} {'jax steps/s':>12} {'torch same proc':>16} {'speed-up':>15} "
+          f"{'torch own proc':>15} {'speed-up':>15} {'jax 1st step s':>15} {'peak MB':>8}")
     for r in rows:
-        t = r["torch"]
-        ratio = f"{r['jax']['steps_per_s'] / t['steps_per_s']:.2f}x" if t else "-"
-        ratio_med = f"{r['jax']['steps_per_s_median'] / t['steps_per_s_median']:.2f}x" if t else "-"
         print(f"{r['stage']:<9} {r['size']:>5} {r['batch']:>5} {r['jax']['steps_per_s']:>12.2f} "
-              f"{(t['steps_per_s'] if t else float('nan')):>14.2f} {ratio:>9} {ratio_med:>9} "
-              f"{r['jax']['first_step_s']:>15.1f} {r['jax']['peak_mb']:>8.0f}")
+              f"{rate(r, 'torch'):>16} {ratio(r, 'torch', 'steps_per_s'):>7} ({ratio(r, 'torch', 'steps_per_s_median')})"
+              f"{'':>1} {rate(r, 'torch_process'):>15} {ratio(r, 'torch_process', 'steps_per_s'):>7} "
+              f"({ratio(r, 'torch_process', 'steps_per_s_median')}) {r['jax']['first_step_s']:>15.1f} "
+              f"{r['jax']['peak_mb']:>8.0f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -29,7 +29,10 @@ import jax.numpy as jnp
 from fsg_jax import native
 
 SAME = ((1, 1), (1, 1))
-MAX_FORWARD_CHANNELS = 64  # forward passes producing more channels stay XLA's / Winograd's (faster there)
+# forward passes producing more channels, or from more inputs, stay XLA's / Winograd's (as fast or faster:
+# 90^2 128 -> 128 59 (XLA) vs 77 ms, 90^2 256 -> 64 66 vs 77 ms; 64^2 128 -> 64 is still 17 vs 29 ms native)
+MAX_FORWARD_CHANNELS = 64
+MAX_FORWARD_INPUTS = 128
 
 
 def kernel_channels(c: int) -> bool:
@@ -75,8 +78,8 @@ def _same(x, w, padding, dilation: int) -> bool:
 
 def forward_pays(w) -> bool:
     """Whether the native forward kernel computes (and is faster at) a forward pass with kernel `w`: 4 or a
-    multiple of 8 output channels, at most MAX_FORWARD_CHANNELS."""
-    return kernel_channels(w.shape[3]) and w.shape[3] <= MAX_FORWARD_CHANNELS
+    multiple of 8 output channels, at most MAX_FORWARD_CHANNELS, from at most MAX_FORWARD_INPUTS."""
+    return kernel_channels(w.shape[3]) and w.shape[3] <= MAX_FORWARD_CHANNELS and w.shape[2] <= MAX_FORWARD_INPUTS
 
 
 def applies(x, w, strides, padding, dilation) -> bool:
@@ -89,9 +92,8 @@ def applies(x, w, strides, padding, dilation) -> bool:
 def input_grad(x, w, g, padding=SAME, dilation: int = 1):
     """dx of the stride-1 3x3 convolution `_lax_conv(x, w, padding, dilation)` for the output gradient `g`:
     the native forward kernel on `g` with `transposed_kernel(w)` where the convolution is "same", undilated
-    and its input channels are ones the kernel produces (up to MAX_FORWARD_CHANNELS), else XLA's VJP."""
-    cin = x.shape[3]
-    if _same(x, w, padding, dilation) and kernel_channels(cin) and cin <= MAX_FORWARD_CHANNELS:
+    and that forward pass pays (`forward_pays`: Cin and Cout swapped), else XLA's VJP."""
+    if _same(x, w, padding, dilation) and forward_pays(transposed_kernel(w)):
         return _on_cpu(lambda x_, w_, g_: _native_fwd(g_, transposed_kernel(w_)),
                        lambda x_, w_, g_: jax.vjp(lambda a: _lax_conv(a, w_), x_)[1](g_)[0], x, w, g)
     return jax.vjp(lambda a: _lax_conv(a, w, padding, dilation), x)[1](g)[0]

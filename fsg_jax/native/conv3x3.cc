@@ -49,10 +49,12 @@ template <> struct Vec<4> {
 };
 
 constexpr int64_t kDwChunks = 32;
+constexpr int64_t kMinTaskMacs = 1 << 21;
 
 // Runs body(chunk) for chunk in [0, n) on the caller and the intra-op pool; returns when all are done.
 template <typename F>
 static void parallel_for(ffi::ThreadPool& pool, int64_t n, F body) {
+  if (n == 1) return body(0);
   int64_t workers = std::min<int64_t>(std::max<int64_t>(pool.num_threads(), 1), n);
   struct State { std::atomic<int64_t> next{0}; std::atomic<int64_t> done{0}; std::mutex m; std::condition_variable cv; };
   auto st = std::make_shared<State>();
@@ -150,8 +152,10 @@ static void fwd_row(const float* x, const float* k, float* out, int64_t H, int64
 
 static void fwd_impl(ffi::ThreadPool& pool, const float* x, const float* k, float* out,
                      int64_t N, int64_t H, int64_t W, int64_t C, int64_t CO) {
-  // tasks of whole rows, about 16K output pixels each: few enough tasks, small enough to balance the threads
+  // tasks of whole rows, about 16K output pixels and at least kMinTaskMacs multiply-adds each: few enough
+  // tasks to not pay for scheduling on small layers, small enough to balance the threads on large ones
   int64_t rows = N * H, rows_per = std::max<int64_t>(1, std::min<int64_t>(H, 16384 / std::max<int64_t>(W, 1)));
+  rows_per = std::max(rows_per, kMinTaskMacs / std::max<int64_t>(1, W * 9 * C * CO) + 1);
   if (rows == 0) return;
   parallel_for(pool, (rows + rows_per - 1) / rows_per, [=](int64_t ch) {
     for (int64_t r = ch * rows_per; r < std::min(rows, (ch + 1) * rows_per); ++r) {
@@ -235,7 +239,14 @@ static void dw_impl(ffi::ThreadPool& pool, const float* x, const float* g, float
                     int64_t N, int64_t H, int64_t W, int64_t C, int64_t CO) {
   int64_t rows = N * H, size = 9 * C * CO;
   if (rows == 0) { std::fill(dk, dk + size, 0.f); return; }
-  int64_t chunks = std::min<int64_t>(rows, kDwChunks);  // a function of the shape only: deterministic sums
+  // the number of partial sums is a function of the shape only (deterministic sums): up to kDwChunks, each
+  // of at least kMinTaskMacs multiply-adds; one chunk sums straight into dk
+  int64_t chunks = std::max<int64_t>(1, std::min<int64_t>({rows, kDwChunks, rows * W * size / kMinTaskMacs}));
+  if (chunks == 1) {
+    std::fill(dk, dk + size, 0.f);
+    dw_rows(x, g, dk, H, W, C, CO, 0, rows);
+    return;
+  }
   std::vector<float> partial(chunks * size, 0.f);
   parallel_for(pool, chunks, [&, size](int64_t ch) {
     int64_t r0 = rows * ch / chunks, r1 = rows * (ch + 1) / chunks;
