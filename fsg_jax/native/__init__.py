@@ -1,15 +1,19 @@
-"""Native CPU kernels: direct 3x3 convolutions for few channels, as XLA FFI custom calls.
+"""Native CPU kernels: direct 3x3 "same" convolutions and their gradients, as XLA FFI custom calls.
 
 Why: XLA:CPU's convolutions (Eigen) are 2-3x slower than PyTorch's oneDNN ones when a layer has 4-32
-channels (FSG-Net's UNets), and its kernel gradient is up to 8x slower. `conv3x3.cc` is a plain direct
-convolution with its accumulators in AVX2 registers. Batch 4, 2 cores, ms (forward / input gradient /
-kernel gradient; `benchmarks/native_conv.py`):
+channels (FSG-Net's UNets), and its kernel gradient is 2-12x slower at every width. `conv3x3.cc` is a plain
+direct convolution with its accumulators in AVX2 registers. Batch 4, 2 cores, ms, forward / input gradient /
+kernel gradient (`PYTHONPATH=. python benchmarks/native_conv.py`, one run, 2-core AMD EPYC Zen 3):
 
-    shape (N, H, W, Cin -> Cout)    XLA                  native               PyTorch 2.13 (oneDNN)
-    4 x 512^2,  8 ->  8             26.5 / 26.4 / 51.8    9.0 /  9.1 /  8.3    7.8 /  7.8 / 12.2
-    4 x 256^2, 32 -> 16             28.4 / 30.0 / 39.8   12.6 / 16.5 / 14.6   12.6 / 13.2 / 36.0
-    4 x 721^2, 16 -> 16             88.2 / 88.6 / 146    49.7 / 49.7 / 55.2   49.6 / 49.6 / 109
-    4 x 361^2, 32 -> 32             79.0 / 79.1 / 580    64.8 / 65.0 / 68.1   49.5 / 49.3 / 247
+    shape (N, H, W, Cin -> Cout)    XLA                  native               PyTorch 2.13 (oneDNN, 2 threads)
+    4 x 512^2,  8 ->  8             29.6 / 30.7 / 58.0   10.8 / 11.0 /  9.1   27.6 / 11.2 / 12.3
+    4 x 256^2, 16 -> 16             16.5 / 15.6 / 34.7    6.9 /  6.9 /  9.5   10.8 /  9.1 / 14.1
+    4 x 721^2, 16 -> 16             113  / 107  / 230    53.5 / 54.2 / 57.9   78.8 / 67.7 / 84.8
+    4 x 361^2, 32 -> 32             80.5 / 88.9 / 597    54.5 / 52.3 / 67.3   60.7 / 60.1 / 79.4
+    4 x 180^2, 64 -> 64             62.5 / 70.2 / 961    55.3 / 55.9 / 82.4   57.4 / 60.0 / 73.4
+
+(PyTorch's 512^2 8 -> 8 forward took 7.8 ms in another run; its times vary more between runs than ours.)
+`fsg_jax.models.native_conv` decides which convolutions run here.
 
 The library is compiled on first use (g++ or $CXX, -O3 -mavx2 -mfma, ~5 s) into a cache directory
 ($FSG_JAX_CACHE, else $XDG_CACHE_HOME/fsg_jax, else ~/.cache/fsg_jax), keyed by a hash of the source, the

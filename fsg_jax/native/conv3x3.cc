@@ -152,11 +152,14 @@ static void fwd_row(const float* x, const float* k, float* out, int64_t H, int64
 
 static void fwd_impl(ffi::ThreadPool& pool, const float* x, const float* k, float* out,
                      int64_t N, int64_t H, int64_t W, int64_t C, int64_t CO) {
-  // tasks of whole rows, about 16K output pixels and at least kMinTaskMacs multiply-adds each: few enough
-  // tasks to not pay for scheduling on small layers, small enough to balance the threads on large ones
-  int64_t rows = N * H, rows_per = std::max<int64_t>(1, std::min<int64_t>(H, 16384 / std::max<int64_t>(W, 1)));
-  rows_per = std::max(rows_per, kMinTaskMacs / std::max<int64_t>(1, W * 9 * C * CO) + 1);
+  // tasks of whole rows: about 8 per thread (dynamic balance when another thunk shares the threads), but
+  // of at least kMinTaskMacs multiply-adds each (small layers do not pay for scheduling). Each output is
+  // computed by one task, so the chunking does not change the results.
+  int64_t rows = N * H;
   if (rows == 0) return;
+  int64_t threads = std::max<int64_t>(pool.num_threads(), 1);
+  int64_t rows_per = std::max<int64_t>((rows + 8 * threads - 1) / (8 * threads),
+                                       kMinTaskMacs / std::max<int64_t>(1, W * 9 * C * CO) + 1);
   parallel_for(pool, (rows + rows_per - 1) / rows_per, [=](int64_t ch) {
     for (int64_t r = ch * rows_per; r < std::min(rows, (ch + 1) * rows_per); ++r) {
       int64_t n = r / H, h = r % H;
