@@ -8,13 +8,14 @@ every part is XLA's convolution, so a jitted function that uses it still runs on
 
 The kernels hold a block of output pixels x up to 32 output channels in AVX2 registers, so the channel
 count they produce is 4 or a multiple of 8 (`kernel_channels`). Where they pay (2 cores, batch 4, ms,
-native vs XLA vs PyTorch's oneDNN; `benchmarks/native_conv.py`):
+native vs XLA (PyTorch's oneDNN in brackets); `benchmarks/native_conv.py`, results/native_conv.json):
 
-- forward (and input gradient) up to MAX_FORWARD_CHANNELS = 64 channels produced: 512^2 8 -> 8 10.7 vs
-  26.7 (7.7); 128^2 64 -> 32 12.7 vs 27.8 (12.5); 64^2 64 -> 64 6.7 vs 13.5 (6.2). At 128 and more XLA's
-  (or Winograd's) is faster: 90^2 128 -> 128 77 vs 59 (49).
-- kernel gradient at every width measured: 512^2 8 -> 8 8.7 vs 53 (12.3); 180^2 64 -> 64 79 vs 922 (169);
-  90^2 256 -> 64 70 vs 310 (118); 1 x 91^2 256 -> 256 147 vs 166 (123).
+- forward (and input gradient) up to MAX_FORWARD_CHANNELS = 64 channels produced from up to
+  MAX_FORWARD_INPUTS = 128: 512^2 8 -> 8 10.8 vs 29.6; 256^2 32 -> 16 14.4 vs 30.5 (19.9); 64^2 64 -> 64
+  7.7 vs 14.6 (7.6); 64^2 128 -> 64 16.9 vs 28.7 (14.5). XLA's (or Winograd's) is as fast or faster with
+  more: 90^2 128 -> 128 77 vs 59, 90^2 256 -> 64 77 vs 66.
+- kernel gradient at every width measured: 512^2 8 -> 8 9.1 vs 58.0 (12.3); 361^2 32 -> 32 67 vs 597 (79);
+  180^2 64 -> 64 82 vs 961 (73); 90^2 256 -> 64 75 vs 268 (69); 1 x 91^2 256 -> 256 147 vs 166 (123).
 
 `applies` is the rule `layers.conv_general_dilated` uses to send a convolution here (after Winograd's);
 `input_grad` / `kernel_grad` give the two gradients of any stride-1 3x3 convolution, native where they
@@ -29,9 +30,7 @@ import jax.numpy as jnp
 from fsg_jax import native
 
 SAME = ((1, 1), (1, 1))
-# forward passes producing more channels, or from more inputs, stay XLA's / Winograd's (as fast or faster:
-# 90^2 128 -> 128 59 (XLA) vs 77 ms, 90^2 256 -> 64 66 vs 77 ms; 64^2 128 -> 64 is still 17 vs 29 ms native)
-MAX_FORWARD_CHANNELS = 64
+MAX_FORWARD_CHANNELS = 64  # see above
 MAX_FORWARD_INPUTS = 128
 
 
@@ -79,7 +78,11 @@ def _same(x, w, padding, dilation: int) -> bool:
 def forward_pays(w) -> bool:
     """Whether the native forward kernel computes (and is faster at) a forward pass with kernel `w`: 4 or a
     multiple of 8 output channels, at most MAX_FORWARD_CHANNELS, from at most MAX_FORWARD_INPUTS."""
-    return kernel_channels(w.shape[3]) and w.shape[3] <= MAX_FORWARD_CHANNELS and w.shape[2] <= MAX_FORWARD_INPUTS
+    return _forward_pays(w.shape[2], w.shape[3])
+
+
+def _forward_pays(cin: int, cout: int) -> bool:
+    return kernel_channels(cout) and cout <= MAX_FORWARD_CHANNELS and cin <= MAX_FORWARD_INPUTS
 
 
 def applies(x, w, strides, padding, dilation) -> bool:
@@ -93,7 +96,7 @@ def input_grad(x, w, g, padding=SAME, dilation: int = 1):
     """dx of the stride-1 3x3 convolution `_lax_conv(x, w, padding, dilation)` for the output gradient `g`:
     the native forward kernel on `g` with `transposed_kernel(w)` where the convolution is "same", undilated
     and that forward pass pays (`forward_pays`: Cin and Cout swapped), else XLA's VJP."""
-    if _same(x, w, padding, dilation) and forward_pays(transposed_kernel(w)):
+    if _same(x, w, padding, dilation) and _forward_pays(w.shape[3], w.shape[2]):
         return _on_cpu(lambda x_, w_, g_: _native_fwd(g_, transposed_kernel(w_)),
                        lambda x_, w_, g_: jax.vjp(lambda a: _lax_conv(a, w_), x_)[1](g_)[0], x, w, g)
     return jax.vjp(lambda a: _lax_conv(a, w, padding, dilation), x)[1](g)[0]

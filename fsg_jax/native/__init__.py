@@ -32,6 +32,7 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 import warnings
@@ -115,6 +116,8 @@ def _load() -> tuple[bool, str]:
 
     path = library_path(compiler)
     if not path.exists():
+        print(f"fsg_jax: compiling the native 3x3 convolutions (once per machine, ~6 s) -> {path}", file=sys.stderr,
+              flush=True)
         build(compiler, path)
     lib = ctypes.cdll.LoadLibrary(str(path))
     for name, symbol in TARGETS.items():
