@@ -179,20 +179,9 @@ def _torch_worker(conn, args, dtype, x, threads):
 def setup_torch_process(args, dtype: str, x: dict, threads: int):
     """The PyTorch side in a fresh process on glibc's default malloc (FSG_JAX_MALLOC_TUNING=0), as
     upstream runs; each call is one request over a pipe (the reply carries the child's CPU seconds)."""
-    import multiprocessing as mp
+    from own_process import spawn_default_malloc
 
-    ctx = mp.get_context("spawn")
-    parent, child = ctx.Pipe()
-    old = os.environ.get(malloc_tuning.ENV_VAR)
-    os.environ[malloc_tuning.ENV_VAR] = "0"  # read when the child imports fsg_jax
-    try:
-        proc = ctx.Process(target=_torch_worker, args=(child, args, dtype, x, threads), daemon=True)
-        proc.start()
-    finally:
-        if old is None:
-            del os.environ[malloc_tuning.ENV_VAR]
-        else:
-            os.environ[malloc_tuning.ENV_VAR] = old
+    proc, parent = spawn_default_malloc(_torch_worker, args, dtype, x, threads)
     meta = parent.recv()
     if meta is None:
         proc.join()

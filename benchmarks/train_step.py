@@ -218,20 +218,9 @@ def _torch_worker(conn, stage: str, config, threads):
 def setup_torch_process(stage: str, config, threads):
     """The PyTorch step in a fresh process on glibc's default malloc (FSG_JAX_MALLOC_TUNING=0), as upstream
     runs: `run(n)` is one request over a pipe. Returns (meta, run, loss, close) or None without torch."""
-    import multiprocessing as mp
+    from own_process import spawn_default_malloc
 
-    ctx = mp.get_context("spawn")
-    parent, child = ctx.Pipe()
-    old = os.environ.get(malloc_tuning.ENV_VAR)
-    os.environ[malloc_tuning.ENV_VAR] = "0"  # read when the child imports fsg_jax
-    try:
-        proc = ctx.Process(target=_torch_worker, args=(child, stage, config, threads), daemon=True)
-        proc.start()
-    finally:
-        if old is None:
-            del os.environ[malloc_tuning.ENV_VAR]
-        else:
-            os.environ[malloc_tuning.ENV_VAR] = old
+    proc, parent = spawn_default_malloc(_torch_worker, stage, config, threads)
     meta = parent.recv()
     if meta is None:
         proc.join()
