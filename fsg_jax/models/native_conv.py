@@ -7,7 +7,8 @@ channels swapped, the kernel gradient its own kernel. On other platforms (`jax.l
 every part is XLA's convolution, so a jitted function that uses it still runs on a GPU.
 
 The kernels hold a block of output pixels x up to 32 output channels in AVX2 registers, so the channel
-count they produce is 4 or a multiple of 8 (`kernel_channels`). Where they pay (2 cores, batch 4, ms,
+count they produce is 4 or a multiple of 8 (`kernel_channels`); other counts run zero-padded to the next
+one (`padded_channels`). Where they pay (2 cores, batch 4, ms,
 native vs XLA (PyTorch's oneDNN in brackets); `benchmarks/native_conv.py`, results/native_conv.json):
 
 - forward (and input gradient) up to MAX_FORWARD_CHANNELS = 64 channels produced from up to
@@ -39,6 +40,15 @@ def kernel_channels(c: int) -> bool:
     return c == 4 or (c > 0 and c % 8 == 0)
 
 
+def padded_channels(c: int) -> int:
+    """The kernel channel count a layer producing `c` channels runs with: `c` where `kernel_channels(c)`,
+    else 4 (c < 4) or the next multiple of 8; the extra channels are zero and dropped (e.g. the Quality
+    module's 6-channel decoder layers: 97^2 x 12 -> 6, batch 4, forward 3.1 ms by XLA)."""
+    if kernel_channels(c):
+        return c
+    return 4 if c < 4 else -(-c // 8) * 8
+
+
 def _lax_conv(x, w, padding=SAME, dilation: int = 1):
     return jax.lax.conv_general_dilated(x, w, (1, 1), padding, rhs_dilation=(dilation, dilation),
                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
@@ -47,13 +57,21 @@ def _lax_conv(x, w, padding=SAME, dilation: int = 1):
 def _native_fwd(x, w):
     if not native.available():  # called directly (not through `applies`) where the kernels cannot load
         return _lax_conv(x, w)
-    out = jax.ShapeDtypeStruct(x.shape[:3] + (w.shape[3],), jnp.float32)
-    return jax.ffi.ffi_call("fsg_conv3x3_fwd", out, vmap_method="sequential")(x, w)
+    cout, padded = w.shape[3], padded_channels(w.shape[3])
+    if padded != cout:
+        w = jnp.pad(w, ((0, 0), (0, 0), (0, 0), (0, padded - cout)))
+    out = jax.ShapeDtypeStruct(x.shape[:3] + (padded,), jnp.float32)
+    y = jax.ffi.ffi_call("fsg_conv3x3_fwd", out, vmap_method="sequential")(x, w)
+    return y if padded == cout else y[..., :cout]
 
 
 def _native_dw(x, g):
-    out = jax.ShapeDtypeStruct((3, 3, x.shape[3], g.shape[3]), jnp.float32)
-    return jax.ffi.ffi_call("fsg_conv3x3_dw", out, vmap_method="sequential")(x, g)
+    cout, padded = g.shape[3], padded_channels(g.shape[3])
+    if padded != cout:
+        g = jnp.pad(g, ((0, 0), (0, 0), (0, 0), (0, padded - cout)))
+    out = jax.ShapeDtypeStruct((3, 3, x.shape[3], padded), jnp.float32)
+    dw = jax.ffi.ffi_call("fsg_conv3x3_dw", out, vmap_method="sequential")(x, g)
+    return dw if padded == cout else dw[..., :cout]
 
 
 def transposed_kernel(w):
@@ -76,13 +94,13 @@ def _same(x, w, padding, dilation: int) -> bool:
 
 
 def forward_pays(w) -> bool:
-    """Whether the native forward kernel computes (and is faster at) a forward pass with kernel `w`: 4 or a
-    multiple of 8 output channels, at most MAX_FORWARD_CHANNELS, from at most MAX_FORWARD_INPUTS."""
+    """Whether the native forward kernel computes (and is faster at) a forward pass with kernel `w`: at most
+    MAX_FORWARD_CHANNELS output channels (after `padded_channels`), from at most MAX_FORWARD_INPUTS."""
     return _forward_pays(w.shape[2], w.shape[3])
 
 
 def _forward_pays(cin: int, cout: int) -> bool:
-    return kernel_channels(cout) and cout <= MAX_FORWARD_CHANNELS and cin <= MAX_FORWARD_INPUTS
+    return padded_channels(cout) <= MAX_FORWARD_CHANNELS and cin <= MAX_FORWARD_INPUTS
 
 
 def applies(x, w, strides, padding, dilation) -> bool:
@@ -103,9 +121,9 @@ def input_grad(x, w, g, padding=SAME, dilation: int = 1):
 
 
 def kernel_grad(x, w, g, padding=SAME, dilation: int = 1):
-    """dw of the same convolution: the native kernel-gradient kernel where the convolution is "same",
-    undilated and has 4 or a multiple of 8 output channels, else XLA's VJP."""
-    if _same(x, w, padding, dilation) and kernel_channels(w.shape[3]):
+    """dw of the same convolution: the native kernel-gradient kernel where the convolution is "same" and
+    undilated (output channels padded to `padded_channels`), else XLA's VJP."""
+    if _same(x, w, padding, dilation):
         return _on_cpu(lambda x_, w_, g_: _native_dw(x_, g_),
                        lambda x_, w_, g_: jax.vjp(lambda b: _lax_conv(x_, b), w_)[1](g_)[0], x, w, g)
     return jax.vjp(lambda b: _lax_conv(x, b, padding, dilation), w)[1](g)[0]

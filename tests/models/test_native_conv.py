@@ -56,7 +56,9 @@ def rel_l2(a, b):
 # narrower than a pixel block (1, 2, 5 px), odd sides, one input channel, input channels that are not a
 # multiple of any block.
 SHAPES = [(2, 7, 9, 3, 8), (1, 1, 1, 8, 4), (3, 5, 17, 16, 16), (2, 13, 2, 5, 24), (1, 20, 21, 32, 32),
-          (2, 9, 9, 64, 8), (1, 6, 11, 1, 40), (1, 4, 33, 12, 64), (2, 3, 5, 7, 4)]
+          (2, 9, 9, 64, 8), (1, 6, 11, 1, 40), (1, 4, 33, 12, 64), (2, 3, 5, 7, 4),
+          # output channels the kernels do not produce, run zero-padded (6 -> 8, 2 -> 4, 12 -> 16, 1 -> 4)
+          (2, 11, 10, 12, 6), (1, 8, 9, 6, 2), (2, 5, 6, 4, 12), (1, 7, 7, 5, 1)]
 
 
 @pytest.mark.parametrize("shape", SHAPES, ids=lambda s: "x".join(map(str, s)))
@@ -70,10 +72,7 @@ def test_forward_and_gradients_equal_float64_sums(shape):
     assert rel_l2(y, direct_sum(x, w)) < 1e-6
     dx, dw = jax.jit(jax.grad(lambda a, b: jnp.sum(native_conv.conv3x3(a, b) * g), (0, 1)))(x, w)
     assert rel_l2(dw, kernel_grad_sum(x, g)) < 2e-6
-    if native_conv.kernel_channels(cin):
-        assert rel_l2(dx, input_grad_sum(w, g)) < 1e-6
-    else:  # dx by XLA (the kernels cannot produce cin channels): still the same function
-        assert rel_l2(dx, input_grad_sum(w, g)) < 1e-5
+    assert rel_l2(dx, input_grad_sum(w, g)) < 1e-6
 
 
 def test_the_calls_are_the_native_ones_and_repeat_bit_for_bit():
@@ -105,8 +104,8 @@ def test_layers_send_only_what_pays_to_the_native_kernels():
     assert calls((1, 16, 16, 1), (3, 3, 1, 8)) == {"fwd", "grad"}  # before the few-channel multiply-adds
     assert calls((2, 16, 16, 16), (3, 3, 16, 64)) == {"fwd", "grad"}
     assert calls((1, 2, 2, 8), (3, 3, 8, 8)) == {"fwd", "grad"}  # before the matmul of inputs < the kernel
-    # 5 output channels or more than MAX_FORWARD_CHANNELS (too few pixels for Winograd): XLA's forward
-    assert calls((1, 16, 16, 8), (3, 3, 8, 5)) == set()  # and no kernel for dw's 5 channels either
+    assert calls((1, 16, 16, 8), (3, 3, 8, 5)) == {"fwd", "grad"}  # 5 channels: zero-padded to 8
+    # more than MAX_FORWARD_CHANNELS out (too few pixels for Winograd): XLA's forward, native gradients
     assert calls((1, 8, 8, 16), (3, 3, 16, 128)) == {"grad"}
     assert not winograd.applies(jnp.zeros((1, 8, 8, 16)), jnp.zeros((3, 3, 16, 128)), (1, 1), native_conv.SAME,
                                 (1, 1))
