@@ -162,44 +162,38 @@ def setup_torch(args, dtype: str, x: dict, threads: int) -> tuple[dict, dict] | 
     return meta, {"full": call(m, rgb, depth, *support_args), "query": call(m.predict_with_support, rgb, depth, proto)}
 
 
-def _torch_worker(conn, args, dtype, x, threads):
-    """Child process: build the PyTorch side, then run 'full' / 'query' calls on request (wall, cpu s)."""
+def _torch_setup(args, dtype, x, threads):
+    """In the child: the PyTorch side, whose handle runs 'full' / 'query' and returns its (wall, cpu) s."""
     side = setup_torch(args, dtype, x, threads)
-    conn.send(None if side is None else side[0])
-    while side is not None:
-        what = conn.recv()
-        if what is None:
-            break
+    if side is None:
+        return None
+
+    def handle(what):
         t, c = time.perf_counter(), time.process_time()
         side[1][what]()
-        conn.send((time.perf_counter() - t, time.process_time() - c))
-    conn.close()
+        return time.perf_counter() - t, time.process_time() - c
+
+    return side[0], handle
 
 
 def setup_torch_process(args, dtype: str, x: dict, threads: int):
     """The PyTorch side in a fresh process on glibc's default malloc (FSG_JAX_MALLOC_TUNING=0), as
     upstream runs; each call is one request over a pipe (the reply carries the child's CPU seconds)."""
-    from own_process import spawn_default_malloc
+    from own_process import OwnProcess
 
-    proc, parent = spawn_default_malloc(_torch_worker, args, dtype, x, threads)
-    meta = parent.recv()
-    if meta is None:
-        proc.join()
+    proc = OwnProcess(_torch_setup, args, dtype, x, threads)
+    if proc.meta is None:
         return None
-    meta = {**meta, "framework": meta["framework"] + " (own process, default malloc)", "malloc_tuning": False}
+    meta = {**proc.meta, "framework": proc.meta["framework"] + " (own process, default malloc)",
+            "malloc_tuning": False}
 
     def call(what):
         def run():
-            parent.send(what)
-            return parent.recv()
+            return proc.call(what)
         run.remote = True
         return run
 
-    def close():
-        parent.send(None)
-        proc.join(timeout=30)
-
-    return meta, {"full": call("full"), "query": call("query")}, close
+    return meta, {"full": call("full"), "query": call("query")}, proc.close
 
 
 def measure(sides: list, args, batch: int) -> list[dict]:

@@ -33,7 +33,7 @@ PARTS = ("forward", "input_grad", "kernel_grad")
 
 
 def xla_fns():
-    conv = native_conv._lax_conv
+    conv = native_conv.direct_conv3x3
     return {"forward": jax.jit(conv),
             "input_grad": jax.jit(lambda x, w, g: jax.vjp(lambda a: conv(a, w), x)[1](g)[0]),
             "kernel_grad": jax.jit(lambda x, w, g: jax.vjp(lambda b: conv(x, b), w)[1](g)[0])}

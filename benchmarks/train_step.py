@@ -198,45 +198,38 @@ def setup_torch(stage: str, config, seed: int = 0):
     return meta, run, lambda: box["loss"]
 
 
-def _torch_worker(conn, stage: str, config, threads):
-    """Child process: build the PyTorch step, then run n steps per request (replies with the last loss)."""
+def _torch_setup(stage: str, config, threads):
+    """In the child: the PyTorch step, whose handle runs n steps and returns the last loss."""
     if threads:
         import torch
 
         torch.set_num_threads(threads)
     side = setup_torch(stage, config)
-    conn.send(None if side is None else side[0])
-    while side is not None:
-        n = conn.recv()
-        if n is None:
-            break
-        side[1](n)
-        conn.send(side[2]())
-    conn.close()
+    if side is None:
+        return None
+    meta, run, loss = side
+
+    def handle(n):
+        run(n)
+        return loss()
+
+    return meta, handle
 
 
 def setup_torch_process(stage: str, config, threads):
     """The PyTorch step in a fresh process on glibc's default malloc (FSG_JAX_MALLOC_TUNING=0), as upstream
     runs: `run(n)` is one request over a pipe. Returns (meta, run, loss, close) or None without torch."""
-    from own_process import spawn_default_malloc
+    from own_process import OwnProcess
 
-    proc, parent = spawn_default_malloc(_torch_worker, stage, config, threads)
-    meta = parent.recv()
-    if meta is None:
-        proc.join()
+    proc = OwnProcess(_torch_setup, stage, config, threads)
+    if proc.meta is None:
         return None
     box = {"loss": float("nan")}
 
     def run(n):
-        parent.send(n)
-        box["loss"] = parent.recv()
+        box["loss"] = proc.call(n)
 
-    def close():
-        parent.send(None)
-        proc.join(timeout=30)
-
-    meta = {**meta, "malloc_tuning": False, "own_process": True}
-    return meta, run, lambda: box["loss"], close
+    return {**proc.meta, "malloc_tuning": False, "own_process": True}, run, lambda: box["loss"], proc.close
 
 
 def timed_interleaved(runs: dict, steps: int, rounds: int) -> dict:

@@ -7,8 +7,8 @@ channels swapped, the kernel gradient its own kernel. On other platforms (`jax.l
 every part is XLA's convolution, so a jitted function that uses it still runs on a GPU.
 
 The kernels hold a block of output pixels x up to 32 output channels in AVX2 registers, so the channel
-count they produce is 4 or a multiple of 8 (`kernel_channels`); other counts run zero-padded to the next
-one (`padded_channels`). Where they pay (2 cores, batch 4, ms,
+count they produce is 4 or a multiple of 8; other counts run zero-padded to the next one
+(`padded_channels`). Where they pay (2 cores, batch 4, ms,
 native vs XLA (PyTorch's oneDNN in brackets); `benchmarks/native_conv.py`, results/native_conv.json):
 
 - forward (and input gradient) up to MAX_FORWARD_CHANNELS = 64 channels produced from up to
@@ -35,43 +35,38 @@ MAX_FORWARD_CHANNELS = 64  # see above
 MAX_FORWARD_INPUTS = 128
 
 
-def kernel_channels(c: int) -> bool:
-    """Output channel counts the kernels handle: 4 or a multiple of 8 (AVX2 vectors of 8 floats)."""
-    return c == 4 or (c > 0 and c % 8 == 0)
-
-
 def padded_channels(c: int) -> int:
-    """The kernel channel count a layer producing `c` channels runs with: `c` where `kernel_channels(c)`,
-    else 4 (c < 4) or the next multiple of 8; the extra channels are zero and dropped (e.g. the Quality
+    """The channel count the kernels produce for a layer producing `c`: 4 or a multiple of 8 (AVX2 vectors
+    of 8 floats), the smallest such count >= c; the extra channels are zero and dropped (e.g. the Quality
     module's 6-channel decoder layers: 97^2 x 12 -> 6, batch 4, forward 3.1 ms by XLA)."""
-    if kernel_channels(c):
-        return c
-    return 4 if c < 4 else -(-c // 8) * 8
+    return 4 if c <= 4 else -(-c // 8) * 8
 
 
-def _lax_conv(x, w, padding=SAME, dilation: int = 1):
+def direct_conv3x3(x, w, padding=SAME, dilation: int = 1):
+    """The stride-1 3x3 NHWC x HWIO convolution by `jax.lax.conv_general_dilated` (the reference, and the
+    gradients' fallback)."""
     return jax.lax.conv_general_dilated(x, w, (1, 1), padding, rhs_dilation=(dilation, dilation),
                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
-def _native_fwd(x, w):
-    if not native.available():  # called directly (not through `applies`) where the kernels cannot load
-        return _lax_conv(x, w)
-    cout, padded = w.shape[3], padded_channels(w.shape[3])
+def _native_call(target: str, a, b, out_lead: tuple):
+    """The custom call `target`(a, b) -> out_lead + (channels of b,), with b's last (output-channel) axis
+    zero-padded to `padded_channels` for the kernel and the result cut back."""
+    cout = b.shape[3]
+    padded = padded_channels(cout)
     if padded != cout:
-        w = jnp.pad(w, ((0, 0), (0, 0), (0, 0), (0, padded - cout)))
-    out = jax.ShapeDtypeStruct(x.shape[:3] + (padded,), jnp.float32)
-    y = jax.ffi.ffi_call("fsg_conv3x3_fwd", out, vmap_method="sequential")(x, w)
+        b = jnp.pad(b, ((0, 0), (0, 0), (0, 0), (0, padded - cout)))
+    out = jax.ShapeDtypeStruct(tuple(out_lead) + (padded,), jnp.float32)
+    y = jax.ffi.ffi_call(target, out, vmap_method="sequential")(a, b)
     return y if padded == cout else y[..., :cout]
 
 
+def _native_fwd(x, w):
+    return _native_call("fsg_conv3x3_fwd", x, w, x.shape[:3])
+
+
 def _native_dw(x, g):
-    cout, padded = g.shape[3], padded_channels(g.shape[3])
-    if padded != cout:
-        g = jnp.pad(g, ((0, 0), (0, 0), (0, 0), (0, padded - cout)))
-    out = jax.ShapeDtypeStruct((3, 3, x.shape[3], padded), jnp.float32)
-    dw = jax.ffi.ffi_call("fsg_conv3x3_dw", out, vmap_method="sequential")(x, g)
-    return dw if padded == cout else dw[..., :cout]
+    return _native_call("fsg_conv3x3_dw", x, g, (3, 3, x.shape[3]))
 
 
 def transposed_kernel(w):
@@ -111,31 +106,35 @@ def applies(x, w, strides, padding, dilation) -> bool:
 
 
 def input_grad(x, w, g, padding=SAME, dilation: int = 1):
-    """dx of the stride-1 3x3 convolution `_lax_conv(x, w, padding, dilation)` for the output gradient `g`:
-    the native forward kernel on `g` with `transposed_kernel(w)` where the convolution is "same", undilated
-    and that forward pass pays (`forward_pays`: Cin and Cout swapped), else XLA's VJP."""
+    """dx of `direct_conv3x3(x, w, padding, dilation)` for the output gradient `g`: the native forward kernel
+    on `g` with `transposed_kernel(w)` where the convolution is "same", undilated and that forward pass pays
+    (`forward_pays` with Cin and Cout swapped), else XLA's VJP."""
+    def xla(x_, w_, g_):
+        return jax.vjp(lambda a: direct_conv3x3(a, w_, padding, dilation), x_)[1](g_)[0]
+
     if _same(x, w, padding, dilation) and _forward_pays(w.shape[3], w.shape[2]):
-        return _on_cpu(lambda x_, w_, g_: _native_fwd(g_, transposed_kernel(w_)),
-                       lambda x_, w_, g_: jax.vjp(lambda a: _lax_conv(a, w_), x_)[1](g_)[0], x, w, g)
-    return jax.vjp(lambda a: _lax_conv(a, w, padding, dilation), x)[1](g)[0]
+        return _on_cpu(lambda x_, w_, g_: _native_fwd(g_, transposed_kernel(w_)), xla, x, w, g)
+    return xla(x, w, g)
 
 
 def kernel_grad(x, w, g, padding=SAME, dilation: int = 1):
     """dw of the same convolution: the native kernel-gradient kernel where the convolution is "same" and
-    undilated (output channels padded to `padded_channels`), else XLA's VJP."""
+    undilated, else XLA's VJP."""
+    def xla(x_, w_, g_):
+        return jax.vjp(lambda b: direct_conv3x3(x_, b, padding, dilation), w_)[1](g_)[0]
+
     if _same(x, w, padding, dilation):
-        return _on_cpu(lambda x_, w_, g_: _native_dw(x_, g_),
-                       lambda x_, w_, g_: jax.vjp(lambda b: _lax_conv(x_, b), w_)[1](g_)[0], x, w, g)
-    return jax.vjp(lambda b: _lax_conv(x, b, padding, dilation), w)[1](g)[0]
+        return _on_cpu(lambda x_, w_, g_: _native_dw(x_, g_), xla, x, w, g)
+    return xla(x, w, g)
 
 
 @jax.custom_vjp
 def conv3x3(x, w):
     """"Same" 3x3 convolution of NHWC float32 `x` with HWIO `w`: the native forward kernel where
     `forward_pays(w)` (on the CPU), else XLA's; the gradients by `input_grad` and `kernel_grad`."""
-    if forward_pays(w):
-        return _on_cpu(_native_fwd, _lax_conv, x, w)
-    return _lax_conv(x, w)
+    if forward_pays(w) and native.available():  # (called directly, it checks availability itself)
+        return _on_cpu(_native_fwd, direct_conv3x3, x, w)
+    return direct_conv3x3(x, w)
 
 
 def _conv3x3_fwd(x, w):

@@ -20,8 +20,9 @@ Accuracy: with the interpolation points 0, +-1, +-2 and infinity the float32 res
 relative L2 of the direct convolution (unit-scale data), and within 4e-6 of a float64 reference where the
 direct float32 convolution is within 1e-6 (`tests/models/test_winograd.py`).
 
-`conv3x3` is the function; its gradient is the direct convolution's (`native_conv.grads`: the native
-kernels where they apply, else `jax.lax.conv_general_dilated`'s VJP), which runs faster than the transposed
+`conv3x3` is the function; its gradient is the direct convolution's (`native_conv.input_grad` /
+`kernel_grad`: the native kernels where they apply, else `jax.lax.conv_general_dilated`'s VJP; from
+MIN_CHANNELS the input gradient is itself a Winograd convolution), which runs faster than the transposed
 transforms would. Under differentiation its forward is Winograd's from MIN_CHANNELS input and output
 channels, else the direct convolution (native where `native_conv.applies`). `applies` is the
 rule `layers.conv_general_dilated` uses to send a convolution here.
@@ -147,10 +148,7 @@ def _valid_tiles(xp: jnp.ndarray, u_kernel: jnp.ndarray, nth: int, ntw: int) -> 
     return y.reshape(b, nth * m, ntw * m, co)
 
 
-def direct_conv3x3(x, w, padding, dilation: int = 1):
-    """The same convolution by `jax.lax.conv_general_dilated` (the reference and the gradient's source)."""
-    return jax.lax.conv_general_dilated(x, w, (1, 1), padding, rhs_dilation=(dilation, dilation),
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+direct_conv3x3 = native_conv.direct_conv3x3  # the reference and the gradient's source
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -164,14 +162,15 @@ def _conv3x3_fwd(x, w, padding, dilation):
     # else the direct one (native where it applies)
     if min(w.shape[2:]) >= MIN_CHANNELS:
         return winograd_conv3x3(x, w, padding, dilation), (x, w)
-    if native_conv.applies(x, w, (1, 1), padding, (dilation, dilation)) and native_conv.forward_pays(w):
-        return native_conv.conv3x3(x, w), (x, w)
+    if native_conv.applies(x, w, (1, 1), padding, (dilation, dilation)):
+        return native_conv.conv3x3(x, w), (x, w)  # native where it pays, else XLA's
     return direct_conv3x3(x, w, padding, dilation), (x, w)
 
 
 def _conv3x3_bwd(padding, dilation, residuals, g):
     # dx is the 3x3 convolution of g with the flipped, channel-swapped kernel and padding 2d - lo / 2d - hi:
-    # Winograd's where the forward one is (from MIN_CHANNELS both ways), else the direct one. dw: direct.
+    # Winograd's where the forward one is (from MIN_CHANNELS both ways), else the direct one (native where
+    # it applies). dw: the direct one's (native where it applies).
     x, w = residuals
     t_padding = tuple((2 * dilation - lo, 2 * dilation - hi) for lo, hi in padding)
     wt = native_conv.transposed_kernel(w)

@@ -44,7 +44,7 @@ TARGETS = {"fsg_conv3x3_fwd": "FsgConv3x3Fwd", "fsg_conv3x3_dw": "FsgConv3x3Dw"}
 ENV_SWITCH = "FSG_JAX_NATIVE"
 
 _lock = threading.Lock()
-_state: dict = {}  # 'ok': bool, 'reason': str, 'path': Path
+_state: dict = {}  # 'ok': bool, 'reason': the library's path or why it is not used
 
 
 def enabled_by_env() -> bool:
@@ -122,7 +122,6 @@ def _load() -> tuple[bool, str]:
     lib = ctypes.cdll.LoadLibrary(str(path))
     for name, symbol in TARGETS.items():
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
-    _state["path"] = path
     return True, str(path)
 
 

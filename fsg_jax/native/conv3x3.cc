@@ -22,6 +22,7 @@
 #include <cstdint>
 #include <memory>
 #include <mutex>
+#include <type_traits>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -71,15 +72,23 @@ static void parallel_for(ffi::ThreadPool& pool, int64_t n, F body) {
   st->cv.wait(l, [&] { return st->done.load() == n; });
 }
 
-// The output channels are processed in groups of up to 32 (V * NV); PB output pixels (forward) or CB input
-// channels (kernel gradient) of a group are the register block.
-struct Group { int64_t co0; int width; };
+// The output channels are processed in groups of up to 32: [co0, co0 + width) for co0 = 0, 32, ..., with
+// width 4 (CO == 4), 8, 16, 24 or 32. `for_groups` calls f(co0, V, NV, B) for each, with V lanes x NV vectors
+// and B the register block's other side (PB output pixels in the forward pass, CB input channels in the
+// kernel gradient) as compile-time constants: the one table of register blocks.
+template <int N> using Int = std::integral_constant<int, N>;
 
-static std::vector<Group> groups(int64_t CO) {
-  std::vector<Group> out;
-  if (CO == 4) return {{0, 4}};
-  for (int64_t c = 0; c < CO; c += 32) out.push_back({c, (int)std::min<int64_t>(32, CO - c)});
-  return out;
+template <typename F>
+static inline void for_groups(int64_t CO, F f) {
+  for (int64_t co0 = 0; co0 < CO; co0 += 32) {
+    switch (std::min<int64_t>(32, CO - co0)) {
+      case 4: f(co0, Int<4>{}, Int<1>{}, Int<8>{}); break;
+      case 8: f(co0, Int<8>{}, Int<1>{}, Int<8>{}); break;
+      case 16: f(co0, Int<8>{}, Int<2>{}, Int<6>{}); break;
+      case 24: f(co0, Int<8>{}, Int<3>{}, Int<4>{}); break;
+      default: f(co0, Int<8>{}, Int<4>{}, Int<3>{}); break;
+    }
+  }
 }
 
 // out[n,h,w,co0:co0+V*NV] = sum_{i,j,c} x[n,h+i-1,w+j-1,c] * k[i,j,c,co0:...] for the PB pixels from w0
@@ -139,15 +148,9 @@ static void fwd_group_row(const float* x, const float* k, float* out, int64_t H,
 // One output row of image `x` (H, W, C) into `out` (H, W, CO).
 static void fwd_row(const float* x, const float* k, float* out, int64_t H, int64_t W, int64_t C, int64_t CO,
                     int64_t h) {
-  for (const Group& g : groups(CO)) {
-    switch (g.width) {
-      case 4: fwd_group_row<4, 1, 8>(x, k, out, H, W, C, CO, g.co0, h); break;
-      case 8: fwd_group_row<8, 1, 8>(x, k, out, H, W, C, CO, g.co0, h); break;
-      case 16: fwd_group_row<8, 2, 6>(x, k, out, H, W, C, CO, g.co0, h); break;
-      case 24: fwd_group_row<8, 3, 4>(x, k, out, H, W, C, CO, g.co0, h); break;
-      default: fwd_group_row<8, 4, 3>(x, k, out, H, W, C, CO, g.co0, h); break;
-    }
-  }
+  for_groups(CO, [&](int64_t co0, auto v, auto nv, auto pb) {
+    fwd_group_row<decltype(v)::value, decltype(nv)::value, decltype(pb)::value>(x, k, out, H, W, C, CO, co0, h);
+  });
 }
 
 static void fwd_impl(ffi::ThreadPool& pool, const float* x, const float* k, float* out,
@@ -213,7 +216,6 @@ static void dw_group(const float* xr, const float* gr, float* dst, int64_t C, in
 // acc (3, 3, C, CO) += the kernel gradient of the (n, h) rows [r0, r0 + nrows).
 static void dw_rows(const float* x, const float* g, float* acc, int64_t H, int64_t W, int64_t C, int64_t CO,
                     int64_t r0, int64_t nrows) {
-  std::vector<Group> gs = groups(CO);
   for (int64_t r = r0; r < r0 + nrows; ++r) {
     int64_t n = r / H, h = r % H;
     const float* gr = g + r * W * CO;
@@ -224,15 +226,10 @@ static void dw_rows(const float* x, const float* g, float* acc, int64_t H, int64
       for (int j = 0; j < 3; ++j) {
         int64_t wlo = std::max<int64_t>(0, 1 - j), whi = std::min<int64_t>(W, W + 1 - j);
         float* dst = acc + (i * 3 + j) * C * CO;
-        for (const Group& gp : gs) {
-          switch (gp.width) {
-            case 4: dw_group<4, 1, 8>(xr, gr, dst, C, CO, gp.co0, j, wlo, whi); break;
-            case 8: dw_group<8, 1, 8>(xr, gr, dst, C, CO, gp.co0, j, wlo, whi); break;
-            case 16: dw_group<8, 2, 6>(xr, gr, dst, C, CO, gp.co0, j, wlo, whi); break;
-            case 24: dw_group<8, 3, 4>(xr, gr, dst, C, CO, gp.co0, j, wlo, whi); break;
-            default: dw_group<8, 4, 3>(xr, gr, dst, C, CO, gp.co0, j, wlo, whi); break;
-          }
-        }
+        for_groups(CO, [&](int64_t co0, auto v, auto nv, auto cb) {
+          dw_group<decltype(v)::value, decltype(nv)::value, decltype(cb)::value>(xr, gr, dst, C, CO, co0, j, wlo,
+                                                                                  whi);
+        });
       }
     }
   }

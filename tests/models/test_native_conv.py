@@ -91,29 +91,28 @@ def test_the_calls_are_the_native_ones_and_repeat_bit_for_bit():
 
 def test_layers_send_only_what_pays_to_the_native_kernels():
     def calls(xs, ws, strides=(1, 1), padding=((1, 1), (1, 1)), dilation=(1, 1), dtype=jnp.float32):
-        """The native calls in the forward pass and in the gradient of `layers.conv_general_dilated`."""
+        """(native forward pass?, native kernel gradient?) of `layers.conv_general_dilated`."""
         x, w = jnp.zeros(xs, dtype), jnp.zeros(ws, dtype)
         dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
         f = lambda a, b: layers.conv_general_dilated(a, b, strides, padding, rhs_dilation=dilation,  # noqa: E731
                                                      dimension_numbers=dn)
         fwd = jax.jit(f).lower(x, w).as_text()
         grad = jax.jit(jax.grad(lambda a, b: f(a, b).sum(), (0, 1))).lower(x, w).as_text()
-        return {k for k, text in (("fwd", fwd), ("grad", grad)) for call in ("fsg_conv3x3_fwd", "fsg_conv3x3_dw")
-                if call in text and (k == "fwd" or call == "fsg_conv3x3_dw")}
+        return "fsg_conv3x3_fwd" in fwd, "fsg_conv3x3_dw" in grad
 
-    assert calls((1, 16, 16, 1), (3, 3, 1, 8)) == {"fwd", "grad"}  # before the few-channel multiply-adds
-    assert calls((2, 16, 16, 16), (3, 3, 16, 64)) == {"fwd", "grad"}
-    assert calls((1, 2, 2, 8), (3, 3, 8, 8)) == {"fwd", "grad"}  # before the matmul of inputs < the kernel
-    assert calls((1, 16, 16, 8), (3, 3, 8, 5)) == {"fwd", "grad"}  # 5 channels: zero-padded to 8
+    assert calls((1, 16, 16, 1), (3, 3, 1, 8)) == (True, True)  # before the few-channel multiply-adds
+    assert calls((2, 16, 16, 16), (3, 3, 16, 64)) == (True, True)
+    assert calls((1, 2, 2, 8), (3, 3, 8, 8)) == (True, True)  # before the matmul of inputs < the kernel
+    assert calls((1, 16, 16, 8), (3, 3, 8, 5)) == (True, True)  # 5 channels: zero-padded to 8
     # more than MAX_FORWARD_CHANNELS out (too few pixels for Winograd): XLA's forward, native gradients
-    assert calls((1, 8, 8, 16), (3, 3, 16, 128)) == {"grad"}
+    assert calls((1, 8, 8, 16), (3, 3, 16, 128)) == (False, True)
     assert not winograd.applies(jnp.zeros((1, 8, 8, 16)), jnp.zeros((3, 3, 16, 128)), (1, 1), native_conv.SAME,
                                 (1, 1))
-    assert calls((1, 16, 16, 8), (3, 3, 8, 8), strides=(2, 2)) == set()
-    assert calls((1, 16, 16, 8), (3, 3, 8, 8), dilation=(2, 2), padding=((2, 2), (2, 2))) == set()
-    assert calls((1, 16, 16, 8), (3, 3, 8, 8), padding=((0, 0), (0, 0))) == set()
-    assert calls((1, 16, 16, 8), (5, 5, 8, 8), padding=((2, 2), (2, 2))) == set()
-    assert calls((1, 16, 16, 8), (3, 3, 8, 8), dtype=jnp.bfloat16) == set()
+    assert calls((1, 16, 16, 8), (3, 3, 8, 8), strides=(2, 2)) == (False, False)
+    assert calls((1, 16, 16, 8), (3, 3, 8, 8), dilation=(2, 2), padding=((2, 2), (2, 2))) == (False, False)
+    assert calls((1, 16, 16, 8), (3, 3, 8, 8), padding=((0, 0), (0, 0))) == (False, False)
+    assert calls((1, 16, 16, 8), (5, 5, 8, 8), padding=((2, 2), (2, 2))) == (False, False)
+    assert calls((1, 16, 16, 8), (3, 3, 8, 8), dtype=jnp.bfloat16) == (False, False)
 
 
 def test_winograd_convolution_gradient_uses_native_kernel_gradient_and_winograd_input_gradient():
@@ -126,7 +125,8 @@ def test_winograd_convolution_gradient_uses_native_kernel_gradient_and_winograd_
     assert winograd.applies(x, w, (1, 1), native_conv.SAME, (1, 1))
     f = jax.jit(jax.grad(lambda a, b: jnp.sum(winograd.conv3x3(a, b, native_conv.SAME, 1) * g), (0, 1)))
     hlo = f.lower(x, w).as_text()
-    assert "fsg_conv3x3_dw" in hlo and "fsg_conv3x3_fwd" not in hlo
+    # dw native; forward and dx both Winograd's (dots, no convolution op, no native forward call)
+    assert "fsg_conv3x3_dw" in hlo and "fsg_conv3x3_fwd" not in hlo and "stablehlo.convolution" not in hlo
     dx, dw = f(x, w)
     assert rel_l2(dx, input_grad_sum(w, g)) < 4e-6
     assert rel_l2(dw, kernel_grad_sum(x, g)) < 2e-6
