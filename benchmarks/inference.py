@@ -38,6 +38,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from fsg_jax import malloc_tuning, models  # noqa: E402
+from fsg_jax.hoisting import hoisted_jit  # noqa: E402
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch  # noqa: E402
 from fsg_jax.xla_options import RUN_FAST  # noqa: E402
 from fsg_jax.models import torch_import  # noqa: E402
@@ -101,19 +102,29 @@ def setup_jax(args, dtype: str, x: dict) -> tuple[dict, dict]:
     template, _ = torch_import.template("fsgnet", model, inputs=(
         x["rgb"][:1], x["depth"][:1], x["supports"][:1], x["masks"][:1], x["seeds"][:1]))
     variables = jax.device_put(random_like(template))
-    opts = RUN_FAST  # the Predictor's
-    full = jax.jit(lambda v, *a: model.apply(v, *a, train=False), compiler_options=opts)
-    encode = jax.jit(lambda v, *a: model.apply(v, *a, method=model.encode_support), compiler_options=opts)
-    query = jax.jit(lambda v, *a: model.apply(v, *a, method=model.predict_with_support), compiler_options=opts)
+    opts = RUN_FAST  # the Predictor's programs: these options, variables-only work hoisted out
+    jit = (lambda f: jax.jit(f, compiler_options=opts)) if args.no_hoist else (
+        lambda f: hoisted_jit(f, compiler_options=opts))
+    full = jit(lambda v, *a: model.apply(v, *a, train=False))
+    encode = jit(lambda v, *a: model.apply(v, *a, method=model.encode_support))
+    query = jit(lambda v, *a: model.apply(v, *a, method=model.predict_with_support))
     ep_args = (x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"])
     t0 = time.perf_counter()
-    full_c = full.lower(variables, *ep_args).compile()
-    code = encode(variables, x["supports"], x["masks"], x["seeds"])
-    query_c = query.lower(variables, x["rgb"], x["depth"], code).compile()
+    if args.no_hoist:
+        full_c = full.lower(variables, *ep_args).compile()
+        code = encode(variables, x["supports"], x["masks"], x["seeds"])
+        query_c = query.lower(variables, x["rgb"], x["depth"], code).compile()
+        full_mem, query_mem = full_c, query_c
+    else:  # the executables the calls use (each computes its residuals on its first call)
+        full_mem = full.compiled(variables, *ep_args)
+        code = encode(variables, x["supports"], x["masks"], x["seeds"])
+        query_mem = query.compiled(variables, x["rgb"], x["depth"], code)
+        full_c, query_c = full, query
     compile_s = time.perf_counter() - t0
-    meta = {"framework": "jax", "malloc_tuning": malloc_tuning.applied, "dtype": dtype, "compile_s": compile_s, "xla_flags": os.environ.get("XLA_FLAGS", ""),
-            "compiler_options": dict(opts),
-            "episode_mem_mb": jax_memory_mb(full_c), "cached_query_mem_mb": jax_memory_mb(query_c)}
+    meta = {"framework": "jax", "malloc_tuning": malloc_tuning.applied, "dtype": dtype, "compile_s": compile_s,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "compiler_options": dict(opts),
+            "hoisted": not args.no_hoist,
+            "episode_mem_mb": jax_memory_mb(full_mem), "cached_query_mem_mb": jax_memory_mb(query_mem)}
     return meta, {"full": lambda: jax.block_until_ready(full_c(variables, *ep_args)),
                   "query": lambda: jax.block_until_ready(query_c(variables, x["rgb"], x["depth"], code))}
 
@@ -228,6 +239,9 @@ def main(argv=None) -> int:
                         "on a loaded machine one thread can be much faster); the speed-up uses the fastest")
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--no-torch", action="store_true")
+    p.add_argument("--no-hoist", action="store_true",
+                   help="plain jax.jit programs (the variables-only work recomputed per call) instead of the "
+                        "Predictor's fsg_jax.hoisting.hoisted_jit")
     p.add_argument("--torch-sides", default="shared,process",
                    help="comma-separated: 'shared' = PyTorch in this process (with fsg_jax's malloc settings), "
                         "'process' = PyTorch in its own process on glibc's default malloc, as upstream runs")

@@ -16,7 +16,8 @@ Conventions
 - The Q argmax runs over valid pixels: depth > 0 and the optional `valid_pixels` mask; a query with no
   valid pixel falls back to all pixels.
 
-The Predictor compiles one program per (batch size, image size) and never recompiles across calls: a
+The Predictor compiles one program per (batch size, image size) and never recompiles across calls (its
+work on the variables alone, such as eval BatchNorm's scales, runs once: `fsg_jax.hoisting`): a
 partial batch is padded (repeating its last row) and carries a row-validity mask; larger inputs are cut
 into batches. `trace_counts` counts traces per program (tests assert it stays 1). First calls compile: at
 721 x 721 on 2 cores, ~40 s for the episode, support-encoding and cached-query programs together (17 s
@@ -36,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
+from fsg_jax.hoisting import hoisted_jit
 from fsg_jax.models.fsgnet import normalize_depth
 from fsg_jax.xla_options import RUN_FAST
 
@@ -140,9 +142,11 @@ class Predictor:
         self.batch_size = int(batch_size)
         self.width_bin_mm = float(width_bin_mm)
         self.trace_counts: collections.Counter = collections.Counter()
-        self._encode = jax.jit(self._encode_fn, compiler_options=RUN_FAST)
-        self._predict = jax.jit(self._predict_fn, compiler_options=RUN_FAST)
-        self._episode = jax.jit(self._episode_fn, compiler_options=RUN_FAST)
+        # jitted with the work on the variables alone (BatchNorm scales, Winograd kernel transforms, ...)
+        # done once, not per call (`fsg_jax.hoisting`)
+        self._encode = hoisted_jit(self._encode_fn, compiler_options=RUN_FAST)
+        self._predict = hoisted_jit(self._predict_fn, compiler_options=RUN_FAST)
+        self._episode = hoisted_jit(self._episode_fn, compiler_options=RUN_FAST)
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any], variables, batch_size: int, **kwargs) -> "Predictor":

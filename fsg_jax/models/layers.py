@@ -238,14 +238,26 @@ def _conv_fma(lhs, rhs, strides, padding, dilation):
     return out.astype(lhs.dtype)
 
 
+def _reads_input(offset: int, n_out: int, stride: int, pad_lo: int, size: int) -> bool:
+    """Whether a tap at `offset` into the padded axis reads any of the `size` input positions."""
+    return any(pad_lo <= offset + o * stride < pad_lo + size for o in range(n_out))
+
+
 def _conv_im2col(lhs, rhs, strides, padding, dilation):
     """NHWC x HWIO convolution as one matmul of the taps' slices, concatenated along channels in HWIO order,
     with the kernel reshaped to (kh * kw * cin, cout). Autodiff gives its gradient (slices, pads, dots)."""
     kh, kw, cin, cout = rhs.shape
     x = jnp.pad(lhs, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
-    cols = jnp.concatenate(_windows(x, kh, kw, strides, dilation), axis=-1)
-    out = jnp.dot(cols.reshape(-1, kh * kw * cin), rhs.reshape(kh * kw * cin, cout),
-                  preferred_element_type=jnp.float32)
+    windows = _windows(x, kh, kw, strides, dilation)
+    # taps whose every read is padding add nothing (a 1x1 input's 3x3 "same" convolution is its centre tap)
+    rows = [_reads_input(i * dilation[0], windows[0].shape[1], strides[0], padding[0][0], lhs.shape[1])
+            and _reads_input(j * dilation[1], windows[0].shape[2], strides[1], padding[1][0], lhs.shape[2])
+            for i in range(kh) for j in range(kw)]
+    taps = [t for t, r in enumerate(rows) if r] or [0]
+    cols = jnp.concatenate([windows[t] for t in taps], axis=-1)
+    per_tap = rhs.reshape(kh * kw, cin, cout)
+    kernel = jnp.concatenate([per_tap[t] for t in taps]) if len(taps) < kh * kw else per_tap.reshape(-1, cout)
+    out = jnp.dot(cols.reshape(-1, len(taps) * cin), kernel, preferred_element_type=jnp.float32)
     return out.reshape(*cols.shape[:3], cout).astype(jnp.result_type(lhs, rhs))
 
 
@@ -283,7 +295,10 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     within 20 % of each other, so those stay convolutions). float32 3x3 stride-1 convolutions with enough
     channels and output pixels (`winograd.applies`) run by Winograd's F(4x4, 3x3) (`winograd.conv3x3`, a
     quarter of the multiply-adds); the other float32 3x3 "same" ones by the native CPU kernels where those
-    pay (`native_conv.applies`: forward up to 64 output channels, the gradients). Those two come first."""
+    pay (`native_conv.applies`: forward up to 64 output channels, the gradients). Those two come first,
+    except that an input smaller than the kernel whose native forward pass would not pay is the matmul
+    (as a convolution XLA computes it as the kernel convolved by the image, with a reversed copy of the
+    kernel: 2x2 256 -> 256, 1.2 ms against 0.2 ms)."""
     rank_ok = lhs.ndim == 4 and rhs.ndim == 4 and not isinstance(padding, str)
     nhwc = rank_ok and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape,
                                                                          ("NHWC", "HWIO", "NHWC"))
@@ -292,13 +307,15 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
         pads = tuple(tuple(int(v) for v in p) for p in padding)
         strides = tuple(int(s) for s in window_strides)
         dilation = tuple(int(d) for d in (rhs_dilation or (1, 1)))
+        small = any(lhs.shape[1 + a] < dilation[a] * (rhs.shape[a] - 1) + 1 for a in (0, 1))
         if precision is None and winograd.applies(lhs, rhs, strides, pads, dilation):
             return winograd.conv3x3(lhs, rhs, pads, dilation[0])
-        if precision is None and native_conv.applies(lhs, rhs, strides, pads, dilation):
+        if (precision is None and native_conv.applies(lhs, rhs, strides, pads, dilation)
+                and (not small or native_conv.forward_pays(rhs))):
             return native_conv.conv3x3(lhs, rhs)
         if rhs.shape[2] <= MAX_FMA_CHANNELS and rhs.shape[0] * rhs.shape[1] <= MAX_FMA_TAPS:
             return _small_conv(lhs, rhs, strides, pads, dilation)
-        if any(lhs.shape[1 + a] < dilation[a] * (rhs.shape[a] - 1) + 1 for a in (0, 1)):
+        if small:
             return _conv_im2col(lhs, rhs, strides, pads, dilation)
     return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
                                         rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,

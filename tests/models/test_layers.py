@@ -272,3 +272,25 @@ def test_conv_dispatch_rewrites_only_few_channel_and_smaller_than_kernel_inputs(
     small = primitives(layers.MAX_FMA_CHANNELS + 1, size=2)  # 2x2 input, 3x3 kernel
     assert "dot_general" in small and "conv_general_dilated" not in small
     assert primitives(layers.MAX_FMA_CHANNELS + 1, size=3) == {"conv_general_dilated"}
+
+
+def test_inputs_smaller_than_the_kernel_are_one_matmul_over_the_taps_that_read_input():
+    """A 2x2 and a 1x1 input under a 3x3 "same" kernel with more output channels than the native forward
+    pass takes (ASGNet's pyramid bins, 256 -> 256): one dot, no XLA convolution (which computes them as the
+    kernel convolved by the image, 6x slower); the 1x1 input's dot contracts the centre tap alone."""
+    import jax
+    import jax.numpy as jnp
+
+    from fsg_jax.models import layers
+
+    def dots(size, cin=16, cout=128):
+        x, w = jnp.zeros((1, size, size, cin)), jnp.zeros((3, 3, cin, cout))
+        dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
+        jaxpr = jax.make_jaxpr(lambda a, b: layers.conv_general_dilated(a, b, (1, 1), ((1, 1), (1, 1)),
+                                                                       dimension_numbers=dn))(x, w)
+        names = {e.primitive.name for e in jaxpr.eqns}
+        assert "conv_general_dilated" not in names and "custom_vjp_call" not in names, names
+        return [e.invars[0].aval.shape[-1] for e in jaxpr.eqns if e.primitive.name == "dot_general"]
+
+    assert dots(2) == [9 * 16]
+    assert dots(1) == [16]

@@ -103,6 +103,7 @@ def test_layers_send_only_what_pays_to_the_native_kernels():
     assert calls((1, 16, 16, 1), (3, 3, 1, 8)) == (True, True)  # before the few-channel multiply-adds
     assert calls((2, 16, 16, 16), (3, 3, 16, 64)) == (True, True)
     assert calls((1, 2, 2, 8), (3, 3, 8, 8)) == (True, True)  # before the matmul of inputs < the kernel
+    assert calls((1, 2, 2, 16), (3, 3, 16, 128)) == (False, False)  # ... unless its forward would be XLA's
     assert calls((1, 16, 16, 8), (3, 3, 8, 5)) == (True, True)  # 5 channels: zero-padded to 8
     # more than MAX_FORWARD_CHANNELS out (too few pixels for Winograd): XLA's forward, native gradients
     assert calls((1, 8, 8, 16), (3, 3, 16, 128)) == (False, True)
