@@ -11,9 +11,16 @@ machine's slow phases hit both alike; steps/s are reported for the best and the 
 
 The PyTorch step is what upstream's train.py does per batch for the same module and batch, but with the
 frozen modules in eval mode (as ours): frozen forward under no_grad, trainable forward + loss + backward +
-Adam(lr, weight_decay) step. For quality the frozen forward is the backbone and the few-shot module (ASGNet,
-`fsg_jax.testing.torch_fewshot.ASGNetRef` at the config's trunk size, written like upstream with Python loops
-over episodes and shots), as in ours. The fss stage has no PyTorch step here and is reported for JAX only.
+the config's optimizer step (`torch_optimizer`: Adam(lr, weight_decay) for the grasp stages). For quality
+the frozen forward is the backbone and the few-shot module (ASGNet, `fsg_jax.testing.torch_fewshot.ASGNetRef`
+at the config's trunk size, written like upstream with Python loops over episodes and shots), as in ours.
+For fss it is the ASGNet fine-tune of ours: `ASGNetRef` at the JAX module's sizes with its trunk (layer0-layer4)
+frozen, in eval mode under no_grad, and the head in training mode (10 SGC iterations, Dropout2d after the
+reduction and in the classifiers); ImageNet-normalised RGB; loss = CE (ignore 255, the config's foreground
+weight) + aux_weight x the mean CE of the per-bin auxiliary logits upsampled to the label size; SGD with
+momentum and coupled weight decay on the poly schedule, gradients clipped where the config clips, over the
+head parameters only. Both sides get the same random batch; its seeds are all zero, so every shot takes the
+masked-average-pooling prototype (ours still runs its static-shape clustering and discards it).
 
 PyTorch is timed twice by default (`--torch-sides shared,process`): in this process, on fsg_jax's malloc
 settings (`fsg_jax.malloc_tuning`), and in its own spawned process on glibc's defaults, as upstream's
@@ -40,6 +47,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fsg_jax import malloc_tuning  # noqa: E402  (importing fsg_jax applies it, before JAX starts)
 
 GRASP_STAGES = ("backbone", "angle", "width", "quality")
+TORCH_STAGES = GRASP_STAGES + ("fss",)  # the stages with a PyTorch step
+SCHEDULE_STEPS = 10_000  # the optimizer schedule's length on both sides (poly decays over it)
 
 
 def peak_memory_mb(device) -> float:
@@ -87,7 +96,7 @@ def setup_jax(stage_name: str, config, seed: int = 0):
     train_modules = {p[0] for p, fz in mask.items() if not fz}
     models = mark_frozen_trunk(models, mask)  # as the trainer: the frozen trunk on running averages
     tv, frozen = partition.split(variables, mask)
-    tx = trainer.make_optimizer(config.optimizer, 10_000)
+    tx = trainer.make_optimizer(config.optimizer, SCHEDULE_STEPS)
     state = {"vars": tv, "opt": tx.init(partition.params_of(tv)), "step": jnp.int32(0)}
     step, _ = trainer.make_steps(stage, models, tx, train_modules, trainer.loss_config(config), seed)
     d = config.data
@@ -118,13 +127,121 @@ def setup_torch(stage: str, config, seed: int = 0):
         import torch
     except ImportError:
         return None
+
+    torch.manual_seed(seed)
+    d = config.data
+    batch = random_batch(d.image_size, config.train.batch_size, d.shots, d.max_sp, np.random.default_rng(seed))
+    if stage == "fss":
+        one_step = torch_fss_step(torch_asgnet(config.model, frozen_trunk=True), config, batch)
+    else:
+        one_step = torch_grasp_step(stage, config, batch)
+    t0 = time.perf_counter()
+    one_step()
+    first = time.perf_counter() - t0
+    one_step()  # oneDNN picks its kernels on the first calls of a shape
+    box = {"loss": float("nan")}
+
+    def run(n):
+        for _ in range(n):
+            box["loss"] = one_step()
+
+    meta = {"first_step_s": first, "threads": torch.get_num_threads(),
+            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    return meta, run, lambda: box["loss"]
+
+
+def torch_optimizer(params: list, oc, total_steps: int):
+    """The PyTorch counterpart of `trainer.make_optimizer(oc, total_steps)`: (optimizer, step), where `step()`
+    clips the gradients' global norm where the config clips, steps the optimizer and advances the schedule.
+    torch.optim's Adam / SGD weight decay is the coupled L2 of optax's add_decayed_weights before the moments,
+    AdamW is optax.adamw, and the poly LambdaLR gives step i the rate of `trainer.poly_schedule` at i."""
+    import torch
+
+    if oc.name == "adam":
+        adam = torch.optim.AdamW if oc.get("decoupled", False) else torch.optim.Adam
+        opt = adam(params, lr=oc.lr, weight_decay=oc.weight_decay)
+    elif oc.name == "sgd":
+        opt = torch.optim.SGD(params, lr=oc.lr, momentum=oc.momentum or 0.0, weight_decay=oc.weight_decay)
+    else:
+        raise ValueError(f"config.optimizer.name must be 'adam' or 'sgd', got {oc.name!r}")
+    sched = None
+    if oc.schedule == "poly":
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda i: (1.0 - min((i + 1.0) / max(1, total_steps), 1.0)) ** oc.power)
+    clip = oc.get("clip_norm")
+
+    def step():
+        if clip is not None:
+            torch.nn.utils.clip_grad_norm_(params, clip)
+        opt.step()
+        if sched is not None:
+            sched.step()
+
+    return opt, step
+
+
+def torch_asgnet(mc, **kwargs):
+    """`ASGNetRef` (random init) at the sizes of the JAX few-shot module that the model config builds."""
+    from fsg_jax.models import build
+    from fsg_jax.testing.torch_fewshot import ASGNetRef
+
+    if mc.fss_name != "asgnet":
+        raise ValueError(f"the PyTorch few-shot module is ASGNet only, the config builds {mc.fss_name!r}")
+    ours = build("asgnet", **dict(mc.get("fss") or {}))
+    return ASGNetRef(tuple(ours.layers), ours.width, ours.stem_width, rd=ours.reduce_dim, classes=ours.num_classes,
+                     scales=tuple(ours.ppm_scales), eval_iter=ours.eval_iter, train_iter=ours.train_iter,
+                     feat_dropout=ours.feat_dropout_rate, **kwargs)
+
+
+def torch_fss_step(fss, config, batch: dict):
+    """One PyTorch fss step on `batch` (a function returning the loss before the update), as our fss stage's
+    step: `fss` (an `ASGNetRef(frozen_trunk=True)`) with its head in training mode and its trunk in eval
+    mode, CE + aux_weight x mean aux CE, the config's optimizer over the head parameters."""
+    import torch
+    import torch.nn.functional as F
+
+    from fsg_jax.models.fewshot_common import IMAGENET_MEAN_255, IMAGENET_STD_255
+    from fsg_jax.train.trainer import loss_config
+
+    if not fss.frozen_trunk:
+        raise ValueError("the fss step trains the head only: pass an ASGNetRef(frozen_trunk=True)")
+    fss.train()  # the head trains; the frozen trunk stays in eval mode
+    params = fss.head_parameters()
+    opt, opt_step = torch_optimizer(params, config.optimizer, SCHEDULE_STEPS)
+    lc = loss_config(config)
+    weight = None if lc["fss_fg_weight"] is None else torch.tensor([1.0, lc["fss_fg_weight"]])
+
+    def rgb(x, channel_axis):  # stages.normalize_rgb, channels moved in front of the image axes
+        x = (x.astype(np.float32) - IMAGENET_MEAN_255) / IMAGENET_STD_255
+        return torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, channel_axis)))
+
+    query, supports = rgb(batch["query_rgb"], 1), rgb(batch["supports"], 2)
+    masks, seeds = torch.from_numpy(batch["support_masks"]), torch.from_numpy(batch["seeds"]).long()
+    label = torch.from_numpy(batch["fss_label"].astype(np.int64))
+
+    def ce(logits):  # losses.weighted_cross_entropy
+        return F.cross_entropy(logits, label, weight=weight, ignore_index=255)
+
+    def one_step():
+        opt.zero_grad()
+        logits, aux = fss(query, supports, masks, seeds, return_aux=True)
+        loss = ce(logits) + lc["aux_weight"] * sum(ce(a) for a in aux) / len(aux)
+        loss.backward()
+        opt_step()
+        return loss.item()
+
+    return one_step
+
+
+def torch_grasp_step(stage: str, config, batch: dict):
+    """One PyTorch step of a grasp stage (a function returning the loss): the frozen modules in eval mode
+    under no_grad, the trained one in training mode."""
+    import torch
     import torch.nn.functional as F
 
     from fsg_jax.testing import torch_reference as tr
 
-    torch.manual_seed(seed)
-    mc, d, b = config.model, config.data, config.train.batch_size
-    size = d.image_size
+    mc, size = config.model, config.data.image_size
 
     def unet(name, cin, n):
         f = tuple(mc[name].get("filters") or (dict(backbone=(8, 16, 32, 64, 128), angle=(32, 64, 128, 256, 512),
@@ -135,8 +252,6 @@ def setup_torch(stage: str, config, seed: int = 0):
     backbone = tr.TorchBackbone(unet("backbone", 1, 2), internal_size=internal)
     heads = {"angle": lambda: tr.TorchDepthLogitsHead(unet("angle", 3, 18)),
              "width": lambda: tr.TorchDepthLogitsHead(unet("width", 3, 15))}
-    rng = np.random.default_rng(seed)
-    batch = random_batch(size, b, d.shots, d.max_sp, rng)
     depth = torch.from_numpy(batch["query_depth_mm"] / 256.0)[:, None]
     grasp = torch.from_numpy(batch["grasp"].astype(np.int64))
     if stage == "backbone":
@@ -150,15 +265,11 @@ def setup_torch(stage: str, config, seed: int = 0):
     for m in frozen:
         m.eval()
     trainable.train()
-    opt = torch.optim.Adam(trainable.parameters(), lr=config.optimizer.lr, weight_decay=config.optimizer.weight_decay)
+    opt, opt_step = torch_optimizer(list(trainable.parameters()), config.optimizer, SCHEDULE_STEPS)
     target = torch.from_numpy(batch[stage].astype(np.int64)) if stage in heads else None
     fss = None
     if stage == "quality":
-        from fsg_jax.models import build
-        from fsg_jax.testing.torch_fewshot import ASGNetRef
-
-        ours = build("asgnet", **dict(mc.get("fss") or {}))  # the trunk / reduce sizes of the JAX side
-        fss = ASGNetRef(tuple(ours.layers), ours.width, ours.stem_width, rd=ours.reduce_dim).eval()
+        fss = torch_asgnet(mc).eval()
         rgb = torch.from_numpy(batch["query_rgb"]).permute(0, 3, 1, 2).float() / 255.0
         supports = torch.from_numpy(batch["supports"]).permute(0, 1, 4, 2, 3).float() / 255.0
         support_masks = torch.from_numpy(batch["support_masks"]).float()
@@ -180,22 +291,10 @@ def setup_torch(stage: str, config, seed: int = 0):
                     fss_logits = fss(rgb, supports, support_masks, seeds)
                 loss = F.smooth_l1_loss(trainable(back, fss_logits)[:, 0], quality)
         loss.backward()
-        opt.step()
-        return float(loss)
+        opt_step()
+        return loss.item()
 
-    t0 = time.perf_counter()
-    one_step()
-    first = time.perf_counter() - t0
-    one_step()  # oneDNN picks its kernels on the first calls of a shape
-    box = {"loss": float("nan")}
-
-    def run(n):
-        for _ in range(n):
-            box["loss"] = one_step()
-
-    meta = {"first_step_s": first, "threads": torch.get_num_threads(),
-            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
-    return meta, run, lambda: box["loss"]
+    return one_step
 
 
 def _torch_setup(stage: str, config, threads):
@@ -281,7 +380,7 @@ def main(argv=None) -> int:
     for stage in args.stages.split(","):
         cfg = stage_config(stage, args.paper, args.batch)
         sides, closers = {"jax": setup_jax(stage, cfg)}, []
-        if not args.no_torch and stage in GRASP_STAGES:
+        if not args.no_torch and stage in TORCH_STAGES:
             if "shared" in torch_sides:
                 side = setup_torch(stage, cfg)
                 if side is not None:

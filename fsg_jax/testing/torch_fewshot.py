@@ -1,4 +1,8 @@
-"""Small PyTorch re-implementations of ASGNet / PFENet / SCL-PFENet (eval forward only), for parity tests.
+"""Small PyTorch re-implementations of ASGNet / PFENet / SCL-PFENet, for parity tests and benchmarks.
+
+PFENet and SCL are eval forwards only. ASGNet also has a training mode (`ASGNetRef.train()`: training SGC
+iterations, active dropout, auxiliary logits, optionally a frozen trunk), the PyTorch side of the fss stage
+in `benchmarks/train_step.py`.
 
 Written for fsg_jax from the architecture facts in `../shared/reference/asgnet-pfenet-scl.md` (not copied
 from upstream). The module names reproduce upstream's state_dict keys (layer0 Sequential, ModuleLists of
@@ -8,6 +12,8 @@ so they check the static-shape JAX versions against the straightforward formulat
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import torch
 import torch.nn.functional as F
@@ -94,10 +100,10 @@ def add_fem(mod, rd, classes, nbins, merges):
     mod.cls = seq_cls(rd, classes)
 
 
-def run_fem(mod, feat, vecs, maps, scales, merge, alpha_from=None):
-    """Returns (logits at feature size, list of per-scale features at feature size)."""
+def fem_pyramid(mod, feat, vecs, maps, scales, merge, alpha_from=None):
+    """The FEM's per-bin features, fine to coarse: (list at bin size b x b, the same list at feature size)."""
     h, w = feat.shape[2:]
-    pyr = []
+    bins, pyr = [], []
     for idx, s in enumerate(scales):
         b = int(h * s) if s <= 1.0 else int(s)
         parts = [nn.AdaptiveAvgPool2d(b)(feat)] + [v.expand(-1, -1, b, b) for v in vecs]
@@ -107,10 +113,22 @@ def run_fem(mod, feat, vecs, maps, scales, merge, alpha_from=None):
             prev = interp((alpha_from if alpha_from is not None else pyr)[idx - 1], (b, b))
             m = mod.alpha_conv[idx - 1](torch.cat([m, prev], 1)) + m
         m = mod.beta_conv[idx](m) + m
+        bins.append(m)
         pyr.append(interp(m, (h, w)))
+    return bins, pyr
+
+
+def fem_classify(mod, pyr):
+    """res1 over the concatenated per-scale features, res2 (residual), cls: logits at feature size."""
     x = mod.res1(torch.cat(pyr, 1))
     x = mod.res2(x) + x
-    return mod.cls(x), pyr
+    return mod.cls(x)
+
+
+def run_fem(mod, feat, vecs, maps, scales, merge, alpha_from=None):
+    """Returns (logits at feature size, list of per-scale features at feature size)."""
+    _, pyr = fem_pyramid(mod, feat, vecs, maps, scales, merge, alpha_from)
+    return fem_classify(mod, pyr), pyr
 
 
 # ---------------------------------------------------------------------------------------------- ASGNet
@@ -135,36 +153,74 @@ def cluster(feat, mask, seeds, n_iter):
     return [centres[:-2, i] for i in range(num_sp)]
 
 
+TRUNK = ("layer0", "layer1", "layer2", "layer3", "layer4")
+
+
 class ASGNetRef(nn.Module):
-    def __init__(self, layers, width, stem_width, rd=256, classes=2, scales=(1.0, 0.5, 0.25, 0.125), eval_iter=5):
+    """ASGNet with upstream's state_dict names; `fsg_jax.models.asgnet.ASGNet` in PyTorch.
+
+    Eval mode: `eval_iter` SGC iterations, no dropout, BatchNorm on running averages. Training mode, as the
+    JAX module with `train=True`: `train_iter` SGC iterations, Dropout2d(`feat_dropout`) after down_conv
+    (upstream 0.5; the JAX field `feat_dropout_rate`) and Dropout2d(0.1) in every classifier. In both
+    modes the prototypes are constants (upstream clusters under no_grad, the JAX module stop_gradients the
+    support features), and `forward(..., return_aux=True)` returns (logits, [per-bin auxiliary logits]),
+    each `inner_cls[idx]` output upsampled to the input size as the aux loss uses it.
+
+    `frozen_trunk=True` (the fss fine-tune; the JAX `frozen_trunk`): layer0-layer4 have requires_grad
+    False, stay in eval mode (BatchNorm on running averages) under `.train()` and run under no_grad;
+    `head_parameters()` are what the fine-tune trains.
+    """
+
+    def __init__(self, layers, width, stem_width, rd=256, classes=2, scales=(1.0, 0.5, 0.25, 0.125), eval_iter=5,
+                 train_iter=10, feat_dropout=0.5, frozen_trunk=False):
         super().__init__()
         make_trunk(self, layers, width, stem_width)
-        self.scales, self.eval_iter = scales, eval_iter
-        self.down_conv = nn.Sequential(nn.Conv2d(width * 24, rd, 1, bias=False), nn.Dropout2d(0.5))
+        self.scales, self.eval_iter, self.train_iter, self.frozen_trunk = scales, eval_iter, train_iter, frozen_trunk
+        self.down_conv = nn.Sequential(nn.Conv2d(width * 24, rd, 1, bias=False), nn.Dropout2d(feat_dropout))
         add_fem(self, rd, classes, len(scales), {"corr_conv": 2 * rd + 1})
+        if frozen_trunk:
+            for name in TRUNK:
+                getattr(self, name).requires_grad_(False)
+            self.train(self.training)  # modules start in training mode: put the trunk in eval mode now
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.frozen_trunk:
+            for name in TRUNK:
+                getattr(self, name).eval()
+        return self
+
+    def head_parameters(self) -> list:
+        """down_conv and the FEM: every parameter outside the trunk (layer0-layer4), in registration order."""
+        return [p for name, p in self.named_parameters() if name.split(".")[0] not in TRUNK]
 
     def feats(self, x):
-        f2, f3 = trunk_feats(self, x)
+        with torch.no_grad() if self.frozen_trunk else contextlib.nullcontext():
+            f2, f3 = trunk_feats(self, x)
         return self.down_conv(torch.cat([f3, f2], 1))
 
     def encode_support(self, s_x, s_y, s_seed):
-        """Per episode, the (C, P) prototypes of its K shots (P varies: upstream's data-dependent shapes)."""
-        shots = []
-        for k in range(s_x.shape[1]):
-            fs = self.feats(s_x[:, k])
-            shots.append((fs, interp((s_y[:, k] == 1).to(fs.dtype)[:, None], fs.shape[2:])))
-        out = []
-        for b in range(s_x.shape[0]):
-            protos = []
-            for k, (fs, m) in enumerate(shots):
-                protos += cluster(fs[b], m[b, 0], s_seed[b, k], self.eval_iter)
-            out.append(torch.stack(protos, 1))
+        """Per episode, the (C, P) prototypes of its K shots (P varies: upstream's data-dependent shapes).
+
+        Under no_grad: no gradient reaches the prototypes (upstream's no_grad clustering)."""
+        n_iter = self.train_iter if self.training else self.eval_iter
+        with torch.no_grad():
+            shots = []
+            for k in range(s_x.shape[1]):
+                fs = self.feats(s_x[:, k])
+                shots.append((fs, interp((s_y[:, k] == 1).to(fs.dtype)[:, None], fs.shape[2:])))
+            out = []
+            for b in range(s_x.shape[0]):
+                protos = []
+                for k, (fs, m) in enumerate(shots):
+                    protos += cluster(fs[b], m[b, 0], s_seed[b, k], n_iter)
+                out.append(torch.stack(protos, 1))
         return out
 
-    def forward(self, x, s_x, s_y, s_seed):
-        return self.decode(x, self.encode_support(s_x, s_y, s_seed))
+    def forward(self, x, s_x, s_y, s_seed, return_aux=False):
+        return self.decode(x, self.encode_support(s_x, s_y, s_seed), return_aux)
 
-    def decode(self, x, prototypes):
+    def decode(self, x, prototypes, return_aux=False):
         fq = self.feats(x)
         guides, probs = [], []
         for b in range(x.shape[0]):
@@ -172,8 +228,11 @@ class ASGNetRef(nn.Module):
             cos = F.cosine_similarity(p[:, :, None, None], fq[b][:, None], dim=0, eps=1e-7)  # (P, h, w)
             probs.append(cos.sum(0, keepdim=True))
             guides.append(torch.cat([fq[b], p[:, cos.max(0)[1]]], 0))
-        logits, _ = run_fem(self, torch.stack(guides), [], [torch.stack(probs)], self.scales, "corr_conv")
-        return interp(logits, x.shape[2:])
+        bins, pyr = fem_pyramid(self, torch.stack(guides), [], [torch.stack(probs)], self.scales, "corr_conv")
+        logits = interp(fem_classify(self, pyr), x.shape[2:])
+        if not return_aux:
+            return logits
+        return logits, [interp(self.inner_cls[idx](m), x.shape[2:]) for idx, m in enumerate(bins)]
 
 
 # ---------------------------------------------------------------------------------------------- PFENet

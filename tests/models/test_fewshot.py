@@ -3,7 +3,8 @@
 Sizes are tiny (57 x 57 inputs -> 8 x 8 features, the smallest side where the FEM's 1/8 bin is non-empty;
 one block per stage, width 8) and compiled functions are shared through module-scoped fixtures.
 PyTorch parity uses `fsg_jax.testing.torch_fewshot` (re-implementations written from the reference notes, with
-upstream's state_dict names), random weights AND random BatchNorm statistics, eval mode.
+upstream's state_dict names), random weights AND random BatchNorm statistics, eval mode. The last section
+checks the PyTorch ASGNet's training mode and the fss step of benchmarks/train_step.py built on it.
 """
 
 from __future__ import annotations
@@ -529,3 +530,175 @@ def test_asgnet_per_image_trunk_passes_equal_the_batched_pass(episode, flax_vari
     np.testing.assert_allclose(per_image, batched, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(code_p["prototypes"], code_b["prototypes"], rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(code_p["valid"], code_b["valid"])
+
+
+# ------------------------------------------------- the PyTorch ASGNet in training mode (fss benchmark side)
+def frozen_trunk_ref(torch_refs, **kwargs):
+    """`ASGNetRef(frozen_trunk=True)` with the parity tests' weights, loaded strictly: the state_dict names
+    are those of the eval-mode reference."""
+    from fsg_jax.testing import torch_fewshot as R
+
+    ref = R.ASGNetRef(TINY["layers"], 8, 8, rd=RD, frozen_trunk=True, **kwargs)
+    ref.load_state_dict(torch_refs["asgnet"].state_dict())
+    return ref
+
+
+def dropout_off(ref):
+    """Only the Dropout2d modules in eval mode (the rest keeps its mode)."""
+    import torch
+
+    for mod in ref.modules():
+        if isinstance(mod, torch.nn.Dropout2d):
+            mod.eval()
+    return ref
+
+
+def torch_args(ep, k=K):
+    import torch
+
+    return (torch.from_numpy(ep["q"]).permute(0, 3, 1, 2), torch.from_numpy(ep["s"][:, :k]).permute(0, 1, 4, 2, 3),
+            torch.from_numpy(ep["sm"][:, :k]), torch.from_numpy(ep["seeds"][:, :k]).long())
+
+
+def test_asgnet_ref_train_mode_without_dropout_equals_eval(episode, torch_refs):
+    """Training mode with the dropout modules off and train_iter = eval_iter computes the eval logits exactly
+    (the frozen trunk stays on its running averages); with dropout on it does not."""
+    torch = pytest.importorskip("torch")
+    args = torch_args(episode)
+    with torch.no_grad():
+        want = torch_refs["asgnet"](*args)
+    ref = frozen_trunk_ref(torch_refs, train_iter=5)
+    with torch.no_grad():
+        assert torch.equal(ref.eval()(*args), want)
+    ref.train()
+    assert ref.training and not any(getattr(ref, name).training for name in ("layer0", "layer1", "layer4"))
+    got = dropout_off(ref)(*args)
+    assert got.requires_grad and torch.equal(got.detach(), want)
+    assert not torch.allclose(ref.train()(*args), want, atol=1e-3)  # Dropout2d active again
+
+
+def test_asgnet_ref_train_mode_clusters_with_train_iter(episode, torch_refs):
+    """`.train()` clusters with train_iter = 10 iterations: `cluster(..., n_iter=10)` on the same features, and
+    the JAX `cluster_shot(..., 10)`; `.eval()` with 5, which differs on the shots with >= 2 superpixels."""
+    torch = pytest.importorskip("torch")
+    from fsg_jax.testing import torch_fewshot as R
+
+    ref = dropout_off(frozen_trunk_ref(torch_refs).train())
+    assert ref.train_iter == 10 and ref.eval_iter == 5
+    _, s, sm, seeds = torch_args(episode)
+    got = ref.encode_support(s, sm, seeds)
+    with torch.no_grad():
+        shots = [(ref.feats(s[:, k]), R.interp((sm[:, k] == 1).float()[:, None], (8, 8))) for k in range(K)]
+        jax_cluster = jax.jit(jax.vmap(lambda f, m, sd: cluster_shot(f, m, sd, 10)))
+        for b in range(B):
+            per_shot = [R.cluster(fs[b], m[b, 0], seeds[b, k], 10) for k, (fs, m) in enumerate(shots)]
+            assert torch.equal(got[b], torch.stack([p for shot in per_shot for p in shot], 1))
+            protos, valid = jax_cluster(np.stack([fs[b].permute(1, 2, 0).numpy() for fs, _ in shots]),
+                                        np.stack([m[b, 0].numpy() for _, m in shots]), seeds[b].numpy())
+            for k, shot in enumerate(per_shot):
+                np.testing.assert_allclose(np.asarray(protos[k])[np.asarray(valid[k])], torch.stack(shot).numpy(),
+                                           rtol=1e-4, atol=1e-4)
+        five = ref.eval().encode_support(s, sm, seeds)
+        assert (np.asarray(seed_count(jnp.asarray(episode["seeds"]))) >= 2).any(axis=1).all()  # SGC in each episode
+        for b in range(B):
+            want = [p for k, (fs, m) in enumerate(shots) for p in R.cluster(fs[b], m[b, 0], seeds[b, k], 5)]
+            assert torch.equal(five[b], torch.stack(want, 1))
+            assert (got[b] - five[b]).abs().max() > 1e-6  # soft k-means has nearly converged by 5, not quite
+
+
+def test_asgnet_ref_aux_logits_are_the_inner_classifiers_per_bin(episode, torch_refs):
+    """One auxiliary logit map per pyramid bin: `inner_cls[idx]` applied to that bin's b x b FEM feature (the
+    one that, upsampled, feeds res1 and the main logits), upsampled to the input size."""
+    torch = pytest.importorskip("torch")
+    from fsg_jax.models.fewshot_common import pyramid_bins
+    from fsg_jax.testing import torch_fewshot as R
+
+    ref = dropout_off(frozen_trunk_ref(torch_refs).train())
+    seen = {}
+    hooks = [ref.inner_cls[i].register_forward_pre_hook(lambda mod, inp, i=i: seen.__setitem__(i, inp[0]))
+             for i in range(len(ref.inner_cls))]
+    hooks.append(ref.res1.register_forward_pre_hook(lambda mod, inp: seen.__setitem__("res1", inp[0])))
+    logits, aux = ref(*torch_args(episode), return_aux=True)
+    for h in hooks:
+        h.remove()
+    assert logits.shape == (B, 2, H, H) and len(aux) == len(ref.scales) == 4
+    pyramid = seen["res1"].split(RD, 1)
+    with torch.no_grad():
+        for i, side in enumerate(pyramid_bins(8, ref.scales)):
+            assert seen[i].shape == (B, RD, side, side)
+            assert torch.equal(aux[i], R.interp(ref.inner_cls[i](seen[i]), (H, H)))
+            assert torch.equal(pyramid[i], R.interp(seen[i], (8, 8)))
+
+
+def test_asgnet_ref_aux_logits_equal_jax(episode, torch_refs):
+    """Eval-mode aux logits of the PyTorch reference = the JAX ASGNet's `query_aux` on converted weights."""
+    torch = pytest.importorskip("torch")
+    ref = torch_refs["asgnet"]
+    with torch.no_grad():
+        logits_t, aux_t = ref(*torch_args(episode), return_aux=True)
+    model = ASGNet(**TINY, reduce_dim=RD)
+    args = args_of("asgnet", episode)
+    variables = convert_state_dict(zeros_like_template(model, *args), ref.state_dict())
+    logits, aux = jax.jit(lambda v, *a: model.apply(v, *a, return_aux=True))(variables, *args)
+    assert rel_l2(logits, logits_t.permute(0, 2, 3, 1).numpy()) < 1e-4
+    assert len(aux["query_aux"]) == len(aux_t) == 4
+    for a, t in zip(aux["query_aux"], aux_t):
+        assert rel_l2(a, t.permute(0, 2, 3, 1).numpy()) < 1e-4
+
+
+def load_train_step_benchmark():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "train_step.py"
+    spec = importlib.util.spec_from_file_location("train_step_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_torch_fss_benchmark_step_trains_only_the_head():
+    """benchmarks/train_step.py's PyTorch fss step: its loss is `losses.fss_loss` (main CE + aux_weight x mean
+    aux CE, ignore 255, the quick config's foreground weight) of the forward on `normalize_rgb` inputs; the
+    step moves every head parameter and leaves the trunk's weights and BatchNorm statistics bit-identical."""
+    torch = pytest.importorskip("torch")
+    from fsg_jax.testing import torch_fewshot as R
+    from fsg_jax.train import losses
+    from fsg_jax.train.config import base_config
+
+    bench = load_train_step_benchmark()
+    config = base_config("fss", "quick")
+    config.data.image_size, config.data.shots, config.train.batch_size = H, 2, B
+    config.model.fss = dict(TINY, reduce_dim=RD, feat_dropout_rate=0.1, build_layer4=False)
+    batch = bench.random_batch(H, B, 2, config.data.max_sp, np.random.default_rng(0))
+    batch["fss_label"][:, :5] = losses.IGNORE_LABEL
+    torch.manual_seed(0)
+    fss = bench.torch_asgnet(config.model, frozen_trunk=True)
+    for mod in fss.modules():  # running statistics that a train-mode BatchNorm would visibly move
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.normal_(0, 0.2)
+            mod.running_var.uniform_(0.5, 2.0)
+    before = {k: v.clone() for k, v in fss.state_dict().items()}
+    step = bench.torch_fss_step(fss, config, batch)
+
+    nchw = lambda x, axis: torch.from_numpy(np.moveaxis(np.array(normalize_rgb(x)), -1, axis))  # noqa: E731
+    torch.manual_seed(1)
+    with torch.no_grad():
+        logits, aux = fss(nchw(batch["query_rgb"], 1), nchw(batch["supports"], 2),
+                          torch.from_numpy(batch["support_masks"]), torch.from_numpy(batch["seeds"]).long(),
+                          return_aux=True)
+    nhwc = lambda t: jnp.asarray(t.permute(0, 2, 3, 1).numpy())  # noqa: E731
+    want, _ = losses.fss_loss(nhwc(logits), jnp.asarray(batch["fss_label"]), [nhwc(a) for a in aux],
+                              config.loss.aux_weight, config.loss.fss_fg_weight)
+    torch.manual_seed(1)  # the same dropout masks
+    got = step()
+    np.testing.assert_allclose(got, float(want), rtol=1e-5)
+
+    after = fss.state_dict()
+    assert after.keys() == before.keys()
+    for key, value in before.items():
+        if key.split(".")[0] in R.TRUNK:
+            assert torch.equal(after[key], value), key  # weights, affine and running statistics
+        else:
+            assert not torch.equal(after[key], value), key  # every head parameter moved
+    assert all(p.grad is None for name, p in fss.named_parameters() if name.split(".")[0] in R.TRUNK)
