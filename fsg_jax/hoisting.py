@@ -19,7 +19,11 @@ The residuals are computed on the first call with a given variables object and k
 other variables, even of the same shapes, computes them again). Residuals that are variables unchanged are
 the caller's arrays, not copies. The outputs equal `jax.jit(fn)`'s to float rounding: the same operations
 run, in two programs instead of one (XLA may fuse, and so round, differently across the split).
-Python side effects of `fn` (counters) run once per trace, as under `jax.jit`.
+Python side effects of `fn` (counters) run once per trace, as under `jax.jit`. It is for evaluation: the
+inlined custom derivatives are gone, so do not differentiate through it (train steps use `jax.jit`).
+
+Measured (FSG-Net with ASGNet, 65 px cached-support query, 2 cores, 100 interleaved calls each): 34.5 ->
+33.4 ms per call (best), 35.3 -> 34.2 ms (median), bit-identical outputs.
 """
 
 from __future__ import annotations
