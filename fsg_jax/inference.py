@@ -20,8 +20,8 @@ The Predictor compiles one program per (batch size, image size) and never recomp
 work on the variables alone, such as eval BatchNorm's scales, runs once: `fsg_jax.hoisting`): a
 partial batch is padded (repeating its last row) and carries a row-validity mask; larger inputs are cut
 into batches. `trace_counts` counts traces per program (tests assert it stays 1). First calls compile: at
-721 x 721 on 2 cores, ~40 s for the episode, support-encoding and cached-query programs together (17 s
-before the Winograd convolutions of `models/winograd.py`). JAX's persistent compilation cache keeps them
+721 x 721 on 2 cores, ~50 s for the episode, support-encoding and cached-query programs together (~44 s
+as plain `jax.jit` programs, 17 s before the Winograd convolutions of `models/winograd.py`). JAX's persistent compilation cache keeps them
 across processes on the CPU too (`jax.config.update("jax_compilation_cache_dir", DIR)`; a Winograd
 convolution's 0.5 s compile becomes a 0.06 s load).
 """
