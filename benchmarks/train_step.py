@@ -193,6 +193,16 @@ def torch_asgnet(mc, **kwargs):
                      feat_dropout=ours.feat_dropout_rate, **kwargs)
 
 
+def torch_rgb(rgb_255: np.ndarray, channel_axis: int):
+    """Our few-shot input (`fewshot_common.normalize_rgb`) as a PyTorch tensor, channels at `channel_axis`."""
+    import torch
+
+    from fsg_jax.models.fewshot_common import normalize_rgb
+
+    x = np.asarray(normalize_rgb(rgb_255))
+    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, channel_axis)))
+
+
 def torch_fss_step(fss, config, batch: dict):
     """One PyTorch fss step on `batch` (a function returning the loss before the update), as our fss stage's
     step: `fss` (an `ASGNetRef(frozen_trunk=True)`) with its head in training mode and its trunk in eval
@@ -200,7 +210,6 @@ def torch_fss_step(fss, config, batch: dict):
     import torch
     import torch.nn.functional as F
 
-    from fsg_jax.models.fewshot_common import IMAGENET_MEAN_255, IMAGENET_STD_255
     from fsg_jax.train.trainer import loss_config
 
     if not fss.frozen_trunk:
@@ -211,11 +220,7 @@ def torch_fss_step(fss, config, batch: dict):
     lc = loss_config(config)
     weight = None if lc["fss_fg_weight"] is None else torch.tensor([1.0, lc["fss_fg_weight"]])
 
-    def rgb(x, channel_axis):  # stages.normalize_rgb, channels moved in front of the image axes
-        x = (x.astype(np.float32) - IMAGENET_MEAN_255) / IMAGENET_STD_255
-        return torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, channel_axis)))
-
-    query, supports = rgb(batch["query_rgb"], 1), rgb(batch["supports"], 2)
+    query, supports = torch_rgb(batch["query_rgb"], 1), torch_rgb(batch["supports"], 2)
     masks, seeds = torch.from_numpy(batch["support_masks"]), torch.from_numpy(batch["seeds"]).long()
     label = torch.from_numpy(batch["fss_label"].astype(np.int64))
 
@@ -270,8 +275,7 @@ def torch_grasp_step(stage: str, config, batch: dict):
     fss = None
     if stage == "quality":
         fss = torch_asgnet(mc).eval()
-        rgb = torch.from_numpy(batch["query_rgb"]).permute(0, 3, 1, 2).float() / 255.0
-        supports = torch.from_numpy(batch["supports"]).permute(0, 1, 4, 2, 3).float() / 255.0
+        rgb, supports = torch_rgb(batch["query_rgb"], 1), torch_rgb(batch["supports"], 2)
         support_masks = torch.from_numpy(batch["support_masks"]).float()
         seeds = torch.from_numpy(batch["seeds"]).long()
     quality = torch.from_numpy(batch["quality"])

@@ -79,6 +79,17 @@ def _eval_inlined(jaxpr, consts, *args):
     return [_read(env, v) for v in jaxpr.outvars]
 
 
+def _eval_eqns(jaxpr, consts, bindings, hoisted, which: bool) -> dict:
+    """The environment after evaluating the equations of flat `jaxpr` whose hoisted flag is `which`, from
+    its constants and the given (var, value) `bindings`."""
+    env = dict(zip(jaxpr.constvars, consts))
+    env.update(bindings)
+    for eqn, h in zip(jaxpr.eqns, hoisted):
+        if h == which:
+            env.update(zip(eqn.outvars, _bind(eqn, [_read(env, v) for v in eqn.invars])))
+    return env
+
+
 def _size(v) -> int:
     return math.prod(getattr(v.aval, "shape", ()))
 
@@ -134,37 +145,30 @@ class _Program:
         flat_closed = jax.make_jaxpr(lambda *xs: _eval_inlined(traced.jaxpr, traced.consts, *xs))(
             *var_leaves, *arg_leaves)
         jaxpr, consts = flat_closed.jaxpr, flat_closed.consts
+        self.jaxpr = jaxpr
         self.hoisted, residuals = plan(jaxpr, [True] * n_var + [False] * len(arg_leaves), max_growth)
-        self.num_hoisted = sum(self.hoisted)
         invar_pos = {v: i for i, v in enumerate(jaxpr.invars[:n_var])}
         # residuals that are variables are passed through; the rest are computed by `prepare`
         self.res_from_var = [invar_pos.get(v) for v in residuals]
         computed = [v for v, i in zip(residuals, self.res_from_var) if i is None]
-        self.jaxpr, self.consts, self.residuals = jaxpr, consts, residuals
-        self.n_var = n_var
 
         def prepare(var_leaves):
-            env = dict(zip(jaxpr.constvars, consts))
-            env.update(zip(jaxpr.invars[:n_var], var_leaves))
-            for eqn, h in zip(jaxpr.eqns, self.hoisted):
-                if h:
-                    env.update(zip(eqn.outvars, _bind(eqn, [_read(env, v) for v in eqn.invars])))
+            env = _eval_eqns(jaxpr, consts, zip(jaxpr.invars[:n_var], var_leaves), self.hoisted, True)
             return [env[v] for v in computed]
 
         def run(res_values, arg_leaves):
-            env = dict(zip(jaxpr.constvars, consts))
-            env.update(zip(residuals, res_values))
-            env.update(zip(jaxpr.invars[n_var:], arg_leaves))
-            for eqn, h in zip(jaxpr.eqns, self.hoisted):
-                if not h:
-                    env.update(zip(eqn.outvars, _bind(eqn, [_read(env, v) for v in eqn.invars])))
+            env = _eval_eqns(jaxpr, consts, [*zip(residuals, res_values), *zip(jaxpr.invars[n_var:], arg_leaves)],
+                             self.hoisted, False)
             return [_read(env, v) for v in jaxpr.outvars]
 
-        opts = dict(compiler_options or {})
-        self._prepare = jax.jit(prepare, compiler_options=opts or None)
-        self._run = jax.jit(run, compiler_options=opts or None)
+        self._prepare = jax.jit(prepare, compiler_options=compiler_options or None)
+        self._run = jax.jit(run, compiler_options=compiler_options or None)
         self._cached: tuple[int, list] | None = None
         self._compiled: jax.stages.Compiled | None = None
+
+    @property
+    def num_hoisted(self) -> int:
+        return sum(self.hoisted)
 
     def residual_values(self, var_leaves, version: int) -> list:
         """The per-call program's residuals for these variables (kept while `version` is the same)."""

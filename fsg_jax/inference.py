@@ -38,16 +38,9 @@ import numpy as np
 
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
 from fsg_jax.hoisting import hoisted_jit
+from fsg_jax.models.fewshot_common import normalize_rgb  # noqa: F401  (upstream's, re-exported)
 from fsg_jax.models.fsgnet import normalize_depth
 from fsg_jax.xla_options import RUN_FAST
-
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32) * 255.0
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32) * 255.0
-
-
-def normalize_rgb(rgb_255: jnp.ndarray) -> jnp.ndarray:
-    """Upstream's RGB normalisation: (rgb - ImageNet mean·255) / (ImageNet std·255), channels last."""
-    return (rgb_255 - IMAGENET_MEAN) / IMAGENET_STD
 
 
 def angle_bin_centres(num_bins: int = 18) -> jnp.ndarray:

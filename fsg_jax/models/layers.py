@@ -250,10 +250,10 @@ def _conv_im2col(lhs, rhs, strides, padding, dilation):
     x = jnp.pad(lhs, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
     windows = _windows(x, kh, kw, strides, dilation)
     # taps whose every read is padding add nothing (a 1x1 input's 3x3 "same" convolution is its centre tap)
-    rows = [_reads_input(i * dilation[0], windows[0].shape[1], strides[0], padding[0][0], lhs.shape[1])
-            and _reads_input(j * dilation[1], windows[0].shape[2], strides[1], padding[1][0], lhs.shape[2])
-            for i in range(kh) for j in range(kw)]
-    taps = [t for t, r in enumerate(rows) if r] or [0]
+    reads = [_reads_input(i * dilation[0], windows[0].shape[1], strides[0], padding[0][0], lhs.shape[1])
+             and _reads_input(j * dilation[1], windows[0].shape[2], strides[1], padding[1][0], lhs.shape[2])
+             for i in range(kh) for j in range(kw)]
+    taps = [t for t, r in enumerate(reads) if r] or [0]
     cols = jnp.concatenate([windows[t] for t in taps], axis=-1)
     per_tap = rhs.reshape(kh * kw, cin, cout)
     kernel = jnp.concatenate([per_tap[t] for t in taps]) if len(taps) < kh * kw else per_tap.reshape(-1, cout)

@@ -38,12 +38,11 @@ import re
 import jax
 import jax.numpy as jnp
 
+from fsg_jax.models.fewshot_common import normalize_rgb  # noqa: F401  (used here and by the evaluation)
 from fsg_jax.train import losses, partition
 
 MODULE_ORDER = ("fss", "backbone", "angle", "width", "quality")
 BASELINE_MODULES = ("ggcnn", "grconvnet")  # class-agnostic Table II baselines, each its own stage
-IMAGENET_MEAN_255 = jnp.array([0.485, 0.456, 0.406]) * 255.0
-IMAGENET_STD_255 = jnp.array([0.229, 0.224, 0.225]) * 255.0
 DEPTH_SCALE_MM = 256.0  # upstream NormalizeGrasp (fsg_jax.models.fsgnet.normalize_depth)
 
 
@@ -95,10 +94,6 @@ def mark_frozen_trunk(models: dict, mask: dict) -> dict:
     if model is None or not leaves or not all(leaves) or not hasattr(model, "frozen_trunk"):
         return models
     return {**models, "fss": model.clone(frozen_trunk=True)}
-
-
-def normalize_rgb(rgb_255: jnp.ndarray) -> jnp.ndarray:
-    return (rgb_255.astype(jnp.float32) - IMAGENET_MEAN_255) / IMAGENET_STD_255
 
 
 def normalize_depth(depth_mm: jnp.ndarray) -> jnp.ndarray:

@@ -218,6 +218,10 @@ CONV_CASES = [  # (input shape, kernel shape, strides, padding, dilation)
     ((1, 1, 1, 8), (3, 3, 8, 4), (1, 1), ((1, 1), (1, 1)), (1, 1)),
     ((1, 4, 5, 6), (3, 3, 6, 3), (1, 1), ((2, 2), (2, 2)), (2, 2)),
     ((1, 2, 7, 5), (3, 3, 5, 4), (2, 1), ((1, 1), (0, 2)), (1, 1)),
+    # "same" ones with more output channels than the native forward takes: the matmul, and for the 1x1
+    # input only its centre tap (the others read padding alone)
+    ((2, 2, 2, 6), (3, 3, 6, 72), (1, 1), ((1, 1), (1, 1)), (1, 1)),
+    ((2, 1, 1, 6), (3, 3, 6, 72), (1, 1), ((1, 1), (1, 1)), (1, 1)),
 ]
 
 
