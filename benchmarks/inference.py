@@ -115,18 +115,21 @@ def setup_jax(args, dtype: str, x: dict) -> tuple[dict, dict]:
         code = encode(variables, x["supports"], x["masks"], x["seeds"])
         query_c = query.lower(variables, x["rgb"], x["depth"], code).compile()
         full_mem, query_mem = full_c, query_c
-    else:  # the executables the calls use (each computes its residuals on its first call)
-        full_mem = full.compiled(variables, *ep_args)
+    else:  # the executables the calls use (each computes its residuals on its first call), variables bound
+        full_c, query_c = full.bind(variables), query.bind(variables)
+        full_mem = full_c.compiled(*ep_args)
         code = encode(variables, x["supports"], x["masks"], x["seeds"])
-        query_mem = query.compiled(variables, x["rgb"], x["depth"], code)
-        full_c, query_c = full, query
+        query_mem = query_c.compiled(x["rgb"], x["depth"], code)
     compile_s = time.perf_counter() - t0
     meta = {"framework": "jax", "malloc_tuning": malloc_tuning.applied, "dtype": dtype, "compile_s": compile_s,
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "compiler_options": dict(opts),
             "hoisted": not args.no_hoist,
             "episode_mem_mb": jax_memory_mb(full_mem), "cached_query_mem_mb": jax_memory_mb(query_mem)}
-    return meta, {"full": lambda: jax.block_until_ready(full_c(variables, *ep_args)),
-                  "query": lambda: jax.block_until_ready(query_c(variables, x["rgb"], x["depth"], code))}
+    if args.no_hoist:
+        return meta, {"full": lambda: jax.block_until_ready(full_c(variables, *ep_args)),
+                      "query": lambda: jax.block_until_ready(query_c(variables, x["rgb"], x["depth"], code))}
+    return meta, {"full": lambda: jax.block_until_ready(full_c(*ep_args)),
+                  "query": lambda: jax.block_until_ready(query_c(x["rgb"], x["depth"], code))}
 
 
 def setup_torch(args, dtype: str, x: dict, threads: int) -> tuple[dict, dict] | None:

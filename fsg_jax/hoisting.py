@@ -41,6 +41,9 @@ from jax._src import source_info_util
 # (9, Cin * Cout), grows 4x and is hoisted.
 MAX_GROWTH = 4
 
+# Residuals of at most this many elements and rank <= 1 are passed packed (one array per dtype).
+PACK_MAX = 4096
+
 _VIEWS = {"reshape", "squeeze", "expand_dims", "broadcast_in_dim"}
 
 # Call-like primitives whose body is evaluated in place of the call (their `params` key holding it).
@@ -127,7 +130,7 @@ def plan(jaxpr, known_invars, max_growth: int = MAX_GROWTH) -> tuple[list[bool],
 class _Program:
     """One input signature's split program."""
 
-    def __init__(self, fn, variables, args, kwargs, compiler_options, max_growth):
+    def __init__(self, fn, variables, args, kwargs, compiler_options, max_growth, pack_max):
         var_leaves, self.var_tree = jax.tree.flatten(variables)
         arg_leaves, self.arg_tree = jax.tree.flatten((args, kwargs))
         n_var = len(var_leaves)
@@ -148,22 +151,39 @@ class _Program:
         self.jaxpr = jaxpr
         self.hoisted, residuals = plan(jaxpr, [True] * n_var + [False] * len(arg_leaves), max_growth)
         invar_pos = {v: i for i, v in enumerate(jaxpr.invars[:n_var])}
-        # residuals that are variables are passed through; the rest are computed by `prepare`
-        self.res_from_var = [invar_pos.get(v) for v in residuals]
-        computed = [v for v, i in zip(residuals, self.res_from_var) if i is None]
+        # small vector residuals (BatchNorm scales and shifts, biases) travel packed, one array per dtype:
+        # each argument of a call costs its dispatch ~1-2 us, and their slices fuse into the consumers
+        small = [v for v in residuals if len(v.aval.shape) <= 1 and _size(v) <= pack_max]
+        self.packs: dict = {}
+        for v in small:
+            self.packs.setdefault(v.aval.dtype, []).append(v)
+        packed = set(small)
+        separate = [v for v in residuals if v not in packed]
+        # separate residuals that are variables are passed through; the rest are computed by `prepare`
+        self.res_from_var = [invar_pos.get(v) for v in separate]
+        computed = [v for v, i in zip(separate, self.res_from_var) if i is None]
+        packs = [(dtype, vs) for dtype, vs in self.packs.items()]
 
         def prepare(var_leaves):
             env = _eval_eqns(jaxpr, consts, zip(jaxpr.invars[:n_var], var_leaves), self.hoisted, True)
-            return [env[v] for v in computed]
+            return ([env[v] for v in computed],
+                    [jax.numpy.concatenate([jax.numpy.ravel(_read(env, v)) for v in vs]) for _, vs in packs])
 
         def run(res_values, arg_leaves):
-            env = _eval_eqns(jaxpr, consts, [*zip(residuals, res_values), *zip(jaxpr.invars[n_var:], arg_leaves)],
-                             self.hoisted, False)
+            sep_values, pack_values = res_values
+            bindings = [*zip(separate, sep_values), *zip(jaxpr.invars[n_var:], arg_leaves)]
+            for (_, vs), pack in zip(packs, pack_values):
+                offset = 0
+                for v in vs:
+                    n = _size(v)
+                    bindings.append((v, jax.lax.slice(pack, (offset,), (offset + n,)).reshape(v.aval.shape)))
+                    offset += n
+            env = _eval_eqns(jaxpr, consts, bindings, self.hoisted, False)
             return [_read(env, v) for v in jaxpr.outvars]
 
         self._prepare = jax.jit(prepare, compiler_options=compiler_options or None)
         self._run = jax.jit(run, compiler_options=compiler_options or None)
-        self._cached: tuple[int, list] | None = None
+        self._cached: tuple[int, Any] | None = None
         self._compiled: jax.stages.Compiled | None = None
 
     @property
@@ -173,9 +193,10 @@ class _Program:
     def residual_values(self, var_leaves, version: int) -> list:
         """The per-call program's residuals for these variables (kept while `version` is the same)."""
         if self._cached is None or self._cached[0] != version:
-            computed = iter(self._prepare(var_leaves))
-            self._cached = (version, [var_leaves[i] if i is not None else next(computed)
-                                      for i in self.res_from_var])
+            computed, packs = self._prepare(var_leaves)
+            computed = iter(computed)
+            self._cached = (version, ([var_leaves[i] if i is not None else next(computed)
+                                       for i in self.res_from_var], packs))
         return self._cached[1]
 
     def compiled(self, var_leaves, version: int, arg_leaves) -> jax.stages.Compiled:
@@ -201,33 +222,44 @@ class HoistedJit:
     the work on `variables` alone done once per variables object (see the module docstring). One split
     program per input signature (tree structure, shapes, dtypes); `programs` holds them."""
 
-    def __init__(self, fn: Callable, compiler_options: dict | None = None, max_growth: int = MAX_GROWTH):
-        self.fn, self.compiler_options, self.max_growth = fn, compiler_options, max_growth
+    def __init__(self, fn: Callable, compiler_options: dict | None = None, max_growth: int = MAX_GROWTH,
+                 pack_max: int = PACK_MAX):
+        self.fn, self.compiler_options, self.max_growth, self.pack_max = fn, compiler_options, max_growth, pack_max
         self.programs: dict[Any, _Program] = {}
-        self._variables: tuple[list, Any, int] | None = None  # (leaves, signature, version) of the last ones
+        self._variables: tuple[list, int, int] | None = None  # (leaves, signature token, version) of the last ones
+        self._tokens: dict[Any, int] = {}
+        self._version = -1
 
-    def _variables_key(self, var_leaves, var_tree) -> tuple[Any, int]:
+    def _variables_key(self, var_leaves, var_tree) -> tuple[int, int]:
+        """(signature token, version) of these variables: the last ones' if every leaf is the same array."""
         last = self._variables
         if last is not None and len(last[0]) == len(var_leaves) and all(
                 a is b for a, b in zip(last[0], var_leaves)):
             return last[1], last[2]
-        version = 0 if last is None else last[2] + 1
-        self._variables = (var_leaves, _signature(var_leaves, var_tree), version)
-        return self._variables[1], version
+        self._version += 1
+        # the signature as a small token, so that each call's program lookup hashes no long tuple
+        token = self._tokens.setdefault(_signature(var_leaves, var_tree), len(self._tokens))
+        self._variables = (var_leaves, token, self._version)
+        return token, self._version
 
     def _cache_size(self) -> int:
         """Compiled per-call programs (as `jax.jit(...)._cache_size()`)."""
         return sum(p._compiled is not None for p in self.programs.values())
 
-    def _program(self, variables, args, kwargs):
-        var_leaves, var_tree = jax.tree.flatten(variables)
-        var_key, version = self._variables_key(var_leaves, var_tree)
+    def _lookup(self, token, var_leaves, var_tree, args, kwargs):
         arg_leaves, arg_tree = jax.tree.flatten((args, kwargs))
-        key = (var_key, _signature(arg_leaves, arg_tree))
+        key = (token, _signature(arg_leaves, arg_tree))
         program = self.programs.get(key)
         if program is None:
+            variables = jax.tree.unflatten(var_tree, var_leaves)
             program = self.programs[key] = _Program(self.fn, variables, args, kwargs, self.compiler_options,
-                                                    self.max_growth)
+                                                    self.max_growth, self.pack_max)
+        return program, arg_leaves
+
+    def _program(self, variables, args, kwargs):
+        var_leaves, var_tree = jax.tree.flatten(variables)
+        token, version = self._variables_key(var_leaves, var_tree)
+        program, arg_leaves = self._lookup(token, var_leaves, var_tree, args, kwargs)
         return program, var_leaves, version, arg_leaves
 
     def __call__(self, variables, *args, **kwargs):
@@ -236,12 +268,46 @@ class HoistedJit:
 
     def compiled(self, variables, *args, **kwargs) -> jax.stages.Compiled:
         """The per-call program's executable for these inputs, the one calls use (``.memory_analysis()``,
-        ``.as_text()``); its inputs are (residuals, flattened args). Compiles and computes the residuals
-        if needed."""
+        ``.as_text()``); its inputs are ((separate residuals, packed small residuals), flattened args).
+        Compiles and computes the residuals if needed."""
         program, var_leaves, version, arg_leaves = self._program(variables, args, kwargs)
         return program.compiled(var_leaves, version, arg_leaves)
 
+    def bind(self, variables) -> "BoundHoistedJit":
+        """``f(*args, **kwargs) == self(variables, *args, **kwargs)`` for these variables as they are now.
 
-def hoisted_jit(fn: Callable, compiler_options: dict | None = None, max_growth: int = MAX_GROWTH) -> HoistedJit:
+        The variables are flattened once, here, rather than on every call (for FSG-Net's 637 arrays the
+        flattening and the identity check cost ~0.4 ms per call). Later changes to the containers in
+        `variables` (a dict entry replaced) are not seen; bind the new variables instead."""
+        var_leaves, var_tree = jax.tree.flatten(variables)
+        token, version = self._variables_key(var_leaves, var_tree)
+        return BoundHoistedJit(self, var_leaves, var_tree, token, version)
+
+
+class BoundHoistedJit:
+    """`HoistedJit.bind`'s result: the hoisted program with its variables fixed."""
+
+    def __init__(self, hoisted: HoistedJit, var_leaves, var_tree, token: int, version: int):
+        self.hoisted, self._var_leaves, self._var_tree = hoisted, var_leaves, var_tree
+        self._token, self._version = token, version
+
+    def _program(self, args, kwargs):
+        return self.hoisted._lookup(self._token, self._var_leaves, self._var_tree, args, kwargs)
+
+    def __call__(self, *args, **kwargs):
+        program, arg_leaves = self._program(args, kwargs)
+        return program(self._var_leaves, self._version, arg_leaves)
+
+    def _cache_size(self) -> int:
+        return self.hoisted._cache_size()
+
+    def compiled(self, *args, **kwargs) -> jax.stages.Compiled:
+        """As `HoistedJit.compiled` for the bound variables."""
+        program, arg_leaves = self._program(args, kwargs)
+        return program.compiled(self._var_leaves, self._version, arg_leaves)
+
+
+def hoisted_jit(fn: Callable, compiler_options: dict | None = None, max_growth: int = MAX_GROWTH,
+                pack_max: int = PACK_MAX) -> HoistedJit:
     """`jax.jit` for ``fn(variables, *args, **kwargs)`` that computes its variables-only work once."""
-    return HoistedJit(fn, compiler_options, max_growth)
+    return HoistedJit(fn, compiler_options, max_growth, pack_max)

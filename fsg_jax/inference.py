@@ -131,15 +131,21 @@ class Predictor:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.model = model
         self.seed_avg_sp_area = int(seed_avg_sp_area)
-        self.variables = jax.device_put(dict(variables))
+        self._variables = jax.device_put(dict(variables))
         self.batch_size = int(batch_size)
         self.width_bin_mm = float(width_bin_mm)
         self.trace_counts: collections.Counter = collections.Counter()
         # jitted with the work on the variables alone (BatchNorm scales, Winograd kernel transforms, ...)
-        # done once, not per call (`fsg_jax.hoisting`)
-        self._encode = hoisted_jit(self._encode_fn, compiler_options=RUN_FAST)
-        self._predict = hoisted_jit(self._predict_fn, compiler_options=RUN_FAST)
-        self._episode = hoisted_jit(self._episode_fn, compiler_options=RUN_FAST)
+        # done once, not per call, and the variables bound (`fsg_jax.hoisting`)
+        self._encode = hoisted_jit(self._encode_fn, compiler_options=RUN_FAST).bind(self._variables)
+        self._predict = hoisted_jit(self._predict_fn, compiler_options=RUN_FAST).bind(self._variables)
+        self._episode = hoisted_jit(self._episode_fn, compiler_options=RUN_FAST).bind(self._variables)
+
+    @property
+    def variables(self) -> dict:
+        """The model variables on the device (fixed: the programs are bound to them; build a new Predictor
+        for others)."""
+        return self._variables
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any], variables, batch_size: int, **kwargs) -> "Predictor":
@@ -208,7 +214,7 @@ class Predictor:
         if masks.shape != supports.shape[:3]:
             raise ValueError(f"support_masks must be (K, H, W) = {supports.shape[:3]}, got {masks.shape}")
         seeds = self.seeds_for(masks) if seeds is None else np.asarray(seeds, np.int32)
-        return self._encode(self.variables, supports[None], masks[None], seeds[None])
+        return self._encode(supports[None], masks[None], seeds[None])
 
     def predict(self, query_rgb, query_depth_mm, support_code, camera_k, valid_pixels=None) -> dict:
         """Q/A/W maps and the decoded grasp of each query, reusing a support code (see the class doc)."""
@@ -241,6 +247,6 @@ class Predictor:
         for start in range(0, n, self.batch_size):
             m = min(self.batch_size, n - start)
             batch = {name: _pad_rows(x[start:start + m], self.batch_size) for name, x in rows.items()}
-            out = program(self.variables, row_valid=np.arange(self.batch_size) < m, **batch)
+            out = program(row_valid=np.arange(self.batch_size) < m, **batch)
             results.append(jax.tree.map(lambda x: np.asarray(x)[:m], out))
         return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *results)

@@ -40,11 +40,45 @@ def test_outputs_equal_jit_and_the_variables_only_work_leaves_the_per_call_progr
     per_call = {e.primitive.name for e, h in zip(program.jaxpr.eqns, program.hoisted) if not h}
     assert "rsqrt" not in per_call
     # the per-call program (what runs each call) has no rsqrt: the scale is an input
-    res = program._cached[1]
     text = f.compiled(v, x).as_text()
     assert " rsqrt(" not in text and " dot(" in text  # HLO instructions
-    # residuals that are variables unchanged (mean, bias) are the caller's arrays, not copies
-    assert any(r is v["mean"] for r in res) and any(r is v["bias"] for r in res)
+
+
+def test_small_vectors_travel_packed_and_unpacked_variables_are_the_callers_arrays():
+    v = _variables()
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(2, 5, 8)), jnp.float32)
+    want = jax.jit(_bn_relu)(v, x)
+    packed, unpacked = hoisting.hoisted_jit(_bn_relu), hoisting.hoisted_jit(_bn_relu, pack_max=0)
+    for f in (packed, unpacked):
+        got = f(v, x)
+        for k in want:
+            np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-6, atol=1e-6)
+    # packed: mean, bias and the BatchNorm multiplier (8 elements each) are one float32 input; the matmul's
+    # (8, 36) operand (sliced and transposed from the kernel transform) is separate, so the per-call
+    # program has operand + pack + x = 3 parameters
+    (program,) = packed.programs.values()
+    separate, packs = program._cached[1]
+    assert [p.shape for p in packs] == [(24,)] and len(separate) == 1 and separate[0].shape == (8, 36)
+    assert len(jax.tree.leaves(packed.compiled(v, x).args_info)) == 3
+    # unpacked: residuals that are variables unchanged (mean, bias) are the caller's arrays, not copies
+    (program,) = unpacked.programs.values()
+    separate, packs = program._cached[1]
+    assert packs == [] and len(separate) == 4
+    assert any(r is v["mean"] for r in separate) and any(r is v["bias"] for r in separate)
+
+
+def test_bound_variables_equal_the_unbound_calls_and_keep_their_own_residuals():
+    v0, v1 = _variables(0), _variables(1)
+    x = jnp.asarray(np.random.default_rng(2).normal(size=(2, 5, 8)), jnp.float32)
+    h = hoisting.hoisted_jit(_bn_relu)
+    bound = h.bind(v0)
+    want0, want1 = jax.jit(_bn_relu)(v0, x), jax.jit(_bn_relu)(v1, x)
+    np.testing.assert_allclose(np.asarray(bound(x)["z"]), np.asarray(want0["z"]), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(h(v1, x)["z"]), np.asarray(want1["z"]), rtol=1e-6, atol=1e-6)  # other residuals
+    np.testing.assert_allclose(np.asarray(bound(x)["z"]), np.asarray(want0["z"]), rtol=1e-6, atol=1e-6)  # v0's again
+    v0["bias"] = v1["bias"]  # a container changed after binding: the bound call keeps the arrays bound
+    np.testing.assert_allclose(np.asarray(bound(x)["y"]), np.asarray(want0["y"]), rtol=1e-6, atol=1e-6)
+    assert len(h.programs) == 1 and bound._cache_size() == 1
 
 
 def test_broadcasts_to_the_input_size_stay_per_call():
