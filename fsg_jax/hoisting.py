@@ -16,14 +16,19 @@ on every call, as small separate kernels. `hoisted_jit(fn)` instead
    variables, and one that computes the outputs from the residuals and the other arguments.
 
 The residuals are computed on the first call with a given variables object and kept with it (a call with
-other variables, even of the same shapes, computes them again). Residuals that are variables unchanged are
-the caller's arrays, not copies. The outputs equal `jax.jit(fn)`'s to float rounding: the same operations
+other variables, even of the same shapes, computes them again). Residuals of rank <= 1 and at most
+`PACK_MAX` elements (BatchNorm scales and shifts, biases: 528 of the 708 in FSG-Net's cached query) are
+passed packed into one array per dtype, which the per-call program slices (the slices fuse into their
+consumers): each argument of a call costs its dispatch time. The other residuals that are variables
+unchanged are the caller's arrays, not copies. `HoistedJit.bind(variables)` fixes the variables, so that a
+call does not flatten and compare them again (~0.4 ms for FSG-Net's 637 arrays). The outputs equal `jax.jit(fn)`'s to float rounding: the same operations
 run, in two programs instead of one (XLA may fuse, and so round, differently across the split).
 Python side effects of `fn` (counters) run once per trace, as under `jax.jit`. It is for evaluation: the
 inlined custom derivatives are gone, so do not differentiate through it (train steps use `jax.jit`).
 
 Measured (FSG-Net with ASGNet, 65 px cached-support query, 2 cores, 100 interleaved calls each): 34.5 ->
-33.4 ms per call (best), 35.3 -> 34.2 ms (median), bit-identical outputs.
+33.4 ms per call (best), 35.3 -> 34.2 ms (median), bit-identical outputs. Packing and binding then cut the
+call's dispatch (the time before the program starts) from 2.8 to 1.1 ms: 182 inputs instead of 708.
 """
 
 from __future__ import annotations
