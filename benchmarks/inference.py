@@ -26,6 +26,7 @@ intra_op_parallelism_threads=1"`) they compare the work itself, nearly independe
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import resource
@@ -111,10 +112,10 @@ def setup_jax(args, dtype: str, x: dict) -> tuple[dict, dict]:
     ep_args = (x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"])
     t0 = time.perf_counter()
     if args.no_hoist:
-        full_c = full.lower(variables, *ep_args).compile()
+        full_mem = full.lower(variables, *ep_args).compile()
         code = encode(variables, x["supports"], x["masks"], x["seeds"])
-        query_c = query.lower(variables, x["rgb"], x["depth"], code).compile()
-        full_mem, query_mem = full_c, query_c
+        query_mem = query.lower(variables, x["rgb"], x["depth"], code).compile()
+        full_c, query_c = functools.partial(full_mem, variables), functools.partial(query_mem, variables)
     else:  # the executables the calls use (each computes its residuals on its first call), variables bound
         full_c, query_c = full.bind(variables), query.bind(variables)
         full_mem = full_c.compiled(*ep_args)
@@ -125,9 +126,6 @@ def setup_jax(args, dtype: str, x: dict) -> tuple[dict, dict]:
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "compiler_options": dict(opts),
             "hoisted": not args.no_hoist,
             "episode_mem_mb": jax_memory_mb(full_mem), "cached_query_mem_mb": jax_memory_mb(query_mem)}
-    if args.no_hoist:
-        return meta, {"full": lambda: jax.block_until_ready(full_c(variables, *ep_args)),
-                      "query": lambda: jax.block_until_ready(query_c(variables, x["rgb"], x["depth"], code))}
     return meta, {"full": lambda: jax.block_until_ready(full_c(*ep_args)),
                   "query": lambda: jax.block_until_ready(query_c(x["rgb"], x["depth"], code))}
 

@@ -158,26 +158,26 @@ class _Program:
         invar_pos = {v: i for i, v in enumerate(jaxpr.invars[:n_var])}
         # small vector residuals (BatchNorm scales and shifts, biases) travel packed, one array per dtype:
         # each argument of a call costs its dispatch ~1-2 us, and their slices fuse into the consumers
-        small = [v for v in residuals if len(v.aval.shape) <= 1 and _size(v) <= pack_max]
-        self.packs: dict = {}
-        for v in small:
-            self.packs.setdefault(v.aval.dtype, []).append(v)
-        packed = set(small)
+        by_dtype: dict = {}
+        for v in residuals:
+            if len(v.aval.shape) <= 1 and _size(v) <= pack_max:
+                by_dtype.setdefault(v.aval.dtype, []).append(v)
+        packs = list(by_dtype.values())  # the residuals in each packed array, in order
+        packed = {v for vs in packs for v in vs}
         separate = [v for v in residuals if v not in packed]
         # separate residuals that are variables are passed through; the rest are computed by `prepare`
         self.res_from_var = [invar_pos.get(v) for v in separate]
         computed = [v for v, i in zip(separate, self.res_from_var) if i is None]
-        packs = [(dtype, vs) for dtype, vs in self.packs.items()]
 
         def prepare(var_leaves):
             env = _eval_eqns(jaxpr, consts, zip(jaxpr.invars[:n_var], var_leaves), self.hoisted, True)
             return ([env[v] for v in computed],
-                    [jax.numpy.concatenate([jax.numpy.ravel(_read(env, v)) for v in vs]) for _, vs in packs])
+                    [jax.numpy.concatenate([jax.numpy.ravel(_read(env, v)) for v in vs]) for vs in packs])
 
         def run(res_values, arg_leaves):
             sep_values, pack_values = res_values
             bindings = [*zip(separate, sep_values), *zip(jaxpr.invars[n_var:], arg_leaves)]
-            for (_, vs), pack in zip(packs, pack_values):
+            for vs, pack in zip(packs, pack_values):
                 offset = 0
                 for v in vs:
                     n = _size(v)
@@ -195,8 +195,9 @@ class _Program:
     def num_hoisted(self) -> int:
         return sum(self.hoisted)
 
-    def residual_values(self, var_leaves, version: int) -> list:
-        """The per-call program's residuals for these variables (kept while `version` is the same)."""
+    def residual_values(self, var_leaves, version: int) -> tuple[list, list]:
+        """The per-call program's residuals for these variables, (separate ones, packed arrays), kept
+        while `version` is the same."""
         if self._cached is None or self._cached[0] != version:
             computed, packs = self._prepare(var_leaves)
             computed = iter(computed)
