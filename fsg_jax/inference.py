@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fsg_jax.data.bins import angle_bin_centres, width_bin_centres_mm
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
 from fsg_jax.hoisting import hoisted_jit
 from fsg_jax.models.fewshot_common import normalize_rgb  # noqa: F401  (upstream's, re-exported)
@@ -43,20 +44,10 @@ from fsg_jax.models.fsgnet import normalize_depth
 from fsg_jax.xla_options import RUN_FAST
 
 
-def angle_bin_centres(num_bins: int = 18) -> jnp.ndarray:
-    """Centres of `num_bins` equal bins over [-π/2, π/2): -π/2 + (b + 0.5)·π/num_bins."""
-    return -jnp.pi / 2 + (jnp.arange(num_bins) + 0.5) * (jnp.pi / num_bins)
-
-
-def width_bin_centres_mm(num_bins: int = 15, bin_mm: float = 10.0) -> jnp.ndarray:
-    """Centres of width bins of `bin_mm` starting at 0: (b + 0.5)·bin_mm."""
-    return (jnp.arange(num_bins) + 0.5) * bin_mm
-
-
 def decode_maps(quality, angle_logits, width_logits, width_bin_mm: float = 10.0) -> dict:
     """Per-pixel maps: Q (B,H,W), angle of the argmax bin (rad) and width of the argmax bin (mm)."""
-    centres_a = angle_bin_centres(angle_logits.shape[-1])
-    centres_w = width_bin_centres_mm(width_logits.shape[-1], width_bin_mm)
+    centres_a = angle_bin_centres(angle_logits.shape[-1], xp=jnp)
+    centres_w = width_bin_centres_mm(width_logits.shape[-1], width_bin_mm, xp=jnp)
     return {
         "quality": quality[..., 0].astype(jnp.float32),
         "angle_rad": centres_a[jnp.argmax(angle_logits, axis=-1)],

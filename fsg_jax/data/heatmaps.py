@@ -10,10 +10,10 @@ shows the best-scored grasp (lowest friction coefficient).
 
 Maps, all (H, W) uint8 at the frame's resolution:
   owner  object id + 1 of the winning patch, 0 where no patch is drawn
-  angle  angle bin of the winning grasp: 18 bins of 10 degrees over [-pi/2, pi/2) (`angle_to_bin`),
+  angle  angle bin of the winning grasp: 18 bins of 10 degrees over [-pi/2, pi/2) (`fsg_jax.data.bins`),
          with the angle convention of `fsg_jax.data.rects` (positive = counter-clockwise in the image)
   width  width bin of the winning grasp's *metric* opening: 15 bins of 10 mm over [0, 150) mm, widths
-         >= 150 mm in the last bin (`width_to_bin`)
+         >= 150 mm in the last bin (`fsg_jax.data.bins`)
 On pixels with owner 0 the angle and width maps hold 0; use owner > 0 as the mask. Bins decode to their
 centres. `quality` (optional, float32) holds the winning grasp's score.
 """
@@ -23,39 +23,16 @@ from __future__ import annotations
 import numpy as np
 import scipy.ndimage
 
-from fsg_jax.data.rects import paint_winner, rect_angle, rect_corners
+from fsg_jax.data.bins import angle_to_bin, width_to_bin
+from fsg_jax.data.rect_spans import paint_winner
+from fsg_jax.data.rects import rect_angle, rect_corners
 
-NUM_ANGLE_BINS = 18
-NUM_WIDTH_BINS = 15
-MAX_WIDTH_MM = 150.0
 # rect_corners' `a` spans half the opening on each side of the centre (2|a| = opening). The compact patch
 # is opening/6 long, i.e. |a|/6 on each side: length_scale = 1/6. Across, the full rect is the jaw size h;
 # the patch is h/2: height_scale = 1/2.
 COMPACT_LENGTH_SCALE = 1.0 / 6.0
 COMPACT_HEIGHT_SCALE = 1.0 / 2.0
 UPSTREAM_SIGMA_PX, UPSTREAM_KERNEL_PX, UPSTREAM_SIZE_PX = 18.0, 55, 721
-
-
-def angle_to_bin(theta: np.ndarray) -> np.ndarray:
-    """Angle (rad, any range; pi-periodic) -> bin 0..17 of [-pi/2, pi/2) in 10 degree steps."""
-    wrapped = (np.asarray(theta, np.float64) + np.pi / 2) % np.pi
-    return np.clip(np.floor(wrapped / (np.pi / NUM_ANGLE_BINS)), 0, NUM_ANGLE_BINS - 1).astype(np.uint8)
-
-
-def bin_to_angle(b: np.ndarray) -> np.ndarray:
-    """Angle bin -> its centre in radians, -pi/2 + (b + 0.5) * pi/18."""
-    return -np.pi / 2 + (np.asarray(b, np.float64) + 0.5) * (np.pi / NUM_ANGLE_BINS)
-
-
-def width_to_bin(width_m: np.ndarray) -> np.ndarray:
-    """Metric gripper opening (m) -> bin 0..14 of 10 mm; >= 150 mm -> 14, negative -> 0."""
-    mm = np.asarray(width_m, np.float64) * 1000.0
-    return np.clip(np.floor(mm / (MAX_WIDTH_MM / NUM_WIDTH_BINS)), 0, NUM_WIDTH_BINS - 1).astype(np.uint8)
-
-
-def bin_to_width_m(b: np.ndarray) -> np.ndarray:
-    """Width bin -> its centre in metres, (b + 0.5) * 10 mm."""
-    return (np.asarray(b, np.float64) + 0.5) * (MAX_WIDTH_MM / NUM_WIDTH_BINS) / 1000.0
 
 
 def draw_order(rects: np.ndarray) -> np.ndarray:

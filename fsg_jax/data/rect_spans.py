@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fsg_jax.data.rects import _inside
+from fsg_jax.data.rects import _inside, rasterize_polygons
 
 _TOL = 1e-7  # far above the float error of the crossing test (~1e-12 px at image scales), far below 1 px
 
@@ -158,8 +158,6 @@ def iter_quad_flat(corners_xy: np.ndarray, shape: tuple[int, int], max_cells: in
     Spans are clipped to the image before they are expanded, and each chunk's span arrays hold about
     `max_cells` cells, which bounds the temporary memory. Degenerate quads go to ``rasterize_polygons``.
     """
-    from fsg_jax.data.rects import rasterize_polygons
-
     corners_xy = np.asarray(corners_xy, np.float64)
     h, w = int(shape[0]), int(shape[1])
     degenerate = is_degenerate(corners_xy) if corners_xy.shape[0] else np.zeros(0, bool)
@@ -201,3 +199,20 @@ def quad_pixels(corners_xy: np.ndarray, shape: tuple[int, int] | None, max_cells
     p, r, c = (np.concatenate([part[i] for part in parts]).astype(np.int64) for i in range(3))
     srt = np.lexsort((c, r, p))
     return p[srt], r[srt], c[srt]
+
+
+def paint_winner(corners_xy: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) int64 map of the index of the *last* polygon covering each pixel, -1 where none does.
+
+    "Later overwrites earlier" is made explicit with a max-reduction, so it does not rely on numpy's
+    unspecified order for repeated fancy-index assignment.
+    """
+    corners_xy = np.asarray(corners_xy, np.float64)
+    winner = np.full(shape[0] * shape[1], -1, np.int64)
+    if corners_xy.shape[1] == 4:  # quads: the fast row-span rasteriser (same pixels), chunk by chunk
+        for p, flat in iter_quad_flat(corners_xy, shape):
+            np.maximum.at(winner, flat, p)
+    else:
+        p, r, c = rasterize_polygons(corners_xy, shape)
+        np.maximum.at(winner, r * shape[1] + c, p)
+    return winner.reshape(shape)

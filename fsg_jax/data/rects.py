@@ -157,22 +157,3 @@ def polygon_pixels(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int] | 
     corners = np.stack([np.asarray(cols, np.float64), np.asarray(rows, np.float64)], axis=-1)[None]
     _, rr, cc = rasterize_polygons(corners, shape)
     return rr, cc
-
-
-def paint_winner(corners_xy: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) int64 map of the index of the *last* polygon covering each pixel, -1 where none does.
-
-    "Later overwrites earlier" is made explicit with a max-reduction, so it does not rely on numpy's
-    unspecified order for repeated fancy-index assignment.
-    """
-    corners_xy = np.asarray(corners_xy, np.float64)
-    winner = np.full(shape[0] * shape[1], -1, np.int64)
-    if corners_xy.shape[1] == 4:  # quads: the fast row-span rasteriser (same pixels), chunk by chunk
-        from fsg_jax.data.rect_spans import iter_quad_flat
-
-        for p, flat in iter_quad_flat(corners_xy, shape):
-            np.maximum.at(winner, flat, p)
-    else:
-        p, r, c = rasterize_polygons(corners_xy, shape)
-        np.maximum.at(winner, r * shape[1] + c, p)
-    return winner.reshape(shape)

@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from fsg_jax.data.bins import NUM_ANGLE_BINS, NUM_WIDTH_BINS, angle_bin_centres, width_bin_centres_mm
+
 IGNORE_LABEL = 255
 # upstream train.py weights (angle: 1 everywhere but the background bin 9; width: its 16-class list)
 UPSTREAM_ANGLE_WEIGHTS = tuple(0.2 if b == 9 else 1.0 for b in range(18))
@@ -121,11 +123,10 @@ def quality_loss(pred: jnp.ndarray, target: jnp.ndarray, pos_weight: float | Non
 
 def grasp_map_targets(batch: dict) -> dict:
     """GG-CNN's pos / cos / sin / width maps (B, H, W) from the batch's grasp, angle-bin and width-bin maps."""
-    from fsg_jax.inference import angle_bin_centres, width_bin_centres_mm
-
     on = (batch["grasp"] > 0).astype(jnp.float32)
-    theta = angle_bin_centres(18)[batch["angle"].astype(jnp.int32)]
-    width = width_bin_centres_mm(15)[jnp.clip(batch["width"].astype(jnp.int32), 0, 14)] / GRASP_MAP_WIDTH_SCALE_MM
+    theta = angle_bin_centres(NUM_ANGLE_BINS, xp=jnp)[batch["angle"].astype(jnp.int32)]
+    width_bins = jnp.clip(batch["width"].astype(jnp.int32), 0, NUM_WIDTH_BINS - 1)
+    width = width_bin_centres_mm(NUM_WIDTH_BINS, xp=jnp)[width_bins] / GRASP_MAP_WIDTH_SCALE_MM
     return {"pos": on, "cos": jnp.cos(2 * theta) * on, "sin": jnp.sin(2 * theta) * on, "width": width * on}
 
 

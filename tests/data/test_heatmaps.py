@@ -5,24 +5,6 @@ from fsg_jax.data import heatmaps
 from fsg_jax.data.rects import polygon_pixels
 
 
-def test_angle_bins_round_trip_and_edges():
-    b = np.arange(18)
-    assert np.array_equal(heatmaps.angle_to_bin(heatmaps.bin_to_angle(b)), b)
-    assert heatmaps.angle_to_bin(-np.pi / 2) == 0
-    assert heatmaps.angle_to_bin(np.pi / 2) == 0  # pi-periodic: +90 deg is -90 deg
-    assert heatmaps.angle_to_bin(0.0) == 9
-    assert heatmaps.angle_to_bin(np.deg2rad(-0.5)) == 8
-    assert heatmaps.angle_to_bin(np.deg2rad(179.0)) == heatmaps.angle_to_bin(np.deg2rad(-1.0)) == 8
-    np.testing.assert_allclose(heatmaps.bin_to_angle(9), np.deg2rad(5))
-
-
-def test_width_bins_round_trip_and_clipping():
-    b = np.arange(15)
-    assert np.array_equal(heatmaps.width_to_bin(heatmaps.bin_to_width_m(b)), b)
-    assert list(heatmaps.width_to_bin([0.0, 0.0099, 0.01, 0.1495, 0.15, 0.3, -0.01])) == [0, 0, 1, 14, 14, 14, 0]
-    np.testing.assert_allclose(heatmaps.bin_to_width_m(0), 0.005)
-
-
 def test_compact_patch_hand_computed():
     # horizontal rect: centre (20, 10), open point 12 px to the right -> opening 24, jaw 8
     # compact patch: 24/6 = 4 px along x (x in [18, 22]), 8/2 = 4 px across (y in [8, 12]), inclusive

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from fsg_jax.data.rects import paint_winner, polygon_pixels, rasterize_polygons, rect_angle, rect_corners, rect_opening_px
+from fsg_jax.data.rect_spans import paint_winner
+from fsg_jax.data.rects import polygon_pixels, rasterize_polygons, rect_angle, rect_corners, rect_opening_px
 
 
 def test_axis_aligned_square_includes_its_edges():

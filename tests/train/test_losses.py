@@ -123,7 +123,7 @@ def test_scl_support_loss_sums_each_pass_with_its_own_aux_mean():
 
 
 def test_grasp_map_targets_and_losses():
-    from fsg_jax.inference import angle_bin_centres
+    from fsg_jax.data.bins import angle_bin_centres
 
     grasp = jnp.array([[[1, 0]]])
     batch = {"grasp": grasp, "angle": jnp.array([[[4, 4]]]), "width": jnp.array([[[20, 3]]])}

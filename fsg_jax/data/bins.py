@@ -1,0 +1,60 @@
+"""The angle and width bins of the grasp maps, and their centres: the one definition every layer uses.
+
+Angle: `NUM_ANGLE_BINS` (18) bins of 10 degrees over [-pi/2, pi/2); bin b covers [-pi/2 + b pi/18,
+-pi/2 + (b+1) pi/18) and decodes to its centre -pi/2 + (b + 0.5) pi/18. Width: `NUM_WIDTH_BINS` (15) bins of
+`WIDTH_BIN_MM` (10 mm) of the metric opening from 0, widths >= 150 mm in the last bin; centre (b + 0.5) 10 mm.
+
+The centre functions take the array module `xp` (numpy by default, ``jax.numpy`` inside jitted code), so
+the host and the device compute the same formula in their own arrays; this module imports no JAX.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+NUM_ANGLE_BINS = 18
+NUM_WIDTH_BINS = 15
+MAX_WIDTH_MM = 150.0
+WIDTH_BIN_MM = MAX_WIDTH_MM / NUM_WIDTH_BINS
+
+
+def angle_to_bin(theta: np.ndarray) -> np.ndarray:
+    """Angle (rad, any range; pi-periodic) -> bin 0..17 of [-pi/2, pi/2) in 10 degree steps."""
+    wrapped = (np.asarray(theta, np.float64) + np.pi / 2) % np.pi
+    return np.clip(np.floor(wrapped / (np.pi / NUM_ANGLE_BINS)), 0, NUM_ANGLE_BINS - 1).astype(np.uint8)
+
+
+def width_to_bin(width_m: np.ndarray) -> np.ndarray:
+    """Metric gripper opening (m) -> bin 0..14 of 10 mm; >= 150 mm -> 14, negative -> 0."""
+    mm = np.asarray(width_m, np.float64) * 1000.0
+    return np.clip(np.floor(mm / WIDTH_BIN_MM), 0, NUM_WIDTH_BINS - 1).astype(np.uint8)
+
+
+def angle_bin_centre(b, num_bins: int = NUM_ANGLE_BINS, xp=np):
+    """Centre (rad) of angle bin(s) `b` of `num_bins` equal bins over [-pi/2, pi/2): -pi/2 + (b + 0.5) pi/num_bins."""
+    return -xp.pi / 2 + (b + 0.5) * (xp.pi / num_bins)
+
+
+def angle_bin_centres(num_bins: int = NUM_ANGLE_BINS, xp=np):
+    """Every angle bin's centre, (num_bins,)."""
+    return angle_bin_centre(xp.arange(num_bins), num_bins, xp)
+
+
+def width_bin_centre_mm(b, bin_mm: float = WIDTH_BIN_MM):
+    """Centre (mm) of width bin(s) `b` of `bin_mm` starting at 0: (b + 0.5) bin_mm."""
+    return (b + 0.5) * bin_mm
+
+
+def width_bin_centres_mm(num_bins: int = NUM_WIDTH_BINS, bin_mm: float = WIDTH_BIN_MM, xp=np):
+    """Every width bin's centre (mm), (num_bins,)."""
+    return width_bin_centre_mm(xp.arange(num_bins), bin_mm)
+
+
+def bin_to_angle(b) -> np.ndarray:
+    """Angle bin(s) -> centre in radians (float64, host side)."""
+    return angle_bin_centre(np.asarray(b, np.float64))
+
+
+def bin_to_width_m(b) -> np.ndarray:
+    """Width bin(s) -> centre in metres (float64, host side)."""
+    return width_bin_centre_mm(np.asarray(b, np.float64)) / 1000.0
