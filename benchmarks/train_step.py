@@ -74,9 +74,9 @@ def random_batch(size: int, batch: int, shots: int, max_sp: int, rng) -> dict:
 
 
 def stage_config(stage: str, paper: bool, batch: int):
-    from fsg_jax.train.config import base_config
+    from fsg_jax.train.config import experiment_path, load_config
 
-    c = base_config("fss" if stage == "fss" else stage, None if paper else "quick")
+    c = load_config(experiment_path(("fss_asgnet" if stage == "fss" else stage) + (".py" if paper else ".py:quick")))
     c.train.batch_size = batch
     return c
 

@@ -1,31 +1,67 @@
 """Few-shot fine-tune (stage 1) of PFENet on one fold, for the few-shot table (`experiments/table2.py`,
-work dirs ``fss_pfenet_fold<N>``). Same recipe as ASGNet's (`_common.fss_config`); trunk frozen.
+work dirs ``fss_pfenet_fold<N>``). ASGNet's recipe (`fss_asgnet.py`); trunk frozen.
 
-Launch (paper setting; COCO PFENet weights imported with `fsg-jax import-weights --name pfenet` first)::
+Paper setting (COCO PFENet weights imported with `fsg-jax import-weights --name pfenet` first)::
 
     fsg-jax train --config experiments/fss_pfenet.py:fold=3 --workdir runs/fss_pfenet_fold3 \
         --config.data.path=/data/graspnet_offline --config.init.fss=weights/pfenet_coco_5shot
 
-Quick (synthetic dataset, CPU)::
+Quick (synthetic dataset of `make quick-data`, CPU)::
 
     fsg-jax train --config experiments/fss_pfenet.py:quick,fold=3 --workdir runs/fss_pfenet_fold3_quick
 
-The quick trunk is the quick ASGNet's (one block per stage, width 8, reduce_dim 64, feature dropout 0.1)
-*with* layer4: PFENet's training-free prior is the cosine similarity of the query's and the masked support's
-layer4 features (no gradient flows through it, as upstream, so the quick run's layer4 keeps its random
-weights; its BatchNorm averages are updated).
+The quick trunk is the quick ASGNet's *with* layer4: PFENet's training-free prior is the cosine similarity of
+the query's and the masked support's layer4 features (no gradient flows through it, as upstream, so the quick
+run's layer4 keeps its random weights; its BatchNorm averages are updated).
+
+Every key is described in `fsg_jax/train/config.py`; why the quick values differ: docs/fidelity.md.
 """
 
-from __future__ import annotations
+import ml_collections
 
-import os
-import sys
-
-sys.path.insert(0, os.path.dirname(__file__))
-from _common import fss_config  # noqa: E402
-
-QUICK_PFENET = dict(layers=[1, 1, 1, 1], width=8, stem_width=8, reduce_dim=64, feat_dropout_rate=0.1)
+from fsg_jax.train.config import parse_arg
 
 
 def get_config(arg=None):
-    return fss_config(arg, "pfenet", QUICK_PFENET, __file__)
+    arg = parse_arg(arg, quick=False, fold=3)  # fold 3: the few-shot module FSG-Net's later stages use
+    c = ml_collections.ConfigDict()
+    c.stage = "fss"
+    c.seed = 0
+
+    c.data = dict(
+        path="graspnet_offline", train_split="train", val_split="test_seen",
+        image_size=721, crop_size=721, shots=5, max_sp=5,
+        # SPEC Table I: the four few-shot folds of GraspNet's seen classes
+        folds=[[0, 2, 5, 7, 8, 9, 11], [14, 17, 18, 20, 21, 22, 26], [27, 29, 30, 38, 41, 48, 51],
+               [52, 58, 60, 61, 62, 63, 66]],
+        fold=arg.fold, classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
+        train_scenes=None, augment=True, depth_span_mm=400, workers=4, prefetch=2,
+        toy=False, toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
+    c.model = dict(fss_name="pfenet", fss={}, backbone={}, angle={}, width={}, quality={})
+    # ASGNet's recipe (every few-shot module gets it): SGD momentum 0.9, wd 1e-4, poly 0.9, lr 10 x 0.005
+    c.optimizer = dict(name="sgd", lr=0.05, momentum=0.9, weight_decay=1e-4, schedule="poly", power=0.9,
+                       decoupled=False, clip_norm=None)
+    c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
+                  fss_fg_weight=None, quality_pos_weight=None)
+    c.train = dict(num_steps=200_000, batch_size=4, log_every=50, val_every=2000, val_steps=200, ckpt_every=2000,
+                   max_to_keep=2, trainable=None, freeze=[], freeze_trunk=True, data_parallel=True,
+                   best_metric="iou", fast_compile=False)
+    c.init = {}
+
+    if arg.quick:  # 97 px synthetic data, small networks, a few minutes on a CPU
+        c.data.path = "synthetic_out"
+        c.data.image_size, c.data.crop_size = 97, None
+        c.data.folds = [[0, 1], [2, 3], [4, 5], [6, 7, 8]]  # `fsg-jax synth --classes 12` seen classes
+        c.data.depth_span_mm, c.data.workers = 50, 2
+        c.model.fss = dict(layers=[1, 1, 1, 1], width=8, stem_width=8, reduce_dim=64,
+                           feat_dropout_rate=0.1)  # with layer4: PFENet's prior reads it
+        c.model.backbone = dict(filters=[4, 8, 16, 32, 64], internal_size=64)  # upstream's doubling, smaller
+        c.model.angle = dict(filters=[4, 8, 16, 32, 64])
+        c.model.width = dict(filters=[4, 8, 16, 32, 64])
+        c.model.quality = dict(filters=[8, 8, 8], internal_size=None)
+        c.optimizer.clip_norm = 5.0  # the from-scratch trunk diverged once without it
+        c.loss.fss_fg_weight, c.loss.quality_pos_weight = 5.0, 20.0  # tiny targets (docs/fidelity.md)
+        c.train.num_steps = 600  # the val IoU still rose after 300 steps
+        c.train.log_every, c.train.val_every, c.train.val_steps, c.train.ckpt_every = 5, 50, 3, 50
+        c.train.freeze_trunk = False  # the quick few-shot trunk is random, not pretrained
+    return c

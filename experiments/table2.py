@@ -2,7 +2,7 @@
 
     fsg-jax tables --config experiments/table2.py --out results/table2 --config.data_path=/data/graspnet_offline
     fsg-jax tables --config experiments/table2.py:quick --out runs/tables_quick
-    fsg-jax tables --config experiments/table2.py:quick,runs=demo_out/runs --out demo_out/tables \
+    fsg-jax tables --config experiments/table2.py:quick,runs=demo_out/runs --out demo_out/tables \\
         --config.data_path=demo_out/dataset
 
 Rows (kind -> `fsg_jax.eval.evaluate.make_runner`): modules are taken from the listed work dirs in order,
@@ -14,29 +14,26 @@ Backbone it was trained with, plus Quality) + the Angle and Width stages. The ba
 as `make quick-train` writes them.
 """
 
-from __future__ import annotations
-
 import os
-import sys
 
 import ml_collections
 
-sys.path.insert(0, os.path.dirname(__file__))
-from _common import parse_arg  # noqa: E402
+from fsg_jax.train.config import parse_arg
 
 
 def get_config(arg=None):
-    variant, kv = parse_arg(arg)
-    quick = variant == "quick"
-    runs = kv.get("runs", "runs")
-    sfx = "_quick" if quick else ""
-    w = lambda name: os.path.join(runs, name + sfx)  # noqa: E731
-    c = ml_collections.ConfigDict(type_safe=False)
-    c.data_path = "synthetic_out" if quick else "graspnet_offline"
+    arg = parse_arg(arg, quick=False, runs="runs")
+    sfx = "_quick" if arg.quick else ""
+
+    def w(name):  # a stage's work dir
+        return os.path.join(arg.runs, name + sfx)
+
+    c = ml_collections.ConfigDict()
+    c.data_path = "graspnet_offline"
     c.splits = ["test_similar", "test_novel"]
     # fss_shots: the few-shot table's protocol for every module (SCL trains 1-shot, is tested 5-shot)
-    c.eval = dict(episodes=96 if quick else 1000, fss_episodes=48 if quick else 1000, fss_shots=5, seed=1234,
-                  batch_size=4, image_size=None, crop_size=None, min_support_frames=None)
+    c.eval = dict(episodes=1000, fss_episodes=1000, fss_shots=5, seed=1234, batch_size=4, image_size=None,
+                  crop_size=None, min_support_frames=None)
     c.rows = dict(
         ggcnn_fss=dict(kind="ggcnn_fss", workdirs=[w("fss_fold3"), w("ggcnn")]),
         grconvnet_fss=dict(kind="grconvnet_fss", workdirs=[w("fss_fold3"), w("grconvnet")]),
@@ -51,4 +48,8 @@ def get_config(arg=None):
     c.fss_split = "test_seen"
     c.pictures = 6
     c.oracle = True  # also score the GT maps through the same path (meta: oracle_* upper bounds)
+
+    if arg.quick:  # the quick stages' work dirs and dataset, fewer episodes
+        c.data_path = "synthetic_out"
+        c.eval.episodes, c.eval.fss_episodes = 96, 48
     return c

@@ -1,22 +1,62 @@
 """Width module (stage 3): weighted CE on the 15 width bins of grasp pixels; backbone frozen.
 
-Launch (paper setting, GraspNet offline dataset at data.path)::
+Paper setting (GraspNet offline dataset at data.path)::
 
     fsg-jax train --config experiments/width.py --workdir runs/width --config.data.path=/data/graspnet_offline
 
-Quick (synthetic dataset, CPU, minutes)::
+Quick (synthetic dataset of `make quick-data`, CPU, minutes)::
 
     fsg-jax train --config experiments/width.py:quick --workdir runs/width_quick
+
+Every key is described in `fsg_jax/train/config.py`; why the quick values differ: docs/fidelity.md.
 """
 
-from __future__ import annotations
+import ml_collections
 
-import os
-import sys
-
-sys.path.insert(0, os.path.dirname(__file__))
-from _common import stage_config  # noqa: E402
+from fsg_jax.train.config import parse_arg
 
 
 def get_config(arg=None):
-    return stage_config(arg, "width", __file__, init={"backbone": "backbone"})[0]
+    arg = parse_arg(arg, quick=False)
+    c = ml_collections.ConfigDict()
+    c.stage = "width"
+    c.seed = 0
+
+    c.data = dict(
+        path="graspnet_offline", train_split="train", val_split="test_seen",
+        image_size=721, crop_size=721, shots=5, max_sp=5,
+        # SPEC Table I: the four few-shot folds of GraspNet's seen classes
+        folds=[[0, 2, 5, 7, 8, 9, 11], [14, 17, 18, 20, 21, 22, 26], [27, 29, 30, 38, 41, 48, 51],
+               [52, 58, 60, 61, 62, 63, 66]],
+        fold=0, classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
+        train_scenes=None, augment=True, depth_span_mm=400, workers=4, prefetch=2,
+        toy=False, toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
+    c.model = dict(fss_name="asgnet", fss={}, backbone={}, angle={}, width={}, quality={})
+    # upstream grasp stages: Adam lr 1e-4, weight decay 1e-5 (coupled L2, as torch.optim.Adam)
+    c.optimizer = dict(name="adam", lr=1e-4, momentum=0.0, weight_decay=1e-5, schedule="constant", power=0.9,
+                       decoupled=False, clip_norm=None)
+    c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
+                  fss_fg_weight=None, quality_pos_weight=None)
+    c.train = dict(num_steps=200_000, batch_size=4, log_every=50, val_every=2000, val_steps=200, ckpt_every=2000,
+                   max_to_keep=2, trainable=None, freeze=[], freeze_trunk=True, data_parallel=True,
+                   best_metric="loss", fast_compile=False)
+    c.init = dict(backbone="runs/backbone")  # work dirs of the earlier stages
+
+    if arg.quick:  # 97 px synthetic data, small networks, a few minutes on a CPU
+        c.data.path = "synthetic_out"
+        c.data.image_size, c.data.crop_size = 97, None
+        c.data.folds = [[0, 1], [2, 3], [4, 5], [6, 7, 8]]  # `fsg-jax synth --classes 12` seen classes
+        c.data.depth_span_mm, c.data.workers = 50, 2
+        c.model.fss = dict(layers=[1, 1, 1, 1], width=8, stem_width=8, reduce_dim=64, feat_dropout_rate=0.1,
+                           build_layer4=False)
+        c.model.backbone = dict(filters=[4, 8, 16, 32, 64], internal_size=64)  # upstream's doubling, smaller
+        c.model.angle = dict(filters=[4, 8, 16, 32, 64])
+        c.model.width = dict(filters=[4, 8, 16, 32, 64])
+        c.model.quality = dict(filters=[8, 8, 8], internal_size=None)
+        c.optimizer.lr = 3e-3
+        c.loss.fss_fg_weight, c.loss.quality_pos_weight = 5.0, 20.0  # tiny targets (docs/fidelity.md)
+        c.train.num_steps = 150
+        c.train.log_every, c.train.val_every, c.train.val_steps, c.train.ckpt_every = 5, 50, 3, 50
+        c.train.freeze_trunk = False  # the quick few-shot trunk is random, not pretrained
+        c.init.backbone = "runs/backbone_quick"
+    return c

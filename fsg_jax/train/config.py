@@ -1,6 +1,8 @@
-"""Experiment configs: the shared defaults `base_config(stage, variant)` and `load_config('file.py:arg')`.
+"""Experiment configs: `load_config('experiments/file.py:arg', overrides)`, `parse_arg` and `validate_config`.
 
-Keys (all overridable with ``--config.key=value``):
+An experiment file is a complete `get_config(arg)` returning an `ml_collections.ConfigDict` (big_vision's
+manner): the paper setting first, then a short ``if arg.quick:`` block. Keys (all overridable with
+``--config.key=value``; a bad key, type or range is one error naming the key, before anything is built):
 
   stage                          fss | backbone | angle | width | quality | joint | ggcnn | grconvnet
   seed                           data order, augmentation, init and dropout all derive from it
@@ -19,8 +21,9 @@ Keys (all overridable with ``--config.key=value``):
   model.fss_name                 asgnet | pfenet | scl | prototype_fss
   model.<module>                 overrides of `fsg_jax.models.build(module, **overrides)`
   optimizer.name/lr/weight_decay/momentum/schedule/power/decoupled, optimizer.clip_norm (global; None = none)
-  loss.aux_weight, loss.angle_weights, loss.width_weights, loss.background_bins
-  train.num_steps, batch_size, log_every, val_every, val_steps, ckpt_every, max_to_keep
+  loss.aux_weight, loss.angle_weights, loss.width_weights, loss.background_bins, loss.fss_fg_weight,
+  loss.quality_pos_weight        (None = upstream's unweighted losses)
+  train.num_steps, batch_size, log_every, val_every (0 = never), val_steps, ckpt_every, max_to_keep
   train.trainable                modules to train (default: the stage's), train.freeze (extra regexes)
   train.freeze_trunk             the fss stage's frozen ResNet trunk (stage regex); False trains all of it
   train.data_parallel            shard the batch over the local devices
@@ -33,124 +36,232 @@ Keys (all overridable with ``--config.key=value``):
 from __future__ import annotations
 
 import ast
+import dataclasses
+import difflib
 import importlib.util
+import math
 import os
 
 import ml_collections
 
-from fsg_jax.data.episodes import TABLE_I_FOLDS
+from fsg_jax.models import FEW_SHOT_NAMES
 
-# Quick (synthetic, CPU) defaults: `fsg-jax synth --classes 12` has seen classes 0..8; four small folds.
-QUICK_FOLDS = ((0, 1), (2, 3), (4, 5), (6, 7, 8))
-QUICK_DATA = "synthetic_out"  # the offline dataset of `make quick-data` (fsg-jax synth + convert)
+# The repository's experiments/ folder (configs are files of the source tree, not of the package).
+EXPERIMENTS_DIR = os.path.normpath(os.path.join(os.path.dirname(__file__), "..", "..", "experiments"))
 
-
-def base_config(stage: str, variant: str | None = None) -> ml_collections.ConfigDict:
-    quick = variant == "quick"
-    c = ml_collections.ConfigDict(type_safe=False)
-    c.stage = stage
-    c.seed = 0
-    c.data = dict(path=QUICK_DATA if quick else "graspnet_offline", train_split="train", val_split="test_seen",
-                  image_size=97 if quick else 721, crop_size=None if quick else 721, shots=5, max_sp=5,
-                  folds=[list(f) for f in (QUICK_FOLDS if quick else TABLE_I_FOLDS)], fold=3 if stage == "quality" else 0,
-                  classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
-                  train_scenes=None, augment=True,
-                  depth_span_mm=50 if quick else 400, workers=2 if quick else 4, prefetch=2, toy=False,
-                  toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
-    c.model = dict(fss_name="asgnet",
-                   # quick few-shot trunk: upstream's Dropout2d(0.5) after the 1x1 reduction drops whole channels of the
-                   # features both prototypes and query come from; at reduce_dim 16 that left the cosine matching
-                   # so noisy the module fitted not even its training classes (demo: train-class IoU 29 %, novel
-                   # 16 %); 64 channels with p = 0.1 reach 55 % / 34 % in the same time
-                   fss=dict(layers=[1, 1, 1, 1], width=8, stem_width=8, reduce_dim=64, feat_dropout_rate=0.1,
-                            build_layer4=False) if quick else {},
-                   # quick UNets keep upstream's doubling (f, 2f, 4f, 8f, 16f) so the PyTorch reference
-                   # of benchmarks/train_step.py can build the same network
-                   backbone=dict(filters=[4, 8, 16, 32, 64], internal_size=64) if quick else {},
-                   # quick angle / width learn only their bins' marginal on the demo data (measured: angle CE
-                   # 2.88 = the marginal entropy 2.882, ~ln 18; width 1.61 vs its marginal 1.544, acc 0.49 vs
-                   # majority 0.43). Not a target / loss / wiring bug: 600 steps, lr 1e-2 or 16x the filters
-                   # stay at val CE 2.88, and the painted angle is ~independent of the visible shape (kNN on
-                   # depth patches and the object's shortest chord: acc30 0.41-0.43 vs chance 0.39). An
-                   # oracle angle moves demo A_SemGR by <= 3 points (192 episodes), so no recipe change here
-                   angle=dict(filters=[4, 8, 16, 32, 64]) if quick else {},
-                   width=dict(filters=[4, 8, 16, 32, 64]) if quick else {},
-                   # quick quality: at 97 px the 97 -> 64 -> 97 round trip of [4, 4, 4] left border artefacts
-                   # that won the argmax (FSG-Net A_AgnGR 7 %); [8, 8, 8] at the view's own size does not
-                   quality=dict(filters=[8, 8, 8], internal_size=None) if quick else {})
-    if stage == "fss":  # ASGNet recipe: SGD momentum 0.9, wd 1e-4, poly 0.9, effective lr 10 x 0.005
-        # quick: the trunk trains from scratch at the head's lr; on --seed 1 demo data SGD diverged at step 17-23
-        # (grad norm 18 -> 287 -> 2.5e6, loss NaN) while the steady norm is 1-2.5, so the quick recipe clips at 5
-        c.optimizer = dict(name="sgd", lr=0.05, momentum=0.9, weight_decay=1e-4,
-                           schedule="poly", power=0.9, decoupled=False, clip_norm=5.0 if quick else None)
-    else:  # upstream grasp stages: Adam lr 1e-4, weight decay 1e-5 (coupled L2, as torch.optim.Adam)
-        c.optimizer = dict(name="adam", lr=3e-3 if quick else 1e-4, momentum=0.0, weight_decay=1e-5,
-                           schedule="constant", power=0.9, decoupled=False, clip_norm=None)
-    c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
-                  fss_fg_weight=None, quality_pos_weight=None)
-    if quick:
-        # Deviations of the quick (tiny synthetic, random-init trunk) recipe, measured on the demo data: the
-        # target covers ~3 % of the view and plain CE collapses to all-background (val IoU 0), so the
-        # few-shot CE weighs foreground 5x; the blurred quality target covers < 1 % of the pixels and the
-        # plain smooth-L1 mean is minimised by ~0 everywhere, so its pixels are weighted 1 + 20 x target.
-        c.loss.fss_fg_weight = 5.0
-        c.loss.quality_pos_weight = 20.0
-    c.train = dict(num_steps=150 if quick else 200_000, batch_size=4,
-                   log_every=5 if quick else 50, val_every=50 if quick else 2000, val_steps=3 if quick else 200,
-                   ckpt_every=50 if quick else 2000, max_to_keep=2, trainable=None, freeze=[],
-                   # the fss stage freezes the (pretrained) ResNet trunk; the quick trunk is random, so train it
-                   freeze_trunk=not quick, data_parallel=True,
-                   best_metric="iou" if stage == "fss" else "loss",
-                   fast_compile=False)
-    if quick and stage == "fss":
-        c.train.num_steps = 600  # demo: val IoU still rose between 300 and 600 steps (0.11 -> 0.21)
-    c.init = {}
-    return c
+MODULES = ("fss", "backbone", "angle", "width", "quality", "ggcnn", "grconvnet")
 
 
-def parse_value(text: str):
-    """A Python literal if it parses as one ('3', '1e-4', '[1, 2]', 'None', 'True'), else the string."""
+def experiment_path(name: str) -> str:
+    """'table2.py:quick' -> the same spec with the file in the repository's experiments/ folder."""
+    return os.path.join(EXPERIMENTS_DIR, name)
+
+
+def parse_arg(arg: str | None, **defaults) -> ml_collections.ConfigDict:
+    """A config file's argument: 'quick,fold=2' -> {quick: True, fold: 2, ...} over `defaults`.
+
+    A bare word sets a bool default to True; ``key=value`` is converted to the default's type. Keys that
+    are not in `defaults` are an error listing the ones that are."""
+    out = ml_collections.ConfigDict(defaults)
+    for part in filter(None, (p.strip() for p in (arg or "").split(","))):
+        key, eq, text = (s.strip() for s in part.partition("="))
+        if key not in defaults:
+            raise ValueError(f"unknown argument(s) [{key!r}]; it takes {', '.join(defaults) or 'none'}")
+        default = defaults[key]
+        if isinstance(default, bool):
+            if eq and text not in ("True", "False"):
+                raise ValueError(f"argument {key} is a flag (`{key}`), got {part!r}")
+            out[key] = not eq or text == "True"
+        elif not eq:
+            raise ValueError(f"argument {key} needs a value ({key}=...)")
+        elif isinstance(default, int):
+            try:
+                out[key] = int(text)
+            except ValueError:
+                raise ValueError(f"argument {key} must be an integer, got {text!r}") from None
+        else:
+            out[key] = text
+    return out
+
+
+# ---- overrides ----------------------------------------------------------------------------------------
+
+
+def _parse_value(text: str, current):
+    """The override text as the field's value: strings stay text, others are Python literals."""
+    if isinstance(current, str):
+        return text
     try:
         return ast.literal_eval(text)
     except (ValueError, SyntaxError):
         return text
 
 
-def apply_override(config: ml_collections.ConfigDict, key: str, value) -> None:
+def _open_key(parts: list[str]) -> bool:
+    """Keys that may be added by an override: init.<module> and model.<module>.<field>."""
+    return (len(parts) == 2 and parts[0] == "init") or (len(parts) == 3 and parts[0] == "model")
+
+
+def _no_key(key: str, name: str, node) -> ValueError:
+    near = difflib.get_close_matches(name, [str(k) for k in node.keys()], n=1)
+    hint = f"; did you mean {near[0]!r}?" if near else f" (known: {', '.join(sorted(map(str, node.keys())))})"
+    return ValueError(f"--config.{key}: no key {name!r}{hint}")
+
+
+def apply_override(config: ml_collections.ConfigDict, key: str, text: str) -> None:
+    """``config.<key> = text`` parsed as the field's type, through ConfigDict's own type check."""
     parts = key.split(".")
     node = config
     for p in parts[:-1]:
+        if not isinstance(node, ml_collections.ConfigDict):
+            raise ValueError(f"--config.{key}: {p!r} is inside a {type(node).__name__}, not a config section")
         if p not in node:
-            raise ValueError(f"--config.{key}: no key {p!r} (known: {sorted(node.keys())})")
+            raise _no_key(key, p, node)
         node = node[p]
     leaf = parts[-1]
-    if leaf not in node and not (parts[0] == "init" or parts[:2] == ["model", parts[1]] and len(parts) > 2):
-        raise ValueError(f"--config.{key}: no key {leaf!r} (known: {sorted(node.keys())})")
-    node[leaf] = value
+    if not isinstance(node, ml_collections.ConfigDict):
+        raise ValueError(f"--config.{key}: the parent of {leaf!r} is a {type(node).__name__}, not a config section")
+    if leaf not in node and not _open_key(parts):
+        raise _no_key(key, leaf, node)
+    current = node[leaf] if leaf in node else None
+    value = _parse_value(text, current)
+    try:
+        node[leaf] = value
+    except TypeError:
+        raise ValueError(f"--config.{key}={text}: expected {type(current).__name__} (like {current!r}), "
+                         f"got {type(value).__name__}") from None
+
+
+# ---- validation ---------------------------------------------------------------------------------------
+
+_INT, _NUM, _BOOL, _STR, _LIST, _NONE = "int", "number", "bool", "str", "list", "None"
+
+
+def _is(value, kind: str) -> bool:
+    if kind == _NONE:
+        return value is None
+    if kind == _BOOL:
+        return isinstance(value, bool)
+    if kind == _INT:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind == _NUM:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind == _STR:
+        return isinstance(value, str)
+    return isinstance(value, (list, tuple))
+
+
+def _at_least(lo):
+    return (lambda v: v is None or not v < lo), f">= {lo}"  # NaN passes: the trainer's NaN guard reports it
+
+
+def _one_of(*choices):
+    return (lambda v: v in choices), "one of " + ", ".join(map(repr, choices))
+
+
+# key -> (allowed types, optional (check, what it says)); every key must be present.
+RULES: dict[str, tuple] = {
+    "stage": ((_STR,),), "seed": ((_INT,),),
+    "data.path": ((_STR,),), "data.train_split": ((_STR,),), "data.val_split": ((_STR,),),
+    "data.image_size": ((_INT,), _at_least(1)), "data.crop_size": ((_INT, _NONE), _at_least(1)),
+    "data.shots": ((_INT,), _at_least(1)), "data.max_sp": ((_INT,), _at_least(1)),
+    "data.folds": ((_LIST,),), "data.fold": ((_INT,),),
+    "data.classes": ((_LIST, _NONE),), "data.exclude_classes": ((_LIST,),),
+    "data.quality_classes": ((_STR,), _one_of("unused", "all")),
+    "data.min_support_frames": ((_INT, _NONE), _at_least(1)), "data.train_scenes": ((_LIST, _NONE),),
+    "data.augment": ((_BOOL,),), "data.depth_span_mm": ((_NUM,), _at_least(0)),
+    "data.workers": ((_INT,), _at_least(0)), "data.prefetch": ((_INT,), _at_least(0)),
+    "model.fss_name": ((_STR,), _one_of(*FEW_SHOT_NAMES)),
+    "optimizer.name": ((_STR,), _one_of("adam", "sgd")), "optimizer.lr": ((_NUM,), _at_least(0)),
+    "optimizer.weight_decay": ((_NUM,), _at_least(0)), "optimizer.momentum": ((_NUM,), _at_least(0)),
+    "optimizer.schedule": ((_STR,), _one_of("constant", "poly")), "optimizer.power": ((_NUM,),),
+    "optimizer.decoupled": ((_BOOL,),),
+    "optimizer.clip_norm": ((_NUM, _NONE), (lambda v: v is None or v > 0, "> 0 or None")),
+    "loss.aux_weight": ((_NUM,), _at_least(0)), "loss.angle_weights": ((_LIST, _NONE),),
+    "loss.width_weights": ((_LIST, _NONE),), "loss.background_bins": ((_BOOL,),),
+    "loss.fss_fg_weight": ((_NUM, _NONE), _at_least(0)), "loss.quality_pos_weight": ((_NUM, _NONE), _at_least(0)),
+    "train.num_steps": ((_INT,), _at_least(1)), "train.batch_size": ((_INT,), _at_least(1)),
+    "train.log_every": ((_INT,), _at_least(1)), "train.val_every": ((_INT,), _at_least(0)),
+    "train.val_steps": ((_INT,), _at_least(1)), "train.ckpt_every": ((_INT,), _at_least(1)),
+    "train.max_to_keep": ((_INT,), _at_least(1)), "train.trainable": ((_LIST, _NONE),),
+    "train.freeze": ((_LIST,),), "train.freeze_trunk": ((_BOOL,),), "train.data_parallel": ((_BOOL,),),
+    "train.best_metric": ((_STR,),), "train.fast_compile": ((_BOOL,),),
+}
+
+
+def _get(config, key: str):
+    node = config
+    for p in key.split("."):
+        if not isinstance(node, (dict, ml_collections.ConfigDict)) or p not in node:
+            raise ValueError(f"config.{key} is missing (every key: fsg_jax/train/config.py)")
+        node = node[p]
+    return node
+
+
+def validate_config(config) -> None:
+    """Every training key's type and range, the stage, the fold and the module sections, before anything
+    is built; the first problem is a ValueError naming its key."""
+    from fsg_jax.models import module_class  # imports the model code (no JAX work)
+    from fsg_jax.train.stages import get_stage
+
+    for key, (kinds, *check) in RULES.items():
+        value = _get(config, key)
+        if not any(_is(value, k) for k in kinds):
+            raise ValueError(f"config.{key} must be {' or '.join(kinds)}, got {type(value).__name__} {value!r}")
+        if check and not check[0][0](value):
+            raise ValueError(f"config.{key} must be {check[0][1]}, got {value!r}")
+        if isinstance(value, float) and math.isinf(value):
+            raise ValueError(f"config.{key} must be finite, got {value!r}")
+    get_stage(config.stage)
+    folds = config.data.folds
+    if not all(_is(f, _LIST) and all(_is(c, _INT) for c in f) for f in folds):
+        raise ValueError(f"config.data.folds must be a list of lists of class ids, got {folds!r}")
+    if not 0 <= config.data.fold < len(folds):
+        raise ValueError(f"config.data.fold must be in 0..{len(folds) - 1}, got {config.data.fold}")
+    for section in ("model", "init"):
+        names = [k for k in config[section].keys() if k != "fss_name"]
+        unknown = sorted(set(names) - set(MODULES))
+        if unknown:
+            raise ValueError(f"config.{section}: unknown module(s) {unknown}; modules: {', '.join(MODULES)}")
+    for name in (k for k in config.model.keys() if k != "fss_name"):
+        cls = module_class(config.model.fss_name if name == "fss" else name)
+        fields = {f.name for f in dataclasses.fields(cls)} - {"parent", "name"}
+        extra = sorted(set(config.model[name].keys()) - fields)
+        if extra:
+            raise ValueError(f"config.model.{name}: {cls.__name__} has no field(s) {extra}")
+    for name, path in config.init.items():
+        if not _is(path, _STR):
+            raise ValueError(f"config.init.{name} must be a work dir (str), got {path!r}")
+
+
+# ---- loading ------------------------------------------------------------------------------------------
 
 
 def load_config(spec: str, overrides: list[str] = (), *, what: str = "experiment config",
                 check_stage: bool = True) -> ml_collections.ConfigDict:
     """`path/to/file.py[:arg]` -> the file's get_config(arg), then `--config.key=value` overrides.
 
-    With `check_stage` (training configs) an unknown `config.stage` is an error before anything is built.
-    """
+    With `check_stage` (training configs) the whole config is validated (`validate_config`) before anything
+    is built. Errors (FileNotFoundError / ValueError) name the file, the argument or the key."""
     path, _, arg = spec.partition(":")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path} ({what}) does not exist")
     mod_spec = importlib.util.spec_from_file_location(f"_fsg_config_{abs(hash(path))}", path)
     module = importlib.util.module_from_spec(mod_spec)
     mod_spec.loader.exec_module(module)
-    if not hasattr(module, "get_config"):
-        raise ValueError(f"{path} has no get_config(arg)")
-    config = module.get_config(arg or None)
+    if not callable(getattr(module, "get_config", None)):
+        raise ValueError(f"{path} ({what}) has no get_config(arg)")
+    try:
+        config = module.get_config(arg or None)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+    if not isinstance(config, ml_collections.ConfigDict):
+        config = ml_collections.ConfigDict(config)
     for item in overrides:
         if not item.startswith("--config.") or "=" not in item:
             raise ValueError(f"override {item!r} must look like --config.key=value")
-        key, _, value = item[len("--config."):].partition("=")
-        apply_override(config, key, parse_value(value))
+        key, _, text = item[len("--config."):].partition("=")
+        apply_override(config, key, text)
     if check_stage:
-        from fsg_jax.train.stages import get_stage
-
-        get_stage(config.stage)
+        validate_config(config)
     return config

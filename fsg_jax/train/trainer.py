@@ -39,6 +39,7 @@ import optax
 
 from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import partition
+from fsg_jax.train.config import validate_config
 from fsg_jax.train.stages import Stage, get_stage, mark_frozen_trunk, module_index, stage_loss
 from fsg_jax.xla_options import FAST_COMPILE, RUN_FAST
 
@@ -299,6 +300,7 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     `stop_after` ends the run after that many steps of *this* invocation (a simulated kill, for tests).
     """
     # ---- config and work dir ----
+    validate_config(config)  # every key's type and range, before anything is built
     stage = get_stage(config.stage)
     tc = config.train
     os.makedirs(workdir, exist_ok=True)

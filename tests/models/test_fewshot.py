@@ -664,10 +664,10 @@ def test_torch_fss_benchmark_step_trains_only_the_head():
     torch = pytest.importorskip("torch")
     from fsg_jax.testing import torch_fewshot as R
     from fsg_jax.train import losses
-    from fsg_jax.train.config import base_config
+    from fsg_jax.train.config import experiment_path, load_config
 
     bench = load_train_step_benchmark()
-    config = base_config("fss", "quick")
+    config = load_config(experiment_path("fss_asgnet.py:quick"))
     config.data.image_size, config.data.shots, config.train.batch_size = H, 2, B
     config.model.fss = dict(TINY, reduce_dim=RD, feat_dropout_rate=0.1, build_layer4=False)
     batch = bench.random_batch(H, B, 2, config.data.max_sp, np.random.default_rng(0))
