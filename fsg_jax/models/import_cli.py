@@ -3,11 +3,17 @@
 Examples (the released FSG-Net files and the baselines):
 
     fsg-jax import-weights --name backbone --pth epoch_54_val_error_0.12_statedict.pt --out ckpt/backbone
-    fsg-jax import-weights --name width --pth width_head.pt --override num_classes=16 --out ckpt/width
+    fsg-jax import-weights --name width --pth width_head.pt --out ckpt/width     # 16 bins, read from the file
+    fsg-jax import-weights --name grconvnet --pth epoch_30_iou_0.97 --out ckpt/grconvnet  # a pickled nn.Module
     fsg-jax import-weights --name ggcnn --pth ggcnn_epoch_23_cornell_statedict.pt --out ckpt/ggcnn
     fsg-jax import-weights --name asgnet --pth asgnet_fold0_resnet50_5shot.pth --out ckpt/asgnet
     fsg-jax import-weights --name resnet50_v2 --pth initmodel/resnet50_v2.pth --out ckpt/resnet50_v2
     fsg-jax import-weights --name asgnet --trunk-only --pth initmodel/resnet50_v2.pth --out ckpt/asgnet_trunk
+
+The file may be a state dict (plain, ``{'state_dict': ...}``, ``module.``-prefixed) or a whole pickled
+``nn.Module`` (``torch.save(model)``, zip or legacy format), read without running code from it
+(`torch_import.read_torch_file`). The build overrides the weights determine (channel sizes, input and
+output channels, dropout) are read from them (`torch_import.infer_overrides`); ``--override`` adds others.
 
 The written tree is ``{'params', 'batch_stats'}`` (empty sub-trees dropped: orbax cannot store them);
 `load_variables(DIR)` restores it with both collections present. JAX is imported only inside `run`.
@@ -23,10 +29,13 @@ import os
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", required=True, help="registry model name (backbone, angle, width, quality, "
                         "asgnet, pfenet, scl, ggcnn, ggcnn2, grconvnet, resnet50_v2, ...)")
-    parser.add_argument("--pth", required=True, help="the PyTorch .pth / .pt file (read with weights_only=True)")
+    parser.add_argument("--pth", required=True, help="the PyTorch .pth / .pt file: a state dict or a whole pickled "
+                        "nn.Module (zip or legacy format); read without running code from it")
     parser.add_argument("--out", required=True, help="output directory of the orbax checkpoint")
     parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
-                        help="a build override, e.g. num_classes=16 or filters=(32,64,128,256,512); repeatable")
+                        help="a build override, e.g. dtype=bfloat16 or internal_size=256; repeatable. Channel "
+                             "sizes, input/output channels and dropout are read from the weights; an override "
+                             "that contradicts them is an error")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     parser.add_argument("--trunk-only", action="store_true",
                         help="asgnet/pfenet/scl: convert only the ResNet trunk (layer0..4), e.g. from PSPNet's "
@@ -86,11 +95,16 @@ def run(args: argparse.Namespace) -> int:
 
     from fsg_jax.models import torch_import
 
-    overrides = parse_overrides(args.override)
-    state_dict = torch_import.load_torch_checkpoint(args.pth)
-    variables = torch_import.convert(args.name, state_dict, trunk_only=getattr(args, "trunk_only", False),
-                                     **overrides)
+    explicit = parse_overrides(args.override)
+    trunk_only = getattr(args, "trunk_only", False)
+    f = torch_import.read_torch_file(args.pth)
+    inferred = {} if trunk_only else torch_import.infer_overrides(args.name, f.state_dict, f.modules)
+    overrides = torch_import.resolve_overrides(args.name, inferred, explicit, args.pth)
+    variables = torch_import.convert(args.name, f.state_dict, trunk_only=trunk_only, **overrides)
     out = save_variables(args.out, variables, force=args.force)
     n = sum(int(np.prod(np.shape(x))) for x in jax.tree.leaves(variables["params"]))
-    print(f"{args.name}: {len(state_dict)} tensors from {args.pth} -> {n:,} parameters in {out}")
+    kind = "pickled nn.Module" if f.modules is not None else "state_dict"
+    read = ", ".join(f"{k}={v!r}" for k, v in inferred.items())
+    print(f"{args.name}: {len(f.state_dict)} tensors ({kind}) from {args.pth} -> {n:,} parameters in {out}"
+          + (f"; from the weights: {read}" if read else ""))
     return 0

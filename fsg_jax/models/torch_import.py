@@ -18,7 +18,9 @@ Leaf rules:
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import re
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -150,33 +152,77 @@ def without_prefixes(state_dict: Mapping[str, Any], prefixes: tuple[str, ...]) -
     return {k: v for k, v in state_dict.items() if not k.startswith(prefixes)}
 
 
-def load_torch_checkpoint(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Read a `.pth` / `.pt` file safely (`weights_only=True`) into a flat {key: numpy array} dict.
+@dataclasses.dataclass(frozen=True)
+class TorchFile:
+    """What a `.pth` file holds: its flat state dict, and for a pickled `nn.Module` its module tree."""
 
-    Handles the released files as they are: `{'state_dict': ...}` wrappers (ASGNet / PFENet) and
-    DataParallel `module.` prefixes. Needs the optional extra: `pip install 'fsg_jax[torch]'`.
+    state_dict: dict[str, np.ndarray]
+    modules: dict[str, Any] | None = None  # {module path: torch_pickle.PickledModule}; None for a state dict
+
+
+def _one_line_torch_error(path: str, err: Exception) -> ValueError:
+    text = str(err)
+    m = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+    if m:
+        return ValueError(f"{path}: refusing to load: it pickles {m.group(1)}, which is neither a tensor nor a "
+                          f"module class (nothing from the file was run)")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    return ValueError(f"{path} is not a readable PyTorch checkpoint: {lines[0] if lines else type(err).__name__}")
+
+
+def _torch_load_safe(path: str) -> Any:
+    try:
+        import torch
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise ImportError("reading .pth state dicts needs PyTorch: pip install 'fsg_jax[torch]'") from err
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise _one_line_torch_error(path, err) from None
+
+
+def read_torch_file(path: str | os.PathLike) -> TorchFile:
+    """Read a `.pth` / `.pt` file of any release layout without running code from it.
+
+    Layouts: a state dict, ``{'state_dict': ...}`` (ASGNet / PFENet), DataParallel ``module.`` prefixes,
+    and a whole pickled ``nn.Module`` (``torch.save(model)``, zip or legacy format; GR-ConvNet, GG-CNN),
+    which `torch_pickle` reads with inert stand-ins for its classes. State dicts go through
+    ``torch.load(weights_only=True)`` (needs the optional extra ``pip install 'fsg_jax[torch]'``).
+    Refused globals and unreadable files raise a one-line ValueError naming the file.
     """
+    from fsg_jax.models import torch_pickle
+
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path} (PyTorch checkpoint) does not exist")
     try:
-        import torch
-    except ImportError as err:  # pragma: no cover - depends on the environment
-        raise ImportError("reading .pth files needs PyTorch: pip install 'fsg_jax[torch]'") from err
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise ValueError(f"{path} is not a readable PyTorch checkpoint (weights_only=True): {err}") from err
-    if isinstance(obj, Mapping) and "state_dict" in obj and isinstance(obj["state_dict"], Mapping):
+        names = torch_pickle.pickle_globals(path)
+    except OSError as err:
+        raise ValueError(f"{path} is not a readable PyTorch checkpoint: {err}") from None
+    if torch_pickle.module_classes(names) or any(n.startswith("<") for n in names):
+        obj = torch_pickle.load_module_file(path)
+    else:
+        obj = _torch_load_safe(path)
+    if isinstance(obj, Mapping) and "state_dict" in obj and isinstance(obj["state_dict"], (Mapping, torch_pickle.StandIn)):
         obj = obj["state_dict"]
+    modules = None
+    if isinstance(obj, torch_pickle.StandIn):
+        obj, modules = torch_pickle.module_tree(obj)
     if not isinstance(obj, Mapping):
-        raise ValueError(f"{path} holds a {type(obj).__name__}, not a state_dict")
+        raise ValueError(f"{path} holds a {type(obj).__name__}, neither a state_dict nor a pickled nn.Module")
     out = {}
     for key, value in obj.items():
-        if key.startswith("module."):
-            key = key[len("module."):]
-        out[key] = to_numpy(value)
-    return out
+        if not isinstance(key, str) or not (hasattr(value, "shape") or hasattr(value, "detach")):
+            raise ValueError(f"{path}: entry {key!r} is a {type(value).__name__}, not a tensor; not a state_dict")
+        out[key[len("module."):] if key.startswith("module.") else key] = to_numpy(value)
+    if modules is not None and any(k.startswith("module.") for k in modules if k):
+        modules = {(k[len("module."):] if k.startswith("module.") else k): v for k, v in modules.items()}
+    return TorchFile(out, modules)
+
+
+def load_torch_checkpoint(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The flat {key: numpy array} state dict of a `.pth` / `.pt` file (`read_torch_file`)."""
+    return read_torch_file(path).state_dict
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -344,3 +390,115 @@ def _few_shot_name(module) -> str:
         if type(module).__name__ == target:
             return n
     raise ValueError(f"cannot tell the registry name of few-shot module {type(module).__name__}")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Build overrides read from the weights: infer_overrides(name, state_dict, modules) / resolve_overrides
+# --------------------------------------------------------------------------------------------------------
+
+
+def _dim(sd: Mapping[str, Any], key: str, axis: int) -> int:
+    return int(np.shape(sd[key])[axis])
+
+
+def _blocks(sd: Mapping[str, Any], layer: str) -> int:
+    return len({k.split(".")[1] for k in sd if k.startswith(f"{layer}.") and k.endswith(".conv1.weight")})
+
+
+def _attr(modules, path: str, name: str, default=None):
+    m = (modules or {}).get(path)
+    return m.attributes.get(name, default) if m is not None else default
+
+
+def _infer_grconvnet(sd, modules):
+    out = {"in_channels": _dim(sd, "conv1.weight", 1), "filters": _dim(sd, "conv1.weight", 0),
+           "num_classes": _dim(sd, "pos_output.weight", 0)}
+    if modules is not None:  # dropout lives in the module's attributes, not in the weights
+        out["dropout"] = bool(_attr(modules, "", "dropout", False))
+        out["dropout_prob"] = float(_attr(modules, "dropout_pos", "p", 0.0))
+    return out
+
+
+def _infer_ggcnn(sd, modules):
+    filters = [_dim(sd, f"conv{i}.weight", 0) for i in (1, 2, 3)]
+    filters += [_dim(sd, f"convt{i}.weight", 1) for i in (1, 2, 3)]  # ConvTranspose2d weight: (in, out, ...)
+    return {"in_channels": _dim(sd, "conv1.weight", 1), "filters": tuple(filters)}
+
+
+def _infer_ggcnn2(sd, modules):
+    decoder, last = ("upsample", "features.18") if "features.18.weight" in sd else ("transpose", "features.16")
+    last_out = _dim(sd, f"{last}.weight", 0 if decoder == "upsample" else 1)
+    out = {"in_channels": _dim(sd, "features.0.weight", 1), "decoder": decoder,
+           "filters": (_dim(sd, "features.0.weight", 0), _dim(sd, "features.5.weight", 0),
+                       _dim(sd, "features.10.weight", 0), last_out),
+           "l3_kernel": _dim(sd, "features.10.weight", 2)}
+    d = [_attr(modules, f"features.{i}", "dilation") for i in (10, 12)]
+    if all(d):
+        out["dilations"] = (int(d[0][0]), int(d[1][0]))
+    return out
+
+
+def _infer_unet(sd, modules, levels):
+    f = [_dim(sd, "inc.double_conv.0.weight", 0)]
+    f += [_dim(sd, f"{d}.maxpool_conv.1.double_conv.3.weight", 0) for d in levels[:-1]]
+    f.append(2 * _dim(sd, f"{levels[-1]}.maxpool_conv.1.double_conv.3.weight", 0))  # bilinear Up: f_last // 2
+    return {"in_channels": _dim(sd, "inc.double_conv.0.weight", 1), "filters": tuple(f),
+            "num_classes": _dim(sd, "outc.conv.weight", 0)}
+
+
+def _infer_few_shot(sd, modules, reduce_key):
+    stem = "layer0.0.weight" if "layer0.0.weight" in sd else "conv1.weight"
+    return {"layers": tuple(_blocks(sd, f"layer{i}") for i in range(1, 5)),
+            "width": _dim(sd, "layer1.0.conv1.weight", 0), "stem_width": _dim(sd, stem, 0),
+            "reduce_dim": _dim(sd, reduce_key, 0)}
+
+
+_INFER = {
+    "grconvnet": _infer_grconvnet,
+    "ggcnn": _infer_ggcnn,
+    "ggcnn2": _infer_ggcnn2,
+    "backbone": lambda sd, m: _infer_unet(sd, m, ("down1", "down2", "down3", "down4")),
+    "angle": lambda sd, m: _infer_unet(sd, m, ("down1", "down2", "down3", "down4")),
+    "width": lambda sd, m: _infer_unet(sd, m, ("down1", "down2", "down3", "down4")),
+    "quality": lambda sd, m: {k: v for k, v in _infer_unet(sd, m, ("down3", "down4")).items() if k != "in_channels"},
+    "asgnet": lambda sd, m: _infer_few_shot(sd, m, "down_conv.0.weight"),
+    "pfenet": lambda sd, m: _infer_few_shot(sd, m, "down_query.0.weight"),
+    "scl": lambda sd, m: _infer_few_shot(sd, m, "down_query.0.weight"),
+    "prototype_fss": lambda sd, m: {"filters": _dim(sd, "layer0.0.weight", 0)},
+}
+
+
+def infer_overrides(name: str, state_dict: Mapping[str, Any], modules=None) -> dict:
+    """The build overrides of registry model `name` that its weights determine (channel sizes, input and
+    output channels, decoder kind; dropout and dilations from a pickled module's attributes).
+
+    Returns {} for models without a rule, or when a key a rule reads is absent (then `convert` lists the
+    missing keys). `state_dict` is the file's, before `prepare_state_dict`.
+    """
+    fn = _INFER.get(name)
+    if fn is None:
+        return {}
+    sd = prepare_state_dict(name, state_dict)
+    if name in ("asgnet", "pfenet", "scl") and "conv1.weight" in sd and "layer0.0.weight" not in sd:
+        return {}  # a resnet50_v2.pth trunk file (trunk_only): no few-shot layers to read
+    try:
+        return fn(sd, modules)
+    except KeyError:
+        return {}
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
+        return isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b) and all(
+            _same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def resolve_overrides(name: str, inferred: Mapping[str, Any], explicit: Mapping[str, Any], what: str) -> dict:
+    """`explicit` build overrides on top of the `inferred` ones; an explicit value the weights contradict
+    is one ValueError line naming it (`what` names the file)."""
+    wrong = [f"{k}={explicit[k]!r} but the weights have {k}={inferred[k]!r}"
+             for k in explicit if k in inferred and not _same(explicit[k], inferred[k])]
+    if wrong:
+        raise ValueError(f"{what}: --override {'; '.join(wrong)} ({name})")
+    return {**inferred, **explicit}
