@@ -11,31 +11,20 @@ from its checkpoint or an interrupted evaluation from its episode files):
 2. train, with the `:quick` configs: backbone, angle, width, the few-shot module (fold 3, plus the folds of
    ``--fss-folds``), quality, and the GG-CNN / GR-ConvNet baselines; the few-shot folds deal every train
    class into four (`demo_folds`); with ``--fss-modules``, PFENet / SCL-PFENet at fold 3 too, for the
-   few-shot table. The Quality module trains on every train class (``data.quality_classes='all'``):
-   SPEC 3.5's rule (classes no few-shot fold uses, plus fold 3) leaves it the 6 fold-3 classes here, since
-   the demo's folds hold every train class, and it learnt those classes instead of the task (measured on
-   `--seed 0` data: its argmax beat the few-shot argmax on them, A_Sem 74.0 vs 72.9 %, and lost on every
-   other class, 63.5 vs 82.3 % on the few-shot module's own classes and 50.0 vs 71.9 % on test_novel; over
-   Quality training seeds 0 / 1 / 2 test_novel A_SemGR stayed at 39.6 / 37.5 / 39.6 %, with every class
-   59.4 / 61.5 % for seeds 0 / 1). The few-shot module trains on train scenes 0-11 and the Quality
-   module on scenes 12-23 (`FSS_SCENES` / `QUALITY_SCENES`, each holding all 24 train classes twice): the
-   quick few-shot module trains its trunk from scratch and fits its own frames far better than new ones
-   (foreground-argmax A_Sem 85 % on them vs 64-68 % on test frames), so a Quality module trained on those
-   frames learnt to trust the few-shot logits only as much as the backbone's and, on test frames, picked
-   the target less often than the few-shot argmax alone;
+   few-shot table. The Quality module trains on every train class (``data.quality_classes='all'``), and
+   the few-shot and Quality modules on disjoint train scenes (`FSS_SCENES` / `QUALITY_SCENES`);
 3. evaluate test_similar and test_novel (``--episodes`` per split) for the four Table II rows, write the
    tables (Markdown / CSV / JSON / bar chart) and Fig. 3-style pictures, export the full FSG-Net to
-   ``OUT/runs/fsgnet`` (for `fsg-jax predict`) and print Table II with the checks of the issue (FSG-Net's
+   ``OUT/runs/fsgnet`` (for `fsg-jax predict`) and print Table II with the demo's checks (FSG-Net's
    A_SemGR above every baseline; A_Sem above the random-object reference);
 4. simulate (`simulate`, skipped with ``--skip-sim``): the paper's robot protocol (§VI-C) in pybullet
-   (`fsg_jax.sim`) for FSG-Net and the best baseline — the baseline row with the highest A_SemGR on
-   test_novel in this run's Table II (ties: higher A_Sem, then table order), since the trials use novel
-   objects — from the same work dirs as their Table II rows. The trials copy the demo data's look
-   (`sim.trials.synthetic_settings`: its 32-class library and seed, 320 x 180 Kinect camK, camera 0.36 m /
-   20 deg, objects on a 0.08 m disc). That library has only 4 novel classes (28-31, the test_novel scenes'
-   objects), so every trial places all 4 and the demo runs 25 trials: 100 attempts per model like the
-   paper's 10 x 10. Per model ``OUT/sim/<model>/`` (table.md/.csv, results.json, attempts.csv, strip.png),
-   and ``OUT/sim/sim_table.{md,csv,json}``, printed after Table II.
+   (`fsg_jax.sim`) for FSG-Net and the best baseline (`best_baseline`: the highest test_novel A_SemGR of
+   this run's Table II), on the demo data's look (`sim.trials.synthetic_settings`); all 4 novel classes in
+   each of 25 trials, 100 attempts per model like the paper's 10 x 10. Per model ``OUT/sim/<model>/``, and
+   ``OUT/sim/sim_table.{md,csv,json}``, printed after Table II.
+
+A failed check ends the demo with exit status 1 and names the check (``--no-strict``: report only). Why
+the demo's data and recipe differ from the paper's, as measured: docs/fidelity.md.
 """
 
 from __future__ import annotations
@@ -48,23 +37,17 @@ import time
 
 TRAIN_SCENES = list(range(24))  # the synthetic generator cycles 6 groups of 4 train classes over scene ids
 FSS_SCENES, QUALITY_SCENES = TRAIN_SCENES[:12], TRAIN_SCENES[12:]  # disjoint, every train class twice in each
-# test_seen 100-105 show every train class once (6 frames each), so every fold can be validated and the
-# few-shot checkpoint is chosen on 6 classes, not on the 1 class that 2 scenes left a fold (with 2 scenes,
-# --seed 1's fold-3 best checkpoint was step 100 of 600: test mIoU 17 % vs 34-37 % for its last one)
+# test_seen 100-105 show every train class once (6 frames each): every fold validates on 6 classes
 TEST_SEEN_SCENES = [100, 101, 102, 103, 104, 105]
-# 8 scenes per test split (48 frames, ~190 query-target pairs; 384 episodes draw each about twice with other
-# supports). The first demo had 2 (12 frames): its 96 episodes drew the same 48 pairs twice, and the Table II
-# checks came down to a couple of episodes: on seed-0 models, test_novel A_SemGR FSG-Net vs Backbone + FSS
-# was 59.4 vs 61.5 % there and 70.3 vs 67.7 % on these 8 scenes (seeds 1 / 2: 65.1 vs 39.6, 46.1 vs 36.2 %
-# against the best baseline).
+# 8 scenes per test split (48 frames, ~190 query-target pairs; 384 episodes draw each about twice), so that
+# the checks do not come down to a few episodes (docs/fidelity.md)
 TEST_SIMILAR_SCENES, TEST_NOVEL_SCENES = list(range(130, 138)), list(range(160, 168))
 DEMO_SCENES = TRAIN_SCENES + TEST_SEEN_SCENES + TEST_SIMILAR_SCENES + TEST_NOVEL_SCENES
 DEMO_EPISODES = 384  # per split and row: 95 % Wilson intervals of about +-5 points
 FSS_VAL_STEPS = 12  # 48 validation episodes over the held-out fold's classes (quick default: 3 = 12)
 DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 180))
-# Demo conversion setting (the paper default stays 0.1 rad): with 16 grasp points per synthetic model, the 0.1 rad
-# approach cone keeps grasps on ~2/3 of the objects and 0.5 % of the pixels of a frame, too few to learn from
-# in minutes; 0.5 rad keeps grasps on every object and ~3.5 % of the pixels.
+# Demo conversion setting (the paper default stays 0.1 rad): with 16 grasp points per synthetic model a wider
+# approach cone keeps grasps on every object (docs/fidelity.md)
 DEMO_MAX_APPROACH_ANGLE = 0.5
 STAGES = ("backbone", "angle", "width", "fss_fold3", "quality")
 BASELINES = ("ggcnn", "grconvnet")
@@ -94,9 +77,7 @@ def demo_folds(data: str, shots: int = 5) -> list[list[int]]:
 
     The classes test_seen can validate (>= shots + 1 frames there) are dealt out first, so every fold's
     held-out classes include some that the few-shot stage can validate on; the other train classes follow
-    round-robin. With all train classes in folds the fold-3 few-shot module learns from three quarters of
-    them (the demo's first folds held only the 8 test_seen classes: 6 training classes left its novel-class
-    IoU at 16 %).
+    round-robin, so the fold-3 few-shot module learns from three quarters of them.
     """
     from fsg_jax.data.dataset import OfflineDataset
 
@@ -121,12 +102,10 @@ def config_spec(name: str) -> tuple[str, str]:
 
 
 def stage_config(name: str, data: str, runs: str, folds):
-    from fsg_jax.train.config import load_config
+    from fsg_jax.train.config import experiment_path, load_config
 
     file, arg = config_spec(name)
-    path = f"experiments/{file}" if os.path.isfile(f"experiments/{file}") else os.path.join(
-        os.path.dirname(__file__), "..", "experiments", file)
-    cfg = load_config(f"{path}:{arg}")
+    cfg = load_config(experiment_path(f"{file}:{arg}"))
     cfg.data.path = data
     cfg.data.folds = [list(f) for f in folds]
     for module in list((cfg.get("init") or {}).keys()):
@@ -137,7 +116,7 @@ def stage_config(name: str, data: str, runs: str, folds):
     if cfg.stage == "fss":
         cfg.train.val_steps = FSS_VAL_STEPS
     if cfg.stage == "quality":
-        cfg.data.quality_classes = "all"  # see the module doc: 6 classes taught it the classes, not the task
+        cfg.data.quality_classes = "all"  # SPEC 3.5's rule leaves it 6 classes here (docs/fidelity.md)
     return cfg
 
 
@@ -194,6 +173,15 @@ def checks(results: dict) -> list[str]:
         lines.append(f"{split}: FSG-Net A_Sem {100 * ours['A_Sem']['accuracy']:.1f} % (95 % CI low {lo:.1f}) vs "
                      f"random object {rnd} % -> {'PASS' if ok else 'FAIL'}")
     return lines
+
+
+def verdict(lines: list[str], strict: bool = True) -> int:
+    """The demo's exit status from its check lines: 1 if one did not pass (named on stderr) and `strict`."""
+    failed = [x for x in lines if not x.endswith("PASS")]
+    if failed:
+        print("\ndemo checks failed (rerunning the demo resumes from its finished phases):\n  " + "\n  ".join(failed),
+              file=sys.stderr)
+    return 1 if strict and failed else 0
 
 
 def best_baseline(table2: dict, split: str = "test_novel") -> str | None:
@@ -265,7 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-train", action="store_true", help="only data + evaluation of existing work dirs")
     ap.add_argument("--skip-sim", action="store_true", help="no simulated robot trials (phase 4)")
     ap.add_argument("--no-progress", action="store_true")
-    ap.add_argument("--strict", action="store_true", help="exit 1 when a Table II check fails")
+    ap.add_argument("--strict", action=argparse.BooleanOptionalAction, default=True,
+                    help="exit 1 when a Table II check fails (default; --no-strict only reports it)")
     args = ap.parse_args(argv)
     fss_modules = [m.strip() for m in args.fss_modules.split(",") if m.strip()]
     unknown = sorted(set(fss_modules) - set(FSS_MODULES))
@@ -297,8 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     t = _phase("3/4 evaluate: Table II rows on test_similar + test_novel, tables, pictures")
     from fsg_jax.eval.evaluate import export_modules
     from fsg_jax.eval.run_tables import load_table_config, run_tables
+    from fsg_jax.train.config import experiment_path
 
-    cfg = load_table_config(f"experiments/table2.py:quick,runs={runs}", [f"--config.data_path={data}"])
+    cfg = load_table_config(experiment_path(f"table2.py:quick,runs={runs}"), [f"--config.data_path={data}"])
     for row in cfg.rows.values():  # demo work dirs carry no _quick suffix
         row.workdirs = [p[:-len("_quick")] if p.endswith("_quick") else p for p in row.workdirs]
     for module, fd in cfg.fss.items():
@@ -325,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n### Simulated robot trials (pybullet, novel objects; {os.path.join(args.out, 'sim')})\n\n{sim['markdown']}")
     print(f"\ndemo done in {time.perf_counter() - t_all:.0f} s: tables in {tables_dir} (tables.md, table2.png), "
           f"pictures in {os.path.join(tables_dir, 'pictures')}, FSG-Net for `fsg-jax predict` in {fsg}")
-    return 1 if args.strict and any(x.endswith("FAIL") for x in lines) else 0
+    return verdict(lines, args.strict)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ def test_best_baseline_is_the_highest_novel_a_semgr():
 
 
 def write_root(root, classes=32, seed=0, resolution=(160, 90), meshes=None):
-    from fsg_jax.data.synthetic import build_class_specs
+    from fsg_jax.data.synth_library import build_class_specs
 
     os.makedirs(root, exist_ok=True)
     specs = [{"mesh": m} for m in (meshes or [c.mesh for c in build_class_specs(classes, seed)])]
@@ -113,3 +113,21 @@ def test_demo_stage_configs_wire_scenes_folds_and_checkpoint_rules():
     assert f.data.fold == 1 and f.data.train_scenes == demo.FSS_SCENES and f.train.best_metric == "iou"
     assert not set(demo.FSS_SCENES) & set(demo.QUALITY_SCENES)
     assert demo.stage_config("backbone", "/data", "/r", folds).train.best_metric == "loss"
+
+
+def test_a_failed_check_fails_the_demo_and_is_named(capsys):
+    lines = ["test_similar: FSG-Net A_SemGR 60.0 % vs best baseline ggcnn_fss 50.0 % -> PASS",
+             "test_novel: FSG-Net A_Sem 20.0 % (95 % CI low 15.0) vs random object 25.0 % -> FAIL",
+             "test_novel: FSG-Net row missing"]
+    assert demo.verdict(lines) == 1
+    err = capsys.readouterr().err
+    assert "random object 25.0 % -> FAIL" in err and "FSG-Net row missing" in err and "-> PASS" not in err
+    assert demo.verdict(lines, strict=False) == 0  # --no-strict: reported, not failed
+    assert "-> FAIL" in capsys.readouterr().err
+    assert demo.verdict(lines[:1]) == 0 and capsys.readouterr().err == ""
+
+
+def test_demo_configs_load_from_any_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no experiments/ here
+    cfg = demo.stage_config("fss_pfenet_fold2", "/data", "/r", [[0], [1], [2], [3]])
+    assert (cfg.model.fss_name, cfg.data.fold, cfg.data.path) == ("pfenet", 2, "/data")
