@@ -36,6 +36,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from fsg_jax.models.conv_dispatch import per_image
 from fsg_jax.models.fewshot_common import (FEM, check_episode, down_project, geometry_dtype, masked_average_pool,
                                            support_mask_on_grid, trunk_train, unit, upsample_logits)
 from fsg_jax.models.resnet import ResNet, conv
@@ -105,7 +106,7 @@ def allocate_prototypes(query_feat: jnp.ndarray, prototypes: jnp.ndarray, valid:
     return guide, prob
 
 
-# Eval trunk passes over images of at least this many pixels run one image at a time (see `_features`).
+# Eval trunk passes over images of at least this many pixels run one image at a time on the CPU (`_features`).
 PER_IMAGE_MIN_PIXELS = 361 * 361
 
 
@@ -161,12 +162,11 @@ class ASGNet(nn.Module):
     def _features(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:
         if (not train and not self.is_initializing() and x.shape[0] > 1
                 and x.shape[1] * x.shape[2] >= PER_IMAGE_MIN_PIXELS):
-            # Eval on large images: one image at a time (a sequential scan; the same function). On XLA:CPU
-            # a batch of 6 images at 721 x 721 runs ~20 % slower per image than single images; at 65 x 65
-            # the batch is 1.5x faster, and they break even near 361 x 361.
-            scan = nn.scan(lambda m, c, xi: (c, m._features_one(xi[None], False)[0]),
-                           variable_broadcast=["params", "batch_stats"], split_rngs={"params": False})
-            return scan(self, None, x)[1]
+            # Eval on large images: on the CPU one image at a time (`conv_dispatch.per_image`; XLA:CPU runs
+            # large batches slower per image), elsewhere the batch. Eval only reads the variables, so the
+            # trunk runs as a pure function of them.
+            module, variables = self.clone(parent=None), self.variables
+            return per_image(lambda xb: module.apply(variables, xb, False, method=ASGNet._features_one), x)
         return self._features_one(x, train)
 
     def _features_one(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:

@@ -18,7 +18,8 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from fsg_jax.models.conv_transpose import ConvTranspose2d
-from fsg_jax.models.layers import conv_general_dilated, max_pool_2x2, resize_bilinear
+from fsg_jax.models.conv_dispatch import conv_general_dilated
+from fsg_jax.models.layers import max_pool_2x2, resize_bilinear
 
 _XAVIER = nn.initializers.xavier_uniform()  # upstream initialises every conv with xavier_uniform_
 HEAD_NAMES = ("pos", "cos", "sin", "width")

@@ -5,9 +5,9 @@ align-corners mode), and PyTorch's adaptive pooling uses overlapping bins. These
 interpolation / pooling matrices on the host (shapes are static) and apply them along the width, then the
 height axis. A matrix with few non-zeros per row (bilinear: 2) is applied as that many static gathers and a
 weighted sum, with the transposed matrix's gathers as its gradient (`_axis_op`): a dense matmul
-would multiply mostly zeros (a 360 -> 720 upsample of 32 channels: 9 GMACs, 152 ms, against 18 ms), and the
-gather's own gradient is a slow scatter on XLA:CPU. Wider matrices (adaptive pooling to few bins) stay
-dense matmuls. Both are exact to float32 rounding.
+would multiply mostly zeros, and the gather's own gradient is a scatter, slow on XLA:CPU. Wider matrices
+(adaptive pooling to few bins) stay dense matmuls. Both are exact to float32 rounding. (Convolutions and
+their CPU rewrites: `conv_dispatch`.)
 """
 
 from __future__ import annotations
@@ -17,8 +17,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from fsg_jax.models import native_conv, winograd
 
 
 @functools.lru_cache(maxsize=None)
@@ -172,14 +170,13 @@ def _window_corners(x: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
 def max_pool_2x2(x: jnp.ndarray) -> jnp.ndarray:
     """`nn.MaxPool2d(2)` on NHWC: 2x2 windows, stride 2, odd sizes floored (last row / column dropped).
 
-    The forward pass is the maximum of the four strided slices, one XLA loop fusion: XLA:CPU's reduce_window
-    is slower on wide inputs (1 x 721 x 721 x 32, the Angle head's first pool: 6.3 vs 1.8 ms; 4 x 512 x 512
-    x 8: 1.9 vs 1.7 ms). The gradient is PyTorch's: each window's gradient goes to its
+    The forward pass is the maximum of the four strided slices, one XLA loop fusion (XLA:CPU's
+    reduce_window is slower on wide inputs). The gradient is PyTorch's: each window's gradient goes to its
     first maximum in row-major order, the dropped row / column get zero. It is a one-hot of the argmax
-    that the forward pass saves, because the reduce_window gradient (select_and_scatter) is slow on XLA:CPU:
-    4-12x slower on (4, 65..512, 65..512, 8..32) inputs. (The index is saved rather than found again from
-    ``x == max`` in the backward pass: XLA may recompute ``x`` there with other rounding, and then no
-    element equals the saved maximum.)
+    that the forward pass saves (the reduce_window gradient, select_and_scatter, is slow on XLA:CPU). The
+    index is saved rather than found again from ``x == max`` in the backward pass: XLA may recompute ``x``
+    there with other rounding, and then no element equals the saved maximum. Both forms are plain XLA on
+    every backend.
     """
     v0, v1, v2, v3 = _window_corners(x)
     return jnp.maximum(jnp.maximum(v0, v1), jnp.maximum(v2, v3))
@@ -189,8 +186,8 @@ def _max_pool_fwd(x):
     v0, v1, v2, v3 = _window_corners(x)
     m01, m23 = jnp.maximum(v0, v1), jnp.maximum(v2, v3)
     # first maximum in row-major order, as PyTorch: strict comparisons keep the earlier of equal values.
-    # Elementwise selects, not jnp.argmax: XLA:CPU's (value, index) reduction is slower, fused with the
-    # BN + ReLU before it: (4, 97, 97, 4) 0.22 vs 0.07 ms, (4, 721, 721, 16) 31 vs 12 ms
+    # Elementwise selects, not jnp.argmax: XLA:CPU's (value, index) reduction is slower fused with the
+    # BN + ReLU before it
     index = jnp.where(m23 > m01, jnp.where(v3 > v2, 3, 2), jnp.where(v1 > v0, 1, 0)).astype(jnp.int8)
     return jnp.maximum(m01, m23), (index, x.shape)
 
@@ -204,120 +201,3 @@ def _max_pool_bwd(res, g):
 
 
 max_pool_2x2.defvjp(_max_pool_fwd, _max_pool_bwd)
-
-
-# Convolutions with at most this many input channels (and kernels of at most 3 x 3) run as an unrolled
-# sum of shifted, broadcast multiplies (one XLA loop fusion) instead of XLA:CPU's convolution, which is slow
-# on them: a 3x3 conv 1 -> 8 channels at 512 x 512 takes 8.7 ms as a convolution and 0.6 ms as
-# multiply-adds (PyTorch: 1.3 ms); 4 -> 8: 8.4 vs 2.1 ms; 3 -> 16 at 721 x 721: 14.7 vs 3.5 ms. Wider
-# inputs stay convolutions (the unrolled form is slower from about 8 input channels on).
-MAX_FMA_CHANNELS = 4
-MAX_FMA_TAPS = 9
-
-
-def _windows(x, kh, kw, strides, dilation):
-    """The (kh * kw) strided slices of padded NHWC `x` that a convolution's taps read, in (i, j) order."""
-    (sh, sw), (dh, dw) = strides, dilation
-    oh = (x.shape[1] - dh * (kh - 1) - 1) // sh + 1
-    ow = (x.shape[2] - dw * (kw - 1) - 1) // sw + 1
-    return [jax.lax.slice(x, (0, i * dh, j * dw, 0),
-                          (x.shape[0], i * dh + sh * (oh - 1) + 1, j * dw + sw * (ow - 1) + 1, x.shape[3]),
-                          (1, sh, sw, 1)) for i in range(kh) for j in range(kw)]
-
-
-def _conv_fma(lhs, rhs, strides, padding, dilation):
-    """NHWC x HWIO convolution as sum over taps and input channels of strided slices x kernel rows."""
-    kh, kw, cin, _ = rhs.shape
-    x = jnp.pad(lhs.astype(jnp.float32), ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
-    w = rhs.astype(jnp.float32).reshape(kh * kw, cin, -1)
-    out = None
-    for t, window in enumerate(_windows(x, kh, kw, strides, dilation)):
-        for c in range(cin):
-            term = window[..., c:c + 1] * w[t, c]
-            out = term if out is None else out + term
-    return out.astype(lhs.dtype)
-
-
-def _reads_input(offset: int, n_out: int, stride: int, pad_lo: int, size: int) -> bool:
-    """Whether a tap at `offset` into the padded axis reads any of the `size` input positions."""
-    return any(pad_lo <= offset + o * stride < pad_lo + size for o in range(n_out))
-
-
-def _conv_im2col(lhs, rhs, strides, padding, dilation):
-    """NHWC x HWIO convolution as one matmul of the taps' slices, concatenated along channels in HWIO order,
-    with the kernel reshaped to (kh * kw * cin, cout). Autodiff gives its gradient (slices, pads, dots)."""
-    kh, kw, cin, cout = rhs.shape
-    x = jnp.pad(lhs, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
-    windows = _windows(x, kh, kw, strides, dilation)
-    # taps whose every read is padding add nothing (a 1x1 input's 3x3 "same" convolution is its centre tap)
-    reads = [_reads_input(i * dilation[0], windows[0].shape[1], strides[0], padding[0][0], lhs.shape[1])
-             and _reads_input(j * dilation[1], windows[0].shape[2], strides[1], padding[1][0], lhs.shape[2])
-             for i in range(kh) for j in range(kw)]
-    taps = [t for t, r in enumerate(reads) if r] or [0]
-    cols = jnp.concatenate([windows[t] for t in taps], axis=-1)
-    per_tap = rhs.reshape(kh * kw, cin, cout)
-    kernel = jnp.concatenate([per_tap[t] for t in taps]) if len(taps) < kh * kw else per_tap.reshape(-1, cout)
-    out = jnp.dot(cols.reshape(-1, len(taps) * cin), kernel, preferred_element_type=jnp.float32)
-    return out.reshape(*cols.shape[:3], cout).astype(jnp.result_type(lhs, rhs))
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _small_conv(lhs, rhs, strides, padding, dilation):
-    return _conv_fma(lhs, rhs, strides, padding, dilation)
-
-
-def _lax_conv(lhs, rhs, strides, padding, dilation):
-    return jax.lax.conv_general_dilated(lhs, rhs, strides, padding, rhs_dilation=dilation,
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
-
-
-def _small_conv_fwd(lhs, rhs, strides, padding, dilation):
-    return _small_conv(lhs, rhs, strides, padding, dilation), (lhs, rhs)
-
-
-def _small_conv_bwd(strides, padding, dilation, res, g):
-    # The gradient of XLA's convolution (its transposes are ordinary, well-shaped convolutions).
-    _, vjp = jax.vjp(lambda a, b: _lax_conv(a, b, strides, padding, dilation), *res)
-    return vjp(g.astype(res[0].dtype))
-
-
-_small_conv.defvjp(_small_conv_fwd, _small_conv_bwd)
-
-
-def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
-                         dimension_numbers=None, feature_group_count=1, batch_group_count=1, precision=None,
-                         preferred_element_type=None):
-    """Drop-in for `jax.lax.conv_general_dilated` (as `nn.Conv(conv_general_dilated=...)`): the same
-    function, computed as multiply-adds when the input has few channels (see MAX_FMA_CHANNELS), and as one
-    matmul of the taps' slices when the input is smaller than the (dilated) kernel. XLA:CPU is slow on the
-    latter (e.g. ASGNet's 3x3 convs on the 2x2 pyramid bin: 256 -> 256 channels, 0.73 ms forward and 2.4 ms
-    with the gradient as a convolution, 0.07 and 0.8 ms as a matmul; at 3x3 and larger inputs the two are
-    within 20 % of each other, so those stay convolutions). float32 3x3 stride-1 convolutions with enough
-    channels and output pixels (`winograd.applies`) run by Winograd's F(4x4, 3x3) (`winograd.conv3x3`, a
-    quarter of the multiply-adds); the other float32 3x3 "same" ones by the native CPU kernels where those
-    pay (`native_conv.applies`: forward up to 64 output channels, the gradients). Those two come first,
-    except that an input smaller than the kernel whose native forward pass would not pay is the matmul
-    (as a convolution XLA computes it as the kernel convolved by the image, with a reversed copy of the
-    kernel: 2x2 256 -> 256, 1.2 ms against 0.2 ms)."""
-    rank_ok = lhs.ndim == 4 and rhs.ndim == 4 and not isinstance(padding, str)
-    nhwc = rank_ok and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape,
-                                                                         ("NHWC", "HWIO", "NHWC"))
-    if (nhwc and tuple(lhs_dilation or (1, 1)) == (1, 1) and feature_group_count == 1 and batch_group_count == 1
-            and preferred_element_type is None):
-        pads = tuple(tuple(int(v) for v in p) for p in padding)
-        strides = tuple(int(s) for s in window_strides)
-        dilation = tuple(int(d) for d in (rhs_dilation or (1, 1)))
-        small = any(lhs.shape[1 + a] < dilation[a] * (rhs.shape[a] - 1) + 1 for a in (0, 1))
-        if precision is None and winograd.applies(lhs, rhs, strides, pads, dilation):
-            return winograd.conv3x3(lhs, rhs, pads, dilation[0])
-        if (precision is None and native_conv.applies(lhs, rhs, strides, pads, dilation)
-                and (not small or native_conv.forward_pays(rhs))):
-            return native_conv.conv3x3(lhs, rhs)
-        if rhs.shape[2] <= MAX_FMA_CHANNELS and rhs.shape[0] * rhs.shape[1] <= MAX_FMA_TAPS:
-            return _small_conv(lhs, rhs, strides, pads, dilation)
-        if small:
-            return _conv_im2col(lhs, rhs, strides, pads, dilation)
-    return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
-                                        rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
-                                        feature_group_count=feature_group_count, batch_group_count=batch_group_count,
-                                        precision=precision, preferred_element_type=preferred_element_type)

@@ -1,26 +1,22 @@
 """3x3 "same" convolutions on the native CPU kernels (`fsg_jax.native`), and their gradients.
 
 `conv3x3(x, w)` is `jax.lax.conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)))` in NHWC x HWIO, float32.
-On the CPU its forward pass and both gradients are the FFI custom calls of `fsg_jax/native/conv3x3.cc`:
-the input gradient is the forward kernel run on the output gradient with the kernel flipped and its
-channels swapped, the kernel gradient its own kernel. On other platforms (`jax.lax.platform_dependent`)
-every part is XLA's convolution, so a jitted function that uses it still runs on a GPU.
+Its forward pass and both gradients are the FFI custom calls of `fsg_jax/native/conv3x3.cc`: the input
+gradient is the forward kernel run on the output gradient with the kernel flipped and its channels
+swapped, the kernel gradient its own kernel. The calls exist only on the CPU: models reach this module
+through `conv_dispatch`, whose CPU branch alone calls it. Where the library is not built (or stale),
+every part is XLA's convolution.
 
 The kernels hold a block of output pixels x up to 32 output channels in AVX2 registers, so the channel
 count they produce is 4 or a multiple of 8; other counts run zero-padded to the next one
-(`padded_channels`). Where they pay (2 cores, batch 4, ms,
-native vs XLA (PyTorch's oneDNN in brackets); `benchmarks/native_conv.py`, results/native_conv.json):
+(`padded_channels`). The forward pass (and the input gradient, the same kernel) pays up to
+MAX_FORWARD_CHANNELS channels produced from up to MAX_FORWARD_INPUTS; XLA's (or Winograd's) is as fast or
+faster with more. The kernel gradient pays at every width. Measurements: `benchmarks/native_conv.py`,
+`benchmarks/results/native_conv.json`.
 
-- forward (and input gradient) up to MAX_FORWARD_CHANNELS = 64 channels produced from up to
-  MAX_FORWARD_INPUTS = 128: 512^2 8 -> 8 10.8 vs 29.6; 256^2 32 -> 16 14.4 vs 30.5 (19.9); 64^2 64 -> 64
-  7.7 vs 14.6 (7.6); 64^2 128 -> 64 16.9 vs 28.7 (14.5). XLA's (or Winograd's) is as fast or faster with
-  more: 90^2 128 -> 128 77 vs 59, 90^2 256 -> 64 77 vs 66.
-- kernel gradient at every width measured: 512^2 8 -> 8 9.1 vs 58.0 (12.3); 361^2 32 -> 32 67 vs 597 (79);
-  180^2 64 -> 64 82 vs 961 (73); 90^2 256 -> 64 75 vs 268 (69); 1 x 91^2 256 -> 256 147 vs 166 (123).
-
-`applies` is the rule `layers.conv_general_dilated` uses to send a convolution here (after Winograd's);
-`input_grad` / `kernel_grad` give the two gradients of any stride-1 3x3 convolution, native where they
-apply, else XLA's (Winograd's `conv3x3` uses them too).
+`applies` is the rule `conv_dispatch` uses to send a convolution here (after Winograd's); `input_grad` /
+`kernel_grad` give the two gradients of any stride-1 3x3 convolution, native where they apply, else XLA's
+(Winograd's `conv3x3` uses them too).
 """
 
 from __future__ import annotations
@@ -31,14 +27,13 @@ import jax.numpy as jnp
 from fsg_jax import native
 
 SAME = ((1, 1), (1, 1))
-MAX_FORWARD_CHANNELS = 64  # see above
+MAX_FORWARD_CHANNELS = 64  # see the module docstring
 MAX_FORWARD_INPUTS = 128
 
 
 def padded_channels(c: int) -> int:
     """The channel count the kernels produce for a layer producing `c`: 4 or a multiple of 8 (AVX2 vectors
-    of 8 floats), the smallest such count >= c; the extra channels are zero and dropped (e.g. the Quality
-    module's 6-channel decoder layers: 97^2 x 12 -> 6, batch 4, forward 3.1 ms by XLA)."""
+    of 8 floats), the smallest such count >= c; the extra channels are zero and dropped."""
     return 4 if c <= 4 else -(-c // 8) * 8
 
 
@@ -72,10 +67,6 @@ def _native_dw(x, g):
 def transposed_kernel(w):
     """The kernel whose "same" convolution of an output gradient is the input gradient: flipped, channels swapped."""
     return jnp.flip(w, (0, 1)).transpose(0, 1, 3, 2)
-
-
-def _on_cpu(native_fn, xla_fn, *args):
-    return jax.lax.platform_dependent(*args, cpu=native_fn, default=xla_fn)
 
 
 def _kernel_shape_ok(x, w) -> bool:
@@ -113,7 +104,7 @@ def input_grad(x, w, g, padding=SAME, dilation: int = 1):
         return jax.vjp(lambda a: direct_conv3x3(a, w_, padding, dilation), x_)[1](g_)[0]
 
     if _same(x, w, padding, dilation) and _forward_pays(w.shape[3], w.shape[2]):
-        return _on_cpu(lambda x_, w_, g_: _native_fwd(g_, transposed_kernel(w_)), xla, x, w, g)
+        return _native_fwd(g, transposed_kernel(w))
     return xla(x, w, g)
 
 
@@ -124,16 +115,16 @@ def kernel_grad(x, w, g, padding=SAME, dilation: int = 1):
         return jax.vjp(lambda b: direct_conv3x3(x_, b, padding, dilation), w_)[1](g_)[0]
 
     if _same(x, w, padding, dilation):
-        return _on_cpu(lambda x_, w_, g_: _native_dw(x_, g_), xla, x, w, g)
+        return _native_dw(x, g)
     return xla(x, w, g)
 
 
 @jax.custom_vjp
 def conv3x3(x, w):
     """"Same" 3x3 convolution of NHWC float32 `x` with HWIO `w`: the native forward kernel where
-    `forward_pays(w)` (on the CPU), else XLA's; the gradients by `input_grad` and `kernel_grad`."""
-    if forward_pays(w) and native.available():  # (called directly, it checks availability itself)
-        return _on_cpu(_native_fwd, direct_conv3x3, x, w)
+    `forward_pays(w)` and the library is loaded, else XLA's; the gradients by `input_grad` and `kernel_grad`."""
+    if forward_pays(w) and native.available():
+        return _native_fwd(x, w)
     return direct_conv3x3(x, w)
 
 

@@ -30,7 +30,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from fsg_jax.models.batchnorm import BatchNorm
-from fsg_jax.models.layers import conv_general_dilated
+from fsg_jax.models.conv_dispatch import conv_general_dilated
 
 _STEM_NAMES = {
     # (conv1, bn1, conv2, bn2, conv3, bn3)

@@ -18,7 +18,8 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from fsg_jax.models.batchnorm import BatchNorm
-from fsg_jax.models.layers import conv_general_dilated, max_pool_2x2, resize_bilinear
+from fsg_jax.models.conv_dispatch import conv_general_dilated
+from fsg_jax.models.layers import max_pool_2x2, resize_bilinear
 
 
 def batch_norm(train: bool, dtype: Any, name: str) -> BatchNorm:

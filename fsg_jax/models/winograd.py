@@ -8,10 +8,9 @@ A direct 3x3 convolution spends 9 multiply-adds per output and input channel. F(
 so the channel contraction becomes 36 matmuls (one per tile position) for 16 outputs: 2.25 multiply-adds
 per output, a quarter of the direct ones. The transforms are sums of strided slices, done as two
 separable passes each for the input and the output (one pass per axis keeps each fusion to 6-way
-stacks; a single 36-way pass was 3-12x slower on XLA:CPU), with optimization barriers between them so that
-XLA does not fuse them back into one. The speed assumes `fsg_jax.malloc_tuning` (on by default): with
-glibc's malloc defaults the transforms' fresh temporaries are page-faulted on every call, which doubles
-the time (91^2 x 256: 19 -> 41 ms).
+stacks; a single 36-way pass is slower on XLA:CPU), with optimization barriers between them so that XLA
+does not fuse them back into one. The speed assumes `fsg_jax.malloc_tuning`: with glibc's malloc defaults
+the transforms' fresh temporaries are page-faulted on every call.
 
 Dilation d is handled by the polyphase identity: a 3x3 convolution with dilation d is d^2 undilated ones,
 one per (row, column) phase of the padded input; the phases become extra tiles of the same matmuls.
@@ -25,7 +24,8 @@ direct float32 convolution is within 1e-6 (`tests/models/test_winograd.py`).
 MIN_CHANNELS the input gradient is itself a Winograd convolution), which runs faster than the transposed
 transforms would. Under differentiation its forward is Winograd's from MIN_CHANNELS input and output
 channels, else the direct convolution (native where `native_conv.applies`). `applies` is the
-rule `layers.conv_general_dilated` uses to send a convolution here.
+rule `conv_dispatch` uses to send a convolution here; this module is CPU-only, reached through
+`conv_dispatch`'s CPU branch. Where it pays: `benchmarks/conv3x3.py`, `benchmarks/results/conv3x3.json`.
 """
 
 from __future__ import annotations
@@ -58,13 +58,10 @@ A_T = np.array([[1, 1, 1, 1, 1, 0],
                 [0, 1, -1, 8, -8, 1]], np.float64)
 ALPHA = TILE + 2  # input tile side
 
-# Where Winograd pays (benchmarks/conv3x3.py, 2 cores, batch 1, forward, direct -> Winograd): from 64 input
-# and output channels and 32 px output sides, e.g. 91^2 256 -> 256 dilation 2: 60 -> 24 ms; 181^2 64 -> 64:
-# 16 -> 8.4 ms; 361^2 64 -> 128: 114 -> 57 ms; 45^2 256 -> 256: 15 -> 8.7 ms (23^2: 4.4 -> 5.5 ms, so not
-# below 32 px); from 32 channels at 128 px sides: 721^2 32 -> 32: 71 -> 57 ms; 360^2 64 -> 32: 38 -> 24 ms
-# (90^2 32 -> 32: 1.4 -> 1.7 ms); 16 channels: 0.76x. Forward + gradient (the gradient stays direct) is
-# 1.05-1.23x from 64 channels but 0.87-1.0x with 32, so a differentiated convolution's forward is Winograd's
-# only from MIN_CHANNELS.
+# Where Winograd's forward pass is faster than the direct one (benchmarks/results/conv3x3.json): from
+# MIN_CHANNELS input and output channels and MIN_SIDE px output sides, or from MIN_CHANNELS_LARGE channels
+# at LARGE_SIDE px. With the gradient (which stays direct) it pays only from MIN_CHANNELS, so a
+# differentiated convolution's forward is Winograd's only from there.
 MIN_CHANNELS = 64
 MIN_SIDE = 32
 MIN_CHANNELS_LARGE = 32  # ... from this many channels when the output side is at least LARGE_SIDE
@@ -100,7 +97,7 @@ def _combine(parts, coefficients):
 
 def transform_kernel(w: jnp.ndarray) -> jnp.ndarray:
     """HWIO (3, 3, Cin, Cout) kernel -> (36, Cin, Cout): G w G^T per channel pair, tile position major.
-    One (36, 9) x (9, Cin * Cout) matmul with kron(G, G) (compiles in ~10 ms; as 36 sliced sums, ~0.6 s)."""
+    One (36, 9) x (9, Cin * Cout) matmul with kron(G, G) (36 sliced sums compile far slower)."""
     g = jnp.asarray(np.kron(G, G), w.dtype)
     return (g @ w.reshape(9, -1)).reshape(ALPHA * ALPHA, *w.shape[2:])
 

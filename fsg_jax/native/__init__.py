@@ -1,27 +1,19 @@
 """Native CPU kernels: direct 3x3 "same" convolutions and their gradients, as XLA FFI custom calls.
 
-Why: XLA:CPU's convolutions (Eigen) are 2-3x slower than PyTorch's oneDNN ones when a layer has 4-32
-channels (FSG-Net's UNets), and its kernel gradient is 2-12x slower at every width. `conv3x3.cc` is a plain
-direct convolution with its accumulators in AVX2 registers. Batch 4, 2 cores, ms, forward / input gradient /
-kernel gradient (`PYTHONPATH=. python benchmarks/native_conv.py`, one run, 2-core AMD EPYC Zen 3):
+Why: XLA:CPU's convolutions (Eigen) are slow when a layer has few channels (FSG-Net's UNets), and its
+kernel gradient is slow at every width. `conv3x3.cc` is a plain direct convolution with its accumulators
+in AVX2 registers. Measurements against XLA's and PyTorch's: `benchmarks/native_conv.py`,
+`benchmarks/results/native_conv.json`. `fsg_jax.models.native_conv` decides which convolutions run here.
 
-    shape (N, H, W, Cin -> Cout)    XLA                  native               PyTorch 2.13 (oneDNN, 2 threads)
-    4 x 512^2,  8 ->  8             29.6 / 30.7 / 58.0   10.8 / 11.0 /  9.1   27.6 / 11.2 / 12.3
-    4 x 256^2, 16 -> 16             16.5 / 15.6 / 34.7    6.9 /  6.9 /  9.5   10.8 /  9.1 / 14.1
-    4 x 721^2, 16 -> 16             113  / 107  / 230    53.5 / 54.2 / 57.9   78.8 / 67.7 / 84.8
-    4 x 361^2, 32 -> 32             80.5 / 88.9 / 597    54.5 / 52.3 / 67.3   60.7 / 60.1 / 79.4
-    4 x 180^2, 64 -> 64             62.5 / 70.2 / 961    55.3 / 55.9 / 82.4   57.4 / 60.0 / 73.4
-
-(PyTorch's 512^2 8 -> 8 forward took 7.8 ms in another run; its times vary more between runs than ours.)
-`fsg_jax.models.native_conv` decides which convolutions run here.
-
-The library is compiled on first use (g++ or $CXX, -O3 -mavx2 -mfma, ~5 s) into a cache directory
-($FSG_JAX_CACHE, else $XDG_CACHE_HOME/fsg_jax, else ~/.cache/fsg_jax), keyed by a hash of the source, the
-flags, the compiler's version and JAX's; `make venv` builds it ahead (``python -m fsg_jax.native``). The
-file is written under a temporary name and renamed, so concurrent first uses never see half a library.
-Where there is no compiler, the CPU lacks AVX2 / FMA, the platform is not x86-64 Linux, or
-``FSG_JAX_NATIVE=0``, `available()` is False and every convolution stays XLA's (one warning says why, unless
-it was switched off).
+Building is explicit: ``python -m fsg_jax.native`` (run by `make venv`) compiles the library (g++ or $CXX,
+`FLAGS`) into a cache directory ($FSG_JAX_CACHE, else $XDG_CACHE_HOME/fsg_jax, else ~/.cache/fsg_jax),
+under a name keyed by a hash of the source, the flags, the compiler (its resolved path, size and
+modification time, so an upgraded compiler makes the library stale) and JAX's version. The file is written
+under a temporary name and renamed, so concurrent builds never expose half a library. At run time
+`available()` only loads a library that matches that key: nothing is compiled at import or while
+tracing. Where the library is missing or stale, there is no compiler, the CPU lacks AVX2 / FMA, the
+platform is not x86-64 Linux, or ``FSG_JAX_NATIVE=0``, `available()` is False and every convolution stays
+XLA's (one warning says why, unless it was switched off).
 """
 
 from __future__ import annotations
@@ -75,12 +67,18 @@ def _compiler() -> str | None:
     return shutil.which(os.environ.get("CXX", "g++"))
 
 
+def _compiler_identity(compiler: str) -> bytes:
+    """The compiler's resolved path, size and modification time (read without running it)."""
+    real = os.path.realpath(compiler)
+    st = os.stat(real)
+    return f"{real}:{st.st_size}:{st.st_mtime_ns}".encode()
+
+
 def library_path(compiler: str) -> Path:
     """Where the library for this source, these flags, this compiler and this JAX lives in the cache."""
     import jax
 
-    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=False).stdout
-    key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), " ".join(FLAGS).encode(), version.encode(),
+    key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), " ".join(FLAGS).encode(), _compiler_identity(compiler),
                                      jax.__version__.encode()])).hexdigest()[:16]
     return cache_dir() / f"conv3x3-{key}.so"
 
@@ -116,9 +114,7 @@ def _load() -> tuple[bool, str]:
 
     path = library_path(compiler)
     if not path.exists():
-        print(f"fsg_jax: compiling the native 3x3 convolutions (once per machine, ~6 s) -> {path}", file=sys.stderr,
-              flush=True)
-        build(compiler, path)
+        return False, f"{path} is not built for this source, compiler and JAX (run `python -m fsg_jax.native`)"
     lib = ctypes.cdll.LoadLibrary(str(path))
     for name, symbol in TARGETS.items():
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
@@ -126,12 +122,13 @@ def _load() -> tuple[bool, str]:
 
 
 def available() -> bool:
-    """Whether the native convolutions are built, loaded and registered (builds them on first call)."""
+    """Whether the native convolutions are built, loaded and registered (loads them on first call; never
+    compiles)."""
     with _lock:
         if "ok" not in _state:
             try:
                 ok, reason = _load()
-            except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as e:
+            except (OSError, AttributeError) as e:
                 ok, reason = False, str(e)
             _state["ok"], _state["reason"] = ok, reason
             if not ok and enabled_by_env():
@@ -144,3 +141,18 @@ def status() -> str:
     available()
     return _state["reason"]
 
+
+def build_library() -> Path:
+    """Compile the library for this source, compiler and JAX unless it is already in the cache; its path.
+    Raises RuntimeError where it cannot be built here."""
+    why = _cpu_supported()
+    if why:
+        raise RuntimeError(why)
+    compiler = _compiler()
+    if compiler is None:
+        raise RuntimeError(f"no C++ compiler ({os.environ.get('CXX', 'g++')}) on PATH")
+    path = library_path(compiler)
+    if not path.exists():
+        print(f"fsg_jax: compiling the native 3x3 convolutions -> {path}", file=sys.stderr, flush=True)
+        build(compiler, path)
+    return path

@@ -1,7 +1,7 @@
 // Direct 3x3 convolutions (stride 1, zero padding 1, NHWC x HWIO, float32) as XLA FFI handlers: the
 // forward pass (also the input gradient, with the kernel flipped and its channels swapped) and the kernel
-// gradient. XLA:CPU's own convolutions are 2-3x slower than oneDNN's at 4-32 channels, and its kernel
-// gradient 2-8x at every width (`fsg_jax/native/__init__.py` has the numbers).
+// gradient, where XLA:CPU's own convolutions are slow: at few channels, and the kernel gradient at every
+// width (measurements: benchmarks/native_conv.py, benchmarks/results/native_conv.json).
 //
 // Output channels: 4, or a multiple of 8, processed in groups of up to 32 (V lanes x NV AVX vectors).
 // Forward: each task takes whole output rows; a block of PB output pixels x one group is held in
@@ -13,7 +13,8 @@
 // partial kernel (CB input channels x one group in registers per tap while a row is swept), and the
 // partials are added in chunk order, so the result does not depend on the thread count either.
 //
-// Built by fsg_jax/native/__init__.py with -O3 -mavx2 -mfma; loaded only where the CPU has both.
+// Built by `python -m fsg_jax.native` (fsg_jax/native/__init__.py's FLAGS); loaded only where the CPU has
+// AVX2 and FMA.
 #include <immintrin.h>
 
 #include <algorithm>

@@ -233,7 +233,7 @@ def test_rewritten_convolution_equals_xla_convolution_and_its_gradient(xs, ws, s
     import jax
     import jax.numpy as jnp
 
-    from fsg_jax.models import layers
+    from fsg_jax.models import conv_dispatch as layers
 
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.standard_normal(xs), jnp.float32)
@@ -256,45 +256,64 @@ def test_rewritten_convolution_equals_xla_convolution_and_its_gradient(xs, ws, s
     np.testing.assert_allclose(np.asarray(yb, np.float32), np.asarray(want), atol=0.1, rtol=0.02)
 
 
-def test_conv_dispatch_rewrites_only_few_channel_and_smaller_than_kernel_inputs():
+def cpu_primitives(jaxpr, branch="cpu"):
+    """The primitives of a jaxpr with each `platform_dependent` cond replaced by its `branch` ('cpu' or
+    'default'): what the program holds when lowered for the CPU, or for any other platform."""
+    names = []
+    for e in jaxpr.eqns:
+        if e.primitive.name == "cond" and e.params.get("branches_platforms") is not None:
+            platforms = e.params["branches_platforms"]
+            i = next(i for i, p in enumerate(platforms) if (p is None) == (branch == "default")
+                     and (p is None or "cpu" in p))
+            names += cpu_primitives(e.params["branches"][i].jaxpr, branch)
+        elif e.primitive.name != "platform_index":
+            names.append(e.primitive.name)
+    return names
+
+
+def _dispatch_jaxpr(cin, k=3, size=8, cout=4, padding=((1, 1), (1, 0))):
     import jax
     import jax.numpy as jnp
 
-    from fsg_jax.models import layers
+    from fsg_jax.models import conv_dispatch
 
-    def primitives(cin, k=3, size=8):
+    x, w = jnp.zeros((1, size, size, cin)), jnp.zeros((k, k, cin, cout))
+    dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
+    return jax.make_jaxpr(lambda a, b: conv_dispatch.conv_general_dilated(a, b, (1, 1), padding,
+                                                                         dimension_numbers=dn))(x, w)
+
+
+def test_conv_dispatch_rewrites_only_few_channel_and_smaller_than_kernel_inputs_and_only_on_the_cpu():
+    from fsg_jax.models import conv_dispatch
+
+    def primitives(*args, **kwargs):
         # asymmetric padding: not the "same" convolutions of the native kernels (test_native_conv.py)
-        x, w = jnp.zeros((1, size, size, cin)), jnp.zeros((k, k, cin, 4))
-        dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
-        jaxpr = jax.make_jaxpr(lambda a, b: layers.conv_general_dilated(a, b, (1, 1), ((1, 1), (1, 0)),
-                                                                       dimension_numbers=dn))(x, w)
-        return {e.primitive.name for e in jaxpr.eqns}
+        return set(cpu_primitives(_dispatch_jaxpr(*args, **kwargs)))
 
-    assert "custom_vjp_call" in primitives(layers.MAX_FMA_CHANNELS)
-    assert primitives(layers.MAX_FMA_CHANNELS + 1) == {"conv_general_dilated"}
+    fma = conv_dispatch.MAX_FMA_CHANNELS
+    assert "custom_vjp_call" in primitives(fma)
+    assert primitives(fma + 1) == {"conv_general_dilated"}
     assert primitives(2, k=5) == {"conv_general_dilated"}  # 25 taps > MAX_FMA_TAPS
-    small = primitives(layers.MAX_FMA_CHANNELS + 1, size=2)  # 2x2 input, 3x3 kernel
+    small = primitives(fma + 1, size=2)  # 2x2 input, 3x3 kernel
     assert "dot_general" in small and "conv_general_dilated" not in small
-    assert primitives(layers.MAX_FMA_CHANNELS + 1, size=3) == {"conv_general_dilated"}
+    assert primitives(fma + 1, size=3) == {"conv_general_dilated"}
+    # any other platform: XLA's convolution, whatever the CPU does
+    for args in ((fma,), (fma + 1, 3, 2)):
+        assert cpu_primitives(_dispatch_jaxpr(*args), "default") == ["conv_general_dilated"]
 
 
 def test_inputs_smaller_than_the_kernel_are_one_matmul_over_the_taps_that_read_input():
     """A 2x2 and a 1x1 input under a 3x3 "same" kernel with more output channels than the native forward
     pass takes (ASGNet's pyramid bins, 256 -> 256): one dot, no XLA convolution (which computes them as the
-    kernel convolved by the image, 6x slower); the 1x1 input's dot contracts the centre tap alone."""
-    import jax
-    import jax.numpy as jnp
-
-    from fsg_jax.models import layers
-
+    kernel convolved by the image), on the CPU; the 1x1 input's dot contracts the centre tap alone."""
     def dots(size, cin=16, cout=128):
-        x, w = jnp.zeros((1, size, size, cin)), jnp.zeros((3, 3, cin, cout))
-        dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
-        jaxpr = jax.make_jaxpr(lambda a, b: layers.conv_general_dilated(a, b, (1, 1), ((1, 1), (1, 1)),
-                                                                       dimension_numbers=dn))(x, w)
-        names = {e.primitive.name for e in jaxpr.eqns}
+        jaxpr = _dispatch_jaxpr(cin, size=size, cout=cout, padding=((1, 1), (1, 1)))
+        eqns = [e for e in jaxpr.eqns if e.primitive.name == "cond"]
+        assert len(eqns) == 1
+        branch = eqns[0].params["branches"][[p is not None for p in eqns[0].params["branches_platforms"]].index(True)]
+        names = {e.primitive.name for e in branch.jaxpr.eqns}
         assert "conv_general_dilated" not in names and "custom_vjp_call" not in names, names
-        return [e.invars[0].aval.shape[-1] for e in jaxpr.eqns if e.primitive.name == "dot_general"]
+        return [e.invars[0].aval.shape[-1] for e in branch.jaxpr.eqns if e.primitive.name == "dot_general"]
 
     assert dots(2) == [9 * 16]
     assert dots(1) == [16]

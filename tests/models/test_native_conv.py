@@ -1,6 +1,7 @@
 """The native 3x3 convolutions (`fsg_jax/native/conv3x3.cc` via `fsg_jax.models.native_conv`) against a
 float64 direct sum written out here, their gradients against the same sums, the dispatch rule, and the
-build's failure path (no compiler: XLA's convolutions, one warning, nothing left in the cache)."""
+failure paths (no compiler, a missing or stale library: XLA's convolutions, one warning, nothing compiled or
+left in the cache)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ jax = pytest.importorskip("jax")
 import jax.numpy as jnp  # noqa: E402
 
 from fsg_jax import native  # noqa: E402
-from fsg_jax.models import layers, native_conv, winograd  # noqa: E402
+from fsg_jax.models import conv_dispatch, native_conv, winograd  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not native.available(), reason=f"native kernels unavailable: {native.status()}")
 
@@ -91,11 +92,11 @@ def test_the_calls_are_the_native_ones_and_repeat_bit_for_bit():
 
 def test_layers_send_only_what_pays_to_the_native_kernels():
     def calls(xs, ws, strides=(1, 1), padding=((1, 1), (1, 1)), dilation=(1, 1), dtype=jnp.float32):
-        """(native forward pass?, native kernel gradient?) of `layers.conv_general_dilated`."""
+        """(native forward pass?, native kernel gradient?) of `conv_dispatch.conv_general_dilated`."""
         x, w = jnp.zeros(xs, dtype), jnp.zeros(ws, dtype)
         dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
-        f = lambda a, b: layers.conv_general_dilated(a, b, strides, padding, rhs_dilation=dilation,  # noqa: E731
-                                                     dimension_numbers=dn)
+        f = lambda a, b: conv_dispatch.conv_general_dilated(a, b, strides, padding,  # noqa: E731
+                                                            rhs_dilation=dilation, dimension_numbers=dn)
         fwd = jax.jit(f).lower(x, w).as_text()
         grad = jax.jit(jax.grad(lambda a, b: f(a, b).sum(), (0, 1))).lower(x, w).as_text()
         return "fsg_conv3x3_fwd" in fwd, "fsg_conv3x3_dw" in grad
@@ -137,7 +138,7 @@ def test_without_a_compiler_everything_is_xla_with_one_warning_and_an_empty_cach
     code = textwrap.dedent("""
         import warnings, numpy as np, jax, jax.numpy as jnp
         from fsg_jax import native
-        from fsg_jax.models import layers, native_conv
+        from fsg_jax.models import native_conv
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             ok = native.available(); native.available()
@@ -154,6 +155,34 @@ def test_without_a_compiler_everything_is_xla_with_one_warning_and_an_empty_cach
     assert out.returncode == 0, out.stderr[-3000:]
     assert "no C++ compiler" in out.stdout
     assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").iterdir())
+
+
+def test_a_missing_or_stale_library_is_xla_with_one_warning_and_nothing_is_compiled(tmp_path):
+    """At run time only the library built for this source, compiler and JAX is loaded: another one in the
+    cache (here: stale, with another key) is ignored, nothing is compiled while tracing, and the traced
+    program holds XLA's convolutions."""
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "conv3x3-0123456789abcdef.so").write_bytes(b"stale")
+    code = textwrap.dedent("""
+        import warnings, numpy as np, jax
+        from fsg_jax import native
+        from fsg_jax.models import conv_dispatch
+        x = np.ones((1, 16, 16, 8), np.float32); w = np.ones((3, 3, 8, 8), np.float32)
+        f = lambda a, b: conv_dispatch.conv_general_dilated(a, b, (1, 1), ((1, 1), (1, 1)),
+                                                            dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            grad = jax.jit(jax.grad(lambda a, b: f(a, b).sum(), (0, 1)))
+            text = grad.lower(x, w).as_text(); grad(x, w); native.available()
+        assert len(caught) == 1 and "python -m fsg_jax.native" in str(caught[0].message), [str(c.message) for c in caught]
+        assert "fsg_conv3x3" not in text and "stablehlo.convolution" in text
+    """)
+    out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, FSG_JAX_CACHE=str(cache)),
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "compiling" not in out.stderr
+    assert [p.name for p in cache.iterdir()] == ["conv3x3-0123456789abcdef.so"]
 
 
 def test_a_failing_compile_names_the_source_and_leaves_no_partial_library(tmp_path):

@@ -1,12 +1,12 @@
 """Winograd F(4x4, 3x3) convolutions: the transform identity, values against a float64 direct sum, the
-gradient, and which convolutions `layers.conv_general_dilated` sends to it."""
+gradient, and which convolutions `conv_dispatch.conv_general_dilated` sends to it."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fsg_jax.models import layers, winograd
+from fsg_jax.models import conv_dispatch, winograd
 
 
 def correlate_f64(x, w, padding, dilation):
@@ -97,8 +97,8 @@ def test_bad_arguments_are_named():
 
 def _conv(x, w, pad=1, dil=1, stride=1):
     dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
-    return layers.conv_general_dilated(x, w, (stride, stride), ((pad, pad), (pad, pad)), rhs_dilation=(dil, dil),
-                                       dimension_numbers=dn)
+    return conv_dispatch.conv_general_dilated(x, w, (stride, stride), ((pad, pad), (pad, pad)),
+                                              rhs_dilation=(dil, dil), dimension_numbers=dn)
 
 
 def test_conv_dispatch_uses_winograd_only_where_it_pays(monkeypatch):
