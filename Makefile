@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO_DIR ?= demo_out
 
-.PHONY: demo test venv clean bench quick-data quick-train bench-train
+.PHONY: demo test venv clean bench quick-data quick-train bench-train docs
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,8 +17,13 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# exits non-zero (naming the check) when a Table II check fails; rerunning resumes from the finished phases
 demo: $(STAMP)
 	$(PY) -m fsg_jax.demo --out $(DEMO_DIR)
+
+# docs/performance.md from benchmarks/results/*.json
+docs: $(STAMP)
+	$(PY) benchmarks/performance_doc.py
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)

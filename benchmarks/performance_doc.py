@@ -1,0 +1,159 @@
+"""Write docs/performance.md from the benchmark results in benchmarks/results/*.json (`make docs`).
+
+    python benchmarks/performance_doc.py [--results benchmarks/results] [--out docs/performance.md] [--check]
+
+Every number in the page comes from a results file; `--check` exits 1 when the page is not what the files
+give (stale). How each file was measured is in the script named in its section (its --help).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _f(x, digits: int = 3) -> str:
+    """A number with `digits` significant digits; '-' when missing."""
+    if x is None:
+        return "-"
+    if isinstance(x, str):
+        return x
+    return f"{x:.{digits}g}"
+
+
+def _mb(x) -> str:
+    return "-" if x is None else f"{x:.0f}"
+
+
+def _ratio(a, b) -> str:
+    return f"{a / b:.2f}×" if a and b else "-"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def train_step_section(name: str, runs: list[dict]) -> list[str]:
+    """One table per train_step_*.json: steps/s of our jitted step against the same PyTorch step."""
+    rows = []
+    for r in runs:
+        jax_, same, own = r.get("jax", {}), r.get("torch", {}), r.get("torch_process", {})
+        rows.append([r["stage"], str(r.get("size")), str(r.get("batch")), "on" if r.get("malloc_tuning") else "off",
+                     f"{_f(jax_.get('steps_per_s'))} ({_f(jax_.get('steps_per_s_median'))})",
+                     f"{_f(same.get('steps_per_s'))} ({_f(same.get('steps_per_s_median'))})",
+                     f"{_f(own.get('steps_per_s'))} ({_f(own.get('steps_per_s_median'))})",
+                     _ratio(jax_.get("steps_per_s"), same.get("steps_per_s")),
+                     _ratio(jax_.get("steps_per_s"), own.get("steps_per_s")),
+                     _mb(jax_.get("peak_mb")), _mb(same.get("peak_mb"))])
+    head = ["stage", "px", "batch", "malloc tuning", "JAX steps/s (median)", "PyTorch same process",
+            "PyTorch own process", "JAX / same", "JAX / own", "JAX peak MB", "PyTorch peak MB"]
+    return [f"### `{name}` (`benchmarks/train_step.py`)", ""] + _table(head, rows) + [""]
+
+
+def inference_section(name: str, d: dict) -> list[str]:
+    """One table per inference_*.json: full episode and cached-support query of the Predictor's programs."""
+    cfg = d.get("config", {})
+    rows = d.get("rows", [])
+    ref = next((r for r in rows if r.get("framework") == "jax"), {})
+    out = []
+    for r in rows:
+        out.append([r.get("framework", "?"), r.get("dtype", "-"),
+                    f"{_f(r.get('episode_per_s'))} ({_f(r.get('episode_per_s_median'))})",
+                    f"{_f(r.get('cached_query_per_s'))} ({_f(r.get('cached_query_per_s_median'))})",
+                    _ratio(ref.get("episode_per_s"), r.get("episode_per_s")) if r is not ref else "",
+                    _ratio(ref.get("cached_query_per_s"), r.get("cached_query_per_s")) if r is not ref else "",
+                    _f(r.get("cached_over_full"), 2), _f(r.get("compile_s")),
+                    f"{_mb(r.get('episode_mem_mb'))} / {_mb(r.get('cached_query_mem_mb'))}"])
+    head = ["framework", "dtype", "episodes/s (median)", "cached queries/s (median)", "JAX × episode",
+            "JAX × cached", "cached / full", "compile s", "memory MB, episode / query"]
+    title = (f"### `{name}` (`benchmarks/inference.py`): {cfg.get('size')} px, {cfg.get('shots')} shots, "
+             f"batch {cfg.get('batch')}, {cfg.get('fss')}")
+    return [title, "", f"Device: {d.get('device', '?')}.", ""] + _table(head, out) + [""]
+
+
+def conv_section(name: str, d: dict) -> list[str]:
+    """conv3x3.json (direct vs Winograd) and native_conv.json (XLA vs native kernels vs PyTorch)."""
+    rows = d.get("rows", [])
+    if name == "conv3x3.json":
+        head = ["shape (N x px x Cin x Cout)", "mode", "direct ms", "Winograd ms", "speed-up", "rel. diff"]
+        body = [[r.get("shape", "?"), r.get("mode", "?"), _f(r.get("direct_ms")), _f(r.get("winograd_ms")),
+                 _ratio(r.get("direct_ms"), r.get("winograd_ms")), _f(r.get("rel_diff"), 2)] for r in rows]
+        script = "benchmarks/conv3x3.py"
+    else:
+        head = ["shape (N x px x Cin x Cout)", "part", "XLA ms", "native ms", "PyTorch ms", "XLA / native",
+                "rel. diff"]
+        body = [[r.get("shape", "?"), r.get("part", "?"), _f(r.get("xla_ms")), _f(r.get("native_ms")),
+                 _f(r.get("torch_ms")), _ratio(r.get("xla_ms"), r.get("native_ms")), _f(r.get("rel_diff"), 2)]
+                for r in rows]
+        script = "benchmarks/native_conv.py"
+    return [f"### `{name}` (`{script}`)", "", f"Device: {d.get('device', '?')}.", ""] + _table(head, body) + [""]
+
+
+def sim_section(name: str, d: dict) -> list[str]:
+    """sim_trials.json: the simulated robot trials' outcomes and wall time per model."""
+    head = ["model", "attempts", "A_Sem %", "A_SemGR %", "A_AgnGR %", "wall s", "physics s"]
+    body = []
+    for model, r in d.get("runs", {}).items():
+        t = r.get("table", {})
+        body.append([model, str(t.get("attempts", "-")), _f(t.get("A_Sem_pct")), _f(t.get("A_SemGR_pct")),
+                     _f(t.get("A_AgnGR_pct")), _f(r.get("wall_s")), _f(r.get("timing_s", {}).get("physics"))])
+    return ([f"### `{name}` (`benchmarks/sim_trials.py`): {d.get('trials')} trials x {d.get('objects')} objects, "
+             f"{d.get('cpus')} CPUs", ""] + _table(head, body) + [""])
+
+
+def render(results_dir: str) -> str:
+    lines = ["# Performance", "",
+             "Generated by `benchmarks/performance_doc.py` (`make docs`) from `benchmarks/results/*.json`; do not",
+             "edit by hand. Best round or run, median in brackets; ratios are JAX over the other side. The",
+             "measurements' history and what each round changed: [performance-history.md](performance-history.md).",
+             ""]
+    sections = {"Training steps": [], "Inference": [], "Convolutions": [], "Simulated trials": []}
+    for path in sorted(glob.glob(os.path.join(results_dir, "*.json"))):
+        name = os.path.basename(path)
+        with open(path) as f:
+            d = json.load(f)
+        if name.startswith("train_step"):
+            sections["Training steps"] += train_step_section(name, d)
+        elif name.startswith("inference"):
+            sections["Inference"] += inference_section(name, d)
+        elif name in ("conv3x3.json", "native_conv.json"):
+            sections["Convolutions"] += conv_section(name, d)
+        elif name.startswith("sim_trials"):
+            sections["Simulated trials"] += sim_section(name, d)
+        else:
+            raise ValueError(f"{path}: no section renders this results file; add one to benchmarks/performance_doc.py")
+    for title, body in sections.items():
+        if body:
+            lines += [f"## {title}", ""] + body
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--results", default=os.path.join(ROOT, "benchmarks", "results"))
+    p.add_argument("--out", default=os.path.join(ROOT, "docs", "performance.md"))
+    p.add_argument("--check", action="store_true", help="exit 1 if --out differs from what the results give")
+    args = p.parse_args(argv)
+    text = render(args.results)
+    if args.check:
+        current = open(args.out).read() if os.path.isfile(args.out) else ""
+        if current != text:
+            print(f"{args.out} is stale: run `make docs`", file=sys.stderr)
+            return 1
+        return 0
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    tmp = args.out + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
