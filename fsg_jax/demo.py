@@ -203,7 +203,7 @@ def simulate(out: str, root: str, rows: dict, table2: dict, trials: int = DEMO_S
     a smaller resolution). Returns {'results': {model: results}, 'paths', 'markdown', 'seconds': {model: s}}."""
     import shutil
 
-    from fsg_jax.data.synthetic import class_groups
+    from fsg_jax.data.synth_library import class_groups
     from fsg_jax.sim import trials as sim
 
     sim_dir = os.path.join(out, "sim")
@@ -284,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"training done ({time.perf_counter() - t:.0f} s)")
 
     t = _phase("3/4 evaluate: Table II rows on test_similar + test_novel, tables, pictures")
-    from fsg_jax.eval.evaluate import export_modules
+    from fsg_jax.eval.checkpoints import export_modules
     from fsg_jax.eval.run_tables import load_table_config, run_tables
     from fsg_jax.train.config import experiment_path
 

@@ -150,7 +150,7 @@ def query_pairs(rgb: str, depth: str) -> tuple[list[tuple[str, str]], bool]:
 
 
 def default_camk(shape) -> np.ndarray:
-    from fsg_jax.data.synthetic import KINECT_K, KINECT_SIZE
+    from fsg_jax.data.synth_render import KINECT_K, KINECT_SIZE
 
     h, w = shape[:2]
     k = np.array(KINECT_K, np.float64)
@@ -177,10 +177,11 @@ class GraspPredictor:
     """FSG-Net from work dirs + the model view of their config: `predict(rgb, depth_mm, supports, masks, camk)`."""
 
     def __init__(self, checkpoints, batch_size: int = 1):
-        from fsg_jax.eval import evaluate as ev
+        from fsg_jax.eval.checkpoints import load_modules
+        from fsg_jax.eval.runners import MODULES_OF_KIND, make_runner
 
-        models, variables, meta = ev.load_modules(list(checkpoints), ["fss", "backbone", "angle", "width", "quality"])
-        self.runner = ev.make_runner("fsgnet", models, variables)
+        models, variables, meta = load_modules(list(checkpoints), MODULES_OF_KIND["fsgnet"])
+        self.runner = make_runner("fsgnet", models, variables)
         d = meta.get("data", {})
         self.image_size = int(d.get("image_size") or 65)
         self.crop_size = d.get("crop_size")

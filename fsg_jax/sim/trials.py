@@ -91,7 +91,7 @@ class TrialConfig:
 
     @property
     def camk(self) -> np.ndarray:
-        from fsg_jax.data.synthetic import KINECT_K, KINECT_SIZE
+        from fsg_jax.data.synth_render import KINECT_K, KINECT_SIZE
 
         return geometry.scaled_camk(KINECT_K, KINECT_SIZE, self.resolution)
 
@@ -104,54 +104,46 @@ class Library:
     """The synthetic generator's classes (specs, convex models, textures written under `texture_dir`)."""
 
     def __init__(self, num_classes: int, library_seed: int, texture_dir: str):
-        from fsg_jax.data import synthetic
+        from fsg_jax.data import synth_library
 
-        self.specs = synthetic.build_class_specs(num_classes, library_seed)
-        self.novel = synthetic.class_groups(num_classes)["novel"]
+        self.specs = synth_library.build_class_specs(num_classes, library_seed)
+        self.novel = synth_library.class_groups(num_classes)["novel"]
         self.texture_dir = texture_dir
         self._polys: dict = {}
 
     def poly(self, c: int):
-        from fsg_jax.data import synthetic
+        from fsg_jax.data import synth_library
 
         if c not in self._polys:
-            self._polys[c] = synthetic.class_polytope(self.specs[c])
+            self._polys[c] = synth_library.class_polytope(self.specs[c])
         return self._polys[c]
 
     def texture(self, c: int) -> str:
         import cv2
 
-        from fsg_jax.data import synthetic
+        from fsg_jax.data.synth_library import texture_image
+        from fsg_jax.data.synth_writers import write_png
 
         path = os.path.join(self.texture_dir, f"{c:03d}.png")
         if not os.path.isfile(path):
             os.makedirs(self.texture_dir, exist_ok=True)
-            synthetic.write_png(path, cv2.cvtColor(synthetic.texture_image(self.specs[c]), cv2.COLOR_RGB2BGR))
+            write_png(path, cv2.cvtColor(texture_image(self.specs[c]), cv2.COLOR_RGB2BGR))
         return path
 
 
 def render_view(pb, client: int, world_from_cam: np.ndarray, size: tuple[int, int], camk: np.ndarray, table_rgb: np.ndarray,
                 table: int | None = None):
     """RGB, metric depth, segmentation (-1 = none) of a camera; the table body (if any) counts as background
-    and is painted analytically like the synthetic dataset's (`fsg_jax.data.synthetic.paint_table`)."""
-    from fsg_jax.data import synthetic
+    and is painted analytically like the synthetic dataset's (`fsg_jax.data.synth_render.paint_table`)."""
+    from fsg_jax.data import synth_render
 
-    s = synthetic.Settings("", 0, 1, 1, 1, 0, False, *size)
-    s = _SizedSettings(s, camk)
-    rgb, depth, seg = synthetic.render(pb, client, world_from_cam, s, None)
+    rgb, depth, seg = synth_render.render(pb, client, world_from_cam, np.asarray(camk, np.float64), size)
     if table is not None:
         seg = np.where(seg == table, -1, seg)
     background = seg < 0
     depth[background] = 0.0
-    synthetic.paint_table(rgb, depth, background, world_from_cam, camk, table_rgb)
+    synth_render.paint_table(rgb, depth, background, world_from_cam, camk, table_rgb)
     return rgb, depth, seg
-
-
-class _SizedSettings:
-    """`synthetic.render` reads width, height and camk; this gives it an arbitrary camk."""
-
-    def __init__(self, s, camk):
-        self.width, self.height, self.camk = s.width, s.height, np.asarray(camk, np.float64)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -181,15 +173,15 @@ class Scene:
 
 
 def build_scene(pb, client: int, library: Library, classes: list[int], rng: np.random.Generator, cfg: TrialConfig) -> Scene:
-    from fsg_jax.data import synthetic
+    from fsg_jax.data import synth_render
 
     ph = cfg.physics
     polys = [library.poly(c) for c in classes]
     textures = [library.texture(c) for c in classes]
-    table_rgb = synthetic.table_colour(rng)
-    poses, bodies = synthetic.settle_objects(pb, client, polys, textures, rng, spread_m=cfg.spread_m, keep_table=True,
-                                             mass_kg=ph.object_mass_kg, lateral_friction=ph.object_friction,
-                                             table_friction=ph.table_friction, solver_iterations=ph.solver_iterations)
+    table_rgb = synth_render.table_colour(rng)
+    poses, bodies = synth_render.settle_objects(pb, client, polys, textures, rng, spread_m=cfg.spread_m, keep_table=True,
+                                                mass_kg=ph.object_mass_kg, lateral_friction=ph.object_friction,
+                                                table_friction=ph.table_friction, solver_iterations=ph.solver_iterations)
     pb.setPhysicsEngineParameter(fixedTimeStep=ph.timestep_s, numSolverIterations=ph.solver_iterations, physicsClientId=client)
     table = pb.getBodyUniqueId(0, physicsClientId=client)  # settle_objects creates the table first
     gripper = create_gripper(pb, client, ph, PARK_POSITION)
@@ -209,7 +201,7 @@ def reset_scene(pb, scene: Scene, cfg: TrialConfig) -> None:
 
 def support_set(pb, library: Library, c: int, cfg: TrialConfig) -> tuple[np.ndarray, np.ndarray]:
     """`shots` views (K,H,W,3) uint8 of class `c` with its masks (K,H,W) uint8, from other scenes."""
-    from fsg_jax.data import synthetic
+    from fsg_jax.data import synth_render
 
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 21, c]))
     others = [k for k in library.novel if k != c]
@@ -223,9 +215,9 @@ def support_set(pb, library: Library, c: int, cfg: TrialConfig) -> tuple[np.ndar
             n_other = min(cfg.support_distractors, len(others))
             classes = [c] + [int(k) for k in rng.choice(others, n_other, replace=False)] if n_other else [c]
             polys = [library.poly(k) for k in classes]
-            poses, bodies = synthetic.settle_objects(pb, client, polys, [library.texture(k) for k in classes], rng, spread_m=0.06)
-            cam = synthetic.look_at_cameras(rng, 1, poses[0, :3, 3] * [1, 1, 0])[0]
-            rgb, _, seg = render_view(pb, client, cam, (w, h), cfg.camk, synthetic.table_colour(rng))
+            poses, bodies = synth_render.settle_objects(pb, client, polys, [library.texture(k) for k in classes], rng, spread_m=0.06)
+            cam = synth_render.look_at_cameras(rng, 1, poses[0, :3, 3] * [1, 1, 0])[0]
+            rgb, _, seg = render_view(pb, client, cam, (w, h), cfg.camk, synth_render.table_colour(rng))
             mask = (seg == bodies[0]).astype(np.uint8)
             if mask.sum() >= 30 or tries > 4 * cfg.shots:  # (nearly) hidden target: draw another view
                 images.append(rgb)
@@ -281,7 +273,7 @@ def _run_protocol(policy, cfg: TrialConfig, texture_dir: str, progress: bool) ->
     import pybullet as pb
     from tqdm import tqdm
 
-    from fsg_jax.data import synthetic
+    from fsg_jax.data import synth_render
     from fsg_jax.sim.policies import QueryTruth
 
     t_start = time.perf_counter()
@@ -314,7 +306,7 @@ def _run_protocol(policy, cfg: TrialConfig, texture_dir: str, progress: bool) ->
                     break
             t1 = time.perf_counter()
             if cfg.depth_noise:
-                depth_m = synthetic.kinect_noise(depth_m, rng)
+                depth_m = synth_render.kinect_noise(depth_m, rng)
             depth_mm = (depth_m * 1000.0).astype(np.float32)
             timing["settle"] += t1 - t0  # scene layout, including the query renders of re-placed layouts
             for target in (int(i) for i in rng.permutation(cfg.objects)):
@@ -498,7 +490,7 @@ def _json_default(obj):
 
 def strip_frame(pb, scene: Scene, target: int, cfg: TrialConfig) -> np.ndarray:
     """An oblique view (0.4 m away, 55 deg from vertical) of the target's surroundings, gripper included."""
-    from fsg_jax.data.synthetic import KINECT_K, KINECT_SIZE
+    from fsg_jax.data.synth_render import KINECT_K, KINECT_SIZE
 
     centre = scene.poses[target, :3, 3] * [1, 1, 0] + [0, 0, 0.1]
     eye = centre + 0.4 * np.array([0.0, -np.sin(np.deg2rad(55)), np.cos(np.deg2rad(55))])
@@ -534,7 +526,7 @@ def write_strip(strip: list[dict], path: str) -> None:
     """One row per attempt: query + grasp | before | at closure | after lift, with a title line."""
     import cv2
 
-    from fsg_jax.data.synthetic import write_png
+    from fsg_jax.data.synth_writers import write_png
 
     rows = []
     for item in strip:
@@ -604,8 +596,8 @@ def synthetic_settings(root: str) -> dict:
     """`TrialConfig` fields that make the trials look like a `fsg-jax synth` dataset (ROOT/synthetic.json):
     its class library (classes, seed), resolution (hence camK) and frame width, and its scenes' geometry —
     the camera at the middle of the generator's 0.32-0.40 m / 5-35 deg views, objects dropped on its
-    0.08 m disc (`synthetic.settle_objects`' default)."""
-    from fsg_jax.data import synthetic
+    0.08 m disc (`synth_render.settle_objects`' default)."""
+    from fsg_jax.data import synth_library, synth_render
 
     path = os.path.join(root, "synthetic.json")
     if not os.path.isfile(path):
@@ -619,12 +611,12 @@ def synthetic_settings(root: str) -> dict:
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{path}: no usable classes / seed / resolution ({err!r}) — not written by `fsg-jax synth`?") from None
     written = [c.get("mesh") for c in meta.get("class_specs", [])]
-    rebuilt = [c.mesh for c in synthetic.build_class_specs(out["num_classes"], out["library_seed"])]
+    rebuilt = [c.mesh for c in synth_library.build_class_specs(out["num_classes"], out["library_seed"])]
     if written and written != rebuilt:
         raise ValueError(f"{path}: its class library differs from the one this checkout builds for --classes "
                          f"{out['num_classes']} --seed {out['library_seed']} (generator changed since?); the trials' "
                          "objects would not be the classes the model saw")
-    out["camera_height_m"] = round(float(np.mean(synthetic.CAMERA_DISTANCE_M)), 3)
+    out["camera_height_m"] = round(float(np.mean(synth_render.CAMERA_DISTANCE_M)), 3)
     out["camera_tilt_deg"] = 20.0
     out["spread_m"] = 0.08
     return out

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 
 from fsg_jax.data import antipodal as ap
+from fsg_jax.data import synth_library as lib
+from fsg_jax.data import synth_render as rend
 from fsg_jax.data import synthetic as syn
 from fsg_jax.data.graspnet import GraspNetRoot, scene_split
 from fsg_jax.data.grasps import load_rects, viewpoint_params_to_matrix
@@ -76,7 +78,7 @@ def test_reader_loads_every_file(tiny):
         assert 1 <= len(ids) <= TINY["objects"] and len(set(ids)) == len(ids)
         group = {"train": "seen", "test_seen": "seen", "test_similar": "similar", "test_novel": "novel"}[scene_split(scene)]
         assert set(ids) <= set(groups[group])
-        np.testing.assert_allclose(gn.camK(scene), syn.KINECT_K)
+        np.testing.assert_allclose(gn.camK(scene), rend.KINECT_K)
         poses = gn.camera_poses(scene)
         assert poses.shape == (TINY["frames"], 4, 4)
         np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
@@ -93,7 +95,7 @@ def test_reader_loads_every_file(tiny):
             assert set(np.unique(label)) <= {0} | {i + 1 for i in ids}
             meta = gn.meta(scene, ann)
             assert list(meta.object_ids) == ids and meta.factor_depth == 1000.0
-            np.testing.assert_allclose(meta.intrinsics, syn.KINECT_K)
+            np.testing.assert_allclose(meta.intrinsics, rend.KINECT_K)
             xml = gn.annotation_poses(scene, ann)
             assert [oid for oid, _ in xml] == ids
             for (_, pose_xml), pose_meta in zip(xml, meta.poses):
@@ -180,8 +182,8 @@ def test_reduced_resolution_scales_camk(tmp_path):
     syn.generate(root, [0], frames=1, objects=2, num_classes=4, points=2, resolution=(320, 180), progress=False)
     gn = GraspNetRoot(root)
     camk = gn.camK(0)
-    np.testing.assert_allclose(camk[0], syn.KINECT_K[0] / 4)
-    np.testing.assert_allclose(camk[1], syn.KINECT_K[1] / 4)
+    np.testing.assert_allclose(camk[0], rend.KINECT_K[0] / 4)
+    np.testing.assert_allclose(camk[1], rend.KINECT_K[1] / 4)
     label, depth_m = gn.label(0, 0, shape=(180, 320)), gn.depth(0, 0, shape=(180, 320)) / 1000.0
     for obj_id, pose in zip(gn.meta(0, 0).object_ids, gn.meta(0, 0).poses):
         cam = model_surface(root, int(obj_id)) @ pose[:3, :3].T + pose[:3, 3]
@@ -196,7 +198,7 @@ def test_kinect_noise_is_small_and_drops_edges():
     rng = np.random.default_rng(0)
     depth = np.full((60, 80), 0.45)
     depth[20:40, 30:50] = 0.40  # a box in front of the table
-    noisy = syn.kinect_noise(depth, rng)
+    noisy = rend.kinect_noise(depth, rng)
     kept = noisy > 0
     assert 0.9 < kept.mean() < 1.0
     assert np.abs(noisy[kept] - depth[kept]).max() < 0.02 and np.abs(noisy[kept] - depth[kept]).std() < 0.004
@@ -232,17 +234,17 @@ def test_split_logic_and_default_scene_ids():
     assert syn.default_scene_ids(20) == list(range(10)) + [100, 101] + list(range(130, 134)) + list(range(160, 164))
     assert syn.default_scene_ids(1) == [0]
     assert syn.default_scene_ids(4) == [0, 100, 130, 160]
-    groups = syn.class_groups(88)
+    groups = lib.class_groups(88)
     assert groups["seen"] == list(range(67)) and len(groups["similar"]) == 10 and len(groups["novel"]) == 11
     # the default demo dataset puts every few-shot fold class into train scenes
     train = [c for s in syn.default_scene_ids(20) if s < 100 for c in syn.scene_object_ids(s, 6, groups, 0)]
-    assert {c for fold in syn.FEW_SHOT_FOLDS for c in fold} <= set(train)
+    assert {c for fold in lib.FEW_SHOT_FOLDS for c in fold} <= set(train)
     assert set(train) <= set(groups["seen"])
     similar = {c for s in range(130, 134) for c in syn.scene_object_ids(s, 6, groups, 0)}
     novel = {c for s in range(160, 164) for c in syn.scene_object_ids(s, 6, groups, 0)}
     assert similar <= set(groups["similar"]) and novel <= set(groups["novel"])
     # similar classes reuse a seen shape, novel ones never do
-    specs = syn.build_class_specs(88, 0)
+    specs = lib.build_class_specs(88, 0)
     seen_meshes = {specs[c].mesh for c in groups["seen"]}
     assert all(specs[c].mesh in seen_meshes for c in groups["similar"])
     assert not any(specs[c].mesh in seen_meshes for c in groups["novel"])
@@ -407,7 +409,7 @@ def test_cli_refuses_a_non_empty_out(tmp_path, capsys):
 
 
 def test_data_layer_does_not_import_jax():
-    code = "import sys, fsg_jax.data.synthetic, fsg_jax.data.antipodal; assert 'jax' not in sys.modules, 'jax imported'"
+    code = "import sys, fsg_jax.data.synthetic, fsg_jax.data.antipodal, fsg_jax.data.convert; assert 'jax' not in sys.modules, 'jax imported'"
     subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
 
 
@@ -415,7 +417,7 @@ def test_projection_matrix_reproduces_camk_to_the_pixel():
     """A box rendered straight down covers exactly the pixels whose centres its projected top face holds."""
     import pybullet as pb
 
-    s = syn.Settings("/nonexistent", 4, 1, 1, 1, 0, False, *syn.KINECT_SIZE)
+    camk = rend.KINECT_K
     client = pb.connect(pb.DIRECT)
     try:
         half = [0.05, 0.03, 0.01]
@@ -426,11 +428,11 @@ def test_projection_matrix_reproduces_camk_to_the_pixel():
         cam[:3, 3] = [0.0, 0.0, 0.4]
         for shift in ([0.0, 0.0], [0.0003, 0.0002], [0.0123, -0.0071]):
             pb.resetBasePositionAndOrientation(body, [*shift, 0.0], [0, 0, 0, 1], physicsClientId=client)
-            _, depth, seg = syn.render(pb, client, cam, s)
+            _, depth, seg = rend.render(pb, client, cam, camk, rend.KINECT_SIZE)
             rows, cols = np.nonzero(seg == body)
             corners = np.array([[x, y, 0.01] for x in (-0.05, 0.05) for y in (-0.03, 0.03)]) + [*shift, 0.0]
             in_cam = corners @ cam[:3, :3] - cam[:3, :3].T @ cam[:3, 3]
-            uv = project(in_cam, s.camk)
+            uv = project(in_cam, camk)
             assert (cols.min(), cols.max()) == (int(np.ceil(uv[:, 0].min())), int(np.floor(uv[:, 0].max())))
             assert (rows.min(), rows.max()) == (int(np.ceil(uv[:, 1].min())), int(np.floor(uv[:, 1].max())))
             np.testing.assert_allclose(depth[rows, cols], 0.39, atol=1e-4)  # metric z of the top face

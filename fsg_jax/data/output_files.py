@@ -1,0 +1,122 @@
+"""Writing outputs safely: output paths are checked before any work starts, results are written to a
+temporary sibling and renamed into place (a failure or a kill leaves nothing half-written under the final
+name), and npz files are byte-reproducible."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import shutil
+import tempfile
+import zipfile
+from typing import Iterator
+
+import numpy as np
+
+
+def _nearest_existing(path: str) -> str:
+    probe = os.path.abspath(path)
+    while not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    return probe
+
+
+def check_output_dir(path: str, what: str) -> None:
+    """Raise a one-line ValueError naming `what` (e.g. '--out') when `path` cannot be (or become) a writable
+    folder: a file is in the way, or the nearest existing folder above it is read-only."""
+    probe = _nearest_existing(path)
+    if not os.path.isdir(probe):
+        where = "is a file" if probe == os.path.abspath(path) else f"lies under {probe}, which is a file"
+        raise ValueError(f"{what} {path} {where}, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {path}: {probe} is not writable")
+
+
+def check_output_file(path: str, what: str) -> None:
+    """Raise a one-line error naming `what` when the file `path` cannot be written: its folder is missing
+    (FileNotFoundError), not a folder or read-only, or `path` itself is a folder (ValueError)."""
+    if os.path.isdir(path):
+        raise ValueError(f"{what} {path} is a folder, not a file")
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.exists(parent):
+        raise FileNotFoundError(f"{what} {path}: its folder {parent} does not exist")
+    if not os.path.isdir(parent):
+        raise ValueError(f"{what} {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {path}: its folder {parent} is not writable")
+
+
+def make_dirs(path: str) -> list[str]:
+    """`os.makedirs(path, exist_ok=True)`; returns the folders it created, deepest last (for `remove_created`)."""
+    created = []
+    probe = os.path.abspath(path)
+    while not os.path.exists(probe):
+        created.append(probe)
+        probe = os.path.dirname(probe)
+    os.makedirs(path, exist_ok=True)
+    return created[::-1]
+
+
+def remove_created(created: list[str]) -> None:
+    """Remove the folders `make_dirs` created, where they are still empty."""
+    for d in reversed(created):
+        with contextlib.suppress(OSError):
+            os.rmdir(d)
+
+
+def temporary_sibling(final: str, is_dir: bool) -> str:
+    """A fresh hidden path in `final`'s folder (same file system, so renaming it onto `final` is atomic)."""
+    parent, name = os.path.split(os.path.abspath(final))
+    if is_dir:
+        return tempfile.mkdtemp(prefix=f".{name}.partial-", dir=parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{name}.partial-", dir=parent)
+    os.close(fd)
+    return tmp
+
+
+def remove_path(path: str) -> None:
+    if os.path.isdir(path) and not os.path.islink(path):
+        shutil.rmtree(path, ignore_errors=True)
+    elif os.path.lexists(path):
+        os.remove(path)
+
+
+def replace_path(tmp: str, final: str) -> None:
+    """Move `tmp` (file or folder) onto `final`, replacing what is there. A folder being replaced is first
+    renamed aside, so `final` is at every moment either the old or the new content."""
+    if os.path.isdir(final) and not os.path.islink(final):
+        old = temporary_sibling(final, is_dir=True)
+        os.rmdir(old)
+        os.rename(final, old)
+        os.rename(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+
+
+@contextlib.contextmanager
+def atomic_path(final: str, is_dir: bool = False) -> Iterator[str]:
+    """``with atomic_path(p) as tmp: write tmp`` -> `p` appears complete on success; on any failure the
+    temporary is removed and `p` is untouched."""
+    tmp = temporary_sibling(final, is_dir)
+    try:
+        yield tmp
+        replace_path(tmp, final)
+    except BaseException:
+        remove_path(tmp)
+        raise
+
+
+def savez_deterministic(path: str, arrays: dict[str, np.ndarray], compress: bool = True) -> None:
+    """np.savez(_compressed) layout with fixed zip timestamps, so equal arrays give equal bytes; written
+    atomically."""
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", method) as zf:
+        for name, arr in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
+            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = method
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue(), compresslevel=6 if compress else None)
