@@ -8,10 +8,11 @@ DEMO_DIR ?= demo_out
 
 .PHONY: demo test venv clean bench quick-data quick-train bench-train docs
 
-$(STAMP): pyproject.toml
+# pyproject.toml declares compatible ranges; constraints.txt holds the exact set the tests ran with.
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[test]'
 	$(PY) -m fsg_jax.native  # compiles the native 3x3 convolutions (or says why not; XLA's are used then)
 	touch $(STAMP)
 

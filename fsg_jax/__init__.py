@@ -5,14 +5,9 @@ Layers (each only looks down):
   fsg_jax.models  Flax Linen modules
   training / evaluation / inference compose both.
 
-Importing the package sets glibc's malloc to keep freed memory (`fsg_jax.malloc_tuning`: XLA:CPU's large
-buffers then skip page faults; up to 2x faster convolutions on a small VM). ``FSG_JAX_MALLOC_TUNING=0``
-turns it off.
+Importing the package (or any submodule) changes nothing process-wide: no allocator settings, no
+environment variables, no compilation. glibc's malloc settings that make XLA:CPU's large buffers cheap are
+opt-in (`fsg_jax.malloc_tuning.apply_if_enabled()`; the ``fsg-jax`` command line and the benchmarks call it).
 """
-
-from fsg_jax import malloc_tuning as _malloc_tuning
-
-if _malloc_tuning.enabled_by_env():
-    _malloc_tuning.apply()
 
 __version__ = "0.1.0"

@@ -10,6 +10,8 @@ import argparse
 import importlib
 import sys
 
+from fsg_jax import malloc_tuning
+
 # name -> (module, one-line help). Modules are imported lazily.
 COMMANDS: dict[str, tuple[str, str]] = {
     "convert": ("fsg_jax.data.convert", "convert a GraspNet-format root into the offline array_record dataset"),
@@ -38,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # The program opts in to glibc malloc settings that make XLA:CPU faster, before JAX starts its threads
+    # (`fsg_jax.malloc_tuning`; FSG_JAX_MALLOC_TUNING=0 keeps glibc's defaults). Importing never does.
+    malloc_tuning.apply_if_enabled()
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     module = importlib.import_module(args._module)

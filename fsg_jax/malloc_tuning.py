@@ -11,14 +11,17 @@ arena's heap and never give it back, so later calls reuse pages that are already
 `apply()` sets, with `mallopt`:
 
 * ``M_ARENA_MAX = 1``: every thread allocates from the main (brk) arena, whose heap can grow beyond the
-  64 MB of a thread arena (threads created before the call keep their arenas; `import fsg_jax` calls it
-  before JAX starts its thread pools);
+  64 MB of a thread arena (threads created before the call keep their arenas: call it before JAX runs its
+  first computation, which starts its thread pools);
 * ``M_MMAP_THRESHOLD = 2**31 - 1``: blocks up to 2 GiB come from the heap, not from mmap;
 * ``M_TRIM_THRESHOLD = 2**31 - 1``: freed memory at the top of the heap is not returned to the kernel.
 
-The cost: the process's resident memory stays at its peak instead of shrinking after a large call.
-Set ``FSG_JAX_MALLOC_TUNING=0`` before importing fsg_jax to keep glibc's defaults. Other C libraries
-(musl, macOS) are left alone.
+The cost: the process's resident memory stays at its peak instead of shrinking after a large call. These
+settings are the whole process's, so they are opt-in: importing fsg_jax (or any submodule) never applies
+them. Programs opt in by calling `apply_if_enabled()` first thing: the ``fsg-jax`` command line
+(`fsg_jax.cli.main`) and the benchmarks in benchmarks/ do, and their PyTorch columns run under the same
+allocator. ``FSG_JAX_MALLOC_TUNING=0`` (or false / no / off) makes that call keep glibc's defaults. Other C
+libraries (musl, macOS) are left alone.
 """
 
 from __future__ import annotations
@@ -42,6 +45,11 @@ applied: bool = False  # whether `apply()` changed the settings in this process
 def enabled_by_env() -> bool:
     """False when FSG_JAX_MALLOC_TUNING is '0', 'false', 'no' or 'off'."""
     return os.environ.get(ENV_VAR, "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def apply_if_enabled() -> bool:
+    """The programs' opt-in: `apply()` unless FSG_JAX_MALLOC_TUNING turns it off; True when in effect."""
+    return apply() if enabled_by_env() else applied
 
 
 def apply() -> bool:
