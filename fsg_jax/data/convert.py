@@ -4,12 +4,16 @@ Two phases, so that a kill at any point loses at most one scene and never leaves
 
 1. **Per scene** (parallel over scenes with ``--workers``): every frame's images are checked, its rects
    computed (`grasps.scene_rects`, object-major so memory is one object's labels) and drawn
-   (`heatmaps.grasp_maps`), and the scene is written to ``<out>/_scenes/scene_%04d.npz`` through a
-   temporary file and an atomic rename. Scenes whose shard exists are skipped: re-running the same command
-   resumes. The conversion parameters are pinned in ``<out>/_scenes/params.json``; resuming with other
-   parameters is refused.
-2. **Splits**: the tfds builder (`fsg_jax.data.dataset`) copies the shards into array_record files. tfds
-   writes into an ``incomplete.*`` folder and renames it when every split is done.
+   (`heatmaps.grasp_maps`), and the scene is written to ``<out>/_scenes/scene_%04d.npz``
+   (`fsg_jax.data.shards`) through a temporary sibling and an atomic rename. A shard counts as finished
+   only when it records the same source as the scene has now (root, scene id and a fingerprint of the
+   scene's files): re-running the same command resumes, a regenerated root is reconverted, and a shard
+   converted from another root is refused. The conversion parameters are pinned in
+   ``<out>/_scenes/params.json``; resuming with other parameters is refused.
+2. **Splits**: the tfds builder (`fsg_jax.data.dataset`) copies the shards into array_record files, in a
+   temporary sibling of ``<out>/graspnet_planar`` that replaces the earlier build only once complete.
+   Splits of an earlier build that the command does not name (``--splits`` / the splits of ``--scenes``)
+   are kept: their scenes are rebuilt from their shards (reconverted where their source changed).
 """
 
 from __future__ import annotations
@@ -18,15 +22,19 @@ import argparse
 import json
 import multiprocessing
 import os
-import shutil
 import sys
-import tempfile
 from dataclasses import asdict, dataclass
-from typing import Iterator, Sequence
+from typing import Sequence
 
 import numpy as np
 
-SHARD_DIR = "_scenes"
+from fsg_jax.data.dataset import BUILDER_NAME, SPLIT_ORDER, VERSION, encode_png, write_dataset
+from fsg_jax.data.graspnet import GraspNetFormatError, GraspNetRoot, scene_split
+from fsg_jax.data.grasps import scene_rects
+from fsg_jax.data.heatmaps import grasp_maps
+from fsg_jax.data.output_files import check_output_dir, remove_stale_siblings
+from fsg_jax.data.shards import SHARD_DIR, read_shard_source, scene_source, shard_index, shard_path, write_shard
+
 MIN_CLASS_PIXELS = 2048
 
 
@@ -39,20 +47,12 @@ class ConvertParams:
     min_class_pixels: int = MIN_CLASS_PIXELS
 
 
-def _shard_path(out: str, scene_id: int) -> str:
-    return os.path.join(out, SHARD_DIR, f"scene_{scene_id:04d}.npz")
-
-
 def _bytes_array(data: bytes) -> np.ndarray:
     return np.frombuffer(data, np.uint8)
 
 
 def convert_frame(gn, scene_id: int, ann_id: int, frame_rects, object_ids: Sequence[int], camk: np.ndarray, image_shape) -> dict:
     """Arrays of one frame (PNG fields as bytes), after checking its images against each other."""
-    from fsg_jax.data.dataset import encode_png
-    from fsg_jax.data.graspnet import GraspNetFormatError
-    from fsg_jax.data.heatmaps import grasp_maps
-
     rgb = gn.rgb(scene_id, ann_id, shape=image_shape)
     depth = gn.depth(scene_id, ann_id, shape=image_shape)
     label = gn.label(scene_id, ann_id, shape=image_shape)
@@ -73,11 +73,8 @@ def convert_frame(gn, scene_id: int, ann_id: int, frame_rects, object_ids: Seque
     return out
 
 
-def convert_scene(root: str, out: str, scene_id: int, params: ConvertParams) -> str:
-    """Write one scene's shard (atomically) and return its path."""
-    from fsg_jax.data.grasps import scene_rects
-    from fsg_jax.data.graspnet import GraspNetRoot
-
+def convert_scene(root: str, out: str, scene_id: int, params: ConvertParams, source: dict) -> str:
+    """Write one scene's shard (atomically, recording `source`) and return its path."""
     gn = GraspNetRoot(root, params.camera, label_cache_size=1)
     camk = np.asarray(gn.camK(scene_id), np.float64)
     ann_ids = gn.ann_ids(scene_id)
@@ -88,65 +85,81 @@ def convert_scene(root: str, out: str, scene_id: int, params: ConvertParams) -> 
     for ann, fr in rects:
         for key, value in convert_frame(gn, scene_id, ann, fr, object_ids, camk, image_shape).items():
             arrays[f"{ann:04d}.{key}"] = value
-    path = _shard_path(out, scene_id)
-    fd, tmp = tempfile.mkstemp(prefix=f".scene_{scene_id:04d}.", suffix=".npz.tmp", dir=os.path.dirname(path))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    path = shard_path(out, scene_id)
+    write_shard(path, arrays, source)
     return path
-
-
-def iter_shard_examples(path: str) -> Iterator[tuple[str, dict]]:
-    """(key, example) of every frame of a scene shard, in frame order."""
-    from fsg_jax.data.dataset import PNG_FIELDS
-
-    scene_id = int(os.path.basename(path)[6:10])
-    with np.load(path, allow_pickle=False) as z:
-        camk = z["camK"]
-        for ann in z["ann_ids"].tolist():
-            p = f"{ann:04d}."
-            ex = {f"{n}_png": z[p + n].tobytes() for n in PNG_FIELDS}
-            ex.update(
-                rects=z[p + "rects"], rect_widths_m=z[p + "rect_widths_m"], object_ids=z[p + "object_ids"],
-                object_pixels=z[p + "object_pixels"], camK=camk, scene_id=scene_id, ann_id=ann,
-            )
-            yield f"{scene_id:04d}_{ann:04d}", ex
-
-
-def _shard_index(path: str, min_pixels: int) -> tuple[list[list[int]], list[dict[int, bool]]]:
-    scene_id = int(os.path.basename(path)[6:10])
-    frames, classes = [], []
-    with np.load(path, allow_pickle=False) as z:
-        for ann in z["ann_ids"].tolist():
-            ids, px = z[f"{ann:04d}.object_ids"], z[f"{ann:04d}.object_pixels"]
-            frames.append([scene_id, ann])
-            classes.append({int(i): bool(n >= min_pixels) for i, n in zip(ids, px)})
-    return frames, classes
 
 
 def _check_params(out: str, params: ConvertParams) -> None:
     path = os.path.join(out, SHARD_DIR, "params.json")
     if os.path.exists(path):
-        with open(path) as f:
-            old = json.load(f)
+        try:
+            with open(path) as f:
+                old = json.load(f)
+        except (OSError, ValueError) as err:
+            raise ValueError(f"{path} (conversion parameters) cannot be read ({err}); delete it and the shards "
+                             "beside it, or use another --out") from None
         if old != asdict(params):
             raise ValueError(
                 f"{out} was converted with other parameters {old}; use another --out or delete {path} and the shards"
             )
     else:
-        os.makedirs(os.path.dirname(path), exist_ok=True)
         with open(path, "w") as f:
             json.dump(asdict(params), f, indent=1)
 
 
+def previous_splits(out: str) -> dict[str, list[int]]:
+    """{split: scene ids} of the dataset an earlier `convert` built under `out` ({} when there is none)."""
+    path = os.path.join(out, BUILDER_NAME, VERSION, "metadata.json")
+    if not os.path.exists(path):
+        return {}
+    try:
+        with open(path) as f:
+            frames = json.load(f)["frames"]
+        return {split: sorted({int(s) for s, _ in rows}) for split, rows in frames.items()}
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path} (the earlier conversion's metadata) cannot be read ({err}); delete "
+                         f"{os.path.join(out, BUILDER_NAME)} to rebuild every split, or use another --out") from None
+
+
+def shard_is_current(out: str, scene_id: int, source: dict) -> bool:
+    """Whether the scene's shard exists and records `source`. ValueError when it was converted from another
+    root (a shard without a record, or from changed files, is just not current: it is converted again)."""
+    path = shard_path(out, scene_id)
+    if not os.path.exists(path):
+        return False
+    old = read_shard_source(path)
+    if old is not None and old.get("root") != source["root"]:
+        raise ValueError(f"{path} was converted from {old.get('root')}, not {source['root']}: use another --out "
+                         f"for another root (or delete {out})")
+    return old == source
+
+
+def select_scenes(gn: GraspNetRoot, root: str, splits: Sequence[str] | None, scenes: Sequence[int] | None,
+                  camera: str) -> tuple[list[int], set[str]]:
+    """(scene ids the command asks for, the splits it rebuilds)."""
+    present = gn.available_scene_ids()
+    if scenes is not None:
+        missing = sorted(set(scenes) - set(present))
+        if missing:
+            raise FileNotFoundError(f"scenes {missing} are not under {os.path.join(root, 'scenes')} for camera {camera}")
+        wanted = sorted(set(int(s) for s in scenes))
+        if not wanted:
+            raise ValueError("--scenes names no scene")
+        return wanted, {scene_split(s) for s in wanted}
+    splits = list(splits or SPLIT_ORDER)
+    for s in splits:
+        if s not in SPLIT_ORDER:
+            raise ValueError(f"--splits: unknown split {s!r}; expected some of {list(SPLIT_ORDER)}")
+    wanted = [s for s in present if scene_split(s) in splits]
+    if not wanted:
+        raise ValueError(f"no scenes to convert under {root} (camera {camera}, splits {splits})")
+    return wanted, set(splits)
+
+
 def _worker(job):
-    root, out, scene_id, params = job
-    return scene_id, convert_scene(root, out, scene_id, params)
+    root, out, scene_id, params, source = job
+    return scene_id, convert_scene(root, out, scene_id, params, source)
 
 
 def convert(root: str, out: str, splits: Sequence[str] | None = None, scenes: Sequence[int] | None = None,
@@ -154,29 +167,26 @@ def convert(root: str, out: str, splits: Sequence[str] | None = None, scenes: Se
     """Convert `root` into `out`; returns the dataset folder. Resumable (see the module docstring)."""
     from tqdm import tqdm
 
-    from fsg_jax.data.dataset import SPLIT_ORDER, dataset_dir, make_builder
-    from fsg_jax.data.graspnet import GraspNetRoot, scene_split
-
+    check_output_dir(out, "--out")
     gn = GraspNetRoot(root, params.camera)
-    present = gn.available_scene_ids()
-    if scenes is not None:
-        missing = sorted(set(scenes) - set(present))
-        if missing:
-            raise FileNotFoundError(f"scenes {missing} are not under {os.path.join(root, 'scenes')} for camera {params.camera}")
-        wanted = sorted(set(int(s) for s in scenes))
-    else:
-        splits = list(splits or SPLIT_ORDER)
-        for s in splits:
-            if s not in SPLIT_ORDER:
-                raise ValueError(f"--splits: unknown split {s!r}; expected some of {list(SPLIT_ORDER)}")
-        wanted = [s for s in present if scene_split(s) in splits]
-    if not wanted:
-        raise ValueError(f"no scenes to convert under {root} (camera {params.camera}, splits {splits}, scenes {scenes})")
+    wanted, rebuilt = select_scenes(gn, root, splits, scenes, params.camera)
+    kept = {split: ids for split, ids in previous_splits(out).items() if split not in rebuilt}
+    present = set(gn.available_scene_ids())
+    for split, ids in kept.items():
+        gone = [s for s in ids if s not in present]
+        if gone:
+            raise FileNotFoundError(
+                f"scenes {gone} of split {split}, which {out} holds and this command keeps, are not under "
+                f"{os.path.join(root, 'scenes')}: name {split} in --splits to rebuild it, or use another --out")
+    all_scenes = sorted(set(wanted).union(*kept.values()))
     os.makedirs(os.path.join(out, SHARD_DIR), exist_ok=True)
     _check_params(out, params)
-    todo = [s for s in wanted if not os.path.exists(_shard_path(out, s))]
-    jobs = [(root, out, s, params) for s in todo]
-    bar = tqdm(total=len(wanted), initial=len(wanted) - len(todo), desc="scenes", unit="scene", disable=not progress)
+    for path in [shard_path(out, s) for s in all_scenes] + [os.path.join(out, BUILDER_NAME)]:
+        remove_stale_siblings(path)  # temporaries of a killed earlier run
+    sources = {s: scene_source(root, s, gn.object_ids(s)) for s in all_scenes}
+    todo = [s for s in all_scenes if not shard_is_current(out, s, sources[s])]
+    jobs = [(root, out, s, params, sources[s]) for s in todo]
+    bar = tqdm(total=len(all_scenes), initial=len(all_scenes) - len(todo), desc="scenes", unit="scene", disable=not progress)
     if workers > 1 and len(jobs) > 1:
         ctx = multiprocessing.get_context("spawn")  # no fork: safe with threads (tfds, OpenCV) in the parent
         with ctx.Pool(min(workers, len(jobs))) as pool:
@@ -190,13 +200,15 @@ def convert(root: str, out: str, splits: Sequence[str] | None = None, scenes: Se
 
     # Phase 2: splits and index, always rebuilt from the shards (cheap: bytes are copied, not re-encoded).
     by_split: dict[str, list[str]] = {}
-    for s in wanted:
-        by_split.setdefault(scene_split(s), []).append(_shard_path(out, s))
-    metadata = {"params": asdict(params), "root": os.path.abspath(root), "frames": {}, "class_frames": {}}
+    for s in all_scenes:
+        by_split.setdefault(scene_split(s), []).append(shard_path(out, s))
+    by_split = {split: by_split[split] for split in SPLIT_ORDER if split in by_split}
+    metadata = {"params": asdict(params), "root": sources[all_scenes[0]]["root"], "frames": {}, "class_frames": {},
+                "source": {f"{s:04d}": sources[s]["fingerprint"] for s in all_scenes}}
     for split, paths in by_split.items():
         frames, flags = [], []
         for p in paths:
-            f, c = _shard_index(p, params.min_class_pixels)
+            f, c = shard_index(p, params.min_class_pixels)
             frames += f
             flags += c
         index: dict[str, list[int]] = {}
@@ -206,21 +218,7 @@ def convert(root: str, out: str, splits: Sequence[str] | None = None, scenes: Se
                     index.setdefault(str(obj_id), []).append(i)
         metadata["frames"][split] = frames
         metadata["class_frames"][split] = dict(sorted(index.items(), key=lambda kv: int(kv[0])))
-    final = os.path.join(out, "graspnet_planar")
-    if os.path.isdir(final):  # a complete earlier build; rebuild it from the (possibly larger) set of shards
-        shutil.rmtree(final)
-    builder = make_builder(out, by_split, metadata)
-    builder.download_and_prepare()
-    _remove_empty_dirs(os.path.join(out, "downloads"))  # tfds' download area; we download nothing
-    return dataset_dir(out)
-
-
-def _remove_empty_dirs(path: str) -> None:
-    for dirpath, _, _ in sorted(os.walk(path), key=lambda t: -len(t[0])):
-        try:
-            os.rmdir(dirpath)
-        except OSError:
-            pass
+    return write_dataset(out, by_split, metadata)
 
 
 # ---- CLI ---------------------------------------------------------------------------------------------

@@ -19,9 +19,11 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
+from fsg_jax.data.output_files import atomic_path, remove_path, replace_path, temporary_sibling
+from fsg_jax.data.shards import PNG_FIELDS, iter_shard_examples
+
 BUILDER_NAME = "graspnet_planar"
 VERSION = "1.0.0"
-PNG_FIELDS = ("rgb", "depth", "label", "owner", "angle", "width")
 SPLIT_ORDER = ("train", "test_seen", "test_similar", "test_novel")
 
 
@@ -81,8 +83,6 @@ def _builder_class():
         return _BUILDER_CLASS
     import tensorflow_datasets as tfds
 
-    from fsg_jax.data.convert import iter_shard_examples
-
     class LocalInfo(tfds.core.DatasetInfo):
         def initialize_from_bucket(self) -> None:
             """Our datasets are never on the TFDS bucket: tfds's version asks GCS over the network and
@@ -125,6 +125,44 @@ _BUILDER_CLASS = None
 def make_builder(data_dir: str, split_sources: dict[str, list[str]], metadata: dict[str, Any]):
     """A tfds builder whose splits read the per-scene shards listed in `split_sources`."""
     return _builder_class()(split_sources=split_sources, metadata=metadata, data_dir=data_dir, file_format="array_record")
+
+
+def canonical_records(path: str, chunk: int = 64) -> None:
+    """Rewrite an array_record file with every tf.train.Example serialized deterministically. Protobuf
+    writes a map's entries (an example's features) in an order that changes from process to process, and
+    tfds serializes without asking for a fixed order, so two identical conversions would differ in bytes."""
+    from array_record.python import array_record_module as ar
+    from tensorflow_datasets.proto import tf_example_pb2
+
+    reader = ar.ArrayRecordReader(path)
+    try:
+        n, options = reader.num_records(), reader.writer_options_string()
+        with atomic_path(path) as tmp:
+            writer = ar.ArrayRecordWriter(tmp, options)
+            try:
+                for start in range(0, n, chunk):
+                    for rec in reader.read(start, min(n, start + chunk)):
+                        writer.write(tf_example_pb2.Example.FromString(rec).SerializeToString(deterministic=True))
+            finally:
+                writer.close()
+    finally:
+        reader.close()
+
+
+def write_dataset(out: str, split_sources: dict[str, list[str]], metadata: dict[str, Any]) -> str:
+    """Build the dataset of `split_sources` in a temporary sibling of ``out/graspnet_planar`` and move it
+    into place (replacing an earlier build only once the new one is complete); returns its folder."""
+    final = os.path.join(out, BUILDER_NAME)
+    stage = temporary_sibling(final, is_dir=True)
+    try:
+        builder = make_builder(stage, split_sources, metadata)
+        builder.download_and_prepare()
+        for path in sorted(glob.glob(os.path.join(stage, BUILDER_NAME, VERSION, "*.array_record-*"))):
+            canonical_records(path)
+        replace_path(os.path.join(stage, BUILDER_NAME), final)
+    finally:
+        remove_path(stage)  # tfds' download area and, after a failure, the partial build
+    return dataset_dir(out)
 
 
 def dataset_dir(out: str) -> str:

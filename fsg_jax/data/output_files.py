@@ -5,10 +5,11 @@ name), and npz files are byte-reproducible."""
 from __future__ import annotations
 
 import contextlib
+import glob
 import io
 import os
+import secrets
 import shutil
-import tempfile
 import zipfile
 from typing import Iterator
 
@@ -66,13 +67,27 @@ def remove_created(created: list[str]) -> None:
 
 
 def temporary_sibling(final: str, is_dir: bool) -> str:
-    """A fresh hidden path in `final`'s folder (same file system, so renaming it onto `final` is atomic)."""
+    """A fresh hidden path in `final`'s folder (same file system, so renaming it onto `final` is atomic),
+    created empty with the permissions the umask gives (tempfile's would be private to the user)."""
     parent, name = os.path.split(os.path.abspath(final))
-    if is_dir:
-        return tempfile.mkdtemp(prefix=f".{name}.partial-", dir=parent)
-    fd, tmp = tempfile.mkstemp(prefix=f".{name}.partial-", dir=parent)
-    os.close(fd)
-    return tmp
+    while True:
+        tmp = os.path.join(parent, f".{name}.partial-{secrets.token_hex(4)}")
+        try:
+            if is_dir:
+                os.mkdir(tmp)
+            else:
+                open(tmp, "xb").close()
+            return tmp
+        except FileExistsError:
+            continue
+
+
+def remove_stale_siblings(final: str) -> None:
+    """Remove the temporaries that a killed writer of `final` left (`temporary_sibling` names); one writer
+    per output at a time is assumed."""
+    parent, name = os.path.split(os.path.abspath(final))
+    for stale in glob.glob(os.path.join(glob.escape(parent), f".{glob.escape(name)}.partial-*")):
+        remove_path(stale)
 
 
 def remove_path(path: str) -> None:

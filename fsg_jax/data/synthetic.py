@@ -62,8 +62,8 @@ import numpy as np
 from fsg_jax.data import antipodal
 from fsg_jax.data.fixture import write_annotation_xml
 from fsg_jax.data.graspnet import SPLITS
-from fsg_jax.data.output_files import (check_output_dir, make_dirs, remove_created, remove_path, replace_path,
-                                       savez_deterministic, temporary_sibling)
+from fsg_jax.data.output_files import (check_output_dir, make_dirs, remove_created, remove_path, remove_stale_siblings,
+                                       replace_path, savez_deterministic, temporary_sibling)
 from fsg_jax.data.synth_library import FEW_SHOT_FOLDS, ClassSpec, build_class_specs, class_groups, class_polytope
 from fsg_jax.data.synth_render import (KINECT_SIZE, kinect_camk, kinect_noise, look_at_cameras, render,
                                        settle_objects, table_colour)
@@ -317,6 +317,7 @@ def generate(
         "class_specs": [asdict(sp) for sp in specs],
     }
     created = make_dirs(os.path.dirname(os.path.abspath(out)))
+    remove_stale_siblings(out)  # what a killed earlier run left
     stage = temporary_sibling(out, is_dir=True)
     try:
         settings = Settings(stage, num_classes, frames, objects, points, seed, depth_noise, *resolution)
