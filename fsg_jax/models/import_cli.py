@@ -89,18 +89,22 @@ def load_variables(path: str) -> dict:
     return restored
 
 
+def import_file(name: str, pth: str, explicit: dict | None = None, trunk_only: bool = False):
+    """(variables, TorchFile, overrides read from the weights) of one upstream file, as `run` imports it."""
+    from fsg_jax.models import torch_import
+
+    f = torch_import.read_torch_file(pth)
+    inferred = {} if trunk_only else torch_import.infer_overrides(name, f.state_dict, f.modules)
+    overrides = torch_import.resolve_overrides(name, inferred, explicit or {}, pth)
+    return torch_import.convert(name, f.state_dict, trunk_only=trunk_only, **overrides), f, inferred
+
+
 def run(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
-    from fsg_jax.models import torch_import
-
-    explicit = parse_overrides(args.override)
-    trunk_only = getattr(args, "trunk_only", False)
-    f = torch_import.read_torch_file(args.pth)
-    inferred = {} if trunk_only else torch_import.infer_overrides(args.name, f.state_dict, f.modules)
-    overrides = torch_import.resolve_overrides(args.name, inferred, explicit, args.pth)
-    variables = torch_import.convert(args.name, f.state_dict, trunk_only=trunk_only, **overrides)
+    variables, f, inferred = import_file(args.name, args.pth, parse_overrides(args.override),
+                                         getattr(args, "trunk_only", False))
     out = save_variables(args.out, variables, force=args.force)
     n = sum(int(np.prod(np.shape(x))) for x in jax.tree.leaves(variables["params"]))
     kind = "pickled nn.Module" if f.modules is not None else "state_dict"

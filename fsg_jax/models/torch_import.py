@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import re
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -160,17 +159,10 @@ class TorchFile:
     modules: dict[str, Any] | None = None  # {module path: torch_pickle.PickledModule}; None for a state dict
 
 
-def _one_line_torch_error(path: str, err: Exception) -> ValueError:
-    text = str(err)
-    m = re.search(r"Unsupported global: GLOBAL (\S+)", text)
-    if m:
-        return ValueError(f"{path}: refusing to load: it pickles {m.group(1)}, which is neither a tensor nor a "
-                          f"module class (nothing from the file was run)")
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
-    return ValueError(f"{path} is not a readable PyTorch checkpoint: {lines[0] if lines else type(err).__name__}")
+def _torch_load_safe(path: str, names: set[str]) -> Any:
+    """``torch.load(weights_only=True)``; its refusals as one line naming the globals the scan found."""
+    from fsg_jax.models import torch_pickle
 
-
-def _torch_load_safe(path: str) -> Any:
     try:
         import torch
     except ImportError as err:  # pragma: no cover - depends on the environment
@@ -178,7 +170,12 @@ def _torch_load_safe(path: str) -> Any:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
-        raise _one_line_torch_error(path, err) from None
+        unknown = sorted(n for n in names if n not in torch_pickle.REBUILD_GLOBALS)
+        if unknown:
+            raise torch_pickle.refusal(path, unknown) from None
+        lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+        raise ValueError(f"{path} is not a readable PyTorch checkpoint: "
+                         f"{lines[0] if lines else type(err).__name__}") from None
 
 
 def read_torch_file(path: str | os.PathLike) -> TorchFile:
@@ -202,7 +199,7 @@ def read_torch_file(path: str | os.PathLike) -> TorchFile:
     if torch_pickle.module_classes(names) or any(n.startswith("<") for n in names):
         obj = torch_pickle.load_module_file(path)
     else:
-        obj = _torch_load_safe(path)
+        obj = _torch_load_safe(path, names)
     if isinstance(obj, Mapping) and "state_dict" in obj and isinstance(obj["state_dict"], (Mapping, torch_pickle.StandIn)):
         obj = obj["state_dict"]
     modules = None
@@ -297,8 +294,8 @@ def prepare_state_dict(name: str, state_dict: Mapping[str, Any]) -> dict[str, An
     sd = {(k[len("module."):] if k.startswith("module.") else k): v for k, v in state_dict.items()}
     if name in _HEAD_NAMES:
         return without_prefixes(sd, EMBEDDED_PREFIXES)
-    if name == "backbone" and sd and all(k.startswith("backbone_model.") for k in sd):
-        return strip_prefix(sd, "backbone_model.")
+    if name == "backbone" and any(k.startswith("backbone_model.") for k in sd):
+        return strip_prefix(sd, "backbone_model.")  # the backbone embedded in a head file
     if name in _FEW_SHOT_NAMES and any(k.startswith("few_shot_model.") for k in sd):
         return strip_prefix(sd, "few_shot_model.")  # the few-shot module embedded in a Quality head file
     return sd

@@ -158,7 +158,7 @@ def _global_name(module: str, name: str) -> str:
     return f"{_PY2_MODULES.get(module, module)}.{name}"
 
 
-def _refusal(path: str, names) -> ValueError:
+def refusal(path: str, names) -> ValueError:
     return ValueError(f"{path}: refusing to load: it pickles {', '.join(sorted(names))}, which "
                       f"{'is' if len(names) == 1 else 'are'} neither a tensor nor a module class "
                       f"(nothing from the file was run)")
@@ -221,7 +221,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
             if full not in self.stand_ins:
                 self.stand_ins[full] = type(name, (StandIn,), {"pickled_class": full, "__module__": __name__})
             return self.stand_ins[full]
-        raise _refusal(self.path, [full])
+        raise refusal(self.path, [full])
 
     def persistent_load(self, pid):
         if not isinstance(pid, tuple) or not pid:
@@ -298,7 +298,7 @@ def load_module_file(path: str | os.PathLike) -> Any:
     refused = sorted(n for n in pickle_globals(path)
                      if not n.startswith("<") and n not in REBUILD_GLOBALS and not is_module_class(n))
     if refused:
-        raise _refusal(path, refused)
+        raise refusal(path, refused)
     data, z, prefix = _main_pickle(path)
     storages: dict[str, _Storage] = {}
     f = io.BytesIO(data)

@@ -185,7 +185,9 @@ class _Res(nn.Module):
 
 
 class TorchGRConvNet(nn.Module):
-    def __init__(self, cin=4, c=32):
+    """grconvnet3 `GenerativeResnet`; `dropout` / `prob` as upstream (a Dropout per head, used if `dropout`)."""
+
+    def __init__(self, cin=4, c=32, out=1, dropout=False, prob=0.0):
         super().__init__()
         self.conv1, self.bn1 = nn.Conv2d(cin, c, 9, padding=4), nn.BatchNorm2d(c)
         self.conv2, self.bn2 = nn.Conv2d(c, 2 * c, 4, stride=2, padding=1), nn.BatchNorm2d(2 * c)
@@ -198,7 +200,10 @@ class TorchGRConvNet(nn.Module):
         self.bn5 = nn.BatchNorm2d(c)
         self.conv6 = nn.ConvTranspose2d(c, c, 9, stride=1, padding=4)
         for h in ("pos", "cos", "sin", "width"):
-            setattr(self, f"{h}_output", nn.Conv2d(c, 1, 2))
+            setattr(self, f"{h}_output", nn.Conv2d(c, out, 2))
+        self.dropout = dropout
+        for h in ("pos", "cos", "sin", "wid"):
+            setattr(self, f"dropout_{h}", nn.Dropout(p=prob))
 
     def forward(self, x):
         x = F.relu(self.bn1(self.conv1(x)))
@@ -209,7 +214,9 @@ class TorchGRConvNet(nn.Module):
         x = F.relu(self.bn4(self.conv4(x)))
         x = F.relu(self.bn5(self.conv5(x)))
         x = self.conv6(x)
-        return tuple(getattr(self, f"{h}_output")(x) for h in ("pos", "cos", "sin", "width"))
+        drop = {h: getattr(self, f"dropout_{h[:3]}") if self.dropout else (lambda t: t)
+                for h in ("pos", "cos", "sin", "width")}
+        return tuple(getattr(self, f"{h}_output")(drop[h](x)) for h in ("pos", "cos", "sin", "width"))
 
 
 class TorchPrototypeFSS(nn.Module):
@@ -255,6 +262,70 @@ class TorchFSGNet(nn.Module):
 
     def predict_with_support(self, rgb, depth, proto):
         return self.heads(depth, self.fss.decode(rgb, proto))
+
+
+# The classes a released whole-module file of each anchor pickles, by this module's stand-in class name.
+UPSTREAM_CLASSES = {
+    "TorchGRConvNet": "inference.models.grconvnet3.GenerativeResnet",
+    "_Res": "inference.models.grconvnet3.ResidualBlock",
+    "TorchGGCNN": "models.ggcnn.GGCNN",
+    "TorchGGCNN2": "models.ggcnn2.GGCNN2",
+    "TorchBackbone": "model.backbone_pos_angle_width.BACKBONE",
+    "TorchDepthLogitsHead": "model.backbone_pos_angle_width.ANGLE_HEAD",
+    "TorchQuality": "model.backbone_pos_angle_width.POS_HEAD",
+    "DoubleConv": "model.model_unet.unet_grasping.DoubleConv",
+    "Down": "model.model_unet.unet_grasping.Down",
+    "Up": "model.model_unet.unet_grasping.Up",
+    "OutConv": "model.model_unet.unet_grasping.OutConv",
+    "ASGNetRef": "model.ASGNet.Model",
+    "PFENetRef": "model.PFENet.OneModel",
+    "SCLRef": "model.SCL.OneModel",
+    "Block": "model.resnet.Bottleneck",
+}
+
+
+def save_as_upstream(module: nn.Module, path, legacy: bool = False, classes: dict[str, str] | None = None) -> None:
+    """``torch.save(module)`` as the upstream release would write it: each of our classes in the tree is
+    pickled under its upstream path (`UPSTREAM_CLASSES`), e.g. ``inference.models.grconvnet3.GenerativeResnet``.
+
+    For the duration of the save, each upstream module path is a fake entry of `sys.modules` and each
+    instance's class a same-named subclass living there; afterwards both are undone, so a later load
+    cannot use any of this code. `legacy` writes PyTorch's pre-1.6 (non-zip) format.
+    """
+    import sys
+    import types
+    import warnings
+
+    classes = {**UPSTREAM_CLASSES, **(classes or {})}
+    created, swapped = [], []
+    try:
+        for sub in module.modules():
+            cls = type(sub)
+            if cls.__module__.startswith("torch."):
+                continue
+            if cls.__name__ not in classes:
+                raise ValueError(f"save_as_upstream: no upstream name for {cls.__name__}")
+            mod_name, cls_name = classes[cls.__name__].rsplit(".", 1)
+            parts = mod_name.split(".")
+            for i in range(1, len(parts) + 1):  # the package and its parents, as an import would leave them
+                name = ".".join(parts[:i])
+                if name not in sys.modules:
+                    sys.modules[name] = types.ModuleType(name)
+                    created.append(name)
+            fake = getattr(sys.modules[mod_name], cls_name, None)
+            if fake is None:
+                fake = type(cls_name, (cls,), {"__module__": mod_name, "__qualname__": cls_name})
+                setattr(sys.modules[mod_name], cls_name, fake)
+            swapped.append((sub, cls))
+            sub.__class__ = fake
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the legacy format's "couldn't retrieve source code" of our classes
+            torch.save(module, path, _use_new_zipfile_serialization=not legacy)
+    finally:
+        for sub, cls in swapped:
+            sub.__class__ = cls
+        for name in created:
+            del sys.modules[name]
 
 
 def randomize_(module: nn.Module, seed: int = 0, scale: float = 0.3) -> nn.Module:
