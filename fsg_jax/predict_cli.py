@@ -1,7 +1,15 @@
-"""`fsg-jax predict`: one semantic grasp per query from K support image + mask pairs, as JSON.
+"""`fsg-jax predict`: one semantic grasp per query from K support image + mask pairs, as JSON; or, with
+``--model grconvnet|ggcnn|ggcnn2``, the class-agnostic grasp of a released baseline (no supports).
 
     fsg-jax predict --rgb Q.png --depth D.png --support SUPPORT_DIR --checkpoint W [--camk K.npy] [--overlay out.png]
     fsg-jax predict --rgb QUERY_RGB_DIR --depth QUERY_DEPTH_DIR --support SUPPORT_DIR --checkpoint W --overlay OUT_DIR
+    fsg-jax import-weights --name grconvnet --pth epoch_30_iou_0.97 --out ckpt/grconvnet
+    fsg-jax predict --model grconvnet --checkpoint ckpt/grconvnet --rgb Q.png --depth D.png --overlay out.png
+
+Baselines (`fsg_jax.baselines`): upstream's input (the centred 224 / 300 px crop at the frame's resolution,
+``--size`` to change it), post-processing (Gaussian-smoothed Q, angle and width maps) and best grasp (the
+highest peak of Q above 0.2, 20 px inside the view); ``"grasp": null`` with a ``no_grasp`` reason when
+there is none. The overlay also shows the crop the network saw.
 
 Inputs
 - ``--rgb``: 8-bit RGB image (PNG / JPEG); ``--depth``: 16-bit PNG depth in millimetres (0 = missing), same
@@ -23,8 +31,9 @@ counter-clockwise in the image from the +x (column) axis, the closing axis is (c
 camera frame (x right, y down, z forward); the approach is the camera's +z (a top-down planar grasp); the
 rotation's columns are (closing axis, approach × closing axis, approach).
 
-Errors (exit status 2, one line naming the file): a mask with no foreground, images of mismatched sizes,
-a depth image that is all zero, a missing / unreadable file, no support pairs.
+Errors (exit status 2, one line naming the file or argument): a mask with no foreground, images of
+mismatched sizes, a depth image that is all zero, a missing / unreadable file (``--camk`` not a 3x3 .npy,
+a missing ``--checkpoint``), no support pairs.
 """
 
 from __future__ import annotations
@@ -37,13 +46,21 @@ import sys
 import numpy as np
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+BASELINES = ("ggcnn", "ggcnn2", "grconvnet")  # = fsg_jax.baselines.BASELINES (not imported here: no JAX)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rgb", required=True, help="query RGB image, or a folder of them (batch mode)")
     parser.add_argument("--depth", required=True, help="query depth PNG (uint16 mm), or a folder (batch mode)")
-    parser.add_argument("--support", required=True, help="folder of NAME.png + NAME_mask.png support pairs")
-    parser.add_argument("--checkpoint", required=True, nargs="+", help="work dir(s) holding the five modules")
+    parser.add_argument("--model", default="fsgnet", choices=("fsgnet",) + BASELINES,
+                        help="fsgnet (semantic, needs --support) or a class-agnostic baseline (no supports): "
+                             "--checkpoint is then an `fsg-jax import-weights` dir of its released weights")
+    parser.add_argument("--support", default=None, help="folder of NAME.png + NAME_mask.png support pairs (fsgnet)")
+    parser.add_argument("--checkpoint", required=True, nargs="+",
+                        help="fsgnet: work dir(s) holding the five modules; a baseline: its import-weights dir")
+    parser.add_argument("--size", type=int, default=None,
+                        help="baselines: side of the centred square crop the network sees (default upstream's: "
+                             "224 GR-ConvNet, 300 GG-CNN); a smaller frame is cropped to its short side and resized")
     parser.add_argument("--camk", default=None, help="3x3 camera intrinsics .npy of the query image")
     parser.add_argument("--overlay", default=None, help="PNG to draw the grasp on (a folder in batch mode)")
     parser.add_argument("--json", default=None, help="write the JSON here instead of stdout")
@@ -214,27 +231,46 @@ class GraspPredictor:
         return decode_grasp(maps, geom, depth, camk, vd, upstream_border_px(self.image_size)), maps
 
 
-def draw_overlay(path: str, rgb: np.ndarray, g: dict) -> None:
+def draw_overlay(path: str, rgb: np.ndarray, g: dict | None, view=None) -> None:
+    """The grasp rectangle (red, jaws thick) and centre (yellow) on the frame; `view` (a baseline's
+    centred crop) as a thin grey square. `g` None: the frame (and the view) only."""
     import cv2
 
     from fsg_jax.data.rects import rect_corners
     from fsg_jax.eval.metrics import pred_rect
 
     img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR).copy()
-    c = rect_corners(pred_rect(g["x"], g["y"], g["theta"], g["width_px"], g["jaw_px"])[None])[0]
-    pts = np.round(c).astype(np.int32)
-    cv2.polylines(img, [pts], True, (0, 0, 255), 1, cv2.LINE_AA)
-    cv2.line(img, tuple(pts[0]), tuple(pts[3]), (0, 0, 255), 2, cv2.LINE_AA)  # jaws: the two short sides
-    cv2.line(img, tuple(pts[1]), tuple(pts[2]), (0, 0, 255), 2, cv2.LINE_AA)
-    cv2.circle(img, (int(round(g["x"])), int(round(g["y"]))), 2, (0, 255, 255), -1)
+    if view is not None:
+        cv2.rectangle(img, (view.left, view.top), (view.left + view.crop - 1, view.top + view.crop - 1),
+                      (160, 160, 160), 1)
+    if g is not None:
+        c = rect_corners(pred_rect(g["x"], g["y"], g["theta"], g["width_px"], g["jaw_px"])[None])[0]
+        pts = np.round(c).astype(np.int32)
+        cv2.polylines(img, [pts], True, (0, 0, 255), 1, cv2.LINE_AA)
+        cv2.line(img, tuple(pts[0]), tuple(pts[3]), (0, 0, 255), 2, cv2.LINE_AA)  # jaws: the two short sides
+        cv2.line(img, tuple(pts[1]), tuple(pts[2]), (0, 0, 255), 2, cv2.LINE_AA)
+        cv2.circle(img, (int(round(g["x"])), int(round(g["y"]))), 2, (0, 255, 255), -1)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     if not cv2.imwrite(path, img):
         raise ValueError(f"{path} (overlay) could not be written")
 
 
-def predict_files(args) -> list[dict] | dict:
-    pairs, batch = query_pairs(args.rgb, args.depth)
-    # Check every input before loading the model (fast, clear failures).
+def read_camk(path: str) -> np.ndarray:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} (--camk camera intrinsics) does not exist")
+    try:
+        camk = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError):
+        raise ValueError(f"{path} (--camk camera intrinsics) is not a .npy file of a 3x3 matrix") from None
+    if camk.shape != (3, 3) or not np.issubdtype(camk.dtype, np.number):
+        raise ValueError(f"{path} (--camk camera intrinsics) must be a 3x3 matrix, got shape {camk.shape}")
+    camk = camk.astype(np.float64)
+    if camk[0, 0] <= 0 or camk[1, 1] <= 0:
+        raise ValueError(f"{path} (--camk camera intrinsics) must have fx, fy > 0")
+    return camk
+
+
+def read_queries(pairs) -> list[tuple]:
     queries = []
     for rp, dp in pairs:
         rgb = read_image(rp, "query RGB")
@@ -243,14 +279,67 @@ def predict_files(args) -> list[dict] | dict:
             raise ValueError(f"{dp} (query depth) is {depth.shape[1]}x{depth.shape[0]} but {rp} (query RGB) is "
                              f"{rgb.shape[1]}x{rgb.shape[0]}")
         queries.append((rp, dp, rgb, depth))
+    return queries
+
+
+def grasp_record(g: dict, depth: np.ndarray, k: np.ndarray) -> dict:
+    """The JSON grasp of a decoded grasp in frame pixels (x, y, theta, width_px, jaw_px, score)."""
+    h, w = depth.shape
+    z_mm = float(depth[int(np.clip(round(g["y"]), 0, h - 1)), int(np.clip(round(g["x"]), 0, w - 1))])
+    if z_mm <= 0:
+        z_mm = float(np.median(depth[depth > 0]))
+    z = z_mm / 1000.0
+    return {"x": g["x"], "y": g["y"], "theta_rad": g["theta"], "theta_deg": float(np.rad2deg(g["theta"])),
+            "width_px": g["width_px"], "width_mm": g["width_px"] * z / float(k[0, 0]) * 1000.0,
+            "jaw_px": g["jaw_px"], "score": g["score"], "depth_m": z}
+
+
+def predict_baseline(args, queries, camk, camk_source, batch) -> list[dict] | dict:
+    """--model ggcnn / ggcnn2 / grconvnet: upstream's input, post-processing and best grasp (fsg_jax.baselines)."""
+    from fsg_jax.baselines import BaselinePredictor
+
+    predictor = BaselinePredictor(args.model, args.checkpoint[0], args.size)
+    out = []
+    for rp, dp, rgb, depth in queries:
+        k = camk if camk is not None else default_camk(depth.shape)
+        g, view = predictor.predict(rgb, depth)
+        res = {"query": {"rgb": rp, "depth": dp, "width": int(depth.shape[1]), "height": int(depth.shape[0])},
+               "model": args.model, "grasp": None, "pose_camera": None,
+               "view": {"top": view.top, "left": view.left, "crop": view.crop, "size": view.size},
+               "camk": k.tolist(), "camk_source": camk_source, "checkpoint": args.checkpoint[0]}
+        if g is None:
+            res["no_grasp"] = "no peak of the quality map above 0.2 at least 20 px inside the view (upstream's rule)"
+        else:
+            res["grasp"] = grasp_record(g, depth, k)
+            res["pose_camera"] = grasp_pose(g["x"], g["y"], g["theta"], res["grasp"]["depth_m"], k)
+        if args.overlay:
+            path = (os.path.join(args.overlay, os.path.splitext(os.path.basename(rp))[0] + "_grasp.png")
+                    if batch else args.overlay)
+            draw_overlay(path, rgb, g, view)
+            res["overlay"] = path
+        out.append(res)
+    return out if batch else out[0]
+
+
+def predict_files(args) -> list[dict] | dict:
+    model = getattr(args, "model", "fsgnet")
+    pairs, batch = query_pairs(args.rgb, args.depth)
+    # Check every input before loading the model (fast, clear failures).
+    queries = read_queries(pairs)
     camk, camk_source = None, "default Azure Kinect intrinsics scaled to the image"
     if args.camk:
-        if not os.path.isfile(args.camk):
-            raise FileNotFoundError(f"{args.camk} (camera intrinsics) does not exist")
-        camk = np.load(args.camk).astype(np.float64)
-        if camk.shape != (3, 3) or camk[0, 0] <= 0 or camk[1, 1] <= 0:
-            raise ValueError(f"{args.camk} (camera intrinsics) must be a 3x3 matrix with fx, fy > 0, got {camk.shape}")
-        camk_source = args.camk
+        camk, camk_source = read_camk(args.camk), args.camk
+    for path in args.checkpoint:
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"{path} (--checkpoint) does not exist")
+    if model != "fsgnet":
+        if len(args.checkpoint) != 1:
+            raise ValueError(f"--checkpoint: --model {model} takes one import-weights dir, got {len(args.checkpoint)}")
+        if args.support:
+            raise ValueError(f"--support: --model {model} is class-agnostic and takes no supports")
+        return predict_baseline(args, queries, camk, camk_source, batch)
+    if not args.support:
+        raise ValueError("--support: --model fsgnet needs a folder of support pairs (NAME.png + NAME_mask.png)")
     pairs_s = support_pairs(args.support)
     for _, mask_path in pairs_s:  # fail on a bad mask before the model loads
         read_mask(mask_path)

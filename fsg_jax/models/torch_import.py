@@ -395,7 +395,8 @@ def _few_shot_name(module) -> str:
 
 
 def _dim(sd: Mapping[str, Any], key: str, axis: int) -> int:
-    return int(np.shape(sd[key])[axis])
+    v = sd[key]
+    return int((v.shape if hasattr(v, "shape") else np.shape(v))[axis])
 
 
 def _blocks(sd: Mapping[str, Any], layer: str) -> int:
@@ -499,3 +500,30 @@ def resolve_overrides(name: str, inferred: Mapping[str, Any], explicit: Mapping[
     if wrong:
         raise ValueError(f"{what}: --override {'; '.join(wrong)} ({name})")
     return {**inferred, **explicit}
+
+
+def infer_overrides_from_variables(name: str, variables: Mapping[str, Mapping]) -> dict:
+    """`infer_overrides` of already imported Flax variables (an `import-weights` checkpoint): each leaf's
+    shape is taken back to its PyTorch layout, then the same rules apply."""
+    from fsg_jax import models
+
+    _, transposed = template(name, models.build(name))  # which torch keys are ConvTranspose2d weights
+    shapes = {}
+    for collection, tree in variables.items():
+        if collection not in ("params", "batch_stats"):
+            continue
+        for path, leaf in _flatten(tree).items():
+            key, shape = torch_key(collection, path), tuple(np.shape(leaf))
+            if key in transposed:  # (kh, kw, I, O) <- torch (I, O, kh, kw)
+                shape = (shape[2], shape[3], shape[0], shape[1])
+            elif collection == "params" and path[-1] == "kernel" and len(shape) in (2, 4):
+                shape = shape[::-1] if len(shape) == 2 else (shape[3], shape[2], shape[0], shape[1])
+            shapes[key] = _ShapeOnly(shape)
+    return infer_overrides(name, shapes)
+
+
+@dataclasses.dataclass(frozen=True)
+class _ShapeOnly:
+    """An array's shape, all `infer_overrides` reads."""
+
+    shape: tuple

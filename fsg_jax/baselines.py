@@ -1,0 +1,164 @@
+"""The released class-agnostic baselines (GG-CNN, GG-CNN2, GR-ConvNet) on one RGB-D frame, as upstream runs
+them: its input, its post-processing and its grasp detection (inference layer: imports data / models only).
+
+Upstream (GR-ConvNet `inference/post_process.py` and `utils/data/camera_data.py`, GG-CNN `models/common.py`
+and `utils/dataset_processing/grasp.py`, read, not copied):
+
+* input: the centred ``size`` x ``size`` crop of the frame at its own resolution (224 px for GR-ConvNet,
+  300 for GG-CNN), depth in metres minus its mean, clipped to [-1, 1]; RGB as ``/255`` minus its mean
+  (one scalar over the crop); GR-ConvNet's channels are [depth, R, G, B]. Missing depth (0) is filled
+  first (`fill_missing_depth`), as upstream's datasets do before normalising.
+* `post_process`: Q, angle = atan2(sin, cos) / 2 and width = 150 x the width map, each smoothed by
+  skimage's ``gaussian`` (sigma 2, 2, 1; mode 'nearest', truncate 4), here `scipy.ndimage.gaussian_filter`
+  with the same settings.
+* `best_grasp`: ``peak_local_max(Q, min_distance=20, threshold_abs=0.2, num_peaks=1)`` (skimage's defaults:
+  a peak is the maximum of its 41 x 41 window, strictly above 0.2, at least 20 px from every edge of the
+  view); the grasp's opening is the width map there (px), its jaw half of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+BASELINES = ("ggcnn", "ggcnn2", "grconvnet")
+VIEW_SIZE = {"ggcnn": 300, "ggcnn2": 300, "grconvnet": 224}  # upstream's network input (crop side, px)
+WIDTH_SCALE_PX = 150.0  # the width map is opening_px / 150
+Q_SIGMA, ANGLE_SIGMA, WIDTH_SIGMA = 2.0, 2.0, 1.0
+PEAK_MIN_DISTANCE = 20
+PEAK_THRESHOLD = 0.2
+
+
+def _gaussian(img: np.ndarray, sigma: float) -> np.ndarray:
+    from scipy.ndimage import gaussian_filter
+
+    # skimage.filters.gaussian(img, sigma, preserve_range=True): float64, mode 'nearest', truncate 4
+    return gaussian_filter(np.asarray(img, np.float64), sigma, mode="nearest", truncate=4.0)
+
+
+def post_process(pos, cos, sin, width) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raw (H, W) network maps -> (Q, angle_rad, opening_px), smoothed as upstream (float64)."""
+    angle = np.arctan2(np.asarray(sin, np.float64), np.asarray(cos, np.float64)) / 2.0
+    return (_gaussian(pos, Q_SIGMA), _gaussian(angle, ANGLE_SIGMA),
+            _gaussian(np.asarray(width, np.float64) * WIDTH_SCALE_PX, WIDTH_SIGMA))
+
+
+def best_peak(q: np.ndarray, min_distance: int = PEAK_MIN_DISTANCE,
+              threshold: float = PEAK_THRESHOLD) -> tuple[int, int] | None:
+    """(row, col) of the highest peak of `q` as skimage's ``peak_local_max(q, min_distance, threshold_abs,
+    num_peaks=1)`` finds it (ties: the first in row-major order), or None when there is none."""
+    from scipy.ndimage import maximum_filter
+
+    q = np.asarray(q)
+    peaks = (q == maximum_filter(q, size=2 * min_distance + 1, mode="nearest")) & (q > threshold)
+    b = min_distance
+    if b > 0:
+        peaks[:b], peaks[-b:], peaks[:, :b], peaks[:, -b:] = False, False, False, False
+    idx = np.flatnonzero(peaks)
+    if idx.size == 0:
+        return None
+    r, c = np.unravel_index(idx[np.argmax(q.flat[idx])], q.shape)
+    return int(r), int(c)
+
+
+@dataclasses.dataclass(frozen=True)
+class CentreCrop:
+    """The centred square of side `crop` at (`top`, `left`) of the frame, resized to `size` for the network."""
+
+    top: int
+    left: int
+    crop: int
+    size: int
+
+    @classmethod
+    def of_frame(cls, shape, size: int) -> "CentreCrop":
+        h, w = shape[:2]
+        crop = min(size, h, w)
+        return cls((h - crop) // 2, (w - crop) // 2, crop, size)
+
+    def cut(self, img: np.ndarray, interpolation: int) -> np.ndarray:
+        import cv2
+
+        out = img[self.top:self.top + self.crop, self.left:self.left + self.crop]
+        return out if self.crop == self.size else cv2.resize(out, (self.size, self.size), interpolation=interpolation)
+
+    def to_frame(self, row: float, col: float) -> tuple[float, float]:
+        """A view pixel -> frame (x, y); pixel centres map to pixel centres."""
+        s = self.crop / self.size
+        return self.left + (col + 0.5) * s - 0.5, self.top + (row + 0.5) * s - 0.5
+
+
+def fill_missing_depth(depth_mm: np.ndarray) -> np.ndarray:
+    """Depth with its zeros filled by OpenCV's Navier-Stokes inpainting (radius 1), float32 mm."""
+    import cv2
+
+    d = np.asarray(depth_mm, np.float32)
+    missing = d <= 0
+    if not missing.any():
+        return d
+    scale = float(d.max())
+    padded = cv2.copyMakeBorder(d / scale, 1, 1, 1, 1, cv2.BORDER_DEFAULT)  # inpaint sees no hard edge
+    mask = cv2.copyMakeBorder(missing.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_DEFAULT)
+    return cv2.inpaint(padded, mask, 1, cv2.INPAINT_NS)[1:-1, 1:-1] * scale
+
+
+def network_input(rgb: np.ndarray, depth_mm: np.ndarray, view: CentreCrop, in_channels: int) -> np.ndarray:
+    """(1, size, size, in_channels) float32: [depth] (1), [R, G, B] (3) or [depth, R, G, B] (4), upstream's
+    normalisation per crop."""
+    import cv2
+
+    from fsg_jax.models.ggcnn import normalize_depth_ggcnn
+
+    d = np.asarray(normalize_depth_ggcnn(view.cut(fill_missing_depth(depth_mm), cv2.INTER_NEAREST)))[..., None]
+    c = view.cut(np.asarray(rgb), cv2.INTER_LINEAR).astype(np.float32) / 255.0
+    c = c - c.mean()
+    parts = {1: [d], 3: [c], 4: [d, c]}.get(in_channels)
+    if parts is None:
+        raise ValueError(f"a baseline takes 1 (depth), 3 (RGB) or 4 (RGB-D) input channels, not {in_channels}")
+    return np.concatenate(parts, -1)[None].astype(np.float32)
+
+
+def decode(maps: dict, view: CentreCrop) -> dict | None:
+    """Raw network maps {'pos', 'cos', 'sin', 'width'} ((H, W) or (1, H, W, 1)) -> the best grasp in frame
+    pixels, or None when Q has no peak above `PEAK_THRESHOLD` (upstream then returns no grasp)."""
+    import cv2
+
+    raw = {k: np.asarray(v, np.float32) for k, v in maps.items()}
+    raw = {k: v[0, ..., 0] if v.ndim == 4 else v for k, v in raw.items()}
+    if raw["pos"].shape != (view.size, view.size):  # GG-CNN gives other sizes than its input's off 300 px
+        raw = {k: cv2.resize(v, (view.size, view.size), interpolation=cv2.INTER_LINEAR) for k, v in raw.items()}
+    q, angle, opening = post_process(raw["pos"], raw["cos"], raw["sin"], raw["width"])
+    peak = best_peak(q)
+    if peak is None:
+        return None
+    r, c = peak
+    x, y = view.to_frame(r, c)
+    s = view.crop / view.size
+    return {"x": x, "y": y, "theta": float(angle[r, c]), "width_px": float(opening[r, c]) * s,
+            "jaw_px": float(opening[r, c]) * s / 2.0, "score": float(q[r, c]), "view_row": r, "view_col": c}
+
+
+class BaselinePredictor:
+    """A released baseline from an `import-weights` checkpoint: `predict(rgb, depth_mm) -> grasp dict | None`."""
+
+    def __init__(self, name: str, checkpoint: str, size: int | None = None):
+        import jax
+
+        from fsg_jax import models
+        from fsg_jax.models import import_cli, torch_import
+
+        if name not in BASELINES:
+            raise ValueError(f"--model {name!r}: a baseline is one of {', '.join(BASELINES)}")
+        variables = import_cli.load_variables(checkpoint)
+        overrides = torch_import.infer_overrides_from_variables(name, variables)
+        self.name, self.size = name, int(size or VIEW_SIZE[name])
+        self.model = models.build(name, **overrides)
+        self.in_channels = int(self.model.in_channels)
+        apply = jax.jit(lambda v, x: self.model.apply(v, x, train=False))
+        self.run = lambda x: apply(variables, x)
+
+    def predict(self, rgb: np.ndarray, depth_mm: np.ndarray) -> tuple[dict | None, CentreCrop]:
+        view = CentreCrop.of_frame(depth_mm.shape, self.size)
+        maps = self.run(network_input(rgb, depth_mm, view, self.in_channels))
+        return decode(maps, view), view
