@@ -154,3 +154,88 @@ def test_predict_cli_imports_no_jax():
     code = "import sys, fsg_jax.predict_cli, fsg_jax.eval.run_tables, fsg_jax.train.cli; print('jax' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_predict_camk_and_checkpoint_errors_name_the_argument(workdir, inputs, tmp_path, capsys):
+    base = ["predict", "--support", inputs["support"], "--rgb", inputs["rgb"], "--depth", inputs["depth"]]
+    not_npy = tmp_path / "K.txt"
+    not_npy.write_text("80 0 31.5\n0 80 23.5\n0 0 1\n")
+    for bad in (not_npy, tmp_path / "K_obj.npy"):
+        if bad.suffix == ".npy":
+            np.save(bad, np.array([{"fx": 80}], dtype=object), allow_pickle=True)  # a pickled object array
+        rc, err = _err(capsys, base + ["--checkpoint", workdir, "--camk", str(bad)])
+        assert rc == 2 and err.count("\n") == 1 and str(bad) in err and "--camk" in err, err
+        assert "pickle" not in err, err
+    missing = tmp_path / "no_such_run"
+    rc, err = _err(capsys, base + ["--checkpoint", str(missing)])
+    assert rc == 2 and err.count("\n") == 1 and str(missing) in err and "--checkpoint" in err, err
+    assert "config.init" not in err, err
+    rc, err = _err(capsys, ["predict", "--checkpoint", workdir, "--rgb", inputs["rgb"], "--depth", inputs["depth"]])
+    assert rc == 2 and "--support" in err, err
+
+
+# ------------------------------------------------------------------ a released baseline alone (no supports)
+@pytest.fixture(scope="module")
+def grconvnet_release(tmp_path_factory):
+    """A tiny GR-ConvNet pickled as upstream releases it, imported with `fsg-jax import-weights`."""
+    torch = pytest.importorskip("torch")
+    from fsg_jax.testing import torch_reference as tr
+
+    tm = tr.randomize_(tr.TorchGRConvNet(4, 8, dropout=True, prob=0.1), seed=7)
+    with torch.no_grad():
+        tm.pos_output.bias.fill_(1.0)  # Q well above upstream's 0.2 threshold
+    d = tmp_path_factory.mktemp("grconvnet")
+    tr.save_as_upstream(tm, d / "epoch_30_iou_0.97", legacy=True)
+    assert main(["import-weights", "--name", "grconvnet", "--pth", str(d / "epoch_30_iou_0.97"),
+                 "--out", str(d / "ckpt")]) == 0
+    return tm, str(d / "ckpt")
+
+
+def test_predict_grconvnet_alone_matches_upstream_pipeline(grconvnet_release, tmp_path):
+    """The CLI's grasp = upstream's pipeline written out here with PyTorch and scikit-image: centred crop,
+    normalisation, forward pass, gaussian(...) of Q / angle / width, peak_local_max(min_distance=20, 0.2)."""
+    import torch
+    from skimage.feature import peak_local_max
+    from skimage.filters import gaussian
+
+    tm, ckpt = grconvnet_release
+    rng = np.random.default_rng(3)
+    h, w, size = 110, 130, 96
+    rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    yy, xx = np.mgrid[:h, :w]
+    depth = (700 + 60 * np.sin(xx / 9.0) * np.cos(yy / 7.0) + rng.integers(0, 5, (h, w))).astype(np.uint16)
+    cv2.imwrite(str(tmp_path / "q.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(tmp_path / "d.png"), depth)
+    out, overlay = tmp_path / "g.json", tmp_path / "ov.png"
+    assert main(["predict", "--model", "grconvnet", "--checkpoint", ckpt, "--rgb", str(tmp_path / "q.png"),
+                 "--depth", str(tmp_path / "d.png"), "--size", str(size), "--overlay", str(overlay),
+                 "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    top, left = (h - size) // 2, (w - size) // 2
+    assert r["view"] == {"top": top, "left": left, "crop": size, "size": size} and r["model"] == "grconvnet"
+    # upstream, by hand
+    d = depth[top:top + size, left:left + size] / 1000.0
+    c = rgb[top:top + size, left:left + size] / 255.0
+    x = np.concatenate([np.clip(d - d.mean(), -1, 1)[None], (c - c.mean()).transpose(2, 0, 1)])[None]
+    with torch.no_grad():
+        pos, cos, sin, wid = (t.numpy()[0, 0].astype(np.float64) for t in tm(torch.from_numpy(x.astype(np.float32))))
+    q = gaussian(pos, 2.0, preserve_range=True)
+    ang = gaussian(np.arctan2(sin, cos) / 2.0, 2.0, preserve_range=True)
+    width = gaussian(wid * 150.0, 1.0, preserve_range=True)
+    (row, col), = peak_local_max(q, min_distance=20, threshold_abs=0.2, num_peaks=1)
+    g = r["grasp"]
+    assert (g["x"], g["y"]) == (left + col, top + row)
+    assert g["score"] == pytest.approx(q[row, col], abs=1e-4)
+    assert g["theta_rad"] == pytest.approx(ang[row, col], abs=1e-4)
+    assert g["width_px"] == pytest.approx(width[row, col], rel=1e-4) and g["jaw_px"] == pytest.approx(g["width_px"] / 2)
+    assert g["depth_m"] == pytest.approx(depth[top + row, left + col] / 1000.0)
+    assert r["pose_camera"]["closing_axis"] == pytest.approx([np.cos(g["theta_rad"]), -np.sin(g["theta_rad"]), 0])
+    img = cv2.imread(str(overlay))
+    assert img.shape == (h, w, 3) and ((img[..., 2] > 200) & (img[..., 1] < 60)).sum() > 5  # the red rectangle
+
+
+def test_predict_baseline_argument_errors(grconvnet_release, inputs, capsys):
+    _, ckpt = grconvnet_release
+    rc, err = _err(capsys, ["predict", "--model", "grconvnet", "--checkpoint", ckpt, "--support", inputs["support"],
+                            "--rgb", inputs["rgb"], "--depth", inputs["depth"]])
+    assert rc == 2 and "--support" in err and "class-agnostic" in err
