@@ -53,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     args.overrides = extra
     try:
         return int(module.run(args) or 0)
-    except (FileNotFoundError, ValueError, FloatingPointError) as err:  # our documented input errors: one clear line, no trace
+    # our documented input errors, and the file system's (a read-only or full disk; they name the path): one line
+    except (OSError, ValueError, FloatingPointError) as err:
         print(f"fsg-jax {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -12,12 +12,18 @@ Work-dir layout::
 checkpoint is self-contained. ``opt_state`` holds the optimizer state's leaves as {'000000': leaf, ...}
 (rebuilt on restore with the treedef of a fresh `tx.init`). ``meta`` is JSON: step, stage, model config,
 best validation value.
+
+Reading. `restore` takes a manager or a directory (then it opens and closes its own manager, so no orbax
+machinery outlives the call). Without an explicit step it falls back from an unreadable newest checkpoint
+(truncated array files, garbage ``meta``) to the newest readable one, with one warning naming the broken one.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
-from typing import Any
+import sys
 
 import jax
 import numpy as np
@@ -53,21 +59,79 @@ def save(mngr, step: int, variables: dict, meta: dict, opt_state=None) -> None:
     mngr.wait_until_finished()
 
 
-def restore(mngr, step: int | None = None, with_opt: bool = True) -> dict:
-    """{'step', 'params', 'meta'[, 'opt_state' leaves dict]} of `step` (default: the latest), as saved."""
+@contextlib.contextmanager
+def opened(where, items=ITEMS):
+    """`where` as a manager: a manager is used as is; a directory gets a read-only manager closed on exit."""
+    if not isinstance(where, (str, os.PathLike)):
+        yield where
+        return
     import orbax.checkpoint as ocp
 
-    step = mngr.latest_step() if step is None else step
-    if step is None:
-        raise FileNotFoundError(f"{mngr.directory} holds no checkpoint")
+    options = ocp.CheckpointManagerOptions(create=False, read_only=True, enable_async_checkpointing=False)
+    mngr = ocp.CheckpointManager(os.path.abspath(where), options=options, item_names=items)
+    try:
+        yield mngr
+    finally:
+        mngr.close()
+
+
+def _restore_step(mngr, step: int, with_opt: bool) -> dict:
+    import orbax.checkpoint as ocp
+
     args = {"params": ocp.args.StandardRestore(), "meta": ocp.args.JsonRestore()}
     if with_opt:
         args["opt_state"] = ocp.args.StandardRestore()
     r = mngr.restore(step, args=ocp.args.Composite(**args))
+    if not isinstance(r["meta"], dict) or not r["params"]:
+        raise ValueError("its meta or params item is empty or not a JSON object")
     out = {"step": int(step), "params": jax.tree.map(np.asarray, dict(r["params"])), "meta": dict(r["meta"])}
     if with_opt:
         out["opt_state"] = dict(r["opt_state"])
     return out
+
+
+def _reason(err: Exception) -> str:
+    text = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return text if len(text) <= 300 else text[:300] + " ..."
+
+
+def set_aside(directory: str, step: int) -> str:
+    """Rename the checkpoint of `step` to ``<step>.broken`` (orbax ignores it; a resumed run can save that
+    step again); returns the new path."""
+    src = os.path.join(directory, str(step))
+    dst, k = src + ".broken", 1
+    while os.path.exists(dst):
+        dst, k = f"{src}.broken{k}", k + 1
+    os.rename(src, dst)
+    return dst
+
+
+def restore(mngr, step: int | None = None, with_opt: bool = True, set_aside_broken: bool = False) -> dict:
+    """{'step', 'params', 'meta'[, 'opt_state' leaves dict]} of `step` (default: the newest readable one), as
+    saved. `mngr` is a manager or a checkpoint directory. An unreadable newest checkpoint is skipped with one
+    warning (and, with `set_aside_broken`, renamed by `set_aside`); ValueError naming the directory when no
+    checkpoint can be read, FileNotFoundError when there is none."""
+    with opened(mngr, ITEMS if with_opt else ("params", "meta")) as m:
+        directory = os.fspath(m.directory)
+        steps = sorted(m.all_steps(), reverse=True) if step is None else [int(step)]
+        if not steps:
+            raise FileNotFoundError(f"{directory} holds no checkpoint")
+        broken = []
+        for s in steps:
+            try:
+                r = _restore_step(m, s, with_opt)
+            except Exception as err:  # noqa: BLE001 - orbax / tensorstore / json raise many types
+                broken.append((s, _reason(err)))
+                continue
+            if broken:
+                moved = [set_aside(directory, b) for b, _ in broken] if set_aside_broken else []
+                note = f"; moved to {', '.join(moved)}" if moved else ""
+                print(f"warning: checkpoint {os.path.join(directory, str(broken[0][0]))} cannot be read "
+                      f"({broken[0][1]}){' and ' + str(len(broken) - 1) + ' more' if len(broken) > 1 else ''}; "
+                      f"using step {s}{note}", file=sys.stderr)
+            return r
+        raise ValueError(f"checkpoint {os.path.join(directory, str(broken[0][0]))} cannot be read ({broken[0][1]})"
+                         + (f"; nor can the {len(broken) - 1} older ones" if len(broken) > 1 else ""))
 
 
 def rebuild_opt_state(template, leaves: dict):
@@ -82,17 +146,40 @@ def rebuild_opt_state(template, leaves: dict):
     return jax.tree.unflatten(treedef, new)
 
 
-def find_module_checkpoint(path: str) -> tuple[str, Any]:
-    """Where a stage work dir (best/ then ckpt/) or a bare orbax variables directory keeps its params."""
+def read_workdir_config(workdir: str) -> dict | None:
+    """The resolved config a work dir keeps in ``config.json`` (None when it has none); ValueError naming the
+    file when it is not a JSON object."""
+    path = os.path.join(workdir, "config.json")
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path) as f:
+            cfg = json.load(f)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path} (the work dir's config) cannot be read: {err}") from None
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{path} (the work dir's config) holds a {type(cfg).__name__}, not a JSON object")
+    return cfg
+
+
+def has_checkpoint(directory: str) -> bool:
+    """Whether `directory` holds at least one (finalized) checkpoint step."""
+    if not os.path.isdir(directory):
+        return False
+    with opened(directory) as m:
+        return bool(m.all_steps())
+
+
+def find_module_checkpoint(path: str) -> tuple[str, str]:
+    """Where a stage work dir (best/ then ckpt/: ``('workdir', that directory)``, for `restore`) or a bare
+    orbax variables directory (``('variables', path)``) keeps its params."""
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} (init checkpoint / work dir) does not exist - train that stage first or "
                                 f"fix config.init")
     for sub in ("best", "ckpt"):
         d = os.path.join(path, sub)
-        if os.path.isdir(d):
-            m = manager(d, None)
-            if m.latest_step() is not None:
-                return "workdir", m
+        if has_checkpoint(d):
+            return "workdir", d
     return "variables", path
 
 
@@ -108,7 +195,8 @@ def load_module_variables(path: str, module: str) -> tuple[dict, dict]:
     import orbax.checkpoint as ocp
 
     try:
-        tree = dict(ocp.StandardCheckpointer().restore(os.path.abspath(where)))
+        with ocp.StandardCheckpointer() as checkpointer:
+            tree = dict(checkpointer.restore(os.path.abspath(where)))
     except Exception as err:  # noqa: BLE001 - orbax raises many types; say what was expected
         raise FileNotFoundError(f"{path} is neither a stage work dir (with best/ or ckpt/) nor an orbax variables "
                                 f"checkpoint: {err}") from err

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from fsg_jax.data.output_files import check_output_dir
 from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import partition
 from fsg_jax.train.config import validate_config
@@ -303,6 +304,7 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     validate_config(config)  # every key's type and range, before anything is built
     stage = get_stage(config.stage)
     tc = config.train
+    check_output_dir(workdir, "--workdir")
     os.makedirs(workdir, exist_ok=True)
     with open(os.path.join(workdir, "config.json"), "w") as f:
         f.write(config.to_json_best_effort(indent=2, sort_keys=True))
@@ -331,15 +333,13 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
 
     total_steps = int(tc.num_steps)
     tx = make_optimizer(config.optimizer, total_steps)
-    mngr = ckpt.manager(os.path.join(workdir, "ckpt"), tc.max_to_keep)
-    best_mngr = ckpt.manager(os.path.join(workdir, "best"), 1, items=("params", "meta"))
     meta_model = json.loads(config.model.to_json_best_effort())
     best_key = tc.get("best_metric") or "loss"
     sign = -1.0 if best_key in HIGHER_IS_BETTER else 1.0  # `best` holds sign * metric: lower is better
     start_step, best = 0, math.inf
     opt_leaves = None
-    if mngr.latest_step() is not None:
-        r = ckpt.restore(mngr)
+    if ckpt.has_checkpoint(os.path.join(workdir, "ckpt")):  # resume from the newest readable one
+        r = ckpt.restore(os.path.join(workdir, "ckpt"), set_aside_broken=True)
         if r["meta"].get("stage") != stage.name:
             raise ValueError(f"{workdir} holds a checkpoint of stage {r['meta'].get('stage')!r}, not {stage.name!r}: "
                              "use another --workdir")
@@ -409,6 +409,9 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     # ---- loop ----
     from tqdm import tqdm
 
+    # opened last, so that no error before the loop leaves orbax threads running at interpreter exit
+    mngr = ckpt.manager(os.path.join(workdir, "ckpt"), tc.max_to_keep)
+    best_mngr = ckpt.manager(os.path.join(workdir, "best"), 1, items=("params", "meta"))
     bar = tqdm(total=total_steps, initial=start_step, disable=not progress, desc=stage.name, dynamic_ncols=True)
     last, val = {}, {}
     step, ran, t0 = start_step, 0, time.perf_counter()
@@ -452,4 +455,3 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     all_vars = partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen))
     return {"step": step, "vars": all_vars, "last_metrics": last, "val": val,
             "devices": len(devices) if sharding is not None else 1}
-
