@@ -187,16 +187,18 @@ def convert(root: str, out: str, splits: Sequence[str] | None = None, scenes: Se
     todo = [s for s in all_scenes if not shard_is_current(out, s, sources[s])]
     jobs = [(root, out, s, params, sources[s]) for s in todo]
     bar = tqdm(total=len(all_scenes), initial=len(all_scenes) - len(todo), desc="scenes", unit="scene", disable=not progress)
-    if workers > 1 and len(jobs) > 1:
-        ctx = multiprocessing.get_context("spawn")  # no fork: safe with threads (tfds, OpenCV) in the parent
-        with ctx.Pool(min(workers, len(jobs))) as pool:
-            for _ in pool.imap_unordered(_worker, jobs):
+    try:
+        if workers > 1 and len(jobs) > 1:
+            ctx = multiprocessing.get_context("spawn")  # no fork: safe with threads (tfds, OpenCV) in the parent
+            with ctx.Pool(min(workers, len(jobs))) as pool:
+                for _ in pool.imap_unordered(_worker, jobs):
+                    bar.update(1)
+        else:
+            for job in jobs:
+                _worker(job)
                 bar.update(1)
-    else:
-        for job in jobs:
-            _worker(job)
-            bar.update(1)
-    bar.close()
+    finally:
+        bar.close()  # an error message then starts on its own line
 
     # Phase 2: splits and index, always rebuilt from the shards (cheap: bytes are copied, not re-encoded).
     by_split: dict[str, list[str]] = {}

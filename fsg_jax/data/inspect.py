@@ -8,6 +8,10 @@ import sys
 
 import numpy as np
 
+from fsg_jax.data.dataset import OfflineDataset
+from fsg_jax.data.heatmaps import compact_patch_corners
+from fsg_jax.data.output_files import atomic_path, check_output_file
+
 
 def summary(ds) -> str:
     """Split sizes, classes with frame counts and mean pixel counts, rect counts."""
@@ -38,8 +42,6 @@ def draw_frame(ex: dict, path: str, title: str = "") -> str:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from fsg_jax.data.heatmaps import compact_patch_corners
 
     fig, axes = plt.subplots(2, 3, figsize=(15, 6.5))
     owner = ex["owner"]
@@ -75,10 +77,11 @@ def draw_frame(ex: dict, path: str, title: str = "") -> str:
         ax.set_axis_off()
     fig.suptitle(title)
     fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=80)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=80, format="png")
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -90,16 +93,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fsg_jax.data.dataset import OfflineDataset
-
+    png = args.png or os.path.join(args.dataset, "inspect.png")
     ds = OfflineDataset(args.dataset)
+    check_output_file(png, "--png")
     print(summary(ds))
     split = args.split or ds.splits[0]
     n = len(ds.raw(split))
     if not 0 <= args.index < n:
         raise ValueError(f"--index {args.index} is outside 0..{n - 1} for split {split}")
     ex = ds.example(split, args.index)
-    png = args.png or os.path.join(args.dataset, "inspect.png")
     draw_frame(ex, png, f"{split} #{args.index}: scene {ex['scene_id']} frame {ex['ann_id']}, {len(ex['rects'])} rects")
     print(f"\nwrote {png}", file=sys.stderr)
     return 0

@@ -6,6 +6,8 @@ import argparse
 import json
 import os
 
+from fsg_jax.data.output_files import atomic_path, check_output_file
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("workdir", nargs="+", help="work dir(s) with a metrics.jsonl")
@@ -16,19 +18,31 @@ def read_metrics(workdir: str) -> list[dict]:
     path = os.path.join(workdir, "metrics.jsonl")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path} (training metrics) does not exist - has `fsg-jax train` run in {workdir}?")
+    rows = []
     with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+        for n, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except ValueError as err:
+                raise ValueError(f"{path} line {n} is not JSON ({err})") from None
+            if not isinstance(row, dict) or not isinstance(row.get("step"), int) or "split" not in row:
+                raise ValueError(f"{path} line {n} is not a metrics row (a JSON object with 'step' and 'split')")
+            rows.append(row)
+    return rows
 
 
 def plot_curves(workdirs: list[str], out: str) -> str:
+    runs = [(w, read_metrics(w)) for w in workdirs]  # every input and the output checked before drawing
+    check_output_file(out, "--out")
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    for w in workdirs:
-        rows = read_metrics(w)
+    for w, rows in runs:
         name = os.path.basename(os.path.normpath(w))
         colour = None
         for split, style in (("train", "-"), ("val", "o--")):
@@ -42,8 +56,11 @@ def plot_curves(workdirs: list[str], out: str) -> str:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
+    try:
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
+    finally:
+        plt.close(fig)
     return out
 
 
