@@ -7,7 +7,9 @@ and `utils/dataset_processing/grasp.py`, read, not copied):
 * input: the centred ``size`` x ``size`` crop of the frame at its own resolution (224 px for GR-ConvNet,
   300 for GG-CNN), depth in metres minus its mean, clipped to [-1, 1]; RGB as ``/255`` minus its mean
   (one scalar over the crop); GR-ConvNet's channels are [depth, R, G, B]. Missing depth (0) is filled
-  first (`fill_missing_depth`), as upstream's datasets do before normalising.
+  first (`fill_missing_depth`), as upstream's datasets do before normalising. This is the normalisation
+  the released weights were trained with (the datasets' ``DepthImage``); GR-ConvNet's offline / realtime
+  ``CameraData`` instead normalises depth with the RGB rule (``/255`` minus the mean), which we do not copy.
 * `post_process`: Q, angle = atan2(sin, cos) / 2 and width = 150 x the width map, each smoothed by
   skimage's ``gaussian`` (sigma 2, 2, 1; mode 'nearest', truncate 4), here `scipy.ndimage.gaussian_filter`
   with the same settings.
