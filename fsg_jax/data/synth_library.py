@@ -131,8 +131,9 @@ def mesh_problem(mesh: str) -> str | None:
     return None
 
 
-def usable_meshes(meshes: tuple[str, ...], order: np.ndarray, count: int) -> list[str]:
-    """The first `count` meshes in `order` that `mesh_problem` accepts."""
+def usable_meshes(meshes: tuple[str, ...], order: np.ndarray, count: int, what: str = "the library") -> list[str]:
+    """The first `count` meshes in `order` that `mesh_problem` accepts (ValueError naming `what` needs them
+    when there are fewer)."""
     chosen, skipped = [], []
     for i in order:
         if len(chosen) == count:
@@ -140,8 +141,7 @@ def usable_meshes(meshes: tuple[str, ...], order: np.ndarray, count: int) -> lis
         (skipped if mesh_problem(meshes[i]) else chosen).append(meshes[i])
     if len(chosen) < count:
         example = f" (skipped e.g. {skipped[0]}, which {mesh_problem(skipped[0])})" if skipped else ""
-        raise ValueError(f"--classes needs {count} distinct usable meshes, pybullet_data has {len(chosen)}"
-                         f"{example}")
+        raise ValueError(f"{what} needs {count} distinct usable meshes, pybullet_data has {len(chosen)}{example}")
     return chosen
 
 
@@ -155,7 +155,7 @@ def build_class_specs(num_classes: int, seed: int) -> list[ClassSpec]:
     rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
     order = rng.permutation(len(meshes))
     hue0 = rng.random()
-    mesh_of = dict(zip(groups["seen"] + groups["novel"], usable_meshes(meshes, order, distinct)))
+    mesh_of = dict(zip(groups["seen"] + groups["novel"], usable_meshes(meshes, order, distinct, f"--classes {num_classes}")))
     for k, c in enumerate(groups["similar"]):
         mesh_of[c] = mesh_of[groups["seen"][k % len(groups["seen"])]]  # a seen shape, resized and repainted
     specs = []

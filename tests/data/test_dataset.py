@@ -1,4 +1,5 @@
 import os
+import pathlib
 import shutil
 import subprocess
 import sys
@@ -127,3 +128,17 @@ def test_builder_leaves_no_temp_dir_and_asks_no_bucket(tmp_path, monkeypatch):
     builder = make_builder(str(tmp_path / "out"), {"train": []}, {"note": "test"})
     assert builder.info.metadata["note"] == "test"
     assert os.listdir(scratch) == []
+
+
+def test_identical_conversions_give_identical_bytes(converted, tmp_path):
+    """The same root converted again, in another process (protobuf's map order changes between processes):
+    every shard and array_record file has the same bytes."""
+    root, out = converted
+    out2 = tmp_path / "again"
+    code = f"from fsg_jax.data.convert import convert; convert({root!r}, {str(out2)!r}, progress=False)"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    names = sorted(p.relative_to(out2).as_posix() for p in out2.rglob("*") if p.is_file())
+    assert any(n.endswith("array_record-00000-of-00001") for n in names) and any(n.endswith(".npz") for n in names)
+    assert names == sorted(p.relative_to(out).as_posix() for p in pathlib.Path(out).rglob("*") if p.is_file())
+    assert [n for n in names if (out2 / n).read_bytes() != (pathlib.Path(out) / n).read_bytes()] == []

@@ -383,6 +383,89 @@ def test_same_seed_gives_identical_bytes(tmp_path):
     assert info["scenes"]["train"] == [0] and info["scenes"]["test_novel"] == [160]
 
 
+# ---- every seed generates: the class library skips broken meshes ------------------------------------------
+
+BROKEN_MESH = "random_urdfs/168/168.obj"  # pybullet_data ships it with every vertex nan
+
+
+def test_every_seed_builds_one_library_of_usable_meshes():
+    """Seeds 0-99 at 88 and 32 classes (the NaN-mesh crash hit 7 of them at 88): a library of distinct
+    usable meshes, the same every time, and unchanged for seeds that never met a broken mesh."""
+    assert "nan" in lib.mesh_problem(BROKEN_MESH)
+    meshes = lib.library_meshes()
+    met_broken = 0
+    for num_classes in (88, 32):
+        groups = lib.class_groups(num_classes)
+        distinct = len(groups["seen"]) + len(groups["novel"])
+        for seed in range(100):
+            specs = lib.build_class_specs(num_classes, seed)
+            assert specs == lib.build_class_specs(num_classes, seed)
+            used = [specs[c].mesh for c in groups["seen"] + groups["novel"]]
+            assert len(set(used)) == distinct and all(lib.mesh_problem(m) is None for m in used)
+            order = np.random.default_rng(np.random.SeedSequence([seed, 1])).permutation(len(meshes))
+            naive = [meshes[i] for i in order[:distinct]]
+            if BROKEN_MESH in naive:  # the broken one is dropped and the next in the seed's order moves up
+                met_broken += 1
+                expected = [m for m in naive if m != BROKEN_MESH] + [meshes[order[distinct]]]
+            else:
+                expected = naive
+            assert used == expected
+    assert met_broken == 9  # seeds 5, 10, 41, 74, 76, 79, 92 at 88 classes; 10, 74 at 32
+    for spec in lib.build_class_specs(88, 5):
+        poly = lib.class_polytope(spec)
+        assert np.isfinite(poly.vertices).all()
+        np.testing.assert_allclose(np.ptp(poly.vertices, axis=0), spec.extents_m, rtol=0.15)
+
+
+def test_broken_meshes_are_skipped_and_named(tmp_path, monkeypatch):
+    """A library with unreadable, non-finite, flat and too-small meshes: they are skipped; a class given one
+    anyway fails naming the class and the mesh."""
+    cube = "".join(f"v {x} {y} {z}\n" for x in (0, 1) for y in (0, 1) for z in (0, 2))
+    files = {"good0": cube, "nan": "v nan nan nan\n" * 8, "flat": "".join(f"v {x} {y} 0\n" for x in (0, 1) for y in (0, 1, 2)),
+             "three": "v 0 0 0\nv 1 0 0\nv 0 1 0\n", "text": "v a b c\n", "good1": cube.replace("2", "3"),
+             "good2": cube.replace("2", "5")}
+    for name, text in files.items():
+        (tmp_path / "random_urdfs" / name).mkdir(parents=True)
+        (tmp_path / "random_urdfs" / name / f"{name}.obj").write_text(text)
+    monkeypatch.setattr(lib, "pybullet_data_root", lambda: str(tmp_path))
+    lib.library_meshes.cache_clear()
+    lib.mesh_problem.cache_clear()
+    try:
+        problems = {m.split("/")[1]: lib.mesh_problem(m) for m in lib.library_meshes()}
+        assert [k for k, v in problems.items() if v is None] == ["good0", "good1", "good2"]
+        assert "nan" in problems["nan"] and "flat" in problems["flat"] and "at least 4" in problems["three"]
+        assert "cannot be read" in problems["text"]
+        for seed in range(5):  # 3 classes need 2 distinct meshes: always drawn from the good ones
+            specs = lib.build_class_specs(3, seed)
+            assert {sp.mesh.split("/")[1] for sp in specs} <= {"good0", "good1", "good2"}
+        assert len({sp.mesh for sp in lib.build_class_specs(4, 0)}) == 3
+        with pytest.raises(ValueError, match="--classes 5 needs 4 distinct usable meshes, pybullet_data has 3"):
+            lib.build_class_specs(5, 0)
+        bad = lib.ClassSpec(7, "seen", "random_urdfs/nan/nan.obj", (0.05, 0.05, 0.05), (1, 0, 0), (0, 1, 0), "solid", 2)
+        with pytest.raises(ValueError, match=r"class 7: its library mesh .*random_urdfs/nan/nan\.obj has 8 of 8 vertices that are nan"):
+            lib.class_polytope(bad)
+    finally:
+        lib.library_meshes.cache_clear()
+        lib.mesh_problem.cache_clear()
+
+
+@pytest.mark.parametrize("seed, classes", [(5, 88), (1356, 3)])  # 1356: class 0's first-drawn mesh is the broken one
+def test_seeds_that_drew_a_broken_mesh_generate_byte_identically(tmp_path, seed, classes):
+    kw = dict(frames=1, objects=1, num_classes=classes, points=1, seed=seed, resolution=(16, 16), workers=2, progress=False)
+    syn.generate(str(tmp_path / "a"), [0], **kw)
+    syn.generate(str(tmp_path / "b"), [0], **kw)
+    a, b = tree_digest(str(tmp_path / "a")), tree_digest(str(tmp_path / "b"))
+    assert len(a) == 6 * classes + 12 and a == b
+    assert sorted(os.listdir(tmp_path)) == ["a", "b"]  # no temporary sibling left
+
+
+def test_a_few_seeds_generate_end_to_end(tmp_path):
+    for seed in range(4):
+        info = syn.generate(str(tmp_path / str(seed)), [0, 160], frames=1, objects=1, num_classes=3, points=1, seed=seed,
+                            resolution=(16, 16), workers=1, progress=False)
+        assert info["scenes"]["train"] == [0] and info["scenes"]["test_novel"] == [160]
+
+
 @pytest.mark.parametrize("argv, needle", [
     (["--frames", "0"], "--frames"),
     (["--scene-ids", "0,200"], "--scene-ids"),
