@@ -30,7 +30,7 @@ def main(argv=None) -> int:
 
     import pybullet as pb
 
-    from fsg_jax.sim import trials
+    from fsg_jax.sim import protocol, report, trials
 
     results, record = {}, {"trials": args.trials, "objects": args.objects, "seed": args.seed, "cpus": os.cpu_count(),
                            "runs": {}}
@@ -41,19 +41,19 @@ def main(argv=None) -> int:
         results[name] = res
         record["runs"][name] = {"wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(time.process_time() - cpu0, 1),
                                 "load_avg_1min_before": round(load0, 2), "timing_s": res["timing_s"],
-                                "table": trials.table_rows({name: res})[0]}
-    cfg = trials.TrialConfig(seed=args.seed)
+                                "table": report.table_rows({name: res})[0]}
+    cfg = protocol.TrialConfig(seed=args.seed)
     with tempfile.TemporaryDirectory() as tmp:
-        lib = trials.Library(cfg.num_classes, cfg.library_seed, tmp)
+        lib = protocol.Library(cfg.num_classes, cfg.library_seed, tmp)
         t0, cpu0 = time.perf_counter(), time.process_time()
         for c in lib.novel:
-            trials.support_set(pb, lib, c, cfg)
+            protocol.support_set(pb, lib, c, cfg)
         record["support_sets"] = {"classes": len(lib.novel), "shots": cfg.shots, "resolution": list(cfg.resolution),
                                   "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(time.process_time() - cpu0, 1)}
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(record, f, indent=1)
-    md = trials.table_markdown(results)
+    md = report.table_markdown(results)
     with open(os.path.splitext(args.out)[0] + ".md", "w") as f:
         f.write(md)
     print(md + json.dumps({k: {kk: v[kk] for kk in ("wall_s", "cpu_s", "load_avg_1min_before")} for k, v in record["runs"].items()})

@@ -5,7 +5,7 @@
     fsg-jax tables --config experiments/table2.py:quick,runs=demo_out/runs --out demo_out/tables \\
         --config.data_path=demo_out/dataset
 
-Rows (kind -> `fsg_jax.eval.evaluate.make_runner`): modules are taken from the listed work dirs in order,
+Rows (kind -> `fsg_jax.eval.runners.make_runner`): modules are taken from the listed work dirs in order,
 later ones overriding earlier ones. FSG-Net = the Quality stage's work dir (it holds the frozen FSS and
 Backbone it was trained with, plus Quality) + the Angle and Width stages. The baselines use the same FSS
 (from the Quality stage's fss work dir) so that only the grasp part differs.

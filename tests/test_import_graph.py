@@ -8,7 +8,7 @@ the same rank in another package, nothing higher):
   0 helpers  the package itself and the small top-level modules that import nothing of ours
   1 data     host-side I/O and labels
   2 models   Flax modules
-  3 train, inference (side by side: neither imports the other)
+  3 train, inference, baselines (side by side: none imports another)
   4 eval
   5 sim
   6 demo
@@ -22,12 +22,12 @@ import ast
 import pathlib
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "fsg_jax"
-HELPERS = ("fsg_jax", "fsg_jax.malloc_tuning", "fsg_jax.xla_options", "fsg_jax.hoisting", "fsg_jax.native")
+HELPERS = ("fsg_jax", "fsg_jax.malloc_tuning", "fsg_jax.xla_options", "fsg_jax.native")
 LAYERS = {  # group (a module or a package) -> rank
     **{h: 0 for h in HELPERS},
     "fsg_jax.data": 1,
     "fsg_jax.models": 2,
-    "fsg_jax.train": 3, "fsg_jax.inference": 3,
+    "fsg_jax.train": 3, "fsg_jax.inference": 3, "fsg_jax.baselines": 3,
     "fsg_jax.eval": 4,
     "fsg_jax.sim": 5,
     "fsg_jax.demo": 6,

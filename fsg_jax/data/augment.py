@@ -25,7 +25,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-NUM_ANGLE_BINS = 18
+from fsg_jax.data.bins import NUM_ANGLE_BINS
 IMAGENET_MEAN_255 = (0.485 * 255, 0.456 * 255, 0.406 * 255)
 IGNORE_LABEL = 255
 CROP_RETRIES = 31

@@ -6,19 +6,10 @@ in it (>= the dataset's class-index pixel count) and `shots` supports of that cl
 query view is the deterministic one (centred square crop of side ``crop`` = min(H, W) unless given,
 resized to the model's ``image_size``); supports the same.
 
-Model kinds (one predicted grasp per episode):
-
-* ``fsgnet``: argmax of the Quality map Q; angle / width from the Angle / Width heads (bin centres).
-* ``backbone_fss``: the backbone's graspable probability softmax(B)[1] restricted to the few-shot mask
-  (argmax of the FSS logits == target); no Quality module; angle / width from the same heads.
-* ``ggcnn_fss`` / ``grconvnet_fss``: class-agnostic GG-CNN (depth) / GR-ConvNet (RGB-D) pos map restricted to
-  the few-shot mask; angle = atan2(sin, cos) / 2, width = 150 mm x width map (their training stages and
-  targets: `fsg_jax.train.stages`, `fsg_jax.train.losses.grasp_map_targets`).
-
-"Restricted to the mask": pixels outside the mask get -inf. When the few-shot mask is empty the map is
-weighted by the few-shot foreground probability instead (so the argmax still prefers the likeliest target
-pixels rather than falling back to pixel 0). The argmax runs over pixels with depth > 0 outside a border
-of the view (upstream's peak picking excludes 20 px of its 721 px view; scaled, at least 1 px).
+A runner (`fsg_jax.eval.runners`: the model kinds fsgnet / backbone_fss / ggcnn_fss / grconvnet_fss / fss,
+and the oracle) turns a batch of episode items into per-pixel maps; its modules come from work dirs
+(`fsg_jax.eval.checkpoints`). The grasp is the argmax of the 'score' map over pixels with depth > 0 outside a
+border of the view (upstream's peak picking excludes 20 px of its 721 px view; scaled, at least 1 px).
 
 Scoring. The argmax pixel (u, v) of the model view is mapped back to the full frame (x = left + (u + 0.5) s
 - 0.5, s = crop / image_size), the grasp's depth is the frame's depth there (the model view's if 0), width
@@ -41,14 +32,12 @@ import json
 import math
 import os
 import sys
-from typing import Any, Callable, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
 from fsg_jax.eval.metrics import AccuracyTable, SegmentationIoU, grasp_outcomes, jaw_px_at_depth, pred_rect
-
-KINDS = ("fsgnet", "backbone_fss", "ggcnn_fss", "grconvnet_fss")
-FSS_KIND = "fss"  # the few-shot module alone (the FSS table): score = foreground probability, no grasp heads
+from fsg_jax.eval.runners import Runner
 
 
 @dataclasses.dataclass(frozen=True)
@@ -202,103 +191,6 @@ def seg_from_records(records: Sequence[dict]) -> SegmentationIoU:
 
 
 # ------------------------------------------------------------------------------------------------------
-# model runners: batch (numpy, model view) -> maps (numpy, B x H x W)
-
-_JIT_CACHE: dict = {}
-# A runner gets the stacked episode items (query_rgb, query_depth_mm, supports, support_masks, seeds, and the
-# sampler's targets fss_label / grasp / angle / width / quality, which only oracle runners may use) and returns
-Runner = Callable[[dict], dict]  # maps: 'score', 'angle_rad', 'width_mm' (+ 'fss_fg', 'fss_mask', 'quality')
-
-
-def _mask_score(jnp, q, fss_logits):
-    fg = jax_softmax(jnp, fss_logits)[..., 1]
-    mask = jnp.argmax(fss_logits, -1) == 1
-    has = mask.reshape(mask.shape[0], -1).any(axis=1)[:, None, None]
-    return jnp.where(has, jnp.where(mask, q, -jnp.inf), q * fg), fg, mask
-
-
-def jax_softmax(jnp, x):
-    e = jnp.exp(x - x.max(axis=-1, keepdims=True))
-    return e / e.sum(axis=-1, keepdims=True)
-
-
-def make_runner(kind: str, models: Mapping[str, Any], variables: Mapping[str, Any]) -> Runner:
-    """A jitted runner of `kind` over modules {'fss', 'backbone', 'angle', 'width', 'quality', 'ggcnn' |
-    'grconvnet'} (only those the kind needs) with their variables (per module, as the trainer saves them)."""
-    import jax
-    import jax.numpy as jnp
-
-    from fsg_jax.inference import angle_bin_centres, width_bin_centres_mm
-    from fsg_jax.train.losses import GRASP_MAP_WIDTH_SCALE_MM
-    from fsg_jax.train.stages import baseline_inputs, normalize_depth, normalize_rgb, resize_grasp_maps
-
-    if kind not in KINDS + (FSS_KIND,):
-        raise ValueError(f"unknown model kind {kind!r}; known: {KINDS + (FSS_KIND,)}")
-    need = {"fsgnet": ("fss", "backbone", "angle", "width", "quality"),
-            "backbone_fss": ("fss", "backbone", "angle", "width"),
-            "ggcnn_fss": ("fss", "ggcnn"), "grconvnet_fss": ("fss", "grconvnet"), FSS_KIND: ("fss",)}[kind]
-    missing = [m for m in need if m not in models or m not in variables]
-    if missing:
-        raise ValueError(f"model kind {kind!r} needs modules {list(need)}; missing {missing}")
-    models = {m: models[m] for m in need}
-    variables = jax.device_put({m: dict(variables[m]) for m in need})
-
-    def fn(vs, batch):
-        def run(m, *x):
-            return models[m].apply(vs[m], *x, train=False)
-
-        rgb = normalize_rgb(batch["query_rgb"])
-        fss = run("fss", rgb, normalize_rgb(batch["supports"]), batch["support_masks"], batch["seeds"])
-        out = {}
-        if kind == FSS_KIND:
-            fg = jax_softmax(jnp, fss.astype(jnp.float32))[..., 1]
-            zero = jnp.zeros_like(fg)
-            return {"score": fg, "fss_fg": fg, "fss_mask": jnp.argmax(fss, -1) == 1, "angle_rad": zero,
-                    "width_mm": zero + 50.0}
-        if kind in ("fsgnet", "backbone_fss"):
-            depth = normalize_depth(batch["query_depth_mm"])
-            back = run("backbone", depth)
-            a, w = run("angle", depth, back), run("width", depth, back)
-            out["angle_rad"] = angle_bin_centres(a.shape[-1])[jnp.argmax(a, -1)]
-            out["width_mm"] = width_bin_centres_mm(w.shape[-1])[jnp.argmax(w, -1)]
-            graspable = jax_softmax(jnp, back.astype(jnp.float32))[..., 1]
-            out["graspable"] = graspable
-            if kind == "fsgnet":
-                q = run("quality", back, fss)[..., 0].astype(jnp.float32)
-                out["quality"], out["score"] = q, q
-                out["fss_fg"] = jax_softmax(jnp, fss.astype(jnp.float32))[..., 1]
-                out["fss_mask"] = jnp.argmax(fss, -1) == 1
-            else:
-                out["quality"] = graspable
-                out["score"], out["fss_fg"], out["fss_mask"] = _mask_score(jnp, graspable, fss.astype(jnp.float32))
-        else:
-            net = kind[:-len("_fss")]  # the same inputs and resize as its training stage
-            x = baseline_inputs(batch["query_depth_mm"], batch["query_rgb"], net)
-            g = resize_grasp_maps(run(net, x), x.shape[1:3])
-            out["quality"] = g["pos"]
-            out["angle_rad"] = 0.5 * jnp.arctan2(g["sin"], g["cos"])
-            out["width_mm"] = g["width"] * GRASP_MAP_WIDTH_SCALE_MM
-            out["score"], out["fss_fg"], out["fss_mask"] = _mask_score(jnp, g["pos"], fss.astype(jnp.float32))
-        return out
-
-    key = (kind, tuple((m, repr(models[m])) for m in need))
-    if key not in _JIT_CACHE:  # one compiled program per (kind, module configs), shared across runners
-        _JIT_CACHE[key] = jax.jit(fn)
-    jitted = _JIT_CACHE[key]
-    keys = ("query_rgb", "query_depth_mm", "supports", "support_masks", "seeds")
-
-    def runner(batch: dict) -> dict:
-        b = {k: np.asarray(batch[k]) for k in keys}
-        b["query_rgb"] = b["query_rgb"].astype(np.float32)
-        b["supports"] = b["supports"].astype(np.float32)
-        b["support_masks"] = b["support_masks"].astype(np.float32)
-        return jax.tree.map(np.asarray, jitted(variables, b))
-
-    runner.kind = kind  # type: ignore[attr-defined]
-    return runner
-
-
-# ------------------------------------------------------------------------------------------------------
 # the loop
 
 
@@ -396,74 +288,3 @@ def summarize(records: Sequence[dict], row: str, split: str) -> dict:
                 "fb_iou": seg.fb_iou() if seg.n_episodes else math.nan, "n_episodes": seg.n_episodes},
         "random_object_A_Sem": float(np.mean([r["random_object_hit"] for r in records])) if records else math.nan,
     }
-
-
-# ------------------------------------------------------------------------------------------------------
-# loading modules from work dirs
-
-
-def load_modules(paths: Sequence[str], needed: Sequence[str] | None = None) -> tuple[dict, dict, dict]:
-    """(models, variables, meta) from stage work dirs (trainer layout, best/ then ckpt/) or an exported
-    FSG-Net dir; later paths override earlier ones module by module. Models are rebuilt from each
-    checkpoint's meta['model'] (the stage config's model section)."""
-    from fsg_jax.models import build
-    from fsg_jax.train import checkpoint as ckpt
-
-    models, variables, meta = {}, {}, {}
-    for path in paths:
-        kind, mngr = ckpt.find_module_checkpoint(path)
-        if kind != "workdir":
-            raise FileNotFoundError(f"{path} is not a work dir with a best/ or ckpt/ checkpoint")
-        r = ckpt.restore(mngr, with_opt=False)
-        mc = r["meta"].get("model") or {}
-        for name, v in r["params"].items():
-            over = dict(mc.get(name) or {})
-            if name == "fss":
-                models[name] = build(mc.get("fss_name", "asgnet"), **over)
-            else:
-                models[name] = build(name, **over)
-            variables[name] = v
-        meta = {**meta, **{k: v for k, v in r["meta"].items() if k != "model"}}
-        meta.setdefault("model", {}).update(mc)
-        cfg_path = os.path.join(path, "config.json")
-        if os.path.exists(cfg_path):
-            with open(cfg_path) as fh:
-                data = json.load(fh).get("data", {})
-            meta.setdefault("data", {}).update({k: data[k] for k in ("image_size", "crop_size", "shots", "max_sp")
-                                                 if k in data})
-    if needed:
-        missing = [m for m in needed if m not in models]
-        if missing:
-            raise ValueError(f"work dirs {list(paths)} hold modules {sorted(models)}; missing {missing}")
-    return models, variables, meta
-
-
-def export_modules(out: str, paths: Sequence[str], modules: Sequence[str] | None = None) -> str:
-    """One work-dir-layout checkpoint (``out/best/<step>``) holding the modules of `paths` (e.g. the full
-    FSG-Net for `fsg-jax predict --checkpoint out`)."""
-    from fsg_jax.train import checkpoint as ckpt
-
-    _, variables, meta = load_modules(paths, modules)
-    if modules:
-        variables = {m: variables[m] for m in modules}
-    mngr = ckpt.manager(os.path.join(out, "best"), 1, items=("params", "meta"))
-    ckpt.save(mngr, 0, variables, {"step": 0, "stage": "export", "model": meta.get("model", {}),
-                                   "data": meta.get("data", {}), "sources": list(paths)})
-    mngr.close()
-    with open(os.path.join(out, "config.json"), "w") as fh:
-        json.dump({"data": meta.get("data", {}), "model": meta.get("model", {}), "sources": list(paths)}, fh, indent=2)
-    return out
-
-
-def oracle_runner(batch: dict) -> dict:
-    """The GT maps of the episode as predictions (a check of the evaluation path and an upper bound at the
-    model view's resolution): score = the target's Quality target, angle / width = centres of the GT bins,
-    few-shot mask = the GT target mask."""
-    from fsg_jax.data.augment import NUM_ANGLE_BINS
-    from fsg_jax.inference import angle_bin_centres, width_bin_centres_mm
-
-    centres_a, centres_w = np.asarray(angle_bin_centres(NUM_ANGLE_BINS)), np.asarray(width_bin_centres_mm(15))
-    label = np.asarray(batch["fss_label"])
-    return {"score": np.asarray(batch["quality"], np.float32), "angle_rad": centres_a[np.asarray(batch["angle"])],
-            "width_mm": centres_w[np.clip(np.asarray(batch["width"]), 0, 14)], "fss_mask": label == 1,
-            "fss_fg": (label == 1).astype(np.float32)}

@@ -1,7 +1,7 @@
 """`fsg-jax tables --config experiments/table2.py[:quick] --out DIR`: every Table II row and FSS-table entry.
 
 For each Table II row of the config (``config.rows.<key> = {kind, workdirs}``) and each split of
-``config.splits``, the row's modules are loaded from its work dirs (`evaluate.load_modules`) and
+``config.splits``, the row's modules are loaded from its work dirs (`checkpoints.load_modules`) and
 `evaluate.evaluate` runs (or resumes, or just reloads) ``config.eval.episodes`` episodes; per-episode
 outcomes go to ``DIR/episodes/<row>__<split>.jsonl``. For each few-shot module of ``config.fss``
 (``{module: {fold: workdir}}``) the fold's work dir is evaluated on ``config.fss_split`` (test_seen) with
@@ -49,6 +49,8 @@ def _spec(config, split, meta, classes=None):
 def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> dict:
     from fsg_jax.data.dataset import OfflineDataset
     from fsg_jax.eval import evaluate as ev
+    from fsg_jax.eval import runners
+    from fsg_jax.eval.checkpoints import load_modules
     from fsg_jax.eval.tables import write_tables
 
     ds = OfflineDataset(config.data_path) if ds is None else ds
@@ -64,8 +66,8 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
             log(f"[tables] {row}: skipped, work dir(s) {missing} missing (train them first)")
             continue
         t = time.perf_counter()
-        models, variables, meta = ev.load_modules(list(rc.workdirs))
-        runner = ev.make_runner(rc.kind, models, variables)
+        models, variables, meta = load_modules(list(rc.workdirs))
+        runner = runners.make_runner(rc.kind, models, variables)
         for split in config.splits:
             spec = _spec(config, split, meta)
             summaries_meta[split] = meta
@@ -90,27 +92,28 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
         any_meta = {"data": {}}
         for split in config.splits:
             spec = _spec(config, split, summaries_meta.get(split, any_meta))
-            s = ev.evaluate(ds, ev.oracle_runner, spec, out_dir=ep_dir, row="oracle", progress=progress)
+            s = ev.evaluate(ds, runners.oracle_runner, spec, out_dir=ep_dir, row="oracle", progress=progress)
             for m in ("A_Sem", "A_SemGR", "A_AgnGR"):
                 results["meta"][f"oracle_{m}_{split}_pct"] = round(100 * s["accuracy"][m]["accuracy"], 1)
             log(f"[tables] oracle (GT maps) {split}: " + ", ".join(
                 f"{m} {100 * s['accuracy'][m]['accuracy']:.1f}" for m in ("A_Sem", "A_SemGR", "A_AgnGR")))
+    from fsg_jax.train import checkpoint as ckpt
+
     for module, folds in (config.get("fss") or {}).items():
         entry = {"fold_miou": {}, "fold_fb_iou": {}, "n_episodes": {}, "fold_class_iou": {}}
         for fold, wd in folds.items():
             if _exists([wd]):
                 log(f"[tables] fss {module} fold {fold}: skipped, {wd} missing")
                 continue
-            models, variables, meta = ev.load_modules([wd], ["fss"])
-            with open(os.path.join(wd, "config.json")) as f:
-                wcfg = json.load(f)
+            models, variables, meta = load_modules([wd], ["fss"])
+            wcfg = ckpt.read_workdir_config(wd) or {}
             classes = tuple(int(c) for c in wcfg["data"]["folds"][int(fold)])
             indexed = set(ds.class_frames(config.fss_split))
             classes = tuple(c for c in classes if c in indexed)
             if not classes:
                 log(f"[tables] fss {module} fold {fold}: no class of the fold in {config.fss_split}; skipped")
                 continue
-            runner = ev.make_runner(ev.FSS_KIND, models, variables)
+            runner = runners.make_runner(runners.FSS_KIND, models, variables)
             spec = _spec(config, config.fss_split, meta, classes)
             shots = config.eval.get("fss_shots") or spec.shots  # one protocol for every module (SCL trains 1-shot)
             spec = type(spec)(**{**spec.__dict__, "episodes": int(config.eval.fss_episodes), "shots": int(shots)})

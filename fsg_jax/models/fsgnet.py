@@ -159,8 +159,16 @@ class Quality(nn.Module):
         return resize_bilinear(q, out_size, align_corners=False)
 
 
+HEAD_MODULES = ("backbone", "angle", "width", "quality")
+
+
+def _trains(train, name: str) -> bool:
+    return bool(train) if isinstance(train, bool) else name in train
+
+
 class FSGNet(nn.Module):
-    """The full FSG-Net: params ``{'fss', 'backbone', 'angle', 'width', 'quality'}``.
+    """The full FSG-Net: variables ``{'params': {'fss', 'backbone', 'angle', 'width', 'quality'}, 'batch_stats':
+    {...}}`` (Flax's layout, the one the trainer, the checkpoints and the evaluation use).
 
     `fss` is any few-shot module with the agreed interface (ASGNet, PFENet, SCLPFENet, `PrototypeFSS`):
     ``__call__(query, supports, support_masks, seeds, train)``, ``encode_support(supports, support_masks,
@@ -176,25 +184,36 @@ class FSGNet(nn.Module):
     As upstream's POS_HEAD, the Quality module sees the backbone and few-shot outputs through
     `stop_gradient`; Angle and Width see the backbone output without it (upstream E2E), so freezing is
     decided by the trainer's parameter partition.
+
+    A part left None is not run: a training stage builds the FSGNet of its modules (e.g. backbone + angle)
+    and calls `heads`, the one place the heads are wired.
     """
 
-    fss: nn.Module
-    backbone: nn.Module
-    angle: nn.Module
-    width: nn.Module
-    quality: nn.Module
+    fss: nn.Module | None = None
+    backbone: nn.Module | None = None
+    angle: nn.Module | None = None
+    width: nn.Module | None = None
+    quality: nn.Module | None = None
 
-    def heads(self, query_depth: jnp.ndarray, fss_logits: jnp.ndarray, train: bool = False) -> dict:
+    def heads(self, query_depth: jnp.ndarray, fss_logits: jnp.ndarray | None = None, train=False) -> dict:
+        """Backbone logits, then Angle / Width on [depth, backbone] and Quality on the backbone and few-shot
+        logits (through `stop_gradient`; needs `fss_logits`), each for the parts this FSGNet has.
+
+        `train`: one flag for every part, or the names of the parts that run in training mode (the others
+        use their BatchNorm running averages).
+        """
         depth = _depth_nhwc(query_depth, "FSGNet")[..., :1]
-        back = self.backbone(depth, train=train)
-        q = self.quality(jax.lax.stop_gradient(back), jax.lax.stop_gradient(fss_logits), train=train)
-        return {
-            "quality": q,
-            "angle": self.angle(depth, back, train=train),
-            "width": self.width(depth, back, train=train),
-            "backbone": back,
-            "fss": fss_logits,
-        }
+        back = self.backbone(depth, train=_trains(train, "backbone"))
+        out = {"backbone": back}
+        if self.quality is not None and fss_logits is not None:
+            out["quality"] = self.quality(jax.lax.stop_gradient(back), jax.lax.stop_gradient(fss_logits),
+                                          train=_trains(train, "quality"))
+        for name in ("angle", "width"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)(depth, back, train=_trains(train, name))
+        if fss_logits is not None:
+            out["fss"] = fss_logits
+        return out
 
     def __call__(self, query_rgb, query_depth, supports, support_masks, seeds, train: bool = False) -> dict:
         fss_logits = self.fss(query_rgb, supports, support_masks, seeds, train=train)

@@ -2,6 +2,7 @@
 
 Layout: `geometry` (pixel grasp <-> 3-D grasp pose, the overhead camera), `gripper` (the GraspNet-sized
 parallel-jaw gripper, the physics config and one grasp attempt with its outcome), `policies` (model,
-oracle and random-object policies), `trials` (the 10 x 10 protocol, the report, `fsg-jax sim-trials`).
+oracle and random-object policies), `protocol` (the 10 x 10 protocol), `report` (accuracies, tables, files),
+`trials` (`fsg-jax sim-trials`).
 Importing this package imports neither JAX nor pybullet.
 """

@@ -14,7 +14,7 @@ are references, look at it). ``needs_supports = False`` lets the protocol skip r
 * `RandomObjectPolicy`: the same rule on a uniformly random object of the scene (lower bound: A_SemGR
   ~ 1/N, A_AgnGR like the oracle's).
 * `RunnerPolicy`: a trained model (fsgnet, backbone_fss, ggcnn_fss, grconvnet_fss) from `fsg-jax train`
-  work dirs, through the rectangle evaluation's own code (`fsg_jax.eval.evaluate.load_modules`,
+  work dirs, through the rectangle evaluation's own code (`fsg_jax.eval.checkpoints.load_modules`,
   `make_runner`, the deterministic model view and `decode_grasp`), so a simulated attempt and a Table II
   episode decode a grasp the same way;
 * `PredictorPolicy`: FSG-Net from an orbax variables directory (`fsg-jax import-weights`) through
@@ -144,10 +144,6 @@ class RandomObjectPolicy:
 # ---------------------------------------------------------------------------------------------------------
 # the trained models
 
-MODEL_KINDS = ("fsgnet", "backbone_fss", "ggcnn_fss", "grconvnet_fss")  # = fsg_jax.eval.evaluate.KINDS
-MODULES_OF_KIND = {"fsgnet": ("fss", "backbone", "angle", "width", "quality"),
-                   "backbone_fss": ("fss", "backbone", "angle", "width"),
-                   "ggcnn_fss": ("fss", "ggcnn"), "grconvnet_fss": ("fss", "grconvnet")}
 KINECT_FRAME_WIDTH = 1280  # GraspNet's (and `fsg-jax synth`'s default) frame width
 
 
@@ -183,14 +179,15 @@ class RunnerPolicy:
     @classmethod
     def from_workdirs(cls, checkpoint, model: str = "fsgnet", frame_width: int | None = KINECT_FRAME_WIDTH) -> "RunnerPolicy":
         """Load `model`'s modules from work dirs exactly as `fsg-jax tables` loads a Table II row
-        (`evaluate.load_modules`, later dirs override earlier ones) and build its runner."""
-        from fsg_jax.eval import evaluate
+        (`checkpoints.load_modules`, later dirs override earlier ones) and build its runner."""
+        from fsg_jax.eval.checkpoints import load_modules
+        from fsg_jax.eval.runners import KINDS, MODULES_OF_KIND, make_runner
 
-        if model not in MODULES_OF_KIND:
-            raise ValueError(f"--model {model!r}: a model kind is one of {', '.join(MODULES_OF_KIND)}")
+        if model not in KINDS:
+            raise ValueError(f"--model {model!r}: a model kind is one of {', '.join(KINDS)}")
         paths = checkpoint_paths(checkpoint)
-        models, variables, meta = evaluate.load_modules(paths, MODULES_OF_KIND[model])
-        return cls(evaluate.make_runner(model, models, variables), view_spec(meta, paths), model, frame_width)
+        models, variables, meta = load_modules(paths, MODULES_OF_KIND[model])
+        return cls(make_runner(model, models, variables), view_spec(meta, paths), model, frame_width)
 
     def view(self, shape: tuple[int, int]):
         from fsg_jax.eval.evaluate import ViewGeometry

@@ -7,9 +7,10 @@ Work-dir layout::
     W/ckpt/<step>/{params,opt_state,meta}   the latest `max_to_keep` checkpoints (resume)
     W/best/<step>/{params,meta}             the best checkpoint on validation (what later stages load)
 
-``params`` holds every variable of the stage's modules, trainable and frozen, as
-``{module: {'params': ..., 'batch_stats': ...}}`` (empty sub-trees dropped: orbax cannot store them), so a
-checkpoint is self-contained. ``opt_state`` holds the optimizer state's leaves as {'000000': leaf, ...}
+``params`` holds every variable of the stage's modules, trainable and frozen, in the one variables layout
+``{'params': {module: ...}, 'batch_stats': {module: ...}}`` (`fsg_jax.train.partition`; empty sub-trees
+dropped: orbax cannot store them), so a checkpoint is self-contained. Checkpoints written before that
+layout, ``{module: {'params', 'batch_stats'}}``, are converted on restore. ``opt_state`` holds the optimizer state's leaves as {'000000': leaf, ...}
 (rebuilt on restore with the treedef of a fresh `tx.init`). ``meta`` is JSON: step, stage, model config,
 best validation value.
 
@@ -27,6 +28,8 @@ import sys
 
 import jax
 import numpy as np
+
+from fsg_jax.train import partition
 
 ITEMS = ("params", "opt_state", "meta")
 
@@ -84,7 +87,7 @@ def _restore_step(mngr, step: int, with_opt: bool) -> dict:
     r = mngr.restore(step, args=ocp.args.Composite(**args))
     if not isinstance(r["meta"], dict) or not r["params"]:
         raise ValueError("its meta or params item is empty or not a JSON object")
-    out = {"step": int(step), "params": jax.tree.map(np.asarray, dict(r["params"])), "meta": dict(r["meta"])}
+    out = {"step": int(step), "params": as_layout(jax.tree.map(np.asarray, dict(r["params"]))), "meta": dict(r["meta"])}
     if with_opt:
         out["opt_state"] = dict(r["opt_state"])
     return out
@@ -132,6 +135,13 @@ def restore(mngr, step: int | None = None, with_opt: bool = True, set_aside_brok
             return r
         raise ValueError(f"checkpoint {os.path.join(directory, str(broken[0][0]))} cannot be read ({broken[0][1]})"
                          + (f"; nor can the {len(broken) - 1} older ones" if len(broken) > 1 else ""))
+
+
+def as_layout(tree: dict) -> dict:
+    """A restored variables tree in the one layout (older checkpoints are ``{module: {collection: ...}}``)."""
+    if set(tree) <= set(partition.COLLECTIONS):
+        return tree
+    return partition.from_modules(tree)
 
 
 def rebuild_opt_state(template, leaves: dict):
@@ -188,10 +198,11 @@ def load_module_variables(path: str, module: str) -> tuple[dict, dict]:
     kind, where = find_module_checkpoint(path)
     if kind == "workdir":
         r = restore(where, with_opt=False)
-        if module not in r["params"]:
-            raise ValueError(f"{path}: its checkpoint holds modules {sorted(r['params'])}, not {module!r} "
+        held = partition.modules_of(r["params"])
+        if module not in held:
+            raise ValueError(f"{path}: its checkpoint holds modules {sorted(held)}, not {module!r} "
                              f"(stage {r['meta'].get('stage')!r})")
-        return r["params"][module], r["meta"]
+        return partition.module_variables(r["params"], module), r["meta"]
     import orbax.checkpoint as ocp
 
     try:
@@ -223,9 +234,7 @@ def fsgnet_variables(sources: dict[str, str]) -> dict:
     from the stage work dirs (or import-weights dirs) in `sources` = {module: path}, e.g.
     ``{'fss': 'runs/fss_fold3', 'backbone': 'runs/backbone', 'angle': 'runs/angle', 'width': 'runs/width',
     'quality': 'runs/quality'}``."""
-    out: dict = {"params": {}, "batch_stats": {}}
+    out: dict = {}
     for module, path in sources.items():
-        v, _ = load_module_variables(path, module)
-        for collection, tree in v.items():
-            out.setdefault(collection, {})[module] = tree
-    return {c: t for c, t in out.items() if t}
+        out = partition.with_module(out, module, load_module_variables(path, module)[0])
+    return out

@@ -25,12 +25,12 @@ import jax.numpy as jnp
 import optax
 
 from fsg_jax.data.bins import NUM_ANGLE_BINS, NUM_WIDTH_BINS, angle_bin_centres, width_bin_centres_mm
+from fsg_jax.models.baseline_maps import WIDTH_SCALE_MM
 
 IGNORE_LABEL = 255
 # upstream train.py weights (angle: 1 everywhere but the background bin 9; width: its 16-class list)
 UPSTREAM_ANGLE_WEIGHTS = tuple(0.2 if b == 9 else 1.0 for b in range(18))
 UPSTREAM_WIDTH_WEIGHTS_16 = (0.1, 2, 2, 2, 2, 2, 2, 1.5, 1, 1, 1, 1, 0.8, 0.8, 0.8, 0.3)
-GRASP_MAP_WIDTH_SCALE_MM = 150.0  # GG-CNN-style width map: width_mm / 150
 
 
 def _nll(logits: jnp.ndarray, labels: jnp.ndarray) -> jnp.ndarray:
@@ -126,7 +126,7 @@ def grasp_map_targets(batch: dict) -> dict:
     on = (batch["grasp"] > 0).astype(jnp.float32)
     theta = angle_bin_centres(NUM_ANGLE_BINS, xp=jnp)[batch["angle"].astype(jnp.int32)]
     width_bins = jnp.clip(batch["width"].astype(jnp.int32), 0, NUM_WIDTH_BINS - 1)
-    width = width_bin_centres_mm(NUM_WIDTH_BINS, xp=jnp)[width_bins] / GRASP_MAP_WIDTH_SCALE_MM
+    width = width_bin_centres_mm(NUM_WIDTH_BINS, xp=jnp)[width_bins] / WIDTH_SCALE_MM
     return {"pos": on, "cos": jnp.cos(2 * theta) * on, "sin": jnp.sin(2 * theta) * on, "width": width * on}
 
 

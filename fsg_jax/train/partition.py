@@ -1,9 +1,11 @@
-"""Trainable / frozen partition of the per-module variable trees (big_vision's freezing by structure).
+"""Trainable / frozen partition of the variables (big_vision's freezing by structure).
 
-Variables are ``{module: {'params': ..., 'batch_stats': ...}}``. Each leaf is named
-``module/path/to/leaf`` (the collection left out) and is frozen when its module is one of the stage's
-frozen modules or the name matches a freeze regex. `split` returns two trees of the same layout holding
-disjoint leaves; `merge` puts them back together. Every leaf lands in exactly one of them (asserted).
+Variables have Flax's layout, the one `FSGNet` and every module of it use: ``{collection: {module: ...}}``,
+i.e. ``{'params': {'fss': ..., 'backbone': ...}, 'batch_stats': {...}}`` (`module_variables` takes one
+module's own ``{'params', 'batch_stats'}`` out of it). Each leaf is named ``module/path/to/leaf`` (the
+collection left out) and is frozen when its module is one of the stage's frozen modules or the name matches
+a freeze regex. `split` returns two trees of the same layout holding disjoint leaves; `merge` puts them
+back together. Every leaf lands in exactly one of them (asserted).
 """
 
 from __future__ import annotations
@@ -13,10 +15,43 @@ from typing import Iterable
 
 from flax import traverse_util
 
+COLLECTIONS = ("params", "batch_stats")
+
 
 def leaf_name(path: tuple) -> str:
-    module, _collection, *rest = path
+    _collection, module, *rest = path
     return "/".join((module, *rest))
+
+
+def module_of(path: tuple) -> str:
+    """The module a flat variables path (collection, module, ...) belongs to."""
+    return path[1]
+
+
+def modules_of(tree: dict) -> list[str]:
+    """The modules holding variables in `tree`, in first-seen order."""
+    return list(dict.fromkeys(m for t in tree.values() for m in t))
+
+
+def module_variables(tree: dict, module: str) -> dict:
+    """One module's own variables ``{'params': ..., 'batch_stats': ...}`` (what its `apply` takes)."""
+    return {c: t[module] for c, t in tree.items() if module in t}
+
+
+def with_module(tree: dict, module: str, variables: dict) -> dict:
+    """`tree` with `module`'s variables replaced by `variables` (its own ``{'params', 'batch_stats'}``)."""
+    out = {c: {m: v for m, v in t.items() if m != module} for c, t in tree.items()}
+    for c, t in variables.items():
+        out.setdefault(c, {})[module] = t
+    return {c: t for c, t in out.items() if t}
+
+
+def from_modules(per_module: dict) -> dict:
+    """``{module: {collection: ...}}`` (checkpoints written before the layouts were unified) -> the layout."""
+    out: dict = {}
+    for m, v in per_module.items():
+        out = with_module(out, m, v)
+    return out
 
 
 def frozen_mask(variables: dict, frozen_modules: Iterable[str], patterns: Iterable[str] = ()) -> dict:
@@ -24,7 +59,12 @@ def frozen_mask(variables: dict, frozen_modules: Iterable[str], patterns: Iterab
     frozen_modules = set(frozen_modules)
     regexes = [re.compile(p) for p in patterns]
     flat = traverse_util.flatten_dict(variables)
-    return {p: p[0] in frozen_modules or any(r.search(leaf_name(p)) for r in regexes) for p in flat}
+    return {p: module_of(p) in frozen_modules or any(r.search(leaf_name(p)) for r in regexes) for p in flat}
+
+
+def trainable_modules(mask: dict) -> set[str]:
+    """Modules with at least one trainable leaf."""
+    return {module_of(p) for p, frozen in mask.items() if not frozen}
 
 
 def split(variables: dict, mask: dict) -> tuple[dict, dict]:
@@ -50,11 +90,21 @@ def merge(*trees: dict) -> dict:
 
 def params_of(tree: dict) -> dict:
     """{module: params} of a variables tree (the optimizer's view: no batch_stats)."""
-    return {m: v["params"] for m, v in tree.items() if "params" in v}
+    return dict(tree.get("params", {}))
 
 
 def with_params(tree: dict, params: dict) -> dict:
-    return {m: {**v, **({"params": params[m]} if m in params else {})} for m, v in tree.items()}
+    if "params" not in tree:
+        return dict(tree)
+    return {**tree, "params": {m: params.get(m, p) for m, p in tree["params"].items()}}
+
+
+def with_batch_stats(tree: dict, stats: dict) -> dict:
+    """`tree` with the running averages of the modules in `stats` ({module: batch_stats}) at the leaves
+    `tree` has (e.g. a trainable tree keeps only its trainable batch stats)."""
+    if not stats:
+        return tree
+    return restrict_like({**tree, "batch_stats": {**tree.get("batch_stats", {}), **stats}}, tree)
 
 
 def restrict_like(new: dict, like: dict) -> dict:

@@ -14,9 +14,12 @@
 The last two are the class-agnostic Table II baselines (GG-CNN on depth, GR-ConvNet on RGB-D): the same
 frames as the backbone stage (no supports), regressing GG-CNN's pos / cos 2θ / sin 2θ / width maps
 (`losses.grasp_map_targets`); the few-shot mask is applied to their pos map at evaluation only
-(`fsg_jax.eval.evaluate`, kinds 'ggcnn_fss' / 'grconvnet_fss'). Their outputs are resized (bilinear) to the
-input size before the loss and at evaluation (GG-CNN's transposed convolutions give other sizes for
-inputs other than 300 px).
+(`fsg_jax.eval.runners`, kinds 'ggcnn_fss' / 'grconvnet_fss'). Their inputs and the bilinear resize of their
+outputs to the input size are `fsg_jax.models.baseline_maps`, shared with the evaluation.
+
+FSG-Net's stages run their head modules through `FSGNet.heads` (the one wiring of the heads, also used by
+the evaluation and the `Predictor`), on an FSGNet of the stage's parts, with the trainable parts in training
+mode (`Runner.heads`). Variables have the one layout ``{collection: {module: ...}}`` (`partition`).
 
 A module with any trainable leaf runs in training mode (batch statistics, dropout) and its *trainable*
 batch_stats are updated; a fully frozen module runs with `train=False` (running averages, no dropout),
@@ -38,12 +41,13 @@ import re
 import jax
 import jax.numpy as jnp
 
-from fsg_jax.models.fewshot_common import normalize_rgb  # noqa: F401  (used here and by the evaluation)
+from fsg_jax.models.baseline_maps import baseline_inputs, resize_grasp_maps
+from fsg_jax.models.fewshot_common import normalize_rgb
+from fsg_jax.models.fsgnet import HEAD_MODULES, FSGNet, normalize_depth
 from fsg_jax.train import losses, partition
 
 MODULE_ORDER = ("fss", "backbone", "angle", "width", "quality")
 BASELINE_MODULES = ("ggcnn", "grconvnet")  # class-agnostic Table II baselines, each its own stage
-DEPTH_SCALE_MM = 256.0  # upstream NormalizeGrasp (fsg_jax.models.fsgnet.normalize_depth)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,31 +93,12 @@ def mark_frozen_trunk(models: dict, mask: dict) -> dict:
     `train=False` anyway, so this only changes the fss fine-tune with a frozen trunk.
     """
     trunk = [re.compile(p) for p in STAGES["fss"].freeze_patterns]
-    leaves = [fz for p, fz in mask.items() if p[0] == "fss" and any(r.search(partition.leaf_name(p)) for r in trunk)]
+    leaves = [fz for p, fz in mask.items()
+              if partition.module_of(p) == "fss" and any(r.search(partition.leaf_name(p)) for r in trunk)]
     model = models.get("fss")
     if model is None or not leaves or not all(leaves) or not hasattr(model, "frozen_trunk"):
         return models
     return {**models, "fss": model.clone(frozen_trunk=True)}
-
-
-def normalize_depth(depth_mm: jnp.ndarray) -> jnp.ndarray:
-    return (depth_mm.astype(jnp.float32) / DEPTH_SCALE_MM)[..., None]
-
-
-def baseline_inputs(depth_mm: jnp.ndarray, rgb_255: jnp.ndarray, name: str) -> jnp.ndarray:
-    """GG-CNN's input: its normalised depth (B, H, W, 1); GR-ConvNet's: [depth, RGB / 255 - 0.5] (B, H, W, 4)."""
-    from fsg_jax.models.ggcnn import normalize_depth_ggcnn
-
-    d = normalize_depth_ggcnn(depth_mm.astype(jnp.float32))[..., None]
-    if name == "grconvnet":
-        return jnp.concatenate([d, rgb_255.astype(jnp.float32) / 255.0 - 0.5], -1)
-    return d
-
-
-def resize_grasp_maps(maps: dict, hw: tuple[int, int]) -> dict:
-    """{head: (B, h, w, 1)} -> {head: (B, H, W)} float32, bilinear."""
-    return {k: jax.image.resize(v.astype(jnp.float32), (v.shape[0], *hw, v.shape[-1]), "bilinear")[..., 0]
-            for k, v in maps.items()}
 
 
 def supports_aux(model) -> bool:
@@ -121,20 +106,37 @@ def supports_aux(model) -> bool:
 
 
 class Runner:
-    """Applies the stage's modules, in train mode where they are trainable, collecting new batch stats."""
+    """Applies the stage's modules, in train mode where they are trainable, collecting new batch stats.
+
+    `variables` have the one layout (`fsg_jax.train.partition`); a module gets its own sub-tree.
+    """
 
     def __init__(self, models: dict, variables: dict, train_modules: set, rng):
         self.models, self.variables, self.train_modules, self.rng = models, variables, train_modules, rng
         self.batch_stats: dict = {}
 
     def __call__(self, name: str, *inputs, **kwargs):
-        model, v = self.models[name], self.variables[name]
+        model, v = self.models[name], partition.module_variables(self.variables, name)
         if name not in self.train_modules:
             return model.apply(v, *inputs, train=False, **kwargs)
         rng = jax.random.fold_in(self.rng, module_index(name))
         out, updates = model.apply(v, *inputs, train=True, rngs={"dropout": rng}, mutable=["batch_stats"], **kwargs)
         if updates.get("batch_stats"):
             self.batch_stats[name] = updates["batch_stats"]
+        return out
+
+    def heads(self, depth: jnp.ndarray, fss_logits: jnp.ndarray | None = None) -> dict:
+        """`FSGNet.heads` over the stage's head modules (no dropout in them: no rng)."""
+        parts = [m for m in HEAD_MODULES if m in self.models]
+        net = FSGNet(**{m: self.models[m] for m in parts})
+        v = {c: {m: t[m] for m in parts if m in t} for c, t in self.variables.items()}
+        training = [m for m in parts if m in self.train_modules]
+        if not training:
+            return net.apply(v, depth, fss_logits, train=False, method=FSGNet.heads)
+        out, updates = net.apply(v, depth, fss_logits, train=frozenset(training), method=FSGNet.heads,
+                                 mutable=["batch_stats"])
+        stats = updates.get("batch_stats", {})
+        self.batch_stats.update({m: stats[m] for m in training if stats.get(m)})
         return out
 
 
@@ -172,8 +174,11 @@ def stage_loss(stage: str, models: dict, variables: dict, batch: dict, rng, trai
         loss, m = losses.grasp_map_loss(maps, losses.grasp_map_targets(batch),
                                         "smooth_l1" if stage == "grconvnet" else "mse")
         return loss, m, run.batch_stats
-    depth = normalize_depth(batch["query_depth_mm"])
-    back = run("backbone", depth)
+    fss_logits = None
+    if stage in ("quality", "joint"):
+        fss_logits, _ = _fss_logits(run, batch, with_aux=False)
+    maps = run.heads(normalize_depth(batch["query_depth_mm"].astype(jnp.float32))[..., None], fss_logits)
+    back = maps["backbone"]
     grasp = batch["grasp"]
     if stage == "backbone":
         loss = losses.backbone_loss(back, grasp)
@@ -184,7 +189,7 @@ def stage_loss(stage: str, models: dict, variables: dict, batch: dict, rng, trai
     for head, bg_bin, w_key in (("angle", 9, "angle_weights"), ("width", 0, "width_weights")):
         if head not in models or stage not in (head, "joint"):
             continue
-        logits = run(head, depth, back)
+        logits = maps[head]
         loss = losses.bins_loss(logits, batch[head], grasp, loss_cfg.get(w_key), bg_bin if bg else None)
         on = grasp > 0
         hit = (jnp.argmax(logits, -1) == batch[head]) & on
@@ -192,9 +197,7 @@ def stage_loss(stage: str, models: dict, variables: dict, batch: dict, rng, trai
         m[f"{head}_acc"] = jnp.sum(hit) / jnp.maximum(jnp.sum(on), 1)
         total = total + loss
     if stage in ("quality", "joint"):
-        fss_logits, _ = _fss_logits(run, batch, with_aux=False)
-        q = run("quality", jax.lax.stop_gradient(back), jax.lax.stop_gradient(fss_logits))
-        loss = losses.quality_loss(q, batch["quality"], loss_cfg.get("quality_pos_weight"))
+        loss = losses.quality_loss(maps["quality"], batch["quality"], loss_cfg.get("quality_pos_weight"))
         m["quality_l1"] = loss
         total = total + loss
     if stage == "joint":

@@ -68,7 +68,7 @@ def dummy_inputs(name: str, size: int, shots: int, max_sp: int) -> tuple:
         return (z(1, size, size, 1),)
     if name in ("angle", "width"):
         return (z(1, size, size, 1), z(1, size, size, 2))
-    if name in ("ggcnn", "grconvnet"):  # stages.baseline_inputs: depth, or [depth, RGB]
+    if name in ("ggcnn", "grconvnet"):  # models.baseline_maps.baseline_inputs: depth, or [depth, RGB]
         return (z(1, size, size, 1 if name == "ggcnn" else 4),)
     return (z(1, size, size, 2), z(1, size, size, 2))
 
@@ -85,16 +85,17 @@ def _cached(key, make):
 
 
 def init_variables(models: dict, config) -> dict:
-    """Random variables of every module, from fold_in(PRNGKey(seed), module index)."""
+    """Random variables of every module, from fold_in(PRNGKey(seed), module index), in the one layout
+    ``{collection: {module: ...}}`` (`fsg_jax.train.partition`)."""
     key = jax.random.PRNGKey(config.seed)
     d = config.data
-    out = {}
+    out: dict = {}
     for name, model in models.items():
         k = jax.random.fold_in(key, module_index(name))
         init = _cached(("init", repr(model)), lambda model=model: jax.jit(
             lambda k, *x: model.init(k, *x, train=False), compiler_options=FAST_COMPILE))
         v = init(k, *dummy_inputs(name, d.image_size, d.shots, d.max_sp))
-        out[name] = jax.tree.map(np.asarray, {c: dict(t) for c, t in v.items()})
+        out = partition.with_module(out, name, jax.tree.map(np.asarray, {c: dict(t) for c, t in v.items()}))
     return out
 
 
@@ -167,11 +168,8 @@ def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, s
         (loss, (metrics, stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
         updates, opt = tx.update(grads, state["opt"], params)
         new_vars = partition.with_params(state["vars"], optax.apply_updates(params, updates))
-        if stats:  # updated running averages of the trainable modules' trainable BN leaves
-            new_vars = partition.restrict_like(
-                partition.merge(*[{m: {"batch_stats": s}} for m, s in stats.items()],
-                                {m: {k: v for k, v in t.items() if k != "batch_stats"} for m, t in new_vars.items()}),
-                new_vars)
+        # updated running averages of the trainable modules' trainable BN leaves
+        new_vars = partition.with_batch_stats(new_vars, stats)
         gnorm = optax.global_norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(gnorm) & jnp.isfinite(optax.global_norm(params_of_new(new_vars)))
         metrics = {**metrics, "loss": loss, "grad_norm": gnorm, "finite": finite}
@@ -267,9 +265,9 @@ def parameter_overview(variables: dict, mask: dict) -> str:
 
     rows = ["module      trainable      frozen   (parameters incl. batch stats)"]
     flat = traverse_util.flatten_dict(variables)
-    for m in variables:
-        t = sum(int(np.size(v)) for p, v in flat.items() if p[0] == m and not mask[p])
-        f = sum(int(np.size(v)) for p, v in flat.items() if p[0] == m and mask[p])
+    for m in partition.modules_of(variables):
+        t = sum(int(np.size(v)) for p, v in flat.items() if partition.module_of(p) == m and not mask[p])
+        f = sum(int(np.size(v)) for p, v in flat.items() if partition.module_of(p) == m and mask[p])
         rows.append(f"{m:<10} {t:>10,} {f:>11,}")
     return "\n".join(rows)
 
@@ -324,7 +322,7 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
         raise ValueError(f"config.train.trainable {unknown} are not modules of stage {stage.name!r} ({stage.modules})")
     patterns = (tuple(stage.freeze_patterns) if tc.get("freeze_trunk", True) else ()) + tuple(tc.freeze or ())
     mask = partition.frozen_mask(variables, frozen_modules, patterns)
-    train_modules = {p[0] for p, fz in mask.items() if not fz}
+    train_modules = partition.trainable_modules(mask)
     missing_train = sorted(set(trainable) - train_modules)
     if missing_train:
         raise ValueError(f"modules {missing_train} are declared trainable but every leaf is frozen")
@@ -351,11 +349,11 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
         for name, path in (config.get("init") or {}).items():
             if not path:
                 continue
-            if name not in variables:
+            if name not in models:
                 raise ValueError(f"config.init.{name}: stage {stage.name!r} has no module {name!r} ({stage.modules})")
             loaded, meta = ckpt.load_module_variables(path, name)
-            ckpt.check_same_tree(variables[name], loaded, f"config.init.{name}={path}")
-            variables[name] = {**variables[name], **loaded}
+            ckpt.check_same_tree(partition.module_variables(variables, name), loaded, f"config.init.{name}={path}")
+            variables = partition.with_module(variables, name, loaded)
             print(f"initialised {name} from {path} (stage {meta.get('stage', '?')}, step {meta.get('step', '?')})",
                   file=sys.stderr)
     print(parameter_overview(variables, mask), file=sys.stderr)

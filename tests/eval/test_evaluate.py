@@ -136,7 +136,9 @@ def test_mask_score_restricts_and_falls_back():
     logits = jnp.zeros((2, 2, 2, 2))
     logits = logits.at[0, 1, 0, 1].set(4.0)  # image 0: mask = pixel (1, 0) only
     logits = logits.at[1, :, :, 1].set(jnp.array([[-3.0, -1.0], [-2.0, -4.0]]))  # image 1: empty mask
-    score, fg, mask = ev._mask_score(jnp, q, logits)
+    from fsg_jax.eval.runners import mask_score
+
+    score, fg, mask = mask_score(jnp, q, logits)
     score = np.asarray(score)
     assert np.isneginf(score[0]).sum() == 3 and score[0, 1, 0] == 2.0
     assert ev.argmax_pixel(score[0]) == (0, 1)

@@ -8,6 +8,7 @@ import pytest
 
 from fsg_jax import models
 from fsg_jax.models import torch_import
+from fsg_jax.models.fsgnet import FSGNet
 
 torch = pytest.importorskip("torch")
 from fsg_jax.testing import torch_reference as tr  # noqa: E402
@@ -173,3 +174,25 @@ def test_wrong_channel_count_is_a_clear_error():
     with pytest.raises(ValueError, match="in_channels"):
         jax.eval_shape(models.build("angle").init, jax.random.PRNGKey(0), jnp.zeros((1, 9, 9, 1)),
                        jnp.zeros((1, 9, 9, 3)))
+
+
+def test_heads_of_a_subset_and_per_part_train_mode(episode):
+    """A stage's FSGNet (only some parts) computes the same maps as the full one; `train` given as part
+    names runs only those in training mode: their batch statistics move, the others' stay put."""
+    model, _, variables, x, full = episode
+    fss = full["fss"]
+    part = FSGNet(backbone=model.backbone, angle=model.angle)
+    sub = {c: {m: t[m] for m in ("backbone", "angle") if m in t} for c, t in variables.items()}
+    out = jax.jit(lambda v, d: part.apply(v, d, method=part.heads))(sub, x["depth"])
+    assert sorted(out) == ["angle", "backbone"]
+    np.testing.assert_array_equal(out["angle"], full["angle"])
+    both = FSGNet(backbone=model.backbone, quality=model.quality)
+    sub = {c: {m: t[m] for m in ("backbone", "quality") if m in t} for c, t in variables.items()}
+    out, upd = jax.jit(lambda v, d, f: both.apply(v, d, f, train=frozenset({"quality"}), method=both.heads,
+                                                  mutable=["batch_stats"]))(sub, x["depth"], fss)
+    np.testing.assert_array_equal(out["backbone"], full["backbone"])  # eval mode: the same logits
+    assert not np.allclose(out["quality"], full["quality"])  # batch statistics instead of running ones
+    stats = upd["batch_stats"]
+    same = jax.tree.map(np.array_equal, stats["backbone"], variables["batch_stats"]["backbone"])
+    moved = jax.tree.map(np.array_equal, stats["quality"], variables["batch_stats"]["quality"])
+    assert all(jax.tree.leaves(same)) and not any(jax.tree.leaves(moved))

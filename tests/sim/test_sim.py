@@ -16,7 +16,7 @@ from fsg_jax.sim.geometry import GraspPose, PixelGrasp
 pb = pytest.importorskip("pybullet")
 
 from fsg_jax.sim import gripper as G  # noqa: E402
-from fsg_jax.sim import trials  # noqa: E402
+from fsg_jax.sim import protocol, report, trials  # noqa: E402
 
 CFG = G.PhysicsConfig()
 
@@ -35,7 +35,7 @@ def box_world(half_extents, mass=CFG.object_mass_kg):
     pb.changeDynamics(box, -1, lateralFriction=CFG.object_friction, physicsClientId=client)
     for _ in range(60):
         pb.stepSimulation(physicsClientId=client)
-    return client, box, G.create_gripper(pb, client, CFG, trials.PARK_POSITION)
+    return client, box, G.create_gripper(pb, client, CFG, protocol.PARK_POSITION)
 
 
 def top_grasp(x: float, y: float, z: float, closing_xy, width_m: float) -> GraspPose:
@@ -81,7 +81,7 @@ def test_object_wider_than_the_opening_cannot_be_grasped():
 
 @pytest.mark.parametrize("theta", [-np.pi / 2, -0.7, 0.0, 0.3, 1.2])
 def test_pixel_grasp_to_pose_and_back(theta):
-    camk = trials.TrialConfig(resolution=(640, 360)).camk
+    camk = protocol.TrialConfig(resolution=(640, 360)).camk
     g = PixelGrasp(u=401.0, v=133.0, theta=theta, width_px=37.0)
     pose = geometry.grasp_pose_from_pixel(g, 0.43, camk)
     np.testing.assert_allclose(pose.rotation.T @ pose.rotation, np.eye(3), atol=1e-12)
@@ -99,7 +99,7 @@ def test_pixel_grasp_to_pose_and_back(theta):
 
 def test_image_angle_convention_in_the_world():
     """θ > 0 is counter-clockwise in the image; the overhead camera's image right is world +x, up is +y."""
-    camk = trials.TrialConfig(resolution=(640, 360)).camk
+    camk = protocol.TrialConfig(resolution=(640, 360)).camk
     world_from_cam = geometry.overhead_camera(0.4)
     pose = geometry.transform_pose(world_from_cam, geometry.grasp_pose_from_pixel(PixelGrasp(320, 180, np.pi / 4, 30.0), 0.4, camk))
     c = pose.rotation[:, 1]
@@ -212,7 +212,7 @@ def test_model_policy_runs_a_tiny_fsgnet(tmp_path):
 
 
 def test_combined_table(tmp_path):
-    fake = {"summary": trials.summarize([
+    fake = {"summary": report.summarize([
         {"closed_on_target": True, "target_lifted": True, "lifted_bodies": [3], "outcome": "semantic"},
         {"closed_on_target": True, "target_lifted": False, "lifted_bodies": [], "outcome": "dropped"},
         {"closed_on_target": False, "target_lifted": False, "lifted_bodies": [4], "outcome": "agnostic"},
@@ -220,7 +220,7 @@ def test_combined_table(tmp_path):
         "timing_s": {"total": 1.0}, "config": {}}
     s = fake["summary"]
     assert (s["A_Sem"]["correct"], s["A_SemGR"]["correct"], s["A_AgnGR"]["correct"]) == (2, 1, 2)
-    paths = trials.write_tables({"fsgnet": fake, "ggcnn_fss": fake}, str(tmp_path))
+    paths = report.write_tables({"fsgnet": fake, "ggcnn_fss": fake}, str(tmp_path))
     md = open(paths["markdown"]).read()
     assert "| fsgnet | 4 | 50.0 % (2/4)" in md and "| ggcnn_fss |" in md
     assert open(paths["csv"]).read().count("\n") == 3

@@ -1,5 +1,5 @@
 """Trained models in the simulated trials: `RunnerPolicy` decodes like the Table II evaluation, work dirs
-load through `evaluate.load_modules`, and the policies run the protocol."""
+load through `fsg_jax.eval.checkpoints.load_modules`, and the policies run the protocol."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("pybullet")
 
 from fsg_jax.eval import evaluate as ev  # noqa: E402
-from fsg_jax.sim import policies, trials  # noqa: E402
+from fsg_jax.sim import policies, protocol, trials  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import test_predict_cli  # noqa: E402
@@ -57,7 +57,7 @@ def test_runner_policy_maps_the_view_argmax_back_like_the_evaluation():
     runner = PeakRunner(size, u=40, v=12)
     policy = policies.RunnerPolicy(runner, spec, "fsgnet")
     rgb, depth, supports, masks = scene()
-    camk = trials.TrialConfig(resolution=SIM_SIZE).camk
+    camk = protocol.TrialConfig(resolution=SIM_SIZE).camk
     g = policy(rgb, depth, camk, supports, masks)
     s = 90 / size  # centred 90 px crop of the 160 px wide frame: left = 35
     assert (g.u, g.v) == pytest.approx((35 + (40 + 0.5) * s - 0.5, (12 + 0.5) * s - 0.5))  # not the border spike

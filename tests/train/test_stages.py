@@ -24,6 +24,13 @@ def tiny(stage, *overrides):
     return load_config(f"{TINY}:{stage}", list(overrides))
 
 
+def own(variables, module):
+    """One module's {'params', 'batch_stats'} out of the variables layout {collection: {module: ...}}."""
+    from fsg_jax.train.partition import module_variables
+
+    return module_variables(variables, module)
+
+
 def _flat(tree):
     return {"/".join(p): np.asarray(v) for p, v in traverse_util.flatten_dict(tree).items()}
 
@@ -66,23 +73,23 @@ def test_frozen_subtrees_bit_identical(runs):
     w, out = runs
     backbone = ckpt.load_module_variables(w["backbone"], "backbone")[0]
     for s in ("angle", "width", "quality"):
-        assert_trees_equal(out[s]["vars"]["backbone"], backbone)
+        assert_trees_equal(own(out[s]["vars"], "backbone"), backbone)
     fss = ckpt.load_module_variables(w["fss"], "fss")[0]
-    assert_trees_equal(out["quality"]["vars"]["fss"], fss)
+    assert_trees_equal(own(out["quality"]["vars"], "fss"), fss)
     # the fss stage froze the trunk (layer0.*) of a randomly initialised module: still the init values
     from fsg_jax.train.trainer import build_models, init_variables
     from fsg_jax.train.stages import get_stage
 
     cfg = tiny("fss")
     init = init_variables(build_models(cfg, get_stage("fss")), cfg)
-    trunk = {k: v for k, v in _flat(init["fss"]).items() if "layer0" in k}
-    got = _flat(out["fss"]["vars"]["fss"])
+    trunk = {k: v for k, v in _flat(own(init, "fss")).items() if "layer0" in k}
+    got = _flat(own(out["fss"]["vars"], "fss"))
     assert trunk and all(np.array_equal(got[k], v) for k, v in trunk.items())
-    assert not np.array_equal(got["params/cls/kernel"], _flat(init["fss"])["params/cls/kernel"])
+    assert not np.array_equal(got["params/cls/kernel"], _flat(own(init, "fss"))["params/cls/kernel"])
     # the trained module did move
-    assert not np.array_equal(_flat(out["angle"]["vars"]["angle"])["params/outc/conv/kernel"],
-                              _flat(init_variables(build_models(tiny("angle"), get_stage("angle")),
-                                                   tiny("angle"))["angle"])["params/outc/conv/kernel"])
+    assert not np.array_equal(out["angle"]["vars"]["params"]["angle"]["outc"]["conv"]["kernel"],
+                              init_variables(build_models(tiny("angle"), get_stage("angle")),
+                                             tiny("angle"))["params"]["angle"]["outc"]["conv"]["kernel"])
 
 
 def test_optimizer_state_holds_no_frozen_leaves(runs):
@@ -91,8 +98,8 @@ def test_optimizer_state_holds_no_frozen_leaves(runs):
     r = ckpt.restore(mngr)
     mngr.close()
     sizes = sorted(int(np.size(v)) for v in r["opt_state"].values())
-    angle_params = sum(int(np.size(v)) for v in jax.tree.leaves(out["angle"]["vars"]["angle"]["params"]))
-    backbone_params = sum(int(np.size(v)) for v in jax.tree.leaves(out["angle"]["vars"]["backbone"]["params"]))
+    angle_params = sum(int(np.size(v)) for v in jax.tree.leaves(out["angle"]["vars"]["params"]["angle"]))
+    backbone_params = sum(int(np.size(v)) for v in jax.tree.leaves(out["angle"]["vars"]["params"]["backbone"]))
     # Adam: mu and nu per trainable leaf + scalar step counts; nothing of the frozen backbone
     assert 2 * angle_params <= sum(sizes) <= 2 * angle_params + 4 < 2 * angle_params + backbone_params
 
@@ -164,13 +171,32 @@ def test_fsgnet_variables_from_stage_workdirs(runs):
                                "width": w["width"], "quality": w["quality"]})
     assert sorted(v["params"]) == ["angle", "backbone", "fss", "quality", "width"]
     assert sorted(v["batch_stats"]) == ["angle", "backbone", "quality", "width"]  # prototype_fss has no BN
-    assert_trees_equal(v["params"]["angle"], out["angle"]["vars"]["angle"]["params"])
+    assert_trees_equal(v["params"]["angle"], out["angle"]["vars"]["params"]["angle"])
+
+
+def test_checkpoints_of_the_older_layout_still_load(runs, tmp_path):
+    """Work dirs written before the variables layout was unified ({module: {collection: ...}}) restore in
+    the one layout, for later stages' init paths and for the evaluation alike."""
+    from fsg_jax.eval.checkpoints import load_modules
+    from fsg_jax.train import partition
+
+    w, out = runs
+    new = out["angle"]["vars"]
+    old = {m: partition.module_variables(new, m) for m in partition.modules_of(new)}
+    assert sorted(old) == ["angle", "backbone"] and set(old["angle"]) == {"params", "batch_stats"}
+    mngr = ckpt.manager(str(tmp_path / "old" / "best"), 1, items=("params", "meta"))
+    ckpt.save(mngr, 6, old, {"step": 6, "stage": "angle", "model": {}})
+    mngr.close()
+    assert_trees_equal(ckpt.load_module_variables(str(tmp_path / "old"), "angle")[0], own(new, "angle"))
+    _, variables, _ = load_modules([str(tmp_path / "old")], ["angle", "backbone"])
+    assert_trees_equal(variables, new)
 
 
 def test_baseline_workdirs_load_for_evaluation(runs):
     """What `fsg-jax tables` does for the ggcnn_fss / grconvnet_fss rows: modules rebuilt from the work dirs'
     meta, the baseline's pos map restricted to the few-shot mask, angle / width decoded from its maps."""
-    from fsg_jax.eval import evaluate as ev
+    from fsg_jax.eval.checkpoints import load_modules
+    from fsg_jax.eval.runners import make_runner
     from fsg_jax.train.stages import get_stage
     from fsg_jax.train.trainer import make_sampler, open_dataset
 
@@ -178,10 +204,10 @@ def test_baseline_workdirs_load_for_evaluation(runs):
     cfg = tiny("fss")
     batch = make_sampler(open_dataset(cfg), cfg, get_stage("fss"), "train", train=True).batch(0, 0)  # tiny: no augmentation
     for name in ("ggcnn", "grconvnet"):
-        models, variables, meta = ev.load_modules([w["fss"], w[name]], ["fss", name])
+        models, variables, meta = load_modules([w["fss"], w[name]], ["fss", name])
         assert meta["stage"] == name and type(models[name]).__name__ == {"ggcnn": "GGCNN", "grconvnet": "GRConvNet"}[name]
-        assert_trees_equal(variables[name], out[name]["vars"][name])
-        maps = ev.make_runner(f"{name}_fss", models, variables)(batch)
+        assert_trees_equal(own(variables, name), own(out[name]["vars"], name))
+        maps = make_runner(f"{name}_fss", models, variables)(batch)
         assert maps["score"].shape == maps["fss_mask"].shape == batch["fss_label"].shape
         assert np.all(np.abs(maps["angle_rad"]) <= np.pi / 2 + 1e-6) and np.isfinite(maps["width_mm"]).all()
         for score, mask in zip(maps["score"], maps["fss_mask"]):  # outside a non-empty mask: -inf
@@ -206,13 +232,13 @@ def test_fss_trunk_batchnorm(tmp_path, freeze_trunk):
     mask = partition.frozen_mask(init, [], STAGES["fss"].freeze_patterns if freeze_trunk else ())
     assert mark_frozen_trunk(models, mask)["fss"].frozen_trunk is freeze_trunk
     out = train(cfg, str(tmp_path / "w"), progress=False)
-    before, after = _flat(init["fss"]["batch_stats"]), _flat(out["vars"]["fss"]["batch_stats"])
+    before, after = _flat(init["batch_stats"]["fss"]), _flat(out["vars"]["batch_stats"]["fss"])
     trunk = [k for k in before if k.startswith("layer")]
     assert trunk and before.keys() == after.keys()
     unchanged = [np.array_equal(before[k], after[k]) for k in trunk]
     assert all(unchanged) if freeze_trunk else not any(unchanged)
-    head = _flat(init["fss"]["params"])["cls.3/kernel"]
-    assert not np.array_equal(head, _flat(out["vars"]["fss"]["params"])["cls.3/kernel"])
+    head = _flat(init["params"]["fss"])["cls.3/kernel"]
+    assert not np.array_equal(head, _flat(out["vars"]["params"]["fss"])["cls.3/kernel"])
 
 
 def test_best_checkpoint_follows_best_metric(tmp_path):
