@@ -249,19 +249,14 @@ class PredictorPolicy:
     name = "fsgnet"
 
     def __init__(self, checkpoint, model_config: dict | None = None, variables=None):
-        import json
-
         from fsg_jax.inference import Predictor
 
         if variables is None:
             from fsg_jax.models.import_cli import load_variables
+            from fsg_jax.train.checkpoint import read_workdir_config
 
             (path,) = checkpoint_paths(checkpoint)[:1]
-            cfg_file = os.path.join(path, "config.json")
-            found = {}
-            if os.path.isfile(cfg_file):
-                with open(cfg_file) as f:
-                    found = dict(json.load(f).get("model") or {})
+            found = dict((read_workdir_config(path) or {}).get("model") or {})
             variables = load_variables(path)
             model_config = {**found, **(model_config or {})}
         cfg = {k: v for k, v in dict(model_config or {}).items() if k != "name"}
