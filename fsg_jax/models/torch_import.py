@@ -305,7 +305,10 @@ def convert(name: str, state_dict: Mapping[str, Any], *, strict: bool = True, tr
             **build_overrides) -> dict:
     """Upstream `state_dict` -> Flax variables ``{'params', 'batch_stats'}`` for registry model `name`.
 
-    Builds ``fsg_jax.models.build(name, **build_overrides)``, takes its init's shapes as the template and
+    Builds ``fsg_jax.models.build(name, **build_overrides)`` (the sizes `infer_overrides` reads from
+    `state_dict` fill in the overrides not given, so ``convert('grconvnet', sd)`` builds the file's
+    channel size; a given override wins and a contradiction shows up as shape mismatches), takes its
+    init's shapes as the template and
     converts with `convert_state_dict`; any missing / unexpected / mis-shaped key raises one ValueError
     listing all of them. A module class may define ``torch_overrides() -> {torch_key: fn}`` and
     ``prepare_torch_state_dict(sd) -> sd`` for model-specific quirks.
@@ -325,7 +328,8 @@ def convert(name: str, state_dict: Mapping[str, Any], *, strict: bool = True, tr
         if trunk_only:
             raise ValueError("trunk_only applies to the few-shot models (asgnet, pfenet, scl), not fsgnet")
         return _convert_fsgnet(state_dict, strict=strict, **build_overrides)
-    module = models.build(name, **build_overrides)
+    inferred = {} if trunk_only else infer_overrides(name, state_dict)
+    module = models.build(name, **{**inferred, **build_overrides})
     return convert_module(name, module, state_dict, strict=strict, trunk_only=trunk_only)
 
 
