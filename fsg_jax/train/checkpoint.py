@@ -64,13 +64,14 @@ def save(mngr, step: int, variables: dict, meta: dict, opt_state=None) -> None:
 
 @contextlib.contextmanager
 def opened(where, items=ITEMS):
-    """`where` as a manager: a manager is used as is; a directory gets a read-only manager closed on exit."""
+    """`where` as a manager: a manager is used as is; a directory gets one that creates nothing and is
+    closed on exit."""
     if not isinstance(where, (str, os.PathLike)):
         yield where
         return
     import orbax.checkpoint as ocp
 
-    options = ocp.CheckpointManagerOptions(create=False, read_only=True, enable_async_checkpointing=False)
+    options = ocp.CheckpointManagerOptions(create=False, enable_async_checkpointing=False)
     mngr = ocp.CheckpointManager(os.path.abspath(where), options=options, item_names=items)
     try:
         yield mngr
