@@ -20,7 +20,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import fsg_jax  # noqa: E402,F401  (malloc settings, before JAX starts its threads)
+import fsg_jax.malloc_tuning  # noqa: E402  (main opts in to the malloc settings)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -54,6 +54,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-grad", action="store_true", help="forward only")
     p.add_argument("--out", default="benchmarks/results/conv3x3.json")
     args = p.parse_args(argv)
+    fsg_jax.malloc_tuning.apply_if_enabled()  # the benchmark opts in (importing fsg_jax never applies it)
     rows = []
     print(f"{'shape':>18} {'mode':>8} {'direct ms':>10} {'winograd ms':>11} {'speed-up':>8} "
           f"{'compile s':>11} {'rel diff':>8}", flush=True)

@@ -21,6 +21,11 @@ PyTorch runs at each `--threads` count (default 1 and all cpus: on a loaded mach
 fastest) and the speed-up is against the fastest. "cpu s" columns are process CPU seconds per call (all
 threads): with one thread on each side (`XLA_FLAGS="--xla_cpu_multi_thread_eigen=false
 intra_op_parallelism_threads=1"`) they compare the work itself, nearly independent of the load.
+
+Allocator: the benchmark opts in to fsg_jax's glibc malloc settings at start (`fsg_jax.malloc_tuning`;
+importing fsg_jax never applies them; ``FSG_JAX_MALLOC_TUNING=0`` keeps glibc's defaults). The headline
+speed-up is against PyTorch in this process, under the same allocator as JAX; the 'own process' PyTorch
+side runs in a spawned process on glibc's defaults, as upstream runs.
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from fsg_jax import malloc_tuning, models  # noqa: E402
-from fsg_jax.hoisting import hoisted_jit  # noqa: E402
+from fsg_jax.inference import BoundProgram  # noqa: E402
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch  # noqa: E402
 from fsg_jax.xla_options import RUN_FAST  # noqa: E402
 from fsg_jax.models import torch_import  # noqa: E402
@@ -103,28 +108,29 @@ def setup_jax(args, dtype: str, x: dict) -> tuple[dict, dict]:
     template, _ = torch_import.template("fsgnet", model, inputs=(
         x["rgb"][:1], x["depth"][:1], x["supports"][:1], x["masks"][:1], x["seeds"][:1]))
     variables = jax.device_put(random_like(template))
-    opts = RUN_FAST  # the Predictor's programs: these options, variables-only work hoisted out
-    jit = (lambda f: jax.jit(f, compiler_options=opts)) if args.no_hoist else (
-        lambda f: hoisted_jit(f, compiler_options=opts))
+    opts = RUN_FAST  # the Predictor's programs: these options, variables fixed (`BoundProgram`)
+    if args.plain_jit:  # the variables passed on every call, leaf by leaf
+        def jit(f):
+            jitted = jax.jit(f, compiler_options=opts)
+            call = functools.partial(jitted, variables)
+            call.lower = functools.partial(jitted.lower, variables)
+            return call
+    else:
+        jit = lambda f: BoundProgram(f, variables, compiler_options=opts)  # noqa: E731
     full = jit(lambda v, *a: model.apply(v, *a, train=False))
     encode = jit(lambda v, *a: model.apply(v, *a, method=model.encode_support))
     query = jit(lambda v, *a: model.apply(v, *a, method=model.predict_with_support))
     ep_args = (x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"])
     t0 = time.perf_counter()
-    if args.no_hoist:
-        full_mem = full.lower(variables, *ep_args).compile()
-        code = encode(variables, x["supports"], x["masks"], x["seeds"])
-        query_mem = query.lower(variables, x["rgb"], x["depth"], code).compile()
-        full_c, query_c = functools.partial(full_mem, variables), functools.partial(query_mem, variables)
-    else:  # the executables the calls use (each computes its residuals on its first call), variables bound
-        full_c, query_c = full.bind(variables), query.bind(variables)
-        full_mem = full_c.compiled(*ep_args)
-        code = encode(variables, x["supports"], x["masks"], x["seeds"])
-        query_mem = query_c.compiled(x["rgb"], x["depth"], code)
+    full_mem = full.lower(*ep_args).compile()
+    code = encode(x["supports"], x["masks"], x["seeds"])
+    query_mem = query.lower(x["rgb"], x["depth"], code).compile()
+    # the calls run jit's own cached executables (compiled by the first, untimed call)
+    full_c, query_c = full, query
     compile_s = time.perf_counter() - t0
     meta = {"framework": "jax", "malloc_tuning": malloc_tuning.applied, "dtype": dtype, "compile_s": compile_s,
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "compiler_options": dict(opts),
-            "hoisted": not args.no_hoist,
+            "program": "plain jax.jit" if args.plain_jit else "BoundProgram",
             "episode_mem_mb": jax_memory_mb(full_mem), "cached_query_mem_mb": jax_memory_mb(query_mem)}
     return meta, {"full": lambda: jax.block_until_ready(full_c(*ep_args)),
                   "query": lambda: jax.block_until_ready(query_c(x["rgb"], x["depth"], code))}
@@ -240,9 +246,9 @@ def main(argv=None) -> int:
                         "on a loaded machine one thread can be much faster); the speed-up uses the fastest")
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--no-torch", action="store_true")
-    p.add_argument("--no-hoist", action="store_true",
-                   help="plain jax.jit programs (the variables-only work recomputed per call) instead of the "
-                        "Predictor's fsg_jax.hoisting.hoisted_jit")
+    p.add_argument("--plain-jit", action="store_true",
+                   help="plain jax.jit programs taking the variables leaf by leaf on every call, instead of the "
+                        "Predictor's fsg_jax.inference.BoundProgram")
     p.add_argument("--torch-sides", default="shared,process",
                    help="comma-separated: 'shared' = PyTorch in this process (with fsg_jax's malloc settings), "
                         "'process' = PyTorch in its own process on glibc's default malloc, as upstream runs")
@@ -250,6 +256,7 @@ def main(argv=None) -> int:
     p.add_argument("--min-seconds", type=float, default=1.0)
     p.add_argument("--out", default="benchmarks/results/inference.json")
     args = p.parse_args(argv)
+    malloc_tuning.apply_if_enabled()  # this program's opt-in, before JAX starts its threads (see the docstring)
     if args.paper:
         args.size, args.internal_size = 721, 512
     if args.avg_sp_area is None:
@@ -303,7 +310,7 @@ def main(argv=None) -> int:
                  and ("own process" in r["framework"]) == own]
             if not (j and t):
                 continue
-            print(f"vs PyTorch {'in its own process, default malloc' if own else 'in this process'}:")
+            print(f"vs PyTorch {'in its own process, default malloc' if own else 'in this process (headline: same allocator)'}:")
             for stat in ("", "_median"):
                 ep, q = f"episode_per_s{stat}", f"cached_query_per_s{stat}"
                 best_ep, best_q = max(t, key=lambda r: r[ep]), max(t, key=lambda r: r[q])

@@ -19,7 +19,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import fsg_jax  # noqa: E402  (malloc settings, before JAX starts its threads)
+import fsg_jax.malloc_tuning  # noqa: E402  (main opts in to the malloc settings)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -78,6 +78,7 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (0: torch's default)")
     p.add_argument("--out", default="benchmarks/results/native_conv.json")
     args = p.parse_args(argv)
+    fsg_jax.malloc_tuning.apply_if_enabled()  # the benchmark opts in (importing fsg_jax never applies it)
     if not native.available():
         print(f"native kernels unavailable: {native.status()}")
         return 1

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
-
-from fsg_jax import malloc_tuning
 
 
 def _serve(conn, setup, args):
@@ -22,23 +19,16 @@ def _serve(conn, setup, args):
 
 
 class OwnProcess:
-    """`setup(*args) -> (meta, handle) | None` run in a spawned process whose `import fsg_jax` leaves malloc
-    alone (FSG_JAX_MALLOC_TUNING=0 while it starts; `setup` must be a module-level function). `meta` is
-    None when setup returned None; `call(request)` is one round trip; `close()` ends the process."""
+    """`setup(*args) -> (meta, handle) | None` run in a spawned process (`setup` must be a module-level
+    function). The child keeps glibc's default malloc: importing fsg_jax changes nothing, and only a
+    benchmark's `main` opts in (`fsg_jax.malloc_tuning.apply_if_enabled`), which a spawned child does not
+    run. `meta` is None when setup returned None; `call(request)` is one round trip; `close()` ends it."""
 
     def __init__(self, setup, *args):
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        old = os.environ.get(malloc_tuning.ENV_VAR)
-        os.environ[malloc_tuning.ENV_VAR] = "0"  # read when the child imports fsg_jax
-        try:
-            self._proc = ctx.Process(target=_serve, args=(child, setup, args), daemon=True)
-            self._proc.start()
-        finally:
-            if old is None:
-                del os.environ[malloc_tuning.ENV_VAR]
-            else:
-                os.environ[malloc_tuning.ENV_VAR] = old
+        self._proc = ctx.Process(target=_serve, args=(child, setup, args), daemon=True)
+        self._proc.start()
         self.meta = self._conn.recv()
         if self.meta is None:
             self._proc.join()

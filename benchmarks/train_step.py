@@ -22,10 +22,11 @@ momentum and coupled weight decay on the poly schedule, gradients clipped where 
 head parameters only. Both sides get the same random batch; its seeds are all zero, so every shot takes the
 masked-average-pooling prototype (ours still runs its static-shape clustering and discards it).
 
-PyTorch is timed twice by default (`--torch-sides shared,process`): in this process, on fsg_jax's malloc
-settings (`fsg_jax.malloc_tuning`), and in its own spawned process on glibc's defaults, as upstream's
-train.py runs (`run(n)` is then one request over a pipe). `FSG_JAX_MALLOC_TUNING=0` puts this process on
-glibc's defaults too.
+The benchmark opts in to fsg_jax's glibc malloc settings at start (`fsg_jax.malloc_tuning.apply_if_enabled`;
+importing fsg_jax never applies them). PyTorch is timed twice by default (`--torch-sides shared,process`):
+in this process, under the same allocator as JAX (the headline), and in its own spawned process on glibc's
+defaults, as upstream's train.py runs (`run(n)` is then one request over a pipe). `FSG_JAX_MALLOC_TUNING=0`
+puts this process on glibc's defaults too.
 
 Memory: device `memory_stats()['peak_bytes_in_use']` where the backend has it (GPU); on a CPU the
 process's peak RSS (`ru_maxrss`), which includes everything loaded so far (so it only grows over a run).
@@ -44,7 +45,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from fsg_jax import malloc_tuning  # noqa: E402  (importing fsg_jax applies it, before JAX starts)
+from fsg_jax import malloc_tuning  # noqa: E402  (main opts in, before JAX starts its threads)
 
 GRASP_STAGES = ("backbone", "angle", "width", "quality")
 TORCH_STAGES = GRASP_STAGES + ("fss",)  # the stages with a PyTorch step
@@ -320,7 +321,7 @@ def _torch_setup(stage: str, config, threads):
 
 
 def setup_torch_process(stage: str, config, threads):
-    """The PyTorch step in a fresh process on glibc's default malloc (FSG_JAX_MALLOC_TUNING=0), as upstream
+    """The PyTorch step in a fresh process on glibc's default malloc (it does not opt in), as upstream
     runs: `run(n)` is one request over a pipe. Returns (meta, run, loss, close) or None without torch."""
     from own_process import OwnProcess
 
@@ -368,6 +369,7 @@ def main(argv=None) -> int:
                         "'process' = PyTorch in its own process on glibc's default malloc, as upstream runs")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
+    malloc_tuning.apply_if_enabled()  # this program's opt-in (see the docstring)
     torch_sides = [t for t in args.torch_sides.split(",") if t]
     if set(torch_sides) - {"shared", "process"}:
         p.error(f"--torch-sides: unknown side(s) {sorted(set(torch_sides) - {'shared', 'process'})}")

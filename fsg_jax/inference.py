@@ -16,12 +16,13 @@ Conventions
 - The Q argmax runs over valid pixels: depth > 0 and the optional `valid_pixels` mask; a query with no
   valid pixel falls back to all pixels.
 
-The Predictor compiles one program per (batch size, image size) and never recompiles across calls (its
-work on the variables alone, such as eval BatchNorm's scales, runs once: `fsg_jax.hoisting`): a
+The Predictor compiles one program per (batch size, image size) and never recompiles across calls: a
 partial batch is padded (repeating its last row) and carries a row-validity mask; larger inputs are cut
-into batches. `trace_counts` counts traces per program (tests assert it stays 1). First calls compile: at
-721 x 721 on 2 cores, ~50 s for the episode, support-encoding and cached-query programs together (~44 s
-as plain `jax.jit` programs, 17 s before the Winograd convolutions of `models/winograd.py`). JAX's persistent compilation cache keeps them
+into batches. Its programs are plain `jax.jit` programs with the variables fixed at construction
+(`BoundProgram`: the small vector variables travel as one packed array, so that a call passes ~150
+arrays instead of ~640). `trace_counts` counts traces per program (tests assert it stays 1). First calls
+compile: at 721 x 721 on 2 cores, ~44 s for the episode, support-encoding and cached-query programs
+together (17 s before the Winograd convolutions of `models/winograd.py`). JAX's persistent compilation cache keeps them
 across processes on the CPU too (`jax.config.update("jax_compilation_cache_dir", DIR)`; a Winograd
 convolution's 0.5 s compile becomes a 0.06 s load).
 """
@@ -30,7 +31,8 @@ from __future__ import annotations
 
 import collections
 import functools
-from typing import Any, Mapping
+import math
+from typing import Any, Callable, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -38,7 +40,6 @@ import numpy as np
 
 from fsg_jax.data.bins import angle_bin_centres, width_bin_centres_mm
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
-from fsg_jax.hoisting import hoisted_jit
 from fsg_jax.models.fewshot_common import normalize_rgb  # noqa: F401  (upstream's, re-exported)
 from fsg_jax.models.fsgnet import normalize_depth
 from fsg_jax.xla_options import RUN_FAST
@@ -89,6 +90,66 @@ def decode_grasp(maps: Mapping[str, jnp.ndarray], depth_mm: jnp.ndarray, camera_
     }
 
 
+# Variables of rank <= 1 with at most this many elements (BatchNorm scales, shifts and statistics, biases)
+# travel packed, one array per dtype.
+PACK_MAX = 4096
+
+
+class BoundProgram:
+    """``BoundProgram(fn, variables)(*args, **kwargs)`` == ``jax.jit(fn)(variables, *args, **kwargs)``.
+
+    The variables are fixed at construction. Each argument of a jitted call costs its dispatch, so their
+    small leaves (rank <= 1, at most `pack_max` elements: 485 of FSG-Net's 637) are concatenated once into
+    one array per dtype, which the program slices back (the slices fuse into their consumers); the other
+    leaves are passed as they are. The program computes what ``jax.jit(fn)`` does on the same values.
+    """
+
+    def __init__(self, fn: Callable, variables, compiler_options: dict | None = None, pack_max: int = PACK_MAX):
+        leaves, tree = jax.tree.flatten(variables)
+        groups: dict = {}
+        for i, leaf in enumerate(leaves):
+            if np.ndim(leaf) <= 1 and np.size(leaf) <= pack_max:
+                groups.setdefault(np.dtype(leaf.dtype), []).append(i)
+        packed_index = list(groups.values())
+        packed = {i for idx in packed_index for i in idx}
+        separate_index = [i for i in range(len(leaves)) if i not in packed]
+        shapes = [tuple(np.shape(leaf)) for leaf in leaves]
+        # concatenated on the host: building a Predictor compiles nothing
+        self._packs = [jax.device_put(np.concatenate([np.ravel(np.asarray(leaves[i])) for i in idx]))
+                       for idx in packed_index]
+        self._separate = [leaves[i] for i in separate_index]
+
+        def run(packs, separate, *args, **kwargs):
+            flat = [None] * len(leaves)
+            for idx, pack in zip(packed_index, packs):
+                offset = 0
+                for i in idx:
+                    n = math.prod(shapes[i])
+                    flat[i] = jax.lax.slice(pack, (offset,), (offset + n,)).reshape(shapes[i])
+                    offset += n
+            for i, leaf in zip(separate_index, separate):
+                flat[i] = leaf
+            return fn(jax.tree.unflatten(tree, flat), *args, **kwargs)
+
+        self.jitted = jax.jit(run, compiler_options=compiler_options or None)
+
+    @property
+    def num_inputs(self) -> int:
+        """Arrays a call passes for the variables."""
+        return len(self._packs) + len(self._separate)
+
+    def __call__(self, *args, **kwargs):
+        return self.jitted(self._packs, self._separate, *args, **kwargs)
+
+    def lower(self, *args, **kwargs) -> jax.stages.Lowered:
+        """The program lowered for these arguments (``.compile().memory_analysis()``, ``.as_text()``)."""
+        return self.jitted.lower(self._packs, self._separate, *args, **kwargs)
+
+    def _cache_size(self) -> int:
+        """Compiled programs (as ``jax.jit(...)._cache_size()``)."""
+        return self.jitted._cache_size()
+
+
 def _pad_rows(x: np.ndarray, batch: int) -> np.ndarray:
     """Pad axis 0 to `batch` by repeating the last row (finite values, unlike zeros for some inputs)."""
     n = x.shape[0]
@@ -126,11 +187,10 @@ class Predictor:
         self.batch_size = int(batch_size)
         self.width_bin_mm = float(width_bin_mm)
         self.trace_counts: collections.Counter = collections.Counter()
-        # jitted with the work on the variables alone (BatchNorm scales, Winograd kernel transforms, ...)
-        # done once, not per call, and the variables bound (`fsg_jax.hoisting`)
-        self._encode = hoisted_jit(self._encode_fn, compiler_options=RUN_FAST).bind(self._variables)
-        self._predict = hoisted_jit(self._predict_fn, compiler_options=RUN_FAST).bind(self._variables)
-        self._episode = hoisted_jit(self._episode_fn, compiler_options=RUN_FAST).bind(self._variables)
+        # plain jax.jit programs with the variables fixed (`BoundProgram`)
+        self._encode = BoundProgram(self._encode_fn, self._variables, compiler_options=RUN_FAST)
+        self._predict = BoundProgram(self._predict_fn, self._variables, compiler_options=RUN_FAST)
+        self._episode = BoundProgram(self._episode_fn, self._variables, compiler_options=RUN_FAST)
 
     @property
     def variables(self) -> dict:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fsg_jax import models
-from fsg_jax.inference import Predictor, angle_bin_centres, decode_grasp, decode_maps, normalize_rgb
+from fsg_jax.inference import BoundProgram, Predictor, angle_bin_centres, decode_grasp, decode_maps, normalize_rgb
 from fsg_jax.models import torch_import
 from fsg_jax.models.fsgnet import normalize_depth
 from fsg_jax.testing.random_variables import random_like
@@ -56,6 +56,41 @@ def test_bin_centres_and_normalisations():
     assert np.isclose(c[0], np.deg2rad(-85.0)) and np.isclose(c[-1], np.deg2rad(85.0))
     np.testing.assert_allclose(normalize_depth(np.array([512.0, 0.0])), [2.0, 0.0])
     np.testing.assert_allclose(normalize_rgb(np.array([0.485, 0.456, 0.406]) * 255.0), 0.0, atol=1e-6)
+
+
+def _bn_conv(variables, x, *, shift):
+    """Eval BatchNorm (as models/batchnorm.py writes it), a 3x3 convolution and an integer table lookup."""
+    v = variables["bn"]
+    y = jax.nn.relu((x - v["mean"]) * (jax.lax.rsqrt(v["var"] + 1e-5) * v["scale"]) + v["bias"])
+    y = jax.lax.conv_general_dilated(y, variables["kernel"], (1, 1), "SAME",
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return y + shift, variables["table"][jnp.argmax(y, axis=-1)]
+
+
+def test_bound_program_equals_jit_with_the_variables_packed():
+    r = np.random.default_rng(3)
+    c = 8
+    variables = {"bn": {"mean": r.normal(size=c), "var": r.uniform(0.5, 2, c), "scale": r.normal(size=c),
+                        "bias": r.normal(size=c)},
+                 "kernel": r.normal(size=(3, 3, c, 5000)), "table": np.arange(5000, dtype=np.int32) * 3}
+    variables = jax.tree.map(lambda a: jnp.asarray(a, jnp.int32 if a.dtype == np.int32 else jnp.float32), variables)
+    x = jnp.asarray(r.normal(size=(2, 6, 6, c)), jnp.float32)
+    bound = BoundProgram(_bn_conv, variables)
+    # the four (8,) float vectors travel as one array; the kernel and the 5000-element table separately
+    assert bound.num_inputs == 3
+    got, want = bound(x, shift=1.5), jax.jit(_bn_conv)(variables, x, shift=1.5)
+    np.testing.assert_array_equal(got[1], want[1])
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-6, atol=1e-5)
+    # the BatchNorm by hand (float64), then the convolution: the packed values are the variables
+    v = {k: np.asarray(a, np.float64) for k, a in variables["bn"].items()}
+    y = np.maximum((np.asarray(x, np.float64) - v["mean"]) / np.sqrt(v["var"] + 1e-5) * v["scale"] + v["bias"], 0)
+    ref = jax.lax.conv_general_dilated(jnp.asarray(y, jnp.float32), variables["kernel"], (1, 1), "SAME",
+                                       dimension_numbers=("NHWC", "HWIO", "NHWC"), precision="highest") + 1.5
+    np.testing.assert_allclose(got[0], ref, rtol=1e-4, atol=1e-3)
+    # one program per signature; its inputs: the pack, kernel and table, then x and shift
+    bound(x, shift=1.5)
+    assert bound._cache_size() == 1
+    assert len(jax.tree.leaves(bound.lower(x, shift=1.5).args_info)) == 5
 
 
 SIZE, SHOTS, BATCH = 33, 2, 3
