@@ -42,7 +42,7 @@ import numpy as np
 # Upstream packages whose classes may appear in a pickled anchor model (mapped to inert stand-ins):
 # GR-ConvNet `inference.models.*`, GG-CNN `models.*`, ASGNet / PFENet / SCL / FSG-Net `model.*`.
 ANCHOR_PACKAGES = ("inference", "models", "model")
-TORCH_MODULE_PACKAGES = ("torch.nn.modules.", "torch.nn.backends.")
+TORCH_MODULE_PACKAGES = ("torch.nn.modules.", "torch.nn.backends.", "torch.nn.parallel.")
 _PY2_MODULES = {"__builtin__": "builtins", "copy_reg": "copyreg"}  # protocol-2 names, as pickle maps them
 
 
@@ -129,6 +129,7 @@ def _rebuild_globals() -> dict[str, Any]:
         "torch._utils._rebuild_parameter_with_state": _rebuild_parameter,
         "torch._utils._rebuild_tensor": _rebuild_tensor,
         "torch._utils._rebuild_tensor_v2": _rebuild_tensor,
+        "torch.device": lambda *args: ":".join(str(a) for a in args),  # e.g. DataParallel's device, as text
     }
     out.update({name: _StorageType(dtype) for name, dtype in _storage_dtypes().items()})
     return out
@@ -349,5 +350,8 @@ def module_tree(root: StandIn) -> tuple[dict[str, np.ndarray], dict[str, Pickled
             if isinstance(child, StandIn):
                 visit(child, prefix + k)
 
+    while root.pickled_class.endswith("DataParallel") and isinstance(vars(root).get("_modules", {}).get("module"),
+                                                                    StandIn):
+        root = vars(root)["_modules"]["module"]  # a pickled (Distributed)DataParallel wrapper: its module
     visit(root, "")
     return state, modules

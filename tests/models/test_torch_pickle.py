@@ -162,6 +162,15 @@ def test_pickled_module_attributes_give_dropout_and_dilations(tmp_path):
     assert torch_import.infer_overrides("ggcnn2", f2.state_dict, f2.modules)["dilations"] == (2, 4)
 
 
+def test_pickled_data_parallel_wrapper(tmp_path):
+    tm = tr.randomize_(tr.TorchGGCNN(1), seed=4)
+    tr.save_as_upstream(torch.nn.DataParallel(tm), tmp_path / "dp.pt", legacy=True)
+    f = torch_import.read_torch_file(tmp_path / "dp.pt")
+    assert f.modules[""].class_name == "models.ggcnn.GGCNN"
+    sd = tr.state_dict_numpy(tm)
+    assert f.state_dict.keys() == sd.keys() and all(np.array_equal(f.state_dict[k], sd[k]) for k in sd)
+
+
 def test_an_override_the_weights_contradict_is_one_line(tmp_path, capsys):
     tr.save_as_upstream(tr.TorchGRConvNet(4, 8), tmp_path / "g.pt")
     rc = main(["import-weights", "--name", "grconvnet", "--pth", str(tmp_path / "g.pt"), "--out",
