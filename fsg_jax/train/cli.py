@@ -1,7 +1,9 @@
 """`fsg-jax train --config experiments/X.py[:arg] --workdir W [--config.key=value ...]`.
 
 Runs one stage (the config's `stage`). Running the same command again resumes from W/ckpt; a stage's
-earlier-stage weights come from `config.init.<module>` (work dirs of those stages).
+earlier-stage weights come from `config.init.<module>` (work dirs of those stages). Overrides keep each
+field's type and the whole config is validated before anything is built (`fsg_jax.train.config`): a bad
+key, type or range is one error line naming the key (exit status 2).
 """
 
 from __future__ import annotations
