@@ -167,7 +167,9 @@ def refusal(path: str, names) -> ValueError:
 
 def _main_pickle(path: str) -> tuple[bytes, zipfile.ZipFile | None, str]:
     """(bytes to unpickle, open zip or None, zip record prefix) of a torch file."""
-    if zipfile.is_zipfile(path):
+    with open(path, "rb") as f:
+        is_zip = f.read(4) == b"PK\x03\x04"  # torch's own test: a zip's local-file header first
+    if is_zip:
         z = zipfile.ZipFile(path)
         names = [n for n in z.namelist() if n == "data.pkl" or n.endswith("/data.pkl")]
         if not names:
