@@ -289,6 +289,24 @@ def test_unreadable_newest_checkpoint_falls_back_with_one_warning(capsys, tmp_pa
     assert r["step"] == 3 and sorted(os.listdir(tmp_path / "ckpt")) == ["3", "6.broken"]
 
 
+def test_training_resumes_from_the_newest_readable_checkpoint(capsys, tmp_path):
+    """`fsg-jax train` on a work dir whose last checkpoint is truncated: one warning, resume from the one
+    before, the broken one set aside, the run finishes (the tiny config shares test_stages' compiled step)."""
+    from fsg_jax.train import checkpoint as ckpt
+
+    w = tmp_path / "w"
+    argv = ["train", "--config", f"{TINY_EXPERIMENT}:backbone", "--workdir", str(w), "--no-progress"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    _truncate_arrays(w / "ckpt" / "6")
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert [ln for ln in err.splitlines() if ln.startswith("warning:")][0].startswith(f"warning: checkpoint {w / 'ckpt' / '6'} ")
+    assert "resumed backbone" in err and "at step 3" in err and "Event loop" not in err
+    assert sorted(os.listdir(w / "ckpt")) == ["3", "6", "6.broken"]
+    assert ckpt.restore(str(w / "ckpt"))["step"] == 6
+
+
 def test_no_readable_checkpoint_names_it_and_exits_cleanly(tmp_path):
     _two_checkpoints(tmp_path / "ckpt")
     for step in ("3", "6"):
