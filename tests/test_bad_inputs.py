@@ -370,6 +370,12 @@ def test_sim_trials_missing_synthetic_root(capsys, tmp_path):
     assert str(tmp_path / "none") in line and not (tmp_path / "s").exists()
 
 
+def test_sim_trials_garbage_synthetic_json(capsys, tmp_path):
+    (tmp_path / "synthetic.json").write_text("")
+    line = cli_error(capsys, "sim-trials", "--synthetic-root", str(tmp_path), "--out", str(tmp_path / "s"))
+    assert str(tmp_path / "synthetic.json") in line and not (tmp_path / "s").exists()
+
+
 def test_every_command_has_a_case_here():
     from fsg_jax.cli import COMMANDS
 

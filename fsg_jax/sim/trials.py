@@ -88,9 +88,9 @@ def synthetic_settings(root: str) -> dict:
     path = os.path.join(root, "synthetic.json")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path} (--synthetic-root) is missing — give the root `fsg-jax synth --out` wrote")
-    with open(path) as f:
-        meta = json.load(f)
     try:
+        with open(path) as f:
+            meta = json.load(f)
         w, h = (int(v) for v in meta["resolution"])
         out = {"num_classes": int(meta["classes"]), "library_seed": int(meta["seed"]), "resolution": (w, h),
                "frame_width": w}
