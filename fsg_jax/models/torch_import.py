@@ -13,7 +13,12 @@ Leaf rules:
   params/scale        <- weight                                      (BatchNorm / GroupNorm affine)
   batch_stats/mean    <- running_mean
   batch_stats/var     <- running_var
-``num_batches_tracked`` entries are ignored. Nothing here imports torch unless a file is read.
+``num_batches_tracked`` entries are ignored.
+
+Files (`read_torch_file`): every release layout of the anchors, a state dict (plain, ``{'state_dict': ...}``,
+``module.``-prefixed) or a whole pickled ``nn.Module`` (zip or legacy format, read by `torch_pickle`
+without running anything from the file). The build overrides the weights determine are read from them
+(`infer_overrides`). Nothing here imports torch unless a state-dict file is read.
 """
 
 from __future__ import annotations
