@@ -205,8 +205,9 @@ def read_torch_file(path: str | os.PathLike) -> TorchFile:
         obj = torch_pickle.load_module_file(path)
     else:
         obj = _torch_load_safe(path, names)
-    if isinstance(obj, Mapping) and "state_dict" in obj and isinstance(obj["state_dict"], (Mapping, torch_pickle.StandIn)):
-        obj = obj["state_dict"]
+    wrapped = obj.get("state_dict") if isinstance(obj, Mapping) else None
+    if isinstance(wrapped, (Mapping, torch_pickle.StandIn)):  # {'state_dict': ..., 'epoch': ...}
+        obj = wrapped
     modules = None
     if isinstance(obj, torch_pickle.StandIn):
         obj, modules = torch_pickle.module_tree(obj)
