@@ -216,9 +216,12 @@ def test_few_shot_layouts_import_with_no_override(name, tmp_path):
     sd = tr.state_dict_numpy(ref)
     assert torch_import.infer_overrides(name, sd) == TINY_FS
     want = torch_import.convert(name, sd, **TINY_FS)
-    for layout in ("wrapped", "pickled_zip", "pickled_legacy"):
-        write_layout(ref, layout, tmp_path / f"{layout}.pth")
-        assert_same_variables(import_weights(name, tmp_path / f"{layout}.pth", tmp_path / layout), want)
+    for layout in LAYOUTS:
+        pth = tmp_path / f"{layout}.pth"
+        write_layout(ref, layout, pth)
+        got = (import_weights(name, pth, tmp_path / layout) if layout == "pickled_legacy"
+               else import_cli.import_file(name, str(pth))[0])
+        assert_same_variables(got, want)
 
 
 # ------------------------------------------------------------------------------------------ crafted pickles
