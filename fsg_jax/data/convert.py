@@ -2,7 +2,8 @@
 
 Two phases, so that a kill at any point loses at most one scene and never leaves a corrupt split:
 
-1. **Per scene** (parallel over scenes with ``--workers``): every frame's images are checked, its rects
+1. **Per scene** (parallel over scenes with ``--workers``, or on Apache Beam with ``--beam``:
+   `fsg_jax.data.convert_beam`): every frame's images are checked, its rects
    computed (`grasps.scene_rects`, object-major so memory is one object's labels) and drawn
    (`heatmaps.grasp_maps`), and the scene is written to ``<out>/_scenes/scene_%04d.npz``
    (`fsg_jax.data.shards`) through a temporary sibling and an atomic rename. A shard counts as finished
@@ -28,6 +29,7 @@ from typing import Sequence
 
 import numpy as np
 
+from fsg_jax.data.convert_beam import pipeline_args, run_scene_jobs
 from fsg_jax.data.dataset import BUILDER_NAME, SPLIT_ORDER, VERSION, encode_png, write_dataset
 from fsg_jax.data.graspnet import GraspNetFormatError, GraspNetRoot, scene_split
 from fsg_jax.data.grasps import scene_rects
@@ -163,8 +165,10 @@ def _worker(job):
 
 
 def convert(root: str, out: str, splits: Sequence[str] | None = None, scenes: Sequence[int] | None = None,
-            params: ConvertParams = ConvertParams(), workers: int = 1, progress: bool = True) -> str:
-    """Convert `root` into `out`; returns the dataset folder. Resumable (see the module docstring)."""
+            params: ConvertParams = ConvertParams(), workers: int = 1, progress: bool = True,
+            beam: Sequence[str] | None = None) -> str:
+    """Convert `root` into `out`; returns the dataset folder. Resumable (see the module docstring). `beam`:
+    Beam pipeline flags (`convert_beam.pipeline_args`) to convert the scenes on a Beam runner instead."""
     from tqdm import tqdm
 
     check_output_dir(out, "--out")
@@ -188,7 +192,10 @@ def convert(root: str, out: str, splits: Sequence[str] | None = None, scenes: Se
     jobs = [(root, out, s, params, sources[s]) for s in todo]
     bar = tqdm(total=len(all_scenes), initial=len(all_scenes) - len(todo), desc="scenes", unit="scene", disable=not progress)
     try:
-        if workers > 1 and len(jobs) > 1:
+        if beam is not None and jobs:
+            run_scene_jobs(_worker, jobs, beam, os.path.join(out, SHARD_DIR))
+            bar.update(len(jobs))
+        elif workers > 1 and len(jobs) > 1:
             ctx = multiprocessing.get_context("spawn")  # no fork: safe with threads (tfds, OpenCV) in the parent
             with ctx.Pool(min(workers, len(jobs))) as pool:
                 for _ in pool.imap_unordered(_worker, jobs):
@@ -232,7 +239,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", default="kinect", choices=("kinect", "realsense"))
     p.add_argument("--splits", nargs="+", default=None, help="splits to convert (default: all four)")
     p.add_argument("--scenes", nargs="+", type=int, default=None, help="explicit scene ids instead of --splits")
-    p.add_argument("--workers", type=int, default=1, help="scenes converted in parallel")
+    p.add_argument("--workers", type=int, default=1, help="scenes converted in parallel (with --beam on the "
+                   "DirectRunner: its worker processes)")
+    p.add_argument("--beam", action="store_true", help="convert the scenes as an Apache Beam pipeline (pip install "
+                   "-e '.[beam]'); DirectRunner unless --beam-option runner=... names another")
+    p.add_argument("--beam-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a Beam pipeline option (repeatable), e.g. runner=DataflowRunner, direct_num_workers=4")
     p.add_argument("--fric-coef-thresh", type=float, default=1.0, help="keep grasps with 0 < mu <= this")
     p.add_argument("--max-approach-angle", type=float, default=0.1, help="approach cone around camera +z, radians")
     p.add_argument("--approach-cos-min", type=float, default=None, help="graspnetAPI-style strict cos filter instead")
@@ -241,7 +253,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.beam_option and not args.beam:
+        raise ValueError("--beam-option is only used with --beam")
+    beam = pipeline_args(args.beam_option, args.workers) if args.beam else None
     params = ConvertParams(args.camera, args.fric_coef_thresh, args.max_approach_angle, args.approach_cos_min)
-    path = convert(args.root, args.out, args.splits, args.scenes, params, args.workers)
+    path = convert(args.root, args.out, args.splits, args.scenes, params, args.workers, beam=beam)
     print(f"wrote {path}", file=sys.stderr)
     return 0
