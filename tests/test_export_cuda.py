@@ -68,9 +68,9 @@ def custom_call_targets(text: str) -> set:
         re.findall(r'call_target_name = "([\w.]+)"', text))
 
 
-def conv_layer_calls(module, variables, *args, **kwargs) -> tuple[int, int]:
-    """(convolution layer calls of one apply, 4-D kernels in `variables`): counted from the modules called
-    while tracing (a shared layer called twice counts twice), not from any lowered program."""
+def conv_calls(fn, *args) -> list:
+    """The paths of the convolution layers `fn(*args)` calls, in order (a shared layer called twice is
+    there twice): counted from the modules called while tracing, not from any lowered program."""
     calls = []
 
     def count(next_fun, a, kw, context):
@@ -79,9 +79,15 @@ def conv_layer_calls(module, variables, *args, **kwargs) -> tuple[int, int]:
         return next_fun(*a, **kw)
 
     with nn.intercept_methods(count):
-        jax.eval_shape(lambda v, *x: module.apply(v, *x, **kwargs), variables, *args)
+        jax.eval_shape(lambda *a: fn(*a), *args)  # a fresh function: a cached trace would call nothing
+    return calls
+
+
+def conv_layer_calls(module, variables, *args, **kwargs) -> tuple[int, int]:
+    """(convolution layer calls of one apply, 4-D kernels in `variables`); every kernel is a layer called."""
+    calls = conv_calls(lambda v, *x: module.apply(v, *x, **kwargs), variables, *args)
     kernels = [x for x in jax.tree_util.tree_leaves(variables["params"]) if len(x.shape) == 4]
-    assert len(set(calls)) == len(kernels), (len(set(calls)), len(kernels))  # every kernel is a layer called
+    assert len(set(calls)) == len(kernels), (len(set(calls)), len(kernels))
     return len(calls), len(kernels)
 
 
@@ -185,3 +191,31 @@ def test_train_step_for_cuda_has_only_xla_convolutions(stage, overrides):
     assert convolutions(cuda) > convolutions(cpu)
     if native.available():
         assert custom_call_targets(cpu) & set(OURS)
+
+
+# ------------------------------------------------------------------------------------- the Predictor
+def test_predictor_programs_for_cuda_have_only_xla_convolutions():
+    """The Predictor's episode, support-encoding and cached-query programs (a tiny FSG-Net with ASGNet)
+    exported for CUDA: one convolution per layer call whose result is used (FSG-Net drops ASGNet's four
+    auxiliary classifiers, 2 convolutions each), no custom call."""
+    from fsg_jax.inference import Predictor
+
+    fsg = models.build("fsgnet", fss="asgnet", fss_overrides=dict(TINY_TRUNK, build_layer4=False), internal_size=16,
+                       backbone={"filters": (4, 4, 4, 4, 4)}, angle={"filters": (4, 4, 4, 4, 4)},
+                       width={"filters": (4, 4, 4, 4, 4)}, quality={"filters": (4, 4, 4)})
+    b, k, s = 1, 2, S
+    rgb, depth, cam = f32(b, s, s, 3), f32(b, s, s), f32(b, 3, 3)
+    supports, masks, seeds = f32(b, k, s, s, 3), f32(b, k, s, s), i32(b, k, 5, 2)
+    valid, rows = jax.ShapeDtypeStruct((b, s, s), jnp.bool_), jax.ShapeDtypeStruct((b,), jnp.bool_)
+    shapes = jax.eval_shape(lambda key, *x: fsg.init(key, *x), jax.random.PRNGKey(0), rgb, f32(b, s, s, 1),
+                            supports, masks, seeds)
+    variables = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), shapes)
+    predictor = Predictor(fsg, variables, batch_size=b)
+    code = jax.eval_shape(predictor._encode_fn, variables, supports, masks, seeds)
+    unused_aux = 8
+    for fn, args, unused in ((predictor._episode_fn, (rgb, depth, supports, masks, seeds, cam, valid, rows), unused_aux),
+                             (predictor._encode_fn, (supports, masks, seeds), 0),
+                             (predictor._predict_fn, (rgb, depth, code, cam, valid, rows), unused_aux)):
+        text = export(fn, variables, *args)
+        assert convolutions(text) == len(conv_calls(fn, variables, *args)) - unused, fn.__name__
+        assert not custom_call_targets(text), (fn.__name__, custom_call_targets(text))
