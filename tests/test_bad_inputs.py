@@ -233,6 +233,18 @@ def test_synth_failure_leaves_nothing_and_a_rerun_needs_no_force(capsys, tmp_pat
     assert os.listdir(out.parent) == ["s"]
 
 
+def test_synth_after_a_killed_run_needs_no_force(tmp_path):
+    """A kill leaves only hidden temporaries (beside a new --out, inside an existing one); the rerun clears them."""
+    new, existing = tmp_path / "new", tmp_path / "existing"
+    existing.mkdir()
+    (tmp_path / ".new.partial-dead").mkdir()
+    (existing / ".synthetic.partial-dead").mkdir()
+    for out in (new, existing):
+        assert main(["synth", "--out", str(out), *SYNTH_TINY]) == 0
+        assert sorted(os.listdir(out)) == ["collision_label", "grasp_label", "models", "scenes", "synthetic.json"]
+    assert sorted(os.listdir(tmp_path)) == ["existing", "new"]
+
+
 def test_synth_into_a_non_empty_out_without_force_changes_nothing(capsys, tmp_path):
     (tmp_path / "keep.txt").write_text("mine")
     assert "--force" in cli_error(capsys, "synth", "--out", str(tmp_path), *SYNTH_TINY)

@@ -42,10 +42,10 @@ per process. For denser grasp labels raise ``--points`` (cost grows linearly: 48
 CPU-seconds and 64 MB); ``--frames 256`` gives real GraspNet's frame count (graspnetAPI's
 checkDataCompleteness loops over 256 frames and all 88 models).
 
-Output. Everything is written into a hidden temporary sibling of ``--out`` (``.NAME.partial-*``) and
-renamed into place when complete, so a failure leaves ``--out`` as it was and a rerun needs no
-``--force``. With ``--force`` into a non-empty ``--out`` each finished model, label file and scene replaces
-its namesake there (others stay).
+Output. Everything is written into a hidden temporary folder (``.NAME.partial-*`` beside a new ``--out``,
+``--out/.synthetic.partial-*`` inside an existing one) and moved into place when complete, so a failure
+leaves ``--out`` as it was and a rerun needs no ``--force``. Into an existing ``--out`` (empty, or with
+``--force``) each finished model, label file and scene replaces its namesake there (others stay).
 """
 
 from __future__ import annotations
@@ -265,11 +265,18 @@ def write_dataset(s: Settings, specs: list[ClassSpec], scene_objects: dict[int, 
         bar.close()
 
 
+def staging_dir(out: str) -> str:
+    """Where the dataset is written before it is published: a temporary sibling of a new `out`, a temporary
+    folder inside an existing one (so that its parent need not be writable). What a killed run left there
+    is removed first."""
+    final = out if not os.path.exists(out) else os.path.join(out, "synthetic")
+    remove_stale_siblings(final)
+    return temporary_sibling(final, is_dir=True)
+
+
 def publish(stage: str, out: str) -> None:
-    """Move the finished dataset `stage` to `out`: a rename when `out` is absent or empty, else (--force)
-    each model, label file and scene replaces its namesake in `out`."""
-    if os.path.isdir(out) and not os.listdir(out):
-        os.rmdir(out)
+    """Move the finished dataset `stage` to `out`: a rename when `out` does not exist, else each model, label
+    file and scene replaces its namesake in `out` (others stay, with --force)."""
     if not os.path.exists(out):
         os.rename(stage, out)
         return
@@ -299,7 +306,7 @@ def generate(
     `out` unless the whole dataset was written (see the module docstring)."""
     validate(scene_ids, frames, objects, num_classes, points, workers, resolution)
     check_output_dir(out, "--out")
-    if os.path.isdir(out) and os.listdir(out) and not force:
+    if os.path.isdir(out) and [n for n in os.listdir(out) if not n.startswith(".synthetic.partial-")] and not force:
         raise ValueError(f"--out {out} exists and is not empty; pass --force to write into it (replacing what it rewrites)")
     specs = build_class_specs(num_classes, seed)
     groups = class_groups(num_classes)
@@ -317,8 +324,7 @@ def generate(
         "class_specs": [asdict(sp) for sp in specs],
     }
     created = make_dirs(os.path.dirname(os.path.abspath(out)))
-    remove_stale_siblings(out)  # what a killed earlier run left
-    stage = temporary_sibling(out, is_dir=True)
+    stage = staging_dir(out)
     try:
         settings = Settings(stage, num_classes, frames, objects, points, seed, depth_noise, *resolution)
         write_dataset(settings, specs, scene_objects, workers, progress)
