@@ -21,6 +21,7 @@ and `utils/dataset_processing/grasp.py`, read, not copied):
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 
@@ -141,6 +142,12 @@ def decode(maps: dict, view: CentreCrop) -> dict | None:
             "jaw_px": float(opening[r, c]) * s / 2.0, "score": float(q[r, c]), "view_row": r, "view_col": c}
 
 
+def _leaf_shapes(tree) -> dict:
+    import jax
+
+    return {jax.tree_util.keystr(p): tuple(np.shape(x)) for p, x in jax.tree_util.tree_leaves_with_path(tree)}
+
+
 class BaselinePredictor:
     """A released baseline from an `import-weights` checkpoint: `predict(rgb, depth_mm) -> grasp dict | None`."""
 
@@ -152,10 +159,21 @@ class BaselinePredictor:
 
         if name not in BASELINES:
             raise ValueError(f"--model {name!r}: a baseline is one of {', '.join(BASELINES)}")
-        variables = import_cli.load_variables(checkpoint)
-        overrides = torch_import.infer_overrides_from_variables(name, variables)
+        if not os.path.isdir(checkpoint):
+            raise FileNotFoundError(f"{checkpoint} (--checkpoint, an import-weights directory) does not exist")
+        try:
+            variables = import_cli.load_variables(checkpoint)
+            overrides = torch_import.infer_overrides_from_variables(name, variables)
+        except Exception as err:  # orbax's errors span lines and do not say what was expected
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            raise ValueError(f"{checkpoint} (--checkpoint) is not an `fsg-jax import-weights --name {name}` "
+                             f"directory ({first})") from None
         self.name, self.size = name, int(size or VIEW_SIZE[name])
         self.model = models.build(name, **overrides)
+        want, _ = torch_import.template(name, self.model)
+        if _leaf_shapes(want) != _leaf_shapes(variables):
+            raise ValueError(f"{checkpoint} (--checkpoint) does not hold {name} weights (its variables do not fit "
+                             f"{name}'s layers); import them with `fsg-jax import-weights --name {name}`")
         self.in_channels = int(self.model.in_channels)
         apply = jax.jit(lambda v, x: self.model.apply(v, x, train=False))
         self.run = lambda x: apply(variables, x)

@@ -234,8 +234,16 @@ def test_predict_grconvnet_alone_matches_upstream_pipeline(grconvnet_release, tm
     assert img.shape == (h, w, 3) and ((img[..., 2] > 200) & (img[..., 1] < 60)).sum() > 5  # the red rectangle
 
 
-def test_predict_baseline_argument_errors(grconvnet_release, inputs, capsys):
+def test_predict_baseline_argument_errors(grconvnet_release, inputs, tmp_path, capsys):
     _, ckpt = grconvnet_release
     rc, err = _err(capsys, ["predict", "--model", "grconvnet", "--checkpoint", ckpt, "--support", inputs["support"],
                             "--rgb", inputs["rgb"], "--depth", inputs["depth"]])
     assert rc == 2 and "--support" in err and "class-agnostic" in err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    rc, err = _err(capsys, ["predict", "--model", "ggcnn", "--checkpoint", str(empty), "--rgb", inputs["rgb"],
+                            "--depth", inputs["depth"]])
+    assert rc == 2 and err.count("\n") == 1 and str(empty) in err and "import-weights" in err, err
+    rc, err = _err(capsys, ["predict", "--model", "ggcnn", "--checkpoint", ckpt, "--rgb", inputs["rgb"],
+                            "--depth", inputs["depth"]])  # GR-ConvNet weights are not GG-CNN's
+    assert rc == 2 and err.count("\n") == 1 and ckpt in err, err
