@@ -135,6 +135,14 @@ def test_fewer_splits_keep_the_other_splits(capsys, converted, tmp_path):
         assert np.array_equal(new.example(split, 1)["owner"], old.example(split, 1)["owner"])
 
 
+def test_converting_some_scenes_keeps_the_others(capsys, converted, tmp_path):
+    root, out = converted
+    out2 = tmp_path / "out"
+    shutil.copytree(out, out2)
+    assert main(["convert", "--root", root, "--out", str(out2), "--scenes", "130"]) == 0
+    assert OfflineDataset(str(out2)).frames("train") == OfflineDataset(out).frames("train") == [(0, 0), (0, 1)]
+
+
 def test_a_kept_split_whose_scenes_are_gone_is_refused(capsys, own_root, tmp_path):
     out = tmp_path / "out"
     assert main(["convert", "--root", own_root, "--out", str(out)]) == 0

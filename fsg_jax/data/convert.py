@@ -13,8 +13,9 @@ Two phases, so that a kill at any point loses at most one scene and never leaves
    ``<out>/_scenes/params.json``; resuming with other parameters is refused.
 2. **Splits**: the tfds builder (`fsg_jax.data.dataset`) copies the shards into array_record files, in a
    temporary sibling of ``<out>/graspnet_planar`` that replaces the earlier build only once complete.
-   Splits of an earlier build that the command does not name (``--splits`` / the splits of ``--scenes``)
-   are kept: their scenes are rebuilt from their shards (reconverted where their source changed).
+   Nothing finished is dropped: splits of an earlier build that ``--splits`` does not name are kept, and
+   ``--scenes`` adds or refreshes scenes next to the earlier ones; kept scenes are rebuilt from their
+   shards (reconverted where their source changed).
 """
 
 from __future__ import annotations
@@ -139,7 +140,7 @@ def shard_is_current(out: str, scene_id: int, source: dict) -> bool:
 
 def select_scenes(gn: GraspNetRoot, root: str, splits: Sequence[str] | None, scenes: Sequence[int] | None,
                   camera: str) -> tuple[list[int], set[str]]:
-    """(scene ids the command asks for, the splits it rebuilds)."""
+    """(scene ids the command asks for, the splits it rebuilds from those alone: the ``--splits``)."""
     present = gn.available_scene_ids()
     if scenes is not None:
         missing = sorted(set(scenes) - set(present))
@@ -148,7 +149,7 @@ def select_scenes(gn: GraspNetRoot, root: str, splits: Sequence[str] | None, sce
         wanted = sorted(set(int(s) for s in scenes))
         if not wanted:
             raise ValueError("--scenes names no scene")
-        return wanted, {scene_split(s) for s in wanted}
+        return wanted, set()  # adds or refreshes these scenes; every split keeps its earlier ones
     splits = list(splits or SPLIT_ORDER)
     for s in splits:
         if s not in SPLIT_ORDER:
