@@ -24,7 +24,7 @@ grep resumed "$K/k2.log"
 env PYTHONPATH=$W $PY -c "
 import sys, numpy as np, jax
 from fsg_jax.train import checkpoint as c
-a = c.restore(c.manager('$K/full/ckpt', None)); b = c.restore(c.manager('$K/killed/ckpt', None))
+a = c.restore('$K/full/ckpt'); b = c.restore('$K/killed/ckpt')
 la, lb = jax.tree.leaves(a['params']), jax.tree.leaves(b['params'])
 same = len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb))
 same_opt = all(np.array_equal(a['opt_state'][k], b['opt_state'][k]) for k in a['opt_state'])
