@@ -26,6 +26,7 @@ import os
 
 import numpy as np
 
+from fsg_jax.eval.runners import KINDS
 from fsg_jax.sim.gripper import PhysicsConfig
 from fsg_jax.sim.protocol import TrialConfig, run_protocol
 from fsg_jax.sim.report import table_markdown, write_report
@@ -34,7 +35,7 @@ from fsg_jax.sim.report import table_markdown, write_report
 # entry points
 
 BUILTIN_POLICIES = ("oracle", "random")
-MODELS = ("fsgnet", "ggcnn_fss", "grconvnet_fss", "backbone_fss")
+MODELS = KINDS  # the evaluation's model kinds (`fsg_jax.eval.runners`)
 
 
 def make_policy(policy_or_checkpoint, model_name: str, seed: int = 0, frame_width: int = 1280):
