@@ -58,13 +58,11 @@ def _maps_fn(kind: str, models: Mapping[str, Any]):
     from fsg_jax.models.baseline_maps import baseline_inputs, decode_grasp_maps, resize_grasp_maps
     from fsg_jax.models.fewshot_common import normalize_rgb
     from fsg_jax.models.fsgnet import FSGNet, normalize_depth
+    from fsg_jax.train.partition import module_variables as own
 
     def fss_inputs(batch):
         return (normalize_rgb(batch["query_rgb"]), normalize_rgb(batch["supports"]), batch["support_masks"],
                 batch["seeds"])
-
-    def own(vs, m):
-        return {c: t[m] for c, t in vs.items() if m in t}
 
     def fn(vs, batch):
         if kind in ("fsgnet", "backbone_fss"):
