@@ -23,9 +23,10 @@ import os
 import secrets
 from typing import Any, Callable, Sequence
 
+from fsg_jax.data.graspnet import GraspNetFormatError
 from fsg_jax.data.output_files import atomic_path, remove_path
 
-_ERRORS = {"FileNotFoundError": FileNotFoundError, "ValueError": ValueError}
+_ERRORS = {e.__name__: e for e in (FileNotFoundError, GraspNetFormatError, ValueError)}
 
 
 def _beam():
@@ -74,7 +75,7 @@ def _guarded_job(job: tuple, worker: Callable[[Any], Any]) -> dict:
         worker(job)
         return {"scene": int(job[2]), "error": None}
     except (FileNotFoundError, ValueError) as err:
-        kind = "FileNotFoundError" if isinstance(err, FileNotFoundError) else "ValueError"
+        kind = next(name for name, e in _ERRORS.items() if isinstance(err, e))  # most specific first
         return {"scene": int(job[2]), "error": [kind, str(err)]}
 
 
