@@ -9,6 +9,7 @@ Examples (the released FSG-Net files and the baselines):
     fsg-jax import-weights --name asgnet --pth asgnet_fold0_resnet50_5shot.pth --out ckpt/asgnet
     fsg-jax import-weights --name resnet50_v2 --pth initmodel/resnet50_v2.pth --out ckpt/resnet50_v2
     fsg-jax import-weights --name asgnet --trunk-only --pth initmodel/resnet50_v2.pth --out ckpt/asgnet_trunk
+    fsg-jax import-weights --name asgnet --trunk-only --pth initmodel/resnet101_v2.pth --out ckpt/asgnet101_trunk
 
 The file may be a state dict (plain, ``{'state_dict': ...}``, ``module.``-prefixed) or a whole pickled
 ``nn.Module`` (``torch.save(model)``, zip or legacy format), read without running code from it
@@ -94,7 +95,8 @@ def import_file(name: str, pth: str, explicit: dict | None = None, trunk_only: b
     from fsg_jax.models import torch_import
 
     f = torch_import.read_torch_file(pth)
-    inferred = {} if trunk_only else torch_import.infer_overrides(name, f.state_dict, f.modules)
+    inferred = (torch_import.infer_trunk_overrides(f.state_dict) if trunk_only
+                else torch_import.infer_overrides(name, f.state_dict, f.modules))
     overrides = torch_import.resolve_overrides(name, inferred, explicit or {}, pth)
     return torch_import.convert(name, f.state_dict, trunk_only=trunk_only, **overrides), f, inferred
 

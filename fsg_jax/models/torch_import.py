@@ -334,7 +334,7 @@ def convert(name: str, state_dict: Mapping[str, Any], *, strict: bool = True, tr
         if trunk_only:
             raise ValueError("trunk_only applies to the few-shot models (asgnet, pfenet, scl), not fsgnet")
         return _convert_fsgnet(state_dict, strict=strict, **build_overrides)
-    inferred = {} if trunk_only else infer_overrides(name, state_dict)
+    inferred = infer_trunk_overrides(state_dict) if trunk_only else infer_overrides(name, state_dict)
     module = models.build(name, **{**inferred, **build_overrides})
     return convert_module(name, module, state_dict, strict=strict, trunk_only=trunk_only)
 
@@ -454,6 +454,23 @@ def _infer_unet(sd, modules, levels):
             "num_classes": _dim(sd, "outc.conv.weight", 0)}
 
 
+def _infer_trunk(sd, modules=None):
+    """The ResNet trunk's sizes: blocks per layer (resnet50_v2: 3, 4, 6, 3; resnet101_v2: 3, 4, 23, 3), width
+    and stem width, from PSPNet's stem names (conv1, ...) or the few-shot models' (layer0.N)."""
+    sd = {(k[len("module."):] if k.startswith("module.") else k): v for k, v in sd.items()}
+    stem = "layer0.0.weight" if "layer0.0.weight" in sd else "conv1.weight"
+    return {"layers": tuple(_blocks(sd, f"layer{i}") for i in range(1, 5)),
+            "width": _dim(sd, "layer1.0.conv1.weight", 0), "stem_width": _dim(sd, stem, 0)}
+
+
+def infer_trunk_overrides(state_dict: Mapping[str, Any]) -> dict:
+    """`_infer_trunk` of a file (the overrides of a ``trunk_only`` import); {} when a key is absent."""
+    try:
+        return _infer_trunk(state_dict)
+    except KeyError:
+        return {}
+
+
 def _infer_few_shot(sd, modules, reduce_key):
     stem = "layer0.0.weight" if "layer0.0.weight" in sd else "conv1.weight"
     return {"layers": tuple(_blocks(sd, f"layer{i}") for i in range(1, 5)),
@@ -473,6 +490,7 @@ _INFER = {
     "pfenet": lambda sd, m: _infer_few_shot(sd, m, "down_query.0.weight"),
     "scl": lambda sd, m: _infer_few_shot(sd, m, "down_query.0.weight"),
     "prototype_fss": lambda sd, m: {"filters": _dim(sd, "layer0.0.weight", 0)},
+    "resnet50_v2": _infer_trunk,  # resnet101_v2.pth too: its depth is read from the file
 }
 
 

@@ -220,3 +220,27 @@ def test_import_weights_resnet50_v2_and_trunk_only_from_pspnet_keys(tmp_path, as
         np.testing.assert_array_equal(got[key], want2[key], err_msg=key)  # same keys as the full model's
     with pytest.raises(ValueError, match="trunk_only applies"):
         torch_import.convert("angle", {}, trunk_only=True)
+
+
+def test_import_weights_resnet101_v2_trunk_reads_its_depth(tmp_path):
+    """PSPNet's resnet101_v2.pth layout (deep stem conv1..bn3, layers of 3, 4, 23, 3 blocks, fc.*), at a tiny
+    width: the trunk-only import reads the depth and widths from the file, no override needed."""
+    from fsg_jax.testing import torch_fewshot as R
+
+    torch.manual_seed(0)
+    ref = tr.randomize_(R.ASGNetRef((3, 4, 23, 3), 8, 8, rd=16), seed=5)
+    psp = R.pspnet_state_dict(ref, fc_classes=1000)
+    assert "layer3.22.conv3.weight" in psp and "layer3.23.conv1.weight" not in psp and "fc.weight" in psp
+    pth = tmp_path / "resnet101_v2.pth"
+    torch.save(psp, pth)
+    assert torch_import.infer_trunk_overrides(psp) == {"layers": (3, 4, 23, 3), "width": 8, "stem_width": 8}
+    assert _import_weights(["--name", "asgnet", "--trunk-only", "--pth", str(pth), "--out", str(tmp_path / "t")]) == 0
+    t = import_cli.load_variables(str(tmp_path / "t"))
+    assert sorted(t["params"]["layer3"], key=int) == [str(i) for i in range(23)]
+    np.testing.assert_array_equal(t["params"]["layer3"]["22"]["conv3"]["kernel"],
+                                  psp["layer3.22.conv3.weight"].numpy().transpose(2, 3, 1, 0))
+    np.testing.assert_array_equal(t["batch_stats"]["layer0.1"]["mean"], psp["bn1.running_mean"].numpy())
+    # the same file as the registry's resnet50_v2 trunk (the depth read from it too)
+    assert _import_weights(["--name", "resnet50_v2", "--pth", str(pth), "--out", str(tmp_path / "r")]) == 0
+    r = import_cli.load_variables(str(tmp_path / "r"))
+    np.testing.assert_array_equal(r["params"]["conv3"]["kernel"], psp["conv3.weight"].numpy().transpose(2, 3, 1, 0))
