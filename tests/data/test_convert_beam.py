@@ -65,3 +65,17 @@ def test_beam_options():
         pipeline_args(["direct_num_workers"], workers=1)
     with pytest.raises(ValueError, match="Beam rejects"):
         pipeline_args(["direct_num_workers=two"], workers=1)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--beam-option", "runner=DirectRunner"], "--beam-option is only used with --beam"),
+    (["--beam", "--beam-option", "direct_num_workers"], "expected KEY=VALUE"),
+    (["--beam", "--beam-option", "direct_num_workers=two"], "Beam rejects"),
+])
+def test_bad_beam_arguments_are_one_cli_line_and_write_nothing(capsys, fixture_root, tmp_path, args, needle):
+    from fsg_jax.cli import main
+
+    out = tmp_path / "out"
+    assert main(["convert", "--root", fixture_root[0], "--out", str(out), *args]) == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("fsg-jax convert: error: ")]
+    assert len(lines) == 1 and needle in lines[0] and not out.exists()
