@@ -1,4 +1,5 @@
-"""Exact PyTorch-semantics resampling helpers (fsg_jax/models/layers.py)."""
+"""Exact PyTorch-semantics resampling helpers (fsg_jax/models/layers.py) and the convolution dispatch
+(fsg_jax/models/conv_dispatch.py)."""
 
 import numpy as np
 import pytest
@@ -233,14 +234,14 @@ def test_rewritten_convolution_equals_xla_convolution_and_its_gradient(xs, ws, s
     import jax
     import jax.numpy as jnp
 
-    from fsg_jax.models import conv_dispatch as layers
+    from fsg_jax.models import conv_dispatch
 
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.standard_normal(xs), jnp.float32)
     w = jnp.asarray(rng.standard_normal(ws), jnp.float32)
     dn = jax.lax.conv_dimension_numbers(xs, ws, ("NHWC", "HWIO", "NHWC"))
-    ours = lambda a, b: layers.conv_general_dilated(a, b, strides, padding, rhs_dilation=dilation,  # noqa: E731
-                                                    dimension_numbers=dn)
+    ours = lambda a, b: conv_dispatch.conv_general_dilated(a, b, strides, padding,  # noqa: E731
+                                                           rhs_dilation=dilation, dimension_numbers=dn)
     ref = lambda a, b: jax.lax.conv_general_dilated(a, b, strides, padding, rhs_dilation=dilation,  # noqa: E731
                                                     dimension_numbers=dn, precision="highest")
     y, want = jax.jit(ours)(x, w), ref(x, w)
@@ -250,8 +251,8 @@ def test_rewritten_convolution_equals_xla_convolution_and_its_gradient(xs, ws, s
     exp = jax.grad(lambda a, b: (ref(a, b) * g).sum(), (0, 1))(x, w)
     for a, b in zip(got, exp):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4, rtol=1e-5)
-    yb = layers.conv_general_dilated(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), strides, padding,
-                                     rhs_dilation=dilation, dimension_numbers=dn)
+    yb = conv_dispatch.conv_general_dilated(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), strides, padding,
+                                            rhs_dilation=dilation, dimension_numbers=dn)
     assert yb.dtype == jnp.bfloat16
     np.testing.assert_allclose(np.asarray(yb, np.float32), np.asarray(want), atol=0.1, rtol=0.02)
 
