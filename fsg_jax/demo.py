@@ -204,6 +204,7 @@ def simulate(out: str, root: str, rows: dict, table2: dict, trials: int = DEMO_S
     import shutil
 
     from fsg_jax.data.synth_library import class_groups
+    from fsg_jax.sim import report
     from fsg_jax.sim import trials as sim
 
     sim_dir = os.path.join(out, "sim")
@@ -236,7 +237,7 @@ def simulate(out: str, root: str, rows: dict, table2: dict, trials: int = DEMO_S
         print(f"{model}: {seconds[model]:.0f} s -> {final}", flush=True)
     if not results:
         return {"results": {}, "paths": {}, "markdown": "", "seconds": {}}
-    return {"results": results, "paths": sim.write_tables(results, sim_dir), "markdown": sim.table_markdown(results),
+    return {"results": results, "paths": report.write_tables(results, sim_dir), "markdown": report.table_markdown(results),
             "seconds": seconds}
 
 
