@@ -46,7 +46,9 @@ def test_synthetic_settings_follow_the_dataset(tmp_path):
     s = sim.synthetic_settings(write_root(tmp_path / "a", seed=3))
     assert (s["num_classes"], s["library_seed"], s["resolution"], s["frame_width"]) == (32, 3, (160, 90), 160)
     assert 0.32 <= s["camera_height_m"] <= 0.40 and 5 <= s["camera_tilt_deg"] <= 35
-    cfg = sim.TrialConfig(**s)
+    from fsg_jax.sim.protocol import TrialConfig
+
+    cfg = TrialConfig(**s)
     assert cfg.camk[0, 2] == pytest.approx(638.43517329 * 160 / 1280)  # Kinect camK scaled like `synth --resolution`
     with pytest.raises(ValueError, match="class library differs"):
         sim.synthetic_settings(write_root(tmp_path / "b", meshes=["x.obj"] * 32))
