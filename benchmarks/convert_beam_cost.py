@@ -160,8 +160,10 @@ def main() -> int:
                 _, cpu, wall = timed(convert_mod.convert_scene, root, out, scene, params, source)
                 best = (cpu, wall) if best is None or cpu < best[0] else best
                 print(f"  scene {scene} ({frames} views): {cpu:7.2f} s CPU, {wall:7.2f} s wall", flush=True)
+            with np.load(shard_path(out, scene)) as z:
+                rects = [z[f"{a:04d}.rects"].shape[0] for a in z["ann_ids"].tolist()]
             rows.append({"scene": scene, "frames": frames, "cpu_s": best[0], "wall_s": best[1],
-                         "shard_mib": os.path.getsize(shard_path(out, scene)) / 2**20})
+                         "shard_mib": os.path.getsize(shard_path(out, scene)) / 2**20, "rects_per_frame": rects})
         (f0, c0, w0), (f1, c1, w1) = [(r["frames"], r["cpu_s"], r["wall_s"]) for r in rows]
         b_cpu, b_wall = (c1 - c0) / (f1 - f0), (w1 - w0) / (f1 - f0)
         a_cpu, a_wall = c0 - f0 * b_cpu, w0 - f0 * b_wall
@@ -177,6 +179,8 @@ def main() -> int:
     print(f"  per scene (labels loaded once): A = {a_cpu:.2f} s ({a_wall:.2f})")
     print(f"  per frame (rects, maps, PNGs, shard): B = {b_cpu:.3f} s ({b_wall:.3f})")
     print(f"  per frame of a {VIEWS}-view scene, A amortised: {frame_cpu:.3f} s")
+    print(f"  rects per frame: {[r['rects_per_frame'] for r in rows]}, shard MiB per frame: "
+          f"{sum(r['shard_mib'] for r in rows) / sum(args.frames):.1f}")
     print(f"  phase 2 (array_record build on the driver): {p2_cpu:.4f} s / frame ({p2_wall:.4f})")
     print(f"\nGraspNet, {SCENES} scenes x {VIEWS} views x {CAMERAS} cameras = {SCENES * VIEWS * CAMERAS} frames, "
           f"{SCENES * CAMERAS} scene jobs of {(a_cpu + VIEWS * b_cpu) / 60:.1f} min:")
