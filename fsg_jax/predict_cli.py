@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
 import numpy as np
 
@@ -374,9 +373,3 @@ def run(args) -> int:
     else:
         print(text)
     return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    from fsg_jax.cli import main
-
-    sys.exit(main(["predict"] + sys.argv[1:]))
