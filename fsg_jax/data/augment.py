@@ -17,7 +17,9 @@ horizontal flip p = 0.5, then the same 85 % crop and the resize. Upstream squash
 to 721 x 721; we crop a square instead (no anisotropic distortion).
 
 Evaluation views are deterministic (upstream validated with random flips and crops): no blur, flip,
-translation, scale or rotation, and a centred crop.
+translation, scale or rotation, and the `view_window` crop: the centred square moved (and grown past the
+crop size if need be) to hold the whole target mask, for the query and for each support (upstream resizes
+the whole support frame; a centred square could cut the object out).
 """
 
 from __future__ import annotations
@@ -143,19 +145,39 @@ def augment_query(sample: dict, target_mask: np.ndarray | None, crop: int, size:
             s = flip_sample(s, 0)
         if depth_span_mm > 0:
             s["depth"] = translate_depth(s["depth"], int(rng.integers(-depth_span_mm, depth_span_mm + 1)))
-    s = pad_to(s, crop, crop)
     if rng is None:
-        top, left = _centred(s, crop)
+        top, left, crop = view_window(s["rgb"].shape, target_mask, crop)
+        s = pad_to(s, crop, crop)
     else:
+        s = pad_to(s, crop, crop)
         top, left = crop_window(s["rgb"].shape, s.get("keep"), (crop, crop), rng)
     s = crop_sample(s, top, left, (crop, crop))
     s.pop("keep", None)
     return resize_sample(s, size)
 
 
-def _centred(s: dict, crop: int) -> tuple[int, int]:
-    h, w = s["rgb"].shape[:2]
-    return (h - crop) // 2, (w - crop) // 2
+def view_window(shape: tuple[int, int], mask: np.ndarray | None, crop: int) -> tuple[int, int, int]:
+    """The deterministic (evaluation) view of a frame of `shape`: (top, left, side) of a square window of the
+    frame padded at the bottom / right to the side, that holds every pixel of `mask`.
+
+    side = max(crop, the mask's bounding-box height and width); the window is the centred one moved as little
+    as needed to hold the mask's bounding box (no mask or an empty one: the centred window).
+    """
+    h, w = shape[:2]
+    ys, xs = (np.nonzero(mask) if mask is not None else (np.zeros(0, int),) * 2)
+    side = int(crop)
+    if ys.size:
+        side = max(side, int(ys.max() - ys.min() + 1), int(xs.max() - xs.min() + 1))
+
+    def place(n: int, lo_px, hi_px) -> int:  # start along one axis of extent n (padded to the side)
+        start = (max(n, side) - side) // 2
+        if lo_px is not None:
+            start = min(max(start, int(hi_px) + 1 - side), int(lo_px))
+        return int(np.clip(start, 0, max(n, side) - side))
+
+    if ys.size:
+        return place(h, ys.min(), ys.max()), place(w, xs.min(), xs.max()), side
+    return place(h, None, None), place(w, None, None), side
 
 
 def scale_rotate(rgb: np.ndarray, mask: np.ndarray, scale: float, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
@@ -186,9 +208,15 @@ def augment_support(rgb: np.ndarray, mask: np.ndarray, size: int, rng: np.random
             rgb, mask = rgb[:, ::-1], mask[:, ::-1]
     s = {"rgb": np.ascontiguousarray(rgb), "label": np.ascontiguousarray(mask)}
     crop = min(s["rgb"].shape[:2])
-    if rng is None:
-        top, left = _centred(s, crop)
+    if rng is None:  # evaluation: a square holding the whole mask
+        top, left, crop = view_window(s["rgb"].shape, s["label"] > 0, crop)
+        s = pad_to(s, crop, crop)
     else:
         top, left = crop_window(s["rgb"].shape, s["label"] > 0, (crop, crop), rng)
-    s = resize_sample(crop_sample(s, top, left, (crop, crop)), size)
-    return s["rgb"].astype(np.uint8), (s["label"] > 0).astype(np.uint8)
+    cut = crop_sample(s, top, left, (crop, crop))
+    s = resize_sample(cut, size)
+    out = (s["label"] > 0).astype(np.uint8)
+    if rng is None and not out.any() and cut["label"].any():  # a mask too small for the nearest resize
+        area = cv2.resize((cut["label"] > 0).astype(np.float32), (size, size), interpolation=cv2.INTER_AREA)
+        out = (area >= area.max()).astype(np.uint8)
+    return s["rgb"].astype(np.uint8), out

@@ -3,8 +3,10 @@
 Episodes. `EpisodeSampler` (the training sampler) with augmentation off and a fixed seed: episode ``i`` is
 item ``i mod Q`` of epoch ``i div Q`` (Q = eligible query frames), i.e. a query frame, a target class present
 in it (>= the dataset's class-index pixel count) and `shots` supports of that class from other frames. The
-query view is the deterministic one (centred square crop of side ``crop`` = min(H, W) unless given,
-resized to the model's ``image_size``); supports the same.
+query view is the deterministic one (`fsg_jax.data.augment.view_window`): the square of side ``crop``
+(min(H, W) unless given; the paper configs' 721, as in training) nearest the centred one that holds the whole
+target mask (larger than ``crop`` only when the mask is), resized to the model's ``image_size``; each support
+is the same window around its own mask, so no support's mask is cut or empty.
 
 A runner (`fsg_jax.eval.runners`: the model kinds fsgnet / backbone_fss / ggcnn_fss / grconvnet_fss / fss,
 and the oracle) turns a batch of episode items into per-pixel maps; its modules come from work dirs
@@ -14,8 +16,11 @@ border of the view (upstream's peak picking excludes 20 px of its 721 px view; s
 Scoring. The argmax pixel (u, v) of the model view is mapped back to the full frame (x = left + (u + 0.5) s
 - 0.5, s = crop / image_size), the grasp's depth is the frame's depth there (the model view's if 0), width
 in pixels = width_m fx / z and jaw = 0.02 m fx / z (`jaw_px_at_depth`), all with the frame's camK. The
-rect (`pred_rect`) is scored with `grasp_outcomes` against the frame's GT rects (already filtered by the
-converter with the training friction / approach thresholds). Few-shot IoU is accumulated at model
+rect (`pred_rect`, in the crop window's pixels: x - left, y - top, at the frame's resolution, as upstream
+scores its 721 px view) is scored with `grasp_outcomes` against the frame's GT rects (already filtered by the
+converter with the training friction / approach thresholds) mapped into the same coordinates
+(`ViewGeometry.rects_to_view(resize=False)`; rects whose centre lies outside the view are dropped: the
+model never saw them). Few-shot IoU is accumulated at model
 resolution against the episode's target label (255 = padding, ignored).
 
 Random-object reference: for each episode, the chance that a uniformly random visible object of the query
@@ -90,8 +95,8 @@ def episode_item(sampler, i: int) -> dict:
 
 @dataclasses.dataclass(frozen=True)
 class ViewGeometry:
-    """The deterministic view: centred square crop (top, left, crop) of the (bottom/right padded) frame,
-    resized to `size`."""
+    """The deterministic view: the square crop (top, left, crop) of the (bottom/right padded) frame given by
+    `augment.view_window` (centred, or around the target's mask), resized to `size`."""
 
     top: int
     left: int
@@ -99,11 +104,12 @@ class ViewGeometry:
     size: int
 
     @classmethod
-    def of_frame(cls, shape: tuple[int, int], size: int, crop: int | None = None) -> "ViewGeometry":
-        h, w = shape[:2]
-        c = int(crop or min(h, w))
-        hp, wp = max(h, c), max(w, c)  # augment.pad_to pads at the bottom / right
-        return cls((hp - c) // 2, (wp - c) // 2, c, int(size))
+    def of_frame(cls, shape: tuple[int, int], size: int, crop: int | None = None,
+                 mask: np.ndarray | None = None) -> "ViewGeometry":
+        from fsg_jax.data.augment import view_window
+
+        top, left, c = view_window(shape, mask, int(crop or min(shape[:2])))
+        return cls(top, left, c, int(size))
 
     @property
     def scale(self) -> float:
@@ -113,6 +119,20 @@ class ViewGeometry:
         """Model-view pixel (column u, row v) -> frame (x, y), pixel centres at integers."""
         s = self.scale
         return self.left + (u + 0.5) * s - 0.5, self.top + (v + 0.5) * s - 0.5
+
+    def rects_to_view(self, rects: np.ndarray, resize: bool = True) -> np.ndarray:
+        """Frame rect rows [cx, cy, ox, oy, h, score, obj] -> model-view pixels (the inverse of `to_frame`), or
+        with ``resize=False`` the crop window's pixels at the frame's resolution (where episodes are scored);
+        only the rects whose centre lies inside the view are kept."""
+        r = np.array(rects, np.float64)
+        r = r.reshape(-1, r.shape[-1] if r.ndim == 2 else 7)
+        s = self.scale if resize else 1.0
+        for cols, origin in (((0, 2), self.left), ((1, 3), self.top)):
+            r[:, cols] = (r[:, cols] - origin + 0.5) / s - 0.5
+        r[:, 4] /= s
+        n = self.crop / s
+        inside = (r[:, 0] >= -0.5) & (r[:, 0] < n - 0.5) & (r[:, 1] >= -0.5) & (r[:, 1] < n - 0.5)
+        return r[inside]
 
 
 def argmax_pixel(score: np.ndarray, valid: np.ndarray | None = None) -> tuple[int, int]:
@@ -162,8 +182,15 @@ def decode_grasp(maps: Mapping[str, np.ndarray], geom: ViewGeometry, frame_depth
             "point_m": [(x - cx) * z / fx, (y - cy) * z / fy, z]}
 
 
-def score_episode(grasp: dict, gt_rects: np.ndarray, target_id: int) -> dict:
-    rect = pred_rect(grasp["x"], grasp["y"], grasp["theta"], grasp["width_px"], grasp["jaw_px"])
+def score_episode(grasp: dict, gt_rects: np.ndarray, target_id: int, geom: ViewGeometry | None = None) -> dict:
+    """`grasp_outcomes` of the grasp's rect; with `geom`, in the view's crop window (frame resolution, as
+    upstream scores its 721 px view) against the GT rects mapped into it (`rects_to_view(resize=False)`),
+    else in frame pixels against `gt_rects` as they are."""
+    x, y = grasp["x"], grasp["y"]
+    if geom is not None:
+        x, y = x - geom.left, y - geom.top
+        gt_rects = geom.rects_to_view(gt_rects, resize=False)
+    rect = pred_rect(x, y, grasp["theta"], grasp["width_px"], grasp["jaw_px"])
     out = grasp_outcomes(rect, gt_rects, target_id)
     return {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v)) for k, v in out.items()}
 
@@ -198,6 +225,40 @@ def _records_path(out_dir: str, row: str, split: str) -> str:
     return os.path.join(out_dir, f"{row}__{split}.jsonl")
 
 
+def _part_path(path: str, index: int) -> str:
+    """Process `index`'s records of a run over several processes (merged into `path` at the end)."""
+    return f"{path[:-len('.jsonl')]}.process{index}.jsonl"
+
+
+def _parts(path: str) -> list[str]:
+    import glob
+
+    return sorted(glob.glob(glob.escape(path[:-len(".jsonl")]) + ".process*.jsonl"))
+
+
+def _load_all(path: str) -> dict[int, dict]:
+    """Records of the main file and of any process parts (an interrupted multi-process run's included)."""
+    done = load_records(path)
+    for part in _parts(path):
+        done.update(load_records(part))
+    return done
+
+
+def _merge_parts(path: str) -> None:
+    """Append the parts' records not in the main file to it, in episode order, and remove the parts."""
+    parts = _parts(path)
+    if not parts:
+        return
+    have = load_records(path)
+    new = {}
+    for part in parts:
+        new.update({i: r for i, r in load_records(part).items() if i not in have})
+    with open(path, "a") as f:
+        f.writelines(json.dumps(new[i]) + "\n" for i in sorted(new))
+    for part in parts:
+        os.remove(part)
+
+
 def load_records(path: str) -> dict[int, dict]:
     done = {}
     if os.path.exists(path):
@@ -215,20 +276,34 @@ def load_records(path: str) -> dict[int, dict]:
 
 
 def evaluate(ds, runner: Runner, spec: EvalSpec, out_dir: str | None = None, row: str = "model",
-             progress: bool = True, keep_maps: Sequence[int] = (), maps_sink: dict | None = None) -> dict:
+             progress: bool = True, keep_maps: Sequence[int] = (), maps_sink: dict | None = None,
+             share: tuple[int, int] = (0, 1), sync=None) -> dict:
     """Run (or resume) `spec.episodes` episodes of `spec.split` with `runner`; returns the summary dict
     {'records', 'accuracy' (AccuracyTable cells), 'fss' (class IoU, mIoU, FB-IoU), 'random_object_A_Sem'}.
 
     ``keep_maps``: episode indices whose inputs and maps are stored in ``maps_sink[i]`` (for pictures).
+    ``share=(i, n)``: process i of n runs every n-th batch of the episodes still to do (the batches of one
+    process, so every episode sees the batch it would alone; a batch holding a `keep_maps` episode goes to
+    process 0), writing ``<row>__<split>.process<i>.jsonl`` (needs `out_dir`, shared by the processes);
+    ``sync(name)`` waits for every process. Every process returns the summary of all episodes; process 0
+    then appends the parts to the main file in episode order and removes them.
     """
+    index, count = share
+    if count > 1 and not out_dir:
+        raise ValueError("evaluating over several processes needs an out_dir (shared by them)")
+    sync = sync or (lambda name: None)
     sampler = eval_sampler(ds, spec)
     path = _records_path(out_dir, row, spec.split) if out_dir else None
-    done = load_records(path) if path else {}
+    sync(f"evaluate {row} {spec.split}: start")  # every process sees the same files
+    done = _load_all(path) if path else {}
     todo = [i for i in range(spec.episodes) if i not in done or i in keep_maps]
+    batches = [todo[s:s + spec.batch_size] for s in range(0, len(todo), spec.batch_size)]
+    owner = [0 if any(i in keep_maps for i in b) else k % count for k, b in enumerate(batches)]
+    todo = [i for b, o in zip(batches, owner) if o == index for i in b]
     f = None
     if path:
         os.makedirs(out_dir, exist_ok=True)
-        f = open(path, "a")
+        f = open(path if count == 1 else _part_path(path, index), "a")
     from tqdm import tqdm
 
     bar = tqdm(total=spec.episodes, initial=spec.episodes - len([i for i in todo if i not in done]),
@@ -257,16 +332,23 @@ def evaluate(ds, runner: Runner, spec: EvalSpec, out_dir: str | None = None, row
         bar.close()
         if f:
             f.close()
+    if count > 1:
+        sync(f"evaluate {row} {spec.split}: written")
+        done = _load_all(path)
+        sync(f"evaluate {row} {spec.split}: read")
+    if path and index == 0:
+        _merge_parts(path)
     return summarize([done[i] for i in sorted(done) if i < spec.episodes], row, spec.split)
 
 
 def episode_record(i: int, item: dict, maps: dict, ex: dict, spec: EvalSpec) -> dict:
-    geom = ViewGeometry.of_frame(ex["depth"].shape, spec.image_size, spec.crop_size)
-    grasp = decode_grasp(maps, geom, ex["depth"], np.asarray(ex["camK"]), item["query_depth_mm"], spec.border)
     target = int(item["target_id"])
+    mask = np.asarray(ex["label"]) == target + 1 if target >= 0 else None  # the sampler's window (augment_query)
+    geom = ViewGeometry.of_frame(ex["depth"].shape, spec.image_size, spec.crop_size, mask)
+    grasp = decode_grasp(maps, geom, ex["depth"], np.asarray(ex["camK"]), item["query_depth_mm"], spec.border)
     rec = {"episode": int(i), "frame": int(item["frame"]), "scene_id": int(ex.get("scene_id", -1)),
            "ann_id": int(ex.get("ann_id", -1)), "target_id": target, "grasp": grasp,
-           **score_episode(grasp, np.asarray(ex["rects"]), target)}
+           "view": [geom.top, geom.left, geom.crop], **score_episode(grasp, np.asarray(ex["rects"]), target, geom)}
     objs = [int(o) for o, n in zip(ex["object_ids"], ex["object_pixels"]) if n > 0]
     rec["n_objects"] = len(objs)
     rec["random_object_hit"] = (1.0 / len(objs)) if target in objs else 0.0

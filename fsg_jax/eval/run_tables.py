@@ -12,6 +12,11 @@ A row or fold whose work dir does not exist is skipped with a note and printed a
 Outputs (DIR): ``results.json`` (the `fsg_jax.eval.tables` input + per-row summaries), the files of
 `write_tables` (tables.md, table2.csv, fss_miou.csv, tables.json, table2.png) and, with
 ``config.pictures > 0``, Fig. 3-style PNGs of the first episodes of the FSG-Net row in ``DIR/pictures``.
+
+Several processes (``--coordinator HOST:PORT --num-processes N --process-id I``, docs/scale-out.md): every
+process loads the rows and runs its share of each evaluation's episode batches (`evaluate.evaluate`'s
+``share``) on its own devices; DIR is shared; process 0 merges the episode records and writes the tables,
+which equal a single-process run's.
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ import os
 import sys
 import time
 
+from fsg_jax.train import distributed
+
 ACCEPTS_CONFIG_OVERRIDES = True
 
 
@@ -28,6 +35,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--config", required=True, help="experiments/table2.py[:quick]")
     parser.add_argument("--out", required=True, help="output folder (resumable: episodes already there are reused)")
     parser.add_argument("--no-progress", action="store_true")
+    distributed.add_arguments(parser)
 
 
 def _exists(paths) -> list[str]:
@@ -40,7 +48,7 @@ def _spec(config, split, meta, classes=None):
     d = meta.get("data", {})
     e = config.eval
     return EvalSpec(split=split, episodes=int(e.episodes), image_size=int(e.get("image_size") or d.get("image_size", 65)),
-                    crop_size=e.get("crop_size", d.get("crop_size")), shots=int(d.get("shots", 5)),
+                    crop_size=e.get("crop_size") or d.get("crop_size"), shots=int(d.get("shots", 5)),
                     max_sp=int(d.get("max_sp", 5)), seed=int(e.seed), batch_size=int(e.batch_size),
                     asgnet_seeds=meta.get("model", {}).get("fss_name", "asgnet") == "asgnet",
                     classes=classes, min_support_frames=e.get("min_support_frames"))
@@ -54,6 +62,10 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
     from fsg_jax.eval.tables import write_tables
 
     ds = OfflineDataset(config.data_path) if ds is None else ds
+    primary = distributed.is_primary()
+    if not primary:  # process 0 logs, shows progress and writes the tables
+        log, progress = (lambda m: None), False
+    split_over = {"share": (distributed.process_index(), distributed.process_count()), "sync": distributed.sync}
     ep_dir = os.path.join(out, "episodes")
     results = {"meta": {"dataset": config.data_path, "episodes_per_split": int(config.eval.episodes),
                         "seed": int(config.eval.seed)}, "table2": {}, "fss": {}}
@@ -74,7 +86,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
             keep = range(int(config.get("pictures", 0))) if rc.kind == "fsgnet" else ()
             sink = picture_sink.setdefault(split, {}) if keep else None
             s = ev.evaluate(ds, runner, spec, out_dir=ep_dir, row=row, progress=progress, keep_maps=keep,
-                            maps_sink=sink)
+                            maps_sink=sink, **split_over)
             results["table2"].setdefault(row, {})[split] = s["accuracy"]
             summaries.setdefault(row, {})[split] = {k: v for k, v in s.items() if k != "records"}
             results["meta"][f"random_object_A_Sem_{split}_pct"] = round(100 * s["random_object_A_Sem"], 1)
@@ -83,7 +95,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
                 f"A_SemGR {100 * acc['A_SemGR']['accuracy']:5.1f}  A_AgnGR {100 * acc['A_AgnGR']['accuracy']:5.1f}  "
                 f"FSS mIoU {100 * s['fss']['miou']:5.1f}  (random object A_Sem {100 * s['random_object_A_Sem']:.1f})")
         log(f"[tables] {row}: {time.perf_counter() - t:.0f} s")
-        if rc.kind == "fsgnet" and keep:
+        if rc.kind == "fsgnet" and keep and primary:
             from fsg_jax.eval.pictures import draw_episodes
 
             for split, sink in picture_sink.items():
@@ -92,7 +104,8 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
         any_meta = {"data": {}}
         for split in config.splits:
             spec = _spec(config, split, summaries_meta.get(split, any_meta))
-            s = ev.evaluate(ds, runners.oracle_runner, spec, out_dir=ep_dir, row="oracle", progress=progress)
+            s = ev.evaluate(ds, runners.oracle_runner, spec, out_dir=ep_dir, row="oracle", progress=progress,
+                            **split_over)
             for m in ("A_Sem", "A_SemGR", "A_AgnGR"):
                 results["meta"][f"oracle_{m}_{split}_pct"] = round(100 * s["accuracy"][m]["accuracy"], 1)
             log(f"[tables] oracle (GT maps) {split}: " + ", ".join(
@@ -117,7 +130,8 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
             spec = _spec(config, config.fss_split, meta, classes)
             shots = config.eval.get("fss_shots") or spec.shots  # one protocol for every module (SCL trains 1-shot)
             spec = type(spec)(**{**spec.__dict__, "episodes": int(config.eval.fss_episodes), "shots": int(shots)})
-            s = ev.evaluate(ds, runner, spec, out_dir=ep_dir, row=f"fss_{module}_fold{fold}", progress=progress)
+            s = ev.evaluate(ds, runner, spec, out_dir=ep_dir, row=f"fss_{module}_fold{fold}", progress=progress,
+                            **split_over)
             entry["fold_miou"][str(fold)] = s["fss"]["miou"]
             entry["fold_fb_iou"][str(fold)] = s["fss"]["fb_iou"]
             entry["n_episodes"][str(fold)] = s["n"]
@@ -126,6 +140,8 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
                 f"({s['n']} episodes)")
         if entry["fold_miou"]:
             results["fss"][module] = entry
+    if not primary:
+        return {"results": results, "summaries": summaries, "paths": {}}
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump({"results": results, "summaries": summaries}, f, indent=2, default=float)
@@ -142,7 +158,10 @@ def load_table_config(spec: str, overrides=()):
 
 def run(args) -> int:
     config = load_table_config(args.config, getattr(args, "overrides", []))
-    r = run_tables(config, args.out, progress=not args.no_progress,
-                   log=lambda m: print(m, file=sys.stderr, flush=True))
-    print(r["paths"]["markdown"].read_text())
+    distributed.initialize_from_args(args)  # before any JAX computation
+    with distributed.exit_on_failure("tables"):
+        r = run_tables(config, args.out, progress=not args.no_progress,
+                       log=lambda m: print(m, file=sys.stderr, flush=True))
+    if distributed.is_primary():
+        print(r["paths"]["markdown"].read_text())
     return 0

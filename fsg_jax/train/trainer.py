@@ -11,16 +11,14 @@ The jitted step is ``step(state, frozen, batch) -> (state, metrics)``: `state` =
 variables, 'opt': optimizer state, 'step'} is donated; `frozen` (frozen variables) is an ordinary,
 non-differentiated argument; the step's rng is ``fold_in(PRNGKey(seed), step)``.
 
-Data parallel. With ``config.train.data_parallel`` (default on) and more than one local device, the batch is
-sharded over a 1-D mesh of `jax.local_devices()` (axis 'data') and the state is replicated; XLA's SPMD
+Data parallel. With ``config.train.data_parallel`` (default on) and more than one device, the batch is
+sharded over a 1-D mesh of `jax.devices()` (axis 'data') and the state is replicated; XLA's SPMD
 partitioner inserts the gradient all-reduce (the global-batch semantics are those of one device, so
-BatchNorm sees the global batch). Multi-host (documented, not tested): on every host call
-``jax.distributed.initialize(coordinator_address, num_processes, process_id)`` (or with no arguments on a
-managed cluster) before `train`; build the mesh over ``jax.devices()`` instead of the local ones; let every
-host build the same global batch order (the sampler is a pure function of seed, epoch and step) and load
-only its rows ``[process_index * B / P, (process_index + 1) * B / P)``; assemble the global array with
-``jax.make_array_from_process_local_data(sharding, local_rows)``. Orbax then writes one checkpoint from all
-hosts. Only the single-host path is exercised by the tests.
+BatchNorm sees the global batch). Several processes (`fsg_jax.train.distributed`, started by
+``fsg-jax train --coordinator HOST:PORT --num-processes N --process-id I``): the mesh spans every process's
+devices; every process builds the same global batch order and loads only its rows, assembled with
+``jax.make_array_from_process_local_data``; orbax writes each checkpoint once (its primary host, process 0,
+writes the replicated arrays); only process 0 writes config.json, metrics.jsonl and the progress bar.
 """
 
 from __future__ import annotations
@@ -39,7 +37,7 @@ import optax
 
 from fsg_jax.data.output_files import check_output_dir
 from fsg_jax.train import checkpoint as ckpt
-from fsg_jax.train import partition
+from fsg_jax.train import distributed, partition
 from fsg_jax.train.config import validate_config
 from fsg_jax.train.stages import Stage, get_stage, mark_frozen_trunk, module_index, stage_loss
 from fsg_jax.xla_options import FAST_COMPILE, RUN_FAST
@@ -231,7 +229,11 @@ DEVICE_KEYS = ("query_rgb", "query_depth_mm", "fss_label", "grasp", "angle", "wi
 
 
 def device_batch(batch: dict, sharding=None) -> dict:
+    """The model's keys of a batch, on the devices of `sharding`. With several processes `batch` holds this
+    process's rows (`distributed.ProcessRows`) and the result is the global batch."""
     b = {k: v for k, v in batch.items() if k in DEVICE_KEYS}
+    if sharding is not None and jax.process_count() > 1:
+        return distributed.global_batch(b, sharding)
     return jax.device_put(b, sharding) if sharding is not None else b
 
 
@@ -303,9 +305,13 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     stage = get_stage(config.stage)
     tc = config.train
     check_output_dir(workdir, "--workdir")
+    primary = distributed.is_primary()  # with several processes only process 0 writes the shared files
+    progress = progress and primary
+    log = (lambda m: print(m, file=sys.stderr)) if primary else (lambda m: None)
     os.makedirs(workdir, exist_ok=True)
-    with open(os.path.join(workdir, "config.json"), "w") as f:
-        f.write(config.to_json_best_effort(indent=2, sort_keys=True))
+    if primary:
+        with open(os.path.join(workdir, "config.json"), "w") as f:
+            f.write(config.to_json_best_effort(indent=2, sort_keys=True))
 
     # ---- data first: a wrong path or class rule fails before anything is compiled ----
     ds = open_dataset(config)
@@ -344,7 +350,7 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
         ckpt.check_same_tree(variables, r["params"], f"{workdir}/ckpt/{r['step']}")
         variables = jax.tree.map(np.asarray, r["params"])
         start_step, best, opt_leaves = r["step"], r["meta"].get("best", math.inf), r["opt_state"]
-        print(f"resumed {stage.name} from {workdir}/ckpt at step {start_step}", file=sys.stderr)
+        log(f"resumed {stage.name} from {workdir}/ckpt at step {start_step}")
     else:
         for name, path in (config.get("init") or {}).items():
             if not path:
@@ -354,9 +360,8 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
             loaded, meta = ckpt.load_module_variables(path, name)
             ckpt.check_same_tree(partition.module_variables(variables, name), loaded, f"config.init.{name}={path}")
             variables = partition.with_module(variables, name, loaded)
-            print(f"initialised {name} from {path} (stage {meta.get('stage', '?')}, step {meta.get('step', '?')})",
-                  file=sys.stderr)
-    print(parameter_overview(variables, mask), file=sys.stderr)
+            log(f"initialised {name} from {path} (stage {meta.get('stage', '?')}, step {meta.get('step', '?')})")
+    log(parameter_overview(variables, mask))
 
     train_vars, frozen = partition.split(variables, mask)
     opt_state = tx.init(partition.params_of(train_vars))
@@ -366,7 +371,14 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
 
     # ---- devices ----
     sharding = None
-    devices = jax.local_devices()
+    devices = jax.devices()  # every process's (== jax.local_devices() with one process)
+    if jax.process_count() > 1:
+        if not tc.data_parallel:
+            raise ValueError(f"config.train.data_parallel is off but {jax.process_count()} processes were started")
+        lo, hi = distributed.local_rows(tc.batch_size)  # this process loads rows [lo, hi) of every batch
+        sampler = distributed.ProcessRows(sampler, lo, hi)
+        if val_sampler is not None:
+            val_sampler = distributed.ProcessRows(val_sampler, lo, hi)
     if tc.data_parallel and len(devices) > 1:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
@@ -395,7 +407,7 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
         if best_key not in names:
             raise ValueError(f"config.train.best_metric {best_key!r} is not a validation metric of stage "
                              f"{stage.name!r} ({names})")
-    writer = MetricsWriter(workdir, start_step)
+    writer = MetricsWriter(workdir, start_step) if primary else None
 
     def meta(step, extra=None):
         return {"step": int(step), "stage": stage.name, "model": meta_model, "best": best, **(extra or {})}
@@ -430,12 +442,14 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
             last = {k: float(v) for k, v in metrics.items() if k not in ("inter", "union", "finite")}
             rate = (ran - 1) / max(1e-9, time.perf_counter() - t0)
             if step % tc.log_every == 0 or step == total_steps:
-                writer.write(step, "train", {**last, "steps_per_s": rate})
+                if writer:
+                    writer.write(step, "train", {**last, "steps_per_s": rate})
             bar.set_postfix(loss=f"{last['loss']:.4f}", it_s=f"{rate:.2f}")
             bar.update(1)
             if val_sampler is not None and (step % tc.val_every == 0 or step == total_steps):
                 val = _validate(eval_step, state["vars"], frozen, val_sampler, tc.val_steps, sharding)
-                writer.write(step, "val", val)
+                if writer:
+                    writer.write(step, "val", val)
                 if sign * val[best_key] < best:
                     best = sign * val[best_key]
                     ckpt.save(best_mngr, step, partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen)),
@@ -447,7 +461,8 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     finally:
         bar.close()
         loader.close()
-        writer.close()
+        if writer:
+            writer.close()
         mngr.close()
         best_mngr.close()
     all_vars = partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen))

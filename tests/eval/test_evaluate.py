@@ -159,3 +159,102 @@ def test_border_is_excluded_like_upstream_peak_picking():
     g0 = ev.decode_grasp(maps, ev.ViewGeometry.of_frame((S, S), S), np.full((S, S), 500.0), frame(0)["camK"],
                          np.full((S, S), 500.0), border_px=0)
     assert (g0["u"], g0["v"]) == (30, 1)
+
+
+# ------------------------------------------------------------------------------------------------------
+# evaluation views hold the target (query and supports), GT rects in the view's coordinates
+
+
+def _wide_frame(i: int, box: tuple[int, int, int, int]) -> dict:
+    """A 40 x 100 frame whose target (class 1) fills rows r0:r1, columns c0:c1; one GT rect at its centre."""
+    r0, r1, c0, c1 = box
+    label = np.zeros((40, 100), np.uint8)
+    label[r0:r1, c0:c1] = 2
+    rgb = np.full((40, 100, 3), 90, np.uint8)
+    rgb[label == 2] = (200, 40, 40)
+    cx, cy = (c0 + c1 - 1) / 2, (r0 + r1 - 1) / 2
+    rects = np.array([[cx, cy, cx + 4, cy, 6, 0.1, 1], [50, 20, 54, 20, 6, 0.1, 7]], np.float32)
+    z = np.zeros((40, 100), np.uint8)
+    return {"rgb": rgb, "depth": np.full((40, 100), 500, np.uint16), "label": label, "owner": z, "angle": z,
+            "width": z, "rects": rects, "object_ids": np.array([1], np.int32),
+            "object_pixels": np.array([(label == 2).sum()], np.int32),
+            "camK": np.array([[FX, 0, 50], [0, FX, 20], [0, 0, 1]]), "scene_id": 1, "ann_id": i}
+
+
+BORDER_BOXES = {"left": (10, 20, 0, 8), "right": (12, 30, 93, 100), "top": (0, 6, 70, 80),
+                "bottom": (30, 40, 5, 15), "corner": (34, 40, 96, 100)}
+
+
+@pytest.mark.parametrize("where", sorted(BORDER_BOXES))
+def test_view_window_holds_a_target_touching_the_border(where):
+    from fsg_jax.data.augment import augment_query, augment_support
+
+    r0, r1, c0, c1 = BORDER_BOXES[where]
+    ex = _wide_frame(0, BORDER_BOXES[where])
+    mask = ex["label"] == 2
+    g = ev.ViewGeometry.of_frame((40, 100), 40, None, mask)
+    assert g.crop == 40 and g.top == 0 and g.left <= c0 and c1 <= g.left + 40 and 0 <= g.left <= 60
+    q = augment_query({"rgb": ex["rgb"], "depth": ex["depth"], "fss_label": mask.astype(np.uint8)}, mask, 40, 40,
+                      None)
+    assert q["fss_label"].sum() == mask.sum()  # the whole mask, at the window the scoring uses
+    rgb, m = augment_support(ex["rgb"], mask.astype(np.uint8), 40, None)
+    assert m.sum() == mask.sum() and (rgb[m > 0] == (200, 40, 40)).all()
+
+
+def test_view_window_hand_cases():
+    from fsg_jax.data.augment import view_window
+
+    mask = np.zeros((40, 100), bool)
+    assert view_window((40, 100), None, 40) == (0, 30, 40)  # centred
+    mask[5:9, 2:6] = True
+    assert view_window((40, 100), mask, 40) == (0, 2, 40)  # the centred window moved left just enough
+    mask[:] = False
+    mask[10:12, 40:60] = True
+    assert view_window((40, 100), mask, 40) == (0, 30, 40)  # already inside: the centred one
+    mask[10:12, 10:70] = True  # 60 columns: the window grows to 60 (padded to 60 rows)
+    assert view_window((40, 100), mask, 40) == (0, 10, 60)
+    assert view_window((40, 100), None, 41) == (0, 29, 41)  # 721-style crop of a 720-row frame: padded
+
+
+def test_support_view_never_empty_for_a_tiny_mask():
+    from fsg_jax.data.augment import augment_support
+
+    mask = np.zeros((40, 100), np.uint8)
+    mask[21, 97] = 1  # one pixel at the right border: a nearest 40 -> 8 resize can miss it
+    _, m = augment_support(np.zeros((40, 100, 3), np.uint8), mask, 8, None)
+    assert m.sum() >= 1 and m[:, -1].any()
+
+
+def test_rects_mapped_into_view_coordinates():
+    g = ev.ViewGeometry(top=0, left=30, crop=40, size=20)  # s = 2
+    rects = np.array([[40.5, 10.5, 44.5, 10.5, 6, 0.1, 1],  # inside
+                      [10.0, 10.0, 14.0, 10.0, 6, 0.1, 2]])  # centre left of the window: dropped
+    v = g.rects_to_view(rects)
+    assert v.shape == (1, 7)
+    assert v[0, :5] == pytest.approx([(40.5 - 30 + 0.5) / 2 - 0.5, (10.5 + 0.5) / 2 - 0.5, (44.5 - 30 + 0.5) / 2 - 0.5,
+                                      (10.5 + 0.5) / 2 - 0.5, 3.0])
+    assert g.to_frame(v[0, 0], v[0, 1]) == pytest.approx((40.5, 10.5))  # the inverse of to_frame
+    w = g.rects_to_view(rects, resize=False)
+    assert w[0, :5] == pytest.approx([10.5, 10.5, 14.5, 10.5, 6.0]) and w[0, 6] == 1
+
+
+def test_episode_scores_a_border_target_in_its_view():
+    """The target touches the left border, outside the centred window: the view moves onto it, the record's
+    grasp at the view's pixel maps back onto the target's GT rect, and the other object's rect (outside
+    the view) is dropped."""
+    box = BORDER_BOXES["left"]
+    frames = [_wide_frame(i, box) for i in range(3)]
+    ds2 = InMemoryDataset({"test_similar": frames}, min_class_pixels=10)
+    spec = ev.EvalSpec(split="test_similar", episodes=1, image_size=40, shots=2, batch_size=1, classes=(1,),
+                       asgnet_seeds=False)
+    item = ev.episode_item(ev.eval_sampler(ds2, spec), 0)
+    assert item["fss_label"].sum() == (frames[0]["label"] == 2).sum()
+    assert (item["support_masks"].reshape(2, -1).sum(1) == (frames[0]["label"] == 2).sum()).all()
+    score = np.zeros((40, 40), np.float32)
+    score[14, 3] = 1.0  # the GT rect's centre (3.5, 14.5) rounded down, in a view whose left is 0
+    maps = {"score": score, "angle_rad": np.zeros((40, 40), np.float32), "width_mm": np.full((40, 40), 8.0, np.float32)}
+    rec = ev.episode_record(0, item, maps, frames[int(item["frame"])], spec)
+    assert rec["view"] == [0, 0, 40]
+    assert (rec["grasp"]["x"], rec["grasp"]["y"]) == (3.0, 14.0)
+    assert rec["sem_gr"] is True and rec["max_iou_target"] > 0.25
+    assert rec["max_iou_any"] == rec["max_iou_target"]  # object 7's rect at x = 50 lies outside the view

@@ -23,7 +23,7 @@ for dp in (False, True):
     # SGD: the update is linear in the gradient, so reduction-order noise stays at float32 rounding
     # (Adam divides by sqrt(v) and amplifies it on leaves whose gradient is ~0)
     cfg = load_config(tiny + ":backbone", ["--config.train.num_steps=3", f"--config.train.data_parallel={dp}",
-                                           "--config.optimizer.name='sgd'", "--config.optimizer.momentum=0.9"])
+                                           "--config.optimizer.name=sgd", "--config.optimizer.momentum=0.9"])
     r = train(cfg, os.path.join(root, f"dp{int(dp)}"), progress=False)
     out[dp] = {"/".join(p): np.asarray(v) for p, v in traverse_util.flatten_dict(r["vars"]).items()}
     out[str(dp) + "_loss"] = r["last_metrics"]["loss"]

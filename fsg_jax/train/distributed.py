@@ -1,0 +1,168 @@
+"""Several processes (one or more hosts) on JAX's own distributed runtime: the flags, the start, the rows.
+
+    fsg-jax train  ... --coordinator HOST:PORT --num-processes N --process-id I
+    fsg-jax tables ... --coordinator HOST:PORT --num-processes N --process-id I
+
+`initialize` is called by those commands' run paths (never at import): with the three flags it starts
+``jax.distributed`` with them; with none it lets ``jax.distributed`` detect a cluster it knows (SLURM,
+Open MPI, Kubernetes, Cloud TPU) and stays single-process when there is none (or when JAX already ran in
+the process). On CPU the processes' collectives
+go through gloo. After it, ``jax.devices()`` spans every process and ``jax.local_devices()`` are this
+process's.
+
+Data. Every process builds the same global batch order (the samplers are pure functions of seed, epoch and
+step) and loads only its rows (`ProcessRows`: rows ``[I * B / N, (I + 1) * B / N)`` of every batch of B);
+`global_batch` assembles the global array from them (``jax.make_array_from_process_local_data``).
+
+Failure. A process that dies makes the others' next collective fail (gloo: connection closed) or, when no
+collective is running, the coordination service's heartbeat time out; `exit_on_failure` turns either into
+one error line and a non-zero exit instead of a hang at interpreter shutdown.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+
+import numpy as np
+
+HEARTBEAT_TIMEOUT_S = 30  # a process silent for this long counts as dead (jax's default is 100 s)
+
+
+def add_arguments(parser) -> None:
+    g = parser.add_argument_group("several processes (docs/scale-out.md)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", default=None,
+                   help="address of process 0's coordination service (every process passes the same one)")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N", help="number of processes")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's index, 0..N-1")
+    g.add_argument("--heartbeat-timeout", type=int, default=HEARTBEAT_TIMEOUT_S, metavar="S",
+                   help=f"seconds after which a silent process counts as dead (default {HEARTBEAT_TIMEOUT_S})")
+
+
+def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
+               heartbeat_timeout_s: int = HEARTBEAT_TIMEOUT_S) -> int:
+    """Start JAX's distributed runtime (before any JAX computation); returns the number of processes.
+
+    All three of `coordinator`, `num_processes`, `process_id` or none of them (cluster auto-detection);
+    ``num_processes=1`` alone starts nothing."""
+    import jax
+
+    if jax.distributed.is_initialized():  # a second command of the same process
+        return jax.process_count()
+    given = {"--coordinator": coordinator, "--num-processes": num_processes, "--process-id": process_id}
+    if num_processes == 1 and coordinator is None and process_id in (None, 0):
+        return 1
+    if any(v is not None for v in given.values()):
+        missing = [k for k, v in given.items() if v is None]
+        if missing:
+            raise ValueError(f"{', '.join(missing)} missing: give --coordinator, --num-processes and --process-id "
+                             "together (or none, on a cluster jax.distributed detects)")
+        if num_processes < 1 or not 0 <= process_id < num_processes:
+            raise ValueError(f"--process-id {process_id} must be in 0..{num_processes - 1} (--num-processes "
+                             f"{num_processes})")
+        host, _, port = coordinator.rpartition(":")
+        if not host or not port.isdigit():
+            raise ValueError(f"--coordinator {coordinator!r} is not HOST:PORT")
+    if heartbeat_timeout_s < 1:
+        raise ValueError(f"--heartbeat-timeout must be >= 1 s, got {heartbeat_timeout_s}")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU processes talk through gloo
+    kwargs = {"heartbeat_timeout_seconds": int(heartbeat_timeout_s), "shutdown_timeout_seconds": int(heartbeat_timeout_s)}
+    if coordinator is None:
+        try:
+            jax.distributed.initialize(**kwargs)
+        except ValueError:  # no cluster environment jax knows: one process
+            return 1
+        except RuntimeError:  # JAX already ran in this process (an embedding program, tests): it stays one
+            return 1
+    else:
+        jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id, **kwargs)
+    return jax.process_count()
+
+
+def initialize_from_args(args) -> int:
+    return initialize(getattr(args, "coordinator", None), getattr(args, "num_processes", None),
+                      getattr(args, "process_id", None), getattr(args, "heartbeat_timeout", HEARTBEAT_TIMEOUT_S))
+
+
+def process_index() -> int:
+    import jax
+
+    return jax.process_index()
+
+
+def process_count() -> int:
+    import jax
+
+    return jax.process_count()
+
+
+def is_primary() -> bool:
+    """Whether this process writes the shared outputs (metrics, plots, tables, progress bars)."""
+    return process_index() == 0
+
+
+def sync(name: str) -> None:
+    """Wait until every process got here (nothing with one process)."""
+    if process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def local_rows(batch_size: int) -> tuple[int, int]:
+    """[lo, hi) of this process's rows of a global batch of `batch_size`."""
+    n, i = process_count(), process_index()
+    if batch_size % n:
+        raise ValueError(f"config.train.batch_size {batch_size} is not divisible by {n} processes")
+    per = batch_size // n
+    return i * per, (i + 1) * per
+
+
+class ProcessRows:
+    """An `EpisodeSampler` seen through this process's rows [lo, hi) of each batch (same `position`,
+    `steps_per_epoch`; `batch` builds only those items)."""
+
+    def __init__(self, sampler, lo: int, hi: int):
+        self.sampler, self.lo, self.hi = sampler, int(lo), int(hi)
+        self.steps_per_epoch = sampler.steps_per_epoch
+
+    def position(self, global_step: int) -> tuple[int, int]:
+        return self.sampler.position(global_step)
+
+    def batch(self, epoch: int, step: int, pool=None) -> dict:
+        s = self.sampler
+        if not 0 <= step < s.steps_per_epoch:
+            raise ValueError(f"step {step} outside 0..{s.steps_per_epoch - 1} of an epoch")
+        order = s.order(epoch)
+        first = step * s.spec.batch_size
+        idx = range(first + self.lo, first + self.hi)
+        items = list(pool.map(lambda i: s.item(epoch, i, order), idx)) if pool else [s.item(epoch, i, order) for i in idx]
+        return {k: np.stack([it[k] for it in items]) for k in items[0]}
+
+
+def global_batch(local: dict, sharding) -> dict:
+    """The global batch (sharded on its leading axis) from this process's rows of it."""
+    import jax
+
+    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in local.items()}
+
+
+@contextlib.contextmanager
+def exit_on_failure(command: str):
+    """For a command's run path: with several processes, an error ends this process at once with one line
+    naming the process (exit 2 for input errors, 1 otherwise), skipping the shutdown barrier that would wait
+    for a dead peer. With one process errors propagate unchanged."""
+    try:
+        yield
+    except BaseException as err:  # noqa: BLE001 - every failure must end the process group
+        if isinstance(err, SystemExit) and not err.code or process_count() <= 1:
+            raise
+        text = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        if "gloo" in text.lower() or "connection" in text.lower() or "heartbeat" in text.lower():
+            text = (f"lost contact with another process ({text}): it died or its host is unreachable; rerun every "
+                    f"process with the same flags to resume")
+        print(f"fsg-jax {command}: error: process {process_index()} of {process_count()}: {text}", file=sys.stderr,
+              flush=True)
+        sys.stdout.flush()
+        os._exit(2 if isinstance(err, (OSError, ValueError, FloatingPointError)) else 1)
