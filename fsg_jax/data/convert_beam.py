@@ -40,7 +40,7 @@ def _beam():
 def pipeline_args(pairs: Sequence[str], workers: int) -> list[str]:
     """Beam command-line flags from ``--beam-option KEY=VALUE`` pairs, checked by Beam's own parser. On the
     DirectRunner (the default when no ``runner`` is named) `workers` > 1 becomes ``direct_num_workers``
-    worker processes unless the pairs set it."""
+    worker processes unless the pairs set it; the workers log at WARNING unless the pairs say otherwise."""
     flags: dict[str, str] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
@@ -48,6 +48,7 @@ def pipeline_args(pairs: Sequence[str], workers: int) -> list[str]:
         if not sep or not key:
             raise ValueError(f"--beam-option {pair!r}: expected KEY=VALUE (a Beam pipeline option, e.g. runner=DirectRunner)")
         flags[key] = value
+    flags.setdefault("default_sdk_harness_log_level", "WARNING")  # Beam's workers log every step at INFO
     if flags.get("runner", "DirectRunner") in ("DirectRunner", "direct") and workers > 1:
         flags.setdefault("direct_num_workers", str(workers))
         flags.setdefault("direct_running_mode", "multi_processing")

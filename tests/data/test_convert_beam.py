@@ -25,7 +25,8 @@ def test_beam_direct_runner_equals_the_local_conversion(fixture_root, tmp_path):
     local, beam = str(tmp_path / "local"), str(tmp_path / "beam")
     convert_mod.convert(root, local, progress=False)
     args = pipeline_args([], workers=2)
-    assert set(args) == {"--direct_num_workers=2", "--direct_running_mode=multi_processing"}
+    assert set(args) == {"--direct_num_workers=2", "--direct_running_mode=multi_processing",
+                         "--default_sdk_harness_log_level=WARNING"}
     convert_mod.convert(root, beam, progress=False, beam=args)
 
     for name in sorted(os.listdir(os.path.join(local, "_scenes"))):  # shards with their source records
@@ -59,8 +60,10 @@ def test_an_input_error_in_a_beam_worker_is_the_local_one_line_error(fixture_roo
 
 def test_beam_options():
     assert pipeline_args(["runner=DirectRunner", "direct_num_workers=3"], workers=2) == [
-        "--runner=DirectRunner", "--direct_num_workers=3", "--direct_running_mode=multi_processing"]
-    assert pipeline_args(["runner=DataflowRunner", "project=p"], workers=8) == ["--runner=DataflowRunner", "--project=p"]
+        "--runner=DirectRunner", "--direct_num_workers=3", "--default_sdk_harness_log_level=WARNING",
+        "--direct_running_mode=multi_processing"]
+    assert pipeline_args(["runner=DataflowRunner", "project=p", "default_sdk_harness_log_level=INFO"], workers=8) == [
+        "--runner=DataflowRunner", "--project=p", "--default_sdk_harness_log_level=INFO"]
     with pytest.raises(ValueError, match="KEY=VALUE"):
         pipeline_args(["direct_num_workers"], workers=1)
     with pytest.raises(ValueError, match="Beam rejects"):
