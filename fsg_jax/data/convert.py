@@ -10,7 +10,9 @@ Two phases, so that a kill at any point loses at most one scene and never leaves
    only when it records the same source as the scene has now (root, scene id and a fingerprint of the
    scene's files): re-running the same command resumes, a regenerated root is reconverted, and a shard
    converted from another root is refused. The conversion parameters are pinned in
-   ``<out>/_scenes/params.json``; resuming with other parameters is refused.
+   ``<out>/_scenes/params.json``; resuming with other parameters is refused, except the rect subsampling
+   (``--max-rects-per-object``, upstream's 300 by default, seeded by ``--subsample-seed``), which each shard
+   records in its source: a changed setting reconverts the scenes.
 2. **Splits**: the tfds builder (`fsg_jax.data.dataset`) copies the shards into array_record files, in a
    temporary sibling of ``<out>/graspnet_planar`` that replaces the earlier build only once complete.
    Nothing finished is dropped: splits of an earlier build that ``--splits`` does not name are kept, and
@@ -34,7 +36,8 @@ from fsg_jax.data.convert_beam import pipeline_args, run_scene_jobs
 from fsg_jax.data.dataset import BUILDER_NAME, SPLIT_ORDER, VERSION, encode_png, write_dataset
 from fsg_jax.data.graspnet import GraspNetFormatError, GraspNetRoot, scene_split
 from fsg_jax.data.grasps import scene_rects
-from fsg_jax.data.heatmaps import grasp_maps
+from fsg_jax.data.grasps import FrameRects
+from fsg_jax.data.heatmaps import UPSTREAM_MAX_RECTS_PER_OBJECT, grasp_maps, subsample_per_object
 from fsg_jax.data.output_files import check_output_dir, remove_stale_siblings
 from fsg_jax.data.shards import SHARD_DIR, read_shard_source, scene_source, shard_index, shard_path, write_shard
 
@@ -48,6 +51,20 @@ class ConvertParams:
     max_approach_angle: float = 0.1
     approach_cos_min: float | None = None
     min_class_pixels: int = MIN_CLASS_PIXELS
+    max_rects_per_object: int | None = None  # None / 0: every rect (the CLI's default is upstream's 300)
+    subsample_seed: int = 0
+
+    def pinned(self) -> dict:
+        """The parameters pinned in params.json (the subsampling is recorded per shard, in its source)."""
+        return {k: v for k, v in asdict(self).items() if k not in SUBSAMPLE_KEYS}
+
+    def subsample_record(self) -> dict:
+        """The subsampling setting as the shards' source records it ({} when every rect is kept)."""
+        n = self.max_rects_per_object
+        return {"max_rects_per_object": int(n), "subsample_seed": int(self.subsample_seed)} if n else {}
+
+
+SUBSAMPLE_KEYS = ("max_rects_per_object", "subsample_seed")
 
 
 def _bytes_array(data: bytes) -> np.ndarray:
@@ -86,6 +103,10 @@ def convert_scene(root: str, out: str, scene_id: int, params: ConvertParams, sou
     arrays: dict[str, np.ndarray] = {"ann_ids": np.asarray(ann_ids, np.int32), "camK": camk}
     rects = scene_rects(gn, scene_id, ann_ids, params.fric_coef_thresh, params.max_approach_angle, params.approach_cos_min, intrinsics="camK")
     for ann, fr in rects:
+        if params.max_rects_per_object:  # at most N rects per object, seeded per (seed, scene, frame, object)
+            k = subsample_per_object(fr.rects[:, 6], params.max_rects_per_object, params.subsample_seed,
+                                     scene_id, ann)
+            fr = FrameRects(fr.rects[k], fr.widths_m[k], fr.depths_m[k], fr.index[k])
         for key, value in convert_frame(gn, scene_id, ann, fr, object_ids, camk, image_shape).items():
             arrays[f"{ann:04d}.{key}"] = value
     path = shard_path(out, scene_id)
@@ -102,13 +123,13 @@ def _check_params(out: str, params: ConvertParams) -> None:
         except (OSError, ValueError) as err:
             raise ValueError(f"{path} (conversion parameters) cannot be read ({err}); delete it and the shards "
                              "beside it, or use another --out") from None
-        if old != asdict(params):
+        if old != params.pinned():
             raise ValueError(
                 f"{out} was converted with other parameters {old}; use another --out or delete {path} and the shards"
             )
     else:
         with open(path, "w") as f:
-            json.dump(asdict(params), f, indent=1)
+            json.dump(params.pinned(), f, indent=1)
 
 
 def previous_splits(out: str) -> dict[str, list[int]]:
@@ -188,7 +209,7 @@ def convert(root: str, out: str, splits: Sequence[str] | None = None, scenes: Se
     _check_params(out, params)
     for path in [shard_path(out, s) for s in all_scenes] + [os.path.join(out, BUILDER_NAME)]:
         remove_stale_siblings(path)  # temporaries of a killed earlier run
-    sources = {s: scene_source(root, s, gn.object_ids(s)) for s in all_scenes}
+    sources = {s: {**scene_source(root, s, gn.object_ids(s)), **params.subsample_record()} for s in all_scenes}
     todo = [s for s in all_scenes if not shard_is_current(out, s, sources[s])]
     jobs = [(root, out, s, params, sources[s]) for s in todo]
     bar = tqdm(total=len(all_scenes), initial=len(all_scenes) - len(todo), desc="scenes", unit="scene", disable=not progress)
@@ -249,6 +270,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fric-coef-thresh", type=float, default=1.0, help="keep grasps with 0 < mu <= this")
     p.add_argument("--max-approach-angle", type=float, default=0.1, help="approach cone around camera +z, radians")
     p.add_argument("--approach-cos-min", type=float, default=None, help="graspnetAPI-style strict cos filter instead")
+    p.add_argument("--max-rects-per-object", type=int, default=UPSTREAM_MAX_RECTS_PER_OBJECT,
+                   help="keep a seeded random subset of at most this many rects per object and frame (upstream's "
+                   "loader: 300); 0 keeps every rect")
+    p.add_argument("--subsample-seed", type=int, default=0, help="seed of the --max-rects-per-object draw")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -257,7 +282,10 @@ def run(args: argparse.Namespace) -> int:
     if args.beam_option and not args.beam:
         raise ValueError("--beam-option is only used with --beam")
     beam = pipeline_args(args.beam_option, args.workers) if args.beam else None
-    params = ConvertParams(args.camera, args.fric_coef_thresh, args.max_approach_angle, args.approach_cos_min)
+    if args.max_rects_per_object < 0:
+        raise ValueError(f"--max-rects-per-object must be >= 0 (0 keeps every rect), got {args.max_rects_per_object}")
+    params = ConvertParams(args.camera, args.fric_coef_thresh, args.max_approach_angle, args.approach_cos_min,
+                           max_rects_per_object=args.max_rects_per_object or None, subsample_seed=args.subsample_seed)
     path = convert(args.root, args.out, args.splits, args.scenes, params, args.workers, beam=beam)
     print(f"wrote {path}", file=sys.stderr)
     return 0

@@ -73,6 +73,27 @@ def grasp_maps(rects: np.ndarray, widths_m: np.ndarray, shape: tuple[int, int], 
     return out
 
 
+UPSTREAM_MAX_RECTS_PER_OBJECT = 300  # upstream's loader keeps a random 300 of each object's grasps
+
+
+def subsample_per_object(object_ids: np.ndarray, max_per_object: int | None, seed: int, scene_id: int,
+                         ann_id: int) -> np.ndarray:
+    """Sorted row indices that keep at most `max_per_object` rows of each object id (all of them when None or
+    0): a uniform draw without replacement from the generator seeded with (seed, scene, frame, object), so the
+    choice is deterministic and independent of the other objects and frames."""
+    ids = np.asarray(object_ids).astype(np.int64).reshape(-1)
+    if not max_per_object:
+        return np.arange(ids.size)
+    keep = []
+    for obj in np.unique(ids):
+        rows = np.flatnonzero(ids == obj)
+        if rows.size > max_per_object:
+            rng = np.random.default_rng([int(seed), int(scene_id), int(ann_id), int(obj)])
+            rows = rows[rng.choice(rows.size, int(max_per_object), replace=False)]
+        keep.append(rows)
+    return np.sort(np.concatenate(keep)) if keep else np.zeros(0, np.int64)
+
+
 def sigma_for_size(size_px: int) -> float:
     """Upstream blurs with sigma 18 px at 721 px; scale linearly with the image size."""
     return UPSTREAM_SIGMA_PX * float(size_px) / UPSTREAM_SIZE_PX
