@@ -129,7 +129,8 @@ def restore(mngr, step: int | None = None, with_opt: bool = True, set_aside_brok
                 continue
             if broken:
                 # with several processes the primary one (process 0) renames; the others read the same steps
-                moved = [set_aside(directory, b) for b, _ in broken] if set_aside_broken and jax.process_index() == 0 else []
+                rename = set_aside_broken and jax.process_index() == 0
+                moved = [set_aside(directory, b) for b, _ in broken] if rename else []
                 note = f"; moved to {', '.join(moved)}" if moved else ""
                 print(f"warning: checkpoint {os.path.join(directory, str(broken[0][0]))} cannot be read "
                       f"({broken[0][1]}){' and ' + str(len(broken) - 1) + ' more' if len(broken) > 1 else ''}; "

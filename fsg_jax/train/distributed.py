@@ -67,7 +67,8 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     if heartbeat_timeout_s < 1:
         raise ValueError(f"--heartbeat-timeout must be >= 1 s, got {heartbeat_timeout_s}")
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU processes talk through gloo
-    kwargs = {"heartbeat_timeout_seconds": int(heartbeat_timeout_s), "shutdown_timeout_seconds": int(heartbeat_timeout_s)}
+    s = int(heartbeat_timeout_s)
+    kwargs = {"heartbeat_timeout_seconds": s, "shutdown_timeout_seconds": s}
     if coordinator is None:
         try:
             jax.distributed.initialize(**kwargs)
@@ -137,7 +138,8 @@ class ProcessRows:
         order = s.order(epoch)
         first = step * s.spec.batch_size
         idx = range(first + self.lo, first + self.hi)
-        items = list(pool.map(lambda i: s.item(epoch, i, order), idx)) if pool else [s.item(epoch, i, order) for i in idx]
+        make = lambda i: s.item(epoch, i, order)  # noqa: E731
+        items = list(pool.map(make, idx)) if pool else [make(i) for i in idx]
         return {k: np.stack([it[k] for it in items]) for k in items[0]}
 
 

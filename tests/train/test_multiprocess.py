@@ -121,7 +121,8 @@ def runs(tmp_path_factory):
     rc, out, err = _finish(single)
     assert rc == 0, err[-3000:]
     port = _free_port()
-    res = _pair(tmp, [_train_argv(tmp / "A", _flags(port, i)) for i in range(2)], [str(tmp / "R"), str(tmp / "tables2")])
+    res = _pair(tmp, [_train_argv(tmp / "A", _flags(port, i)) for i in range(2)],
+                [str(tmp / "R"), str(tmp / "tables2")])
     for i, (rc, out, err) in enumerate(res):
         assert rc == 0, f"process {i}: {err[-3000:]}"
     return tmp
@@ -145,7 +146,9 @@ def test_multiprocess_tables_equal_single_process(runs):
     one, two = runs / "tables1", runs / "tables2"
     for name in ("tables.md", "tables.json", "results.json"):
         assert (one / name).read_text() == (two / name).read_text(), name
-    assert sorted(os.listdir(one / "episodes")) == sorted(os.listdir(two / "episodes")) == ["fss_asgnet_fold0__test_seen.jsonl"]
+    # the process parts were merged into one file per evaluation
+    assert sorted(os.listdir(one / "episodes")) == sorted(os.listdir(two / "episodes")) == [
+        "fss_asgnet_fold0__test_seen.jsonl"]
     recs = (two / "episodes" / "fss_asgnet_fold0__test_seen.jsonl").read_text()
     assert recs == (one / "episodes" / "fss_asgnet_fold0__test_seen.jsonl").read_text()
     assert [json.loads(x)["episode"] for x in recs.splitlines()] == list(range(7))
@@ -175,3 +178,18 @@ def test_killed_process_ends_the_other_and_a_rerun_resumes(runs):
     assert np.array_equal(_losses(b), _losses(runs / "A"))
     pb, pa = _params(b), _params(runs / "A")
     assert all(np.array_equal(pb[k], pa[k]) for k in pa)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--coordinator", "localhost:1"], "--num-processes, --process-id missing"),
+    (["--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "2"], "--process-id 2 must be in 0..1"),
+    (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"],
+     "--coordinator 'nohost' is not HOST:PORT"),
+])
+def test_bad_process_flags_are_one_error_line(tmp_path, capsys, flags, message):
+    from fsg_jax.cli import main
+
+    assert main(_train_argv(tmp_path / "w", flags)) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"fsg-jax train: error: {message}"), err
+    assert not (tmp_path / "w").exists()  # nothing written
