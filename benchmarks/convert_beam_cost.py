@@ -1,7 +1,7 @@
 """Cost model of dataset-scale conversion (`fsg-jax convert`, locally or with `--beam`): seconds per frame on
 one core at a realistic label size, and the projected wall time of all of GraspNet on 1, 16 and 256 workers.
 
-    python benchmarks/convert_beam_cost.py [--points 3000] [--objects 10] [--frames 2 6]
+    python benchmarks/convert_beam_cost.py [--points 3000] [--objects 10] [--frames 2 6] [--max-rects-per-object 300]
                                            [--out benchmarks/results/convert_cost.json]
 
 A GraspNet-format root is written to a temp dir: two scenes with the same `--objects` objects (each object's
@@ -140,6 +140,8 @@ def main() -> int:
     ap.add_argument("--objects", type=int, default=10, help="objects per scene (GraspNet: about 10)")
     ap.add_argument("--frames", type=int, nargs=2, default=(2, 6), help="views of the two timed scenes")
     ap.add_argument("--repeats", type=int, default=2, help="timings per scene (the minimum is kept)")
+    ap.add_argument("--max-rects-per-object", type=int, default=300,
+                    help="as `fsg-jax convert`'s option (its default: upstream's 300; 0 keeps every rect)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "convert_cost.json"))
     args = ap.parse_args()
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
@@ -151,10 +153,10 @@ def main() -> int:
               f"{args.frames} views ...", flush=True)
         write_root(root, args.objects, args.points, tuple(args.frames))
         os.makedirs(os.path.join(out, "_scenes"))
-        params = convert_mod.ConvertParams()
+        params = convert_mod.ConvertParams(max_rects_per_object=args.max_rects_per_object or None)
         rows = []
         for scene, frames in enumerate(args.frames):
-            source = scene_source(root, scene, list(range(args.objects)))
+            source = {**scene_source(root, scene, list(range(args.objects))), **params.subsample_record()}
             best = None
             for _ in range(args.repeats):
                 _, cpu, wall = timed(convert_mod.convert_scene, root, out, scene, params, source)
@@ -190,7 +192,7 @@ def main() -> int:
         print(f"| {r['workers']} | {r['rounds']} | {r['phase1_h']:.2f} | {r['phase2_h']:.2f} | {r['total_h']:.2f} |")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
-        json.dump({"points": args.points, "objects": args.objects, "one_object_labels_mib": label_mib,
+        json.dump({"points": args.points, "objects": args.objects, "max_rects_per_object": args.max_rects_per_object, "one_object_labels_mib": label_mib,
                    "scenes_timed": rows, "per_scene_cpu_s": a_cpu, "per_scene_wall_s": a_wall,
                    "per_frame_cpu_s": b_cpu, "per_frame_wall_s": b_wall, "per_frame_amortised_cpu_s": frame_cpu,
                    "phase2_per_frame_cpu_s": p2_cpu, "phase2_per_frame_wall_s": p2_wall,
