@@ -34,8 +34,9 @@ CROP_RETRIES = 31
 KEEP_FRACTION = 0.85
 
 # Map names by how they are padded and resized. 'fss_label' is the binary target mask (1 target, 0 not,
-# 255 ignore); 'owner' / 'angle' / 'width' are the grasp maps of `fsg_jax.data.heatmaps`.
-NEAREST_MAPS = ("depth", "label", "owner", "angle", "width", "fss_label")
+# 255 ignore); 'owner' / 'angle' / 'width' (and the continuous 'angle_rad' / 'width_mm') are the grasp maps of
+# `fsg_jax.data.heatmaps`.
+NEAREST_MAPS = ("depth", "label", "owner", "angle", "width", "fss_label", "angle_rad", "width_mm")
 
 
 def flip_angle_bins(angle: np.ndarray, owner: np.ndarray) -> np.ndarray:
@@ -53,6 +54,8 @@ def flip_sample(sample: dict, axis: int) -> dict:
            for k, v in sample.items()}
     if "angle" in out and "owner" in out:
         out["angle"] = flip_angle_bins(out["angle"], out["owner"])
+    if "angle_rad" in out and "owner" in out:  # the continuous angle map (baseline targets): theta -> -theta
+        out["angle_rad"] = np.where(out["owner"] > 0, -out["angle_rad"], out["angle_rad"]).astype(np.float32)
     return out
 
 

@@ -36,7 +36,7 @@ from typing import Sequence
 import numpy as np
 
 from fsg_jax.data import augment
-from fsg_jax.data.heatmaps import quality_target, sigma_for_size
+from fsg_jax.data.heatmaps import continuous_grasp_maps, quality_target, sigma_for_size
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points
 
 # The paper's Table I few-shot folds (GraspNet object ids, 0-based).
@@ -92,6 +92,7 @@ class EpisodeSpec:
     seed: int = 0
     min_support_frames: int | None = None  # None = shots (distinct); fewer allows repeats (tiny datasets)
     scenes: tuple[int, ...] | None = None  # only frames of these scene ids (queries and supports); None = all
+    continuous_grasp: bool = False  # items also hold 'angle_rad' / 'width_mm' (GG-CNN / GR-ConvNet targets)
 
 
 def _num_records(ds, split: str) -> int:
@@ -155,6 +156,8 @@ class EpisodeSampler:
         fss_label = (label == target + 1).astype(np.uint8) if target >= 0 else np.zeros_like(label)
         sample = {"rgb": ex["rgb"], "depth": ex["depth"], "owner": ex["owner"], "angle": ex["angle"],
                   "width": ex["width"], "fss_label": fss_label}
+        if spec.continuous_grasp:
+            sample.update(continuous_grasp_maps(ex))
         crop = spec.crop_size or min(label.shape)
         q = augment.augment_query(sample, fss_label > 0 if target >= 0 else None, crop, spec.image_size, aug_rng,
                                   spec.depth_span_mm)
@@ -170,6 +173,8 @@ class EpisodeSampler:
             "target_id": np.int32(target),
             "frame": np.int32(frame),
         }
+        if spec.continuous_grasp:
+            out["angle_rad"], out["width_mm"] = q["angle_rad"].astype(np.float32), q["width_mm"].astype(np.float32)
         if spec.with_supports and not spec.class_agnostic:
             out.update(self.supports(frame, target, rng))
         return out

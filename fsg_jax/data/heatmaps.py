@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.ndimage
 
-from fsg_jax.data.bins import angle_to_bin, width_to_bin
+from fsg_jax.data.bins import NUM_WIDTH_BINS, angle_bin_centres, angle_to_bin, width_bin_centres_mm, width_to_bin
 from fsg_jax.data.rect_spans import paint_winner
 from fsg_jax.data.rects import rect_angle, rect_corners
 
@@ -45,8 +45,11 @@ def compact_patch_corners(rects: np.ndarray) -> np.ndarray:
     return rect_corners(rects, COMPACT_LENGTH_SCALE, COMPACT_HEIGHT_SCALE)
 
 
-def grasp_maps(rects: np.ndarray, widths_m: np.ndarray, shape: tuple[int, int], with_quality: bool = False) -> dict:
-    """owner / angle / width uint8 maps (and optionally the float32 quality map) of one frame."""
+def grasp_maps(rects: np.ndarray, widths_m: np.ndarray, shape: tuple[int, int], with_quality: bool = False,
+               continuous: bool = False) -> dict:
+    """owner / angle / width uint8 maps (and optionally the float32 quality map) of one frame; `continuous`
+    adds the winning grasp's own angle 'angle_rad' and opening 'width_mm' (float32, 0 where owner is 0): the
+    GG-CNN / GR-ConvNet regression targets, which upstream takes from the rects, not from bins."""
     rects = np.asarray(rects, np.float64)
     if rects.size == 0:
         rects = rects.reshape(0, 7)
@@ -59,6 +62,8 @@ def grasp_maps(rects: np.ndarray, widths_m: np.ndarray, shape: tuple[int, int], 
     out = {name: np.zeros((h, w), np.uint8) for name in ("owner", "angle", "width")}
     if with_quality:
         out["quality"] = np.zeros((h, w), np.float32)
+    if continuous:
+        out["angle_rad"], out["width_mm"] = np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
     if rects.shape[0] == 0:
         return out
     order = draw_order(rects)
@@ -70,6 +75,9 @@ def grasp_maps(rects: np.ndarray, widths_m: np.ndarray, shape: tuple[int, int], 
     out["width"][drawn] = width_to_bin(widths_m)[winner]
     if with_quality:
         out["quality"][drawn] = rects[winner, 5]
+    if continuous:
+        out["angle_rad"][drawn] = rect_angle(rects)[winner]
+        out["width_mm"][drawn] = widths_m[winner] * 1000.0
     return out
 
 
@@ -92,6 +100,25 @@ def subsample_per_object(object_ids: np.ndarray, max_per_object: int | None, see
             rows = rows[rng.choice(rows.size, int(max_per_object), replace=False)]
         keep.append(rows)
     return np.sort(np.concatenate(keep)) if keep else np.zeros(0, np.int64)
+
+
+def continuous_grasp_maps(ex: dict) -> dict:
+    """A decoded frame's continuous 'angle_rad' / 'width_mm' maps, repainted from its rect rows exactly as its
+    stored owner map was drawn; grasp pixels the rects do not reproduce (a frame stored without its rects,
+    e.g. the in-memory toy datasets) get their stored bins' centres."""
+    owner = np.asarray(ex["owner"])
+    rects = np.asarray(ex.get("rects", np.zeros((0, 7))), np.float64).reshape(-1, 7)
+    widths = np.asarray(ex.get("rect_widths_m", np.zeros(len(rects))), np.float64).reshape(-1)
+    if len(widths) != len(rects):
+        rects, widths = rects[:0], widths[:0]
+    m = grasp_maps(rects, widths, owner.shape, continuous=True)
+    other = (owner > 0) & (m["owner"] != owner)
+    if other.any():
+        m["angle_rad"][other] = angle_bin_centres()[np.asarray(ex["angle"])[other]]
+        m["width_mm"][other] = width_bin_centres_mm()[np.clip(np.asarray(ex["width"])[other], 0, NUM_WIDTH_BINS - 1)]
+    m["angle_rad"][owner == 0] = 0.0
+    m["width_mm"][owner == 0] = 0.0
+    return {"angle_rad": m["angle_rad"], "width_mm": m["width_mm"]}
 
 
 def sigma_for_size(size_px: int) -> float:

@@ -5,9 +5,10 @@ Model kinds (one predicted grasp per episode, see `fsg_jax.eval.evaluate`):
 * ``fsgnet``: argmax of the Quality map Q; angle / width from the Angle / Width heads (bin centres).
 * ``backbone_fss``: the backbone's graspable probability softmax(B)[1] restricted to the few-shot mask
   (argmax of the FSS logits == target); no Quality module; angle / width from the same heads.
-* ``ggcnn_fss`` / ``grconvnet_fss``: class-agnostic GG-CNN (depth) / GR-ConvNet (RGB-D) pos map restricted to
-  the few-shot mask; angle = atan2(sin, cos) / 2, width = 150 mm x width map (`fsg_jax.models.baseline_maps`,
-  shared with their training stages).
+* ``ggcnn_fss`` / ``grconvnet_fss``: class-agnostic GG-CNN (depth) / GR-ConvNet (RGB-D) maps (inputs and
+  resize: `fsg_jax.models.baseline_maps`, shared with their training stages), post-processed as published
+  (`fsg_jax.baselines.post_process`: Q, angle = atan2(sin, cos) / 2 and width = 150 mm x width map, each
+  Gaussian-smoothed, sigma 2 / 2 / 1) on the host; then the smoothed Q restricted to the few-shot mask.
 * ``fss``: the few-shot module alone (the FSS table): score = foreground probability, no grasp heads.
 
 "Restricted to the mask": pixels outside the mask get -inf. When the few-shot mask is empty the map is
@@ -55,7 +56,7 @@ def _maps_fn(kind: str, models: Mapping[str, Any]):
     """The traced function (variables, batch) -> maps of `kind`."""
     import jax.numpy as jnp
 
-    from fsg_jax.models.baseline_maps import baseline_inputs, decode_grasp_maps, resize_grasp_maps
+    from fsg_jax.models.baseline_maps import baseline_inputs, resize_grasp_maps
     from fsg_jax.models.fewshot_common import normalize_rgb
     from fsg_jax.models.fsgnet import FSGNet, normalize_depth
     from fsg_jax.train.partition import module_variables as own
@@ -89,11 +90,23 @@ def _maps_fn(kind: str, models: Mapping[str, Any]):
                     "width_mm": zero + 50.0}
         net = kind[:-len("_fss")]  # the same inputs and resize as its training stage
         x = baseline_inputs(batch["query_depth_mm"], batch["query_rgb"], net)
-        out = decode_grasp_maps(resize_grasp_maps(models[net].apply(own(vs, net), x, train=False), x.shape[1:3]))
-        out["score"], out["fss_fg"], out["fss_mask"] = mask_score(jnp, out["quality"], fss)
-        return out
+        raw = resize_grasp_maps(models[net].apply(own(vs, net), x, train=False), x.shape[1:3])
+        return {**raw, "fss_logits": fss}  # post-processed on the host (`baseline_maps_of`)
 
     return fn
+
+
+def baseline_maps_of(raw: Mapping[str, np.ndarray]) -> dict:
+    """A baseline's raw resized maps pos / cos / sin / width (B, H, W) and the few-shot logits -> the runner's
+    maps: upstream's post-processing per image (`fsg_jax.baselines.post_process`; the width map is
+    width / 150 in mm here, as it is opening / 150 in px there), then the smoothed Q restricted to the mask."""
+    from fsg_jax.baselines import post_process
+
+    q, angle, width = (np.stack(m).astype(np.float32) for m in zip(*(
+        post_process(*maps) for maps in zip(raw["pos"], raw["cos"], raw["sin"], raw["width"]))))
+    score, fg, mask = mask_score(np, q, np.asarray(raw["fss_logits"], np.float32))
+    return {"quality": q, "angle_rad": angle, "width_mm": width, "score": score.astype(np.float32),
+            "fss_fg": fg.astype(np.float32), "fss_mask": mask}
 
 
 def make_runner(kind: str, models: Mapping[str, Any], variables: Mapping[str, Any]) -> Runner:
@@ -122,7 +135,8 @@ def make_runner(kind: str, models: Mapping[str, Any], variables: Mapping[str, An
         b["query_rgb"] = b["query_rgb"].astype(np.float32)
         b["supports"] = b["supports"].astype(np.float32)
         b["support_masks"] = b["support_masks"].astype(np.float32)
-        return jax.tree.map(np.asarray, jitted(variables, b))
+        out = jax.tree.map(np.asarray, jitted(variables, b))
+        return baseline_maps_of(out) if "fss_logits" in out else out
 
     runner.kind = kind  # type: ignore[attr-defined]
     return runner

@@ -1,9 +1,9 @@
 """Inputs and outputs of the class-agnostic Table II baselines (GG-CNN on depth, GR-ConvNet on RGB-D).
 
 Their training stage and their evaluation both use these, so the two cannot drift: the input
-(`baseline_inputs`), the bilinear resize of the maps to the input size (GG-CNN's transposed convolutions give
-other sizes for inputs other than 300 px) and the map decoding (`decode_grasp_maps`: angle = atan2(sin 2θ,
-cos 2θ) / 2, width = `WIDTH_SCALE_MM` x the width map, as GG-CNN's width map is width_mm / 150).
+(`baseline_inputs`) and the bilinear resize of the maps to the input size (GG-CNN's transposed convolutions
+give other sizes for inputs other than 300 px). The width map is width_mm / `WIDTH_SCALE_MM`, as GG-CNN's is
+opening_px / 150; the evaluation decodes the maps with upstream's post-processing (`fsg_jax.baselines`).
 """
 
 from __future__ import annotations
@@ -28,9 +28,3 @@ def resize_grasp_maps(maps: dict, hw: tuple[int, int]) -> dict:
     """{head: (B, h, w, 1)} -> {head: (B, H, W)} float32, bilinear."""
     return {k: jax.image.resize(v.astype(jnp.float32), (v.shape[0], *hw, v.shape[-1]), "bilinear")[..., 0]
             for k, v in maps.items()}
-
-
-def decode_grasp_maps(maps: dict) -> dict:
-    """Resized pos / cos / sin / width maps -> 'quality' (pos), 'angle_rad' and 'width_mm' (B, H, W)."""
-    return {"quality": maps["pos"], "angle_rad": 0.5 * jnp.arctan2(maps["sin"], maps["cos"]),
-            "width_mm": maps["width"] * WIDTH_SCALE_MM}

@@ -11,8 +11,9 @@
 * quality: smooth L1 (beta 1) = `optax.huber_loss(delta=1)`, mean over pixels, on the blurred 1 / 0.25 / 0
   target;
 * GG-CNN / GR-ConvNet baselines: GG-CNN's maps from our labels (`grasp_map_targets`): pos = 1 on grasp
-  pixels (owner > 0), 0 elsewhere; cos 2θ / sin 2θ of the angle bin's centre and width = width bin centre /
-  150 mm on grasp pixels, 0 elsewhere; MSE (GG-CNN) or smooth L1 (GR-ConvNet) per map, mean over pixels,
+  pixels (owner > 0), 0 elsewhere; cos 2θ / sin 2θ and width / 150 mm of the winning grasp's own (continuous)
+  angle and opening on grasp pixels (the items' 'angle_rad' / 'width_mm', `heatmaps.continuous_grasp_maps`;
+  the bins' centres for batches without them), 0 elsewhere; MSE (GG-CNN) or smooth L1 (GR-ConvNet) per map, mean over pixels,
   summed over the four maps.
 """
 
@@ -122,8 +123,13 @@ def quality_loss(pred: jnp.ndarray, target: jnp.ndarray, pos_weight: float | Non
 
 
 def grasp_map_targets(batch: dict) -> dict:
-    """GG-CNN's pos / cos / sin / width maps (B, H, W) from the batch's grasp, angle-bin and width-bin maps."""
+    """GG-CNN's pos / cos / sin / width maps (B, H, W) from the batch's grasp map and its continuous
+    'angle_rad' / 'width_mm' maps (as upstream, from the rects), or without them the bins' centres."""
     on = (batch["grasp"] > 0).astype(jnp.float32)
+    if "angle_rad" in batch:
+        theta = batch["angle_rad"].astype(jnp.float32)
+        width = batch["width_mm"].astype(jnp.float32) / WIDTH_SCALE_MM
+        return {"pos": on, "cos": jnp.cos(2 * theta) * on, "sin": jnp.sin(2 * theta) * on, "width": width * on}
     theta = angle_bin_centres(NUM_ANGLE_BINS, xp=jnp)[batch["angle"].astype(jnp.int32)]
     width_bins = jnp.clip(batch["width"].astype(jnp.int32), 0, NUM_WIDTH_BINS - 1)
     width = width_bin_centres_mm(NUM_WIDTH_BINS, xp=jnp)[width_bins] / WIDTH_SCALE_MM

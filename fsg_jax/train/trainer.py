@@ -206,7 +206,7 @@ def make_sampler(ds, config, stage: Stage, split: str, train: bool):
         shots=d.shots, classes=None if classes is None else tuple(classes), exclude_classes=exclude,
         class_agnostic=agnostic, with_supports=stage.needs_supports, seeds=fss_name == "asgnet", max_sp=d.max_sp,
         augment=train and d.augment, depth_span_mm=d.depth_span_mm, seed=config.seed + (0 if train else 1),
-        min_support_frames=d.min_support_frames,
+        min_support_frames=d.min_support_frames, continuous_grasp=stage.name in ("ggcnn", "grconvnet"),
         scenes=tuple(d.train_scenes) if train and d.get("train_scenes") is not None else None)
     return EpisodeSampler(ds, spec)
 
