@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO_DIR ?= demo_out
 
-.PHONY: demo test venv clean bench quick-data quick-train bench-train docs
+.PHONY: demo test venv clean bench quick-data quick-train bench-train docs paper-smoke
 
 # pyproject.toml declares compatible ranges; constraints.txt holds the exact set the tests ran with.
 $(STAMP): pyproject.toml constraints.txt
@@ -49,6 +49,12 @@ quick-train: quick-data
 	    --config.data.path=$(QUICK_DATA) || exit 1; done
 	$(VENV)/bin/fsg-jax plot runs/backbone_quick runs/angle_quick runs/width_quick runs/fss_fold3_quick \
 	  runs/quality_quick --out runs/quick_curves.png
+
+# Every paper-size stage for 2 steps at 721 px on a small 1280 x 720 synthetic dataset, from upstream-layout
+# weight files (random values) read by import-weights, then the tables for a few episodes; prints each
+# stage's step time and peak memory. Not part of `make test` (minutes per stage on a CPU).
+paper-smoke: $(STAMP)
+	$(PY) benchmarks/paper_smoke.py --out $(or $(PAPER_SMOKE_DIR),/tmp/paper_smoke)
 
 bench-train: $(STAMP)
 	$(PY) benchmarks/train_step.py --torch-threads 1 --json benchmarks/results/train_step.json

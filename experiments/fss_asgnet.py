@@ -35,14 +35,16 @@ def get_config(arg=None):
         train_scenes=None, augment=True, depth_span_mm=400, workers=4, prefetch=2,
         toy=False, toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
     c.model = dict(fss_name="asgnet", fss={}, backbone={}, angle={}, width={}, quality={})
-    # ASGNet's recipe (every few-shot module gets it): SGD momentum 0.9, wd 1e-4, poly 0.9, lr 10 x 0.005
-    c.optimizer = dict(name="sgd", lr=0.05, momentum=0.9, weight_decay=1e-4, schedule="poly", power=0.9,
-                       decoupled=False, clip_norm=None)
+    # ASGNet's recipe (every few-shot module gets it): SGD momentum 0.9, wd 1e-4, poly 0.9, base lr 0.005 with
+    # x10 on every layer outside the ResNet trunk (which is frozen), 15 epochs at batch 8 (the steps follow from
+    # the epoch's episode count, printed at the start); best/ = the best class mIoU over the fold's classes
+    c.optimizer = dict(name="sgd", lr=0.005, head_lr_mult=10.0, momentum=0.9, weight_decay=1e-4, schedule="poly",
+                       power=0.9, decoupled=False, clip_norm=None)
     c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
                   fss_fg_weight=None, quality_pos_weight=None)
-    c.train = dict(num_steps=200_000, batch_size=4, log_every=50, val_every=2000, val_steps=200, ckpt_every=2000,
-                   max_to_keep=2, trainable=None, freeze=[], freeze_trunk=True, data_parallel=True,
-                   best_metric="iou", fast_compile=False)
+    c.train = dict(num_epochs=15, num_steps=0, batch_size=8, log_every=50, val_every=2000, val_steps=200,
+                   ckpt_every=2000, max_to_keep=2, trainable=None, freeze=[], freeze_trunk=True, data_parallel=True,
+                   best_metric="miou", fast_compile=False)
     c.init = {}
 
     if arg.quick:  # 97 px synthetic data, small networks, a few minutes on a CPU
@@ -61,4 +63,8 @@ def get_config(arg=None):
         c.train.num_steps = 600  # the val IoU still rose after 300 steps
         c.train.log_every, c.train.val_every, c.train.val_steps, c.train.ckpt_every = 5, 50, 3, 50
         c.train.freeze_trunk = False  # the quick few-shot trunk is random, not pretrained
+        c.optimizer.lr, c.optimizer.head_lr_mult = 0.05, 1.0  # the trunk trains too: one lr for all
+        c.train.num_epochs, c.train.batch_size = None, 4
+        c.train.best_metric = "iou"  # pooled IoU: a quick fold holds 2 - 3 classes, a few episodes each
+        c.init.allow_random = True  # the quick modules are small and new: nothing upstream to import
     return c

@@ -60,6 +60,7 @@ def get_config(arg=None):
         c.train.num_steps = 150
         c.train.log_every, c.train.val_every, c.train.val_steps, c.train.ckpt_every = 5, 50, 3, 50
         c.train.freeze_trunk = False  # the quick few-shot trunk is random, not pretrained
+        c.init.allow_random = True  # the quick modules are small and new: nothing upstream to import
         c.init.fss, c.init.backbone = "runs/fss_fold3_quick", "runs/backbone_quick"
         c.init.angle, c.init.width, c.init.quality = "runs/angle_quick", "runs/width_quick", "runs/quality_quick"
     return c

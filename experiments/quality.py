@@ -1,10 +1,17 @@
 """Quality module (stage 4): smooth L1 vs the blurred 1/0.25/0 target; backbone and FSS (fold 3) frozen.
+`loss=ce` trains the paper's alternative instead, a CE (sigmoid binary CE against the same soft target).
 
 Trains on the classes the fold-3 FSS fine-tune never saw (everything but folds 0-2).
 
 Paper setting (GraspNet offline dataset at data.path)::
 
     fsg-jax train --config experiments/quality.py --workdir runs/quality --config.data.path=/data/graspnet_offline
+
+The paper's loss comparison (smooth L1 vs CE), each scored by Table II's FSG-Net row::
+
+    fsg-jax train --config experiments/quality.py:loss=ce --workdir runs/quality_ce --config.data.path=...
+    fsg-jax tables --config experiments/table2.py --out results/table2_quality_ce --config.data_path=... \
+        "--config.rows.fsgnet.workdirs=['runs/quality_ce', 'runs/angle', 'runs/width']"
 
 Quick (synthetic dataset of `make quick-data`, CPU, minutes)::
 
@@ -19,7 +26,7 @@ from fsg_jax.train.config import parse_arg
 
 
 def get_config(arg=None):
-    arg = parse_arg(arg, quick=False)
+    arg = parse_arg(arg, quick=False, loss="smooth_l1")
     c = ml_collections.ConfigDict()
     c.stage = "quality"
     c.seed = 0
@@ -38,9 +45,10 @@ def get_config(arg=None):
     c.optimizer = dict(name="adam", lr=1e-4, momentum=0.0, weight_decay=1e-5, schedule="constant", power=0.9,
                        decoupled=False, clip_norm=None)
     c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
-                  fss_fg_weight=None, quality_pos_weight=None)
-    c.train = dict(num_steps=200_000, batch_size=4, log_every=50, val_every=2000, val_steps=200, ckpt_every=2000,
-                   max_to_keep=2, trainable=None, freeze=[], freeze_trunk=True, data_parallel=True,
+                  fss_fg_weight=None, quality_pos_weight=None, quality_loss=arg.loss)
+    # upstream generic.yaml: batch 4, `epochs: 250` (an upper bound; like upstream, best/ keeps the best val loss)
+    c.train = dict(num_epochs=250, num_steps=0, batch_size=4, log_every=50, val_every=2000, val_steps=200,
+                   ckpt_every=2000, max_to_keep=2, trainable=None, freeze=[], freeze_trunk=True, data_parallel=True,
                    best_metric="loss", fast_compile=False)
     c.init = dict(backbone="runs/backbone", fss="runs/fss_fold3")  # work dirs of the earlier stages
 
@@ -60,5 +68,7 @@ def get_config(arg=None):
         c.train.num_steps = 1000  # 150 left the quality maximum on border artefacts
         c.train.log_every, c.train.val_every, c.train.val_steps, c.train.ckpt_every = 5, 50, 3, 50
         c.train.freeze_trunk = False  # the quick few-shot trunk is random, not pretrained
+        c.train.num_epochs = None
+        c.init.allow_random = True  # the quick modules are small and new: nothing upstream to import
         c.init.backbone, c.init.fss = "runs/backbone_quick", "runs/fss_fold3_quick"
     return c

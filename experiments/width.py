@@ -1,4 +1,5 @@
-"""Width module (stage 3): weighted CE on the 15 width bins of grasp pixels; backbone frozen.
+"""Width module (stage 3): CE on the 15 width bins of grasp pixels (unweighted: loss.width_weights
+is None); backbone frozen.
 
 Paper setting (GraspNet offline dataset at data.path)::
 
@@ -37,8 +38,9 @@ def get_config(arg=None):
                        decoupled=False, clip_norm=None)
     c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
                   fss_fg_weight=None, quality_pos_weight=None)
-    c.train = dict(num_steps=200_000, batch_size=4, log_every=50, val_every=2000, val_steps=200, ckpt_every=2000,
-                   max_to_keep=2, trainable=None, freeze=[], freeze_trunk=True, data_parallel=True,
+    # upstream generic.yaml: batch 4, `epochs: 250` (an upper bound; like upstream, best/ keeps the best val loss)
+    c.train = dict(num_epochs=250, num_steps=0, batch_size=4, log_every=50, val_every=2000, val_steps=200,
+                   ckpt_every=2000, max_to_keep=2, trainable=None, freeze=[], freeze_trunk=True, data_parallel=True,
                    best_metric="loss", fast_compile=False)
     c.init = dict(backbone="runs/backbone")  # work dirs of the earlier stages
 
@@ -58,5 +60,7 @@ def get_config(arg=None):
         c.train.num_steps = 150
         c.train.log_every, c.train.val_every, c.train.val_steps, c.train.ckpt_every = 5, 50, 3, 50
         c.train.freeze_trunk = False  # the quick few-shot trunk is random, not pretrained
+        c.train.num_epochs = None
+        c.init.allow_random = True  # the quick modules are small and new: nothing upstream to import
         c.init.backbone = "runs/backbone_quick"
     return c

@@ -21,16 +21,26 @@ manner): the paper setting first, then a short ``if arg.quick:`` block. Keys (al
   model.fss_name                 asgnet | pfenet | scl | prototype_fss
   model.<module>                 overrides of `fsg_jax.models.build(module, **overrides)`
   optimizer.name/lr/weight_decay/momentum/schedule/power/decoupled, optimizer.clip_norm (global; None = none)
+  optimizer.head_lr_mult         lr multiplier of every trainable leaf outside the few-shot trunk (ASGNet's
+                                 x10 on the new layers; optional, default 1)
   loss.aux_weight, loss.angle_weights, loss.width_weights, loss.background_bins, loss.fss_fg_weight,
   loss.quality_pos_weight        (None = upstream's unweighted losses)
+  loss.quality_loss              'smooth_l1' (the paper's) | 'ce' (the paper's alternative: sigmoid binary CE
+                                 against the soft target; optional, default 'smooth_l1')
   train.num_steps, batch_size, log_every, val_every (0 = never), val_steps, ckpt_every, max_to_keep
+  train.num_epochs               None = train.num_steps steps; N = N x the epoch's steps (its episodes // batch
+                                 size), upstream's unit, and num_steps is unused (optional, default None)
   train.trainable                modules to train (default: the stage's), train.freeze (extra regexes)
   train.freeze_trunk             the fss stage's frozen ResNet trunk (stage regex); False trains all of it
   train.data_parallel            shard the batch over the local devices
-  train.best_metric              validation metric of the best/ checkpoint (what `init` loads): 'iou' (max) for
-                                 fss, as upstream ASGNet / PFENet keep their best val mIoU; 'loss' (min) otherwise
+  train.best_metric              validation metric of the best/ checkpoint (what `init` loads): 'miou' (max, the
+                                 mean over the fold's classes of each class's IoU, upstream ASGNet / PFENet's
+                                 and the FSS literature's criterion) or 'iou' (pooled foreground IoU) for fss;
+                                 'loss' (min) otherwise
   train.fast_compile             XLA -O0 for the steps (compile 5x faster, run slower: tests / tiny runs)
   init.<module>                  an earlier stage's work dir (or an import-weights dir) to load that module from
+  init.allow_random              True lets a stage start a module that must come pretrained from random weights
+                                 (`check_pretrained`; the :quick configs set it: their modules are small and new)
 """
 
 from __future__ import annotations
@@ -98,8 +108,9 @@ def _parse_value(text: str, current):
 
 
 def _open_key(parts: list[str]) -> bool:
-    """Keys that may be added by an override: init.<module> and model.<module>.<field>."""
-    return (len(parts) == 2 and parts[0] == "init") or (len(parts) == 3 and parts[0] == "model")
+    """Keys that may be added by an override: init.<module>, model.<module>.<field> and the `OPTIONAL` ones."""
+    return ((len(parts) == 2 and parts[0] == "init") or (len(parts) == 3 and parts[0] == "model")
+            or ".".join(parts) in OPTIONAL)
 
 
 def _no_key(key: str, name: str, node) -> ValueError:
@@ -180,12 +191,19 @@ RULES: dict[str, tuple] = {
     "loss.aux_weight": ((_NUM,), _at_least(0)), "loss.angle_weights": ((_LIST, _NONE),),
     "loss.width_weights": ((_LIST, _NONE),), "loss.background_bins": ((_BOOL,),),
     "loss.fss_fg_weight": ((_NUM, _NONE), _at_least(0)), "loss.quality_pos_weight": ((_NUM, _NONE), _at_least(0)),
-    "train.num_steps": ((_INT,), _at_least(1)), "train.batch_size": ((_INT,), _at_least(1)),
+    "train.num_steps": ((_INT,), _at_least(0)), "train.batch_size": ((_INT,), _at_least(1)),
     "train.log_every": ((_INT,), _at_least(1)), "train.val_every": ((_INT,), _at_least(0)),
     "train.val_steps": ((_INT,), _at_least(1)), "train.ckpt_every": ((_INT,), _at_least(1)),
     "train.max_to_keep": ((_INT,), _at_least(1)), "train.trainable": ((_LIST, _NONE),),
     "train.freeze": ((_LIST,),), "train.freeze_trunk": ((_BOOL,),), "train.data_parallel": ((_BOOL,),),
     "train.best_metric": ((_STR,),), "train.fast_compile": ((_BOOL,),),
+}
+# Keys added after most configs were written: absent = this default (`get_key`).
+OPTIONAL: dict[str, tuple] = {
+    "optimizer.head_lr_mult": (1.0, (_NUM,), (lambda v: v > 0, "> 0")),
+    "loss.quality_loss": ("smooth_l1", (_STR,), _one_of("smooth_l1", "ce")),
+    "train.num_epochs": (None, (_INT, _NONE), _at_least(1)),
+    "init.allow_random": (False, (_BOOL,)),
 }
 
 
@@ -198,6 +216,25 @@ def _get(config, key: str):
     return node
 
 
+def get_key(config, key: str):
+    """config.<key>, or its `OPTIONAL` default when the config has no such key."""
+    try:
+        return _get(config, key)
+    except ValueError:
+        if key in OPTIONAL:
+            return OPTIONAL[key][0]
+        raise
+
+
+def _check(key: str, value, kinds, check) -> None:
+    if not any(_is(value, k) for k in kinds):
+        raise ValueError(f"config.{key} must be {' or '.join(kinds)}, got {type(value).__name__} {value!r}")
+    if check and not check[0][0](value):
+        raise ValueError(f"config.{key} must be {check[0][1]}, got {value!r}")
+    if isinstance(value, float) and math.isinf(value):
+        raise ValueError(f"config.{key} must be finite, got {value!r}")
+
+
 def validate_config(config) -> None:
     """Every training key's type and range, the stage, the fold and the module sections, before anything
     is built; the first problem is a ValueError naming its key."""
@@ -205,13 +242,12 @@ def validate_config(config) -> None:
     from fsg_jax.train.stages import get_stage
 
     for key, (kinds, *check) in RULES.items():
-        value = _get(config, key)
-        if not any(_is(value, k) for k in kinds):
-            raise ValueError(f"config.{key} must be {' or '.join(kinds)}, got {type(value).__name__} {value!r}")
-        if check and not check[0][0](value):
-            raise ValueError(f"config.{key} must be {check[0][1]}, got {value!r}")
-        if isinstance(value, float) and math.isinf(value):
-            raise ValueError(f"config.{key} must be finite, got {value!r}")
+        _check(key, _get(config, key), kinds, check)
+    for key, (_default, kinds, *check) in OPTIONAL.items():
+        _check(key, get_key(config, key), kinds, check)
+    if get_key(config, "train.num_epochs") is None and config.train.num_steps < 1:
+        raise ValueError(f"config.train.num_steps must be >= 1, got {config.train.num_steps} (train.num_epochs "
+                         "is None)")
     get_stage(config.stage)
     folds = config.data.folds
     if not all(_is(f, _LIST) and all(_is(c, _INT) for c in f) for f in folds):
@@ -219,7 +255,7 @@ def validate_config(config) -> None:
     if not 0 <= config.data.fold < len(folds):
         raise ValueError(f"config.data.fold must be in 0..{len(folds) - 1}, got {config.data.fold}")
     for section in ("model", "init"):
-        names = [k for k in config[section].keys() if k != "fss_name"]
+        names = [k for k in config[section].keys() if k not in ("fss_name", "allow_random")]
         unknown = sorted(set(names) - set(MODULES))
         if unknown:
             raise ValueError(f"config.{section}: unknown module(s) {unknown}; modules: {', '.join(MODULES)}")
@@ -230,8 +266,70 @@ def validate_config(config) -> None:
         if extra:
             raise ValueError(f"config.model.{name}: {cls.__name__} has no field(s) {extra}")
     for name, path in config.init.items():
-        if not _is(path, _STR):
+        if name != "allow_random" and not _is(path, _STR):
             raise ValueError(f"config.init.{name} must be a work dir (str), got {path!r}")
+
+
+# ---- pretrained modules -------------------------------------------------------------------------------
+
+_FSS_RELEASES = {"asgnet": "s2_5s_resnet50.pth"}  # the COCO 5-shot release file FSG-Net started from
+
+
+def _make_command(config, module: str, stage: str) -> str:
+    """The command that makes `module`'s weights for `stage`."""
+    fss_name = config.model.fss_name
+    if module == "fss" and stage == "fss":
+        return (f"`fsg-jax import-weights --name {fss_name} --pth {_FSS_RELEASES.get(fss_name, 'COCO_5SHOT.pth')} "
+                f"--out weights/{fss_name}_coco_5shot` (COCO), or `fsg-jax import-weights --name {fss_name} "
+                f"--trunk-only --pth resnet50_v2.pth --out weights/{fss_name}_trunk` (ImageNet trunk)")
+    if module == "fss":
+        fold = config.data.fold
+        return (f"`fsg-jax train --config experiments/fss_{fss_name}.py:fold={fold} "
+                f"--workdir runs/fss_fold{fold}`")
+    return f"`fsg-jax train --config experiments/{module}.py --workdir runs/{module}`"
+
+
+def missing_pretrained(config) -> list[tuple[str, str, str]]:
+    """[(module, why, command)] of the stage's modules that must come pretrained but would start random.
+
+    Those are the frozen modules (the Backbone under Angle / Width, the few-shot module and the Backbone
+    under Quality, ...) and the few-shot module wherever it is trained, whose trunk upstream starts from
+    COCO / ImageNet weights. Modules upstream trains from scratch (the Backbone stage's) are not listed."""
+    from fsg_jax.train.stages import get_stage
+
+    stage = get_stage(config.stage)
+    trainable = tuple(config.train.get("trainable") or stage.trainable)
+    need = [m for m in stage.modules if m not in trainable or m == "fss"]
+    out = []
+    for m in need:
+        path = (config.init.get(m) if "init" in config else None) or ""
+        if not path:
+            why = "is not set"
+        elif not os.path.exists(path):
+            why = f"= {path!r} does not exist"
+        else:
+            continue
+        out.append((m, why, _make_command(config, m, stage.name)))
+    return out
+
+
+def check_pretrained(config, workdir: str | None = None) -> None:
+    """ValueError naming every `config.init.<module>` a stage lacks (`missing_pretrained`) and the command
+    that makes it, unless ``config.init.allow_random`` or `workdir` already holds a checkpoint to resume.
+    Runs before anything is compiled."""
+    if get_key(config, "init.allow_random"):
+        return
+    ckpt_dir = os.path.join(workdir, "ckpt") if workdir else None
+    if ckpt_dir and os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):
+        return  # a resume: the init paths are not read
+    missing = missing_pretrained(config)
+    if missing:
+        what = {m: "the few-shot trunk" if m == "fss" and config.stage == "fss" else f"the frozen {m}"
+                for m, _, _ in missing}
+        parts = [f"config.init.{m} {why} ({what[m]} would start from random weights): make it with {cmd}"
+                 for m, why, cmd in missing]
+        raise ValueError(f"stage {config.stage!r}: " + "; ".join(parts)
+                         + "; --config.init.allow_random=True trains from random weights anyway")
 
 
 # ---- loading ------------------------------------------------------------------------------------------

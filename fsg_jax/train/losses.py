@@ -4,12 +4,14 @@
   of the auxiliary classifiers' CE (ASGNet / PFENet recipe); SCL adds the same for its two support passes
   against the support mask (`scl_support_loss`);
 * backbone: unweighted 2-class CE on the "any grasp patch" target (owner > 0), mean over pixels;
-* angle / width: weighted CE with PyTorch's normalisation, sum_i w[y_i] nll_i / sum_i w[y_i]
+* angle / width: CE, unweighted unless `loss.angle_weights` / `width_weights` are set; weights get
+  PyTorch's normalisation, sum_i w[y_i] nll_i / sum_i w[y_i]
   (`F.cross_entropy(weight=w)`), on grasp pixels only by default. Upstream computes it over every pixel,
   background labelled as angle bin 9 / width bin 0 and down-weighted by w[9] = 0.2 / w[0] = 0.1: that mixes
   "no grasp" with real grasps in those bins. `background_bin` reproduces it;
 * quality: smooth L1 (beta 1) = `optax.huber_loss(delta=1)`, mean over pixels, on the blurred 1 / 0.25 / 0
-  target;
+  target (the paper's); or (`kind='ce'`, `loss.quality_loss`) the CE the paper compared it with: binary CE of
+  sigmoid(pred) against the same soft target, mean over pixels (`optax.sigmoid_binary_cross_entropy`);
 * GG-CNN / GR-ConvNet baselines: GG-CNN's maps from our labels (`grasp_map_targets`): pos = 1 on grasp
   pixels (owner > 0), 0 elsewhere; cos 2θ / sin 2θ and width / 150 mm of the winning grasp's own (continuous)
   angle and opening on grasp pixels (the items' 'angle_rad' / 'width_mm', `heatmaps.continuous_grasp_maps`;
@@ -106,8 +108,15 @@ def bins_loss(logits: jnp.ndarray, bins: jnp.ndarray, grasp: jnp.ndarray, weight
     return weighted_cross_entropy(logits, labels, weights, ignore_label=None)
 
 
-def quality_loss(pred: jnp.ndarray, target: jnp.ndarray, pos_weight: float | None = None) -> jnp.ndarray:
+QUALITY_LOSSES = ("smooth_l1", "ce")
+
+
+def quality_loss(pred: jnp.ndarray, target: jnp.ndarray, pos_weight: float | None = None,
+                 kind: str = "smooth_l1") -> jnp.ndarray:
     """Smooth L1 with beta 1 (`F.smooth_l1_loss`), mean. pred (B,H,W,1) or (B,H,W); target (B,H,W).
+
+    `kind='ce'`: binary CE with logits, -(t log s(p) + (1 - t) log(1 - s(p))) per pixel (the paper's
+    alternative; the prediction is then a logit, whose peak is sigmoid's peak).
 
     `pos_weight` (None = upstream's plain mean): per-pixel weights 1 + pos_weight x target, normalised by
     their sum, so the few pixels with a non-zero target are not drowned by the zero background (a
@@ -115,7 +124,10 @@ def quality_loss(pred: jnp.ndarray, target: jnp.ndarray, pos_weight: float | Non
     plain mean is minimised by predicting ~0 everywhere)."""
     if pred.ndim == target.ndim + 1:
         pred = pred[..., 0]
-    err = optax.huber_loss(pred.astype(jnp.float32), target.astype(jnp.float32), delta=1.0)
+    if kind not in QUALITY_LOSSES:
+        raise ValueError(f"quality loss kind must be one of {QUALITY_LOSSES}, got {kind!r}")
+    p, t = pred.astype(jnp.float32), target.astype(jnp.float32)
+    err = optax.huber_loss(p, t, delta=1.0) if kind == "smooth_l1" else optax.sigmoid_binary_cross_entropy(p, t)
     if pos_weight is None:
         return jnp.mean(err)
     w = 1.0 + float(pos_weight) * target.astype(jnp.float32)

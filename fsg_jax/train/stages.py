@@ -4,9 +4,9 @@
 |----------|------------------------------|------------------|-------------------------------|-------------------------------|
 | fss      | fss                          | fss head         | fss trunk (`layer0`-`layer4`) | CE + aux CE, ignore 255       |
 | backbone | backbone                     | backbone         | -                             | CE on owner > 0               |
-| angle    | backbone, angle              | angle            | backbone                      | weighted CE (grasp pixels)    |
-| width    | backbone, width              | width            | backbone                      | weighted CE (grasp pixels)    |
-| quality  | fss, backbone, quality       | quality          | fss, backbone                 | smooth L1 vs blurred target   |
+| angle    | backbone, angle              | angle            | backbone                      | CE (grasp pixels)             |
+| width    | backbone, width              | width            | backbone                      | CE (grasp pixels)             |
+| quality  | fss, backbone, quality       | quality          | fss, backbone                 | smooth L1 (or CE) vs target   |
 | joint    | fss, backbone, angle, width, quality | backbone, angle, width, quality | fss   | sum of the grasp losses       |
 | ggcnn    | ggcnn                        | ggcnn            | -                             | MSE per map (GG-CNN)          |
 | grconvnet| grconvnet                    | grconvnet        | -                             | smooth L1 per map (GR-ConvNet)|
@@ -48,6 +48,7 @@ from fsg_jax.train import losses, partition
 
 MODULE_ORDER = ("fss", "backbone", "angle", "width", "quality")
 BASELINE_MODULES = ("ggcnn", "grconvnet")  # class-agnostic Table II baselines, each its own stage
+MAX_CLASSES = 256  # class ids of the per-class validation sums (GraspNet has 88 objects)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,8 +165,13 @@ def stage_loss(stage: str, models: dict, variables: dict, batch: dict, rng, trai
             loss = loss + m["support_loss"]
         pred = jnp.argmax(logits, -1)
         valid = batch["fss_label"] != losses.IGNORE_LABEL
-        m["inter"] = jnp.sum((pred == 1) & (batch["fss_label"] == 1) & valid)
-        m["union"] = jnp.sum(((pred == 1) | (batch["fss_label"] == 1)) & valid)
+        inter = jnp.sum((pred == 1) & (batch["fss_label"] == 1) & valid, axis=(1, 2))
+        union = jnp.sum(((pred == 1) | (batch["fss_label"] == 1)) & valid, axis=(1, 2))
+        m["inter"], m["union"] = jnp.sum(inter), jnp.sum(union)  # pooled: the validation's 'iou'
+        if "target_id" in batch:  # per target class, for the validation's class mIoU ('miou')
+            cls = jnp.clip(batch["target_id"].astype(jnp.int32), 0, MAX_CLASSES - 1)
+            for key, v in (("class_inter", inter), ("class_union", union), ("class_count", jnp.ones_like(inter))):
+                m[key] = jax.ops.segment_sum(v.astype(jnp.float32), cls, MAX_CLASSES)
         return loss, m, run.batch_stats
     if stage in BASELINE_MODULES:
         x = baseline_inputs(batch["query_depth_mm"], batch["query_rgb"], stage)
@@ -197,8 +203,9 @@ def stage_loss(stage: str, models: dict, variables: dict, batch: dict, rng, trai
         m[f"{head}_acc"] = jnp.sum(hit) / jnp.maximum(jnp.sum(on), 1)
         total = total + loss
     if stage in ("quality", "joint"):
-        loss = losses.quality_loss(maps["quality"], batch["quality"], loss_cfg.get("quality_pos_weight"))
-        m["quality_l1"] = loss
+        kind = loss_cfg.get("quality_loss", "smooth_l1")
+        loss = losses.quality_loss(maps["quality"], batch["quality"], loss_cfg.get("quality_pos_weight"), kind)
+        m["quality_l1" if kind == "smooth_l1" else "quality_ce"] = loss
         total = total + loss
     if stage == "joint":
         total = total + losses.backbone_loss(back, grasp)

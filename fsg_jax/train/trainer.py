@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import sys
 import time
 from typing import Any
@@ -38,7 +39,7 @@ import optax
 from fsg_jax.data.output_files import check_output_dir
 from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import distributed, partition
-from fsg_jax.train.config import validate_config
+from fsg_jax.train.config import check_pretrained, get_key, validate_config
 from fsg_jax.train.stages import Stage, get_stage, mark_frozen_trunk, module_index, stage_loss
 from fsg_jax.xla_options import FAST_COMPILE, RUN_FAST
 
@@ -109,6 +110,21 @@ def poly_schedule(lr: float, total_steps: int, power: float):
     return schedule
 
 
+def is_trunk_only(loaded: dict, current: dict) -> bool:
+    """Whether `loaded` holds only the few-shot trunk's entries ('layer0'..'layer4') of `current`."""
+    keys = {k for t in loaded.values() for k in t}
+    return bool(keys) and all(k.startswith("layer") for k in keys) and any(
+        not k.startswith("layer") for t in current.values() for k in t)
+
+
+def head_mask(params: dict) -> dict:
+    """{module: tree of bools}: True on every leaf outside the few-shot trunk (`fss/layer0`..`layer4`)."""
+    trunk = [re.compile(p) for p in get_stage("fss").freeze_patterns]
+    return {m: jax.tree_util.tree_map_with_path(
+        lambda path, _, m=m: not any(r.search("/".join([m, *(str(getattr(k, "key", k)) for k in path)]))
+                                     for r in trunk), t) for m, t in params.items()}
+
+
 def make_optimizer(oc, total_steps: int) -> optax.GradientTransformation:
     """Adam (grasp stages) or SGD + momentum (fss). Weight decay is PyTorch's coupled L2 by default
     (`torch.optim.Adam(weight_decay=...)` / `SGD(weight_decay=...)` add wd * param to the gradient before
@@ -124,6 +140,9 @@ def make_optimizer(oc, total_steps: int) -> optax.GradientTransformation:
         tx = optax.chain(optax.add_decayed_weights(oc.weight_decay), optax.sgd(lr, momentum=oc.momentum or None))
     else:
         raise ValueError(f"config.optimizer.name must be 'adam' or 'sgd', got {oc.name!r}")
+    mult = float(oc.get("head_lr_mult", 1.0))
+    if mult != 1.0:  # ASGNet's x10 lr on the new layers: a final scale of their (linear in lr) updates
+        tx = optax.chain(tx, optax.masked(optax.scale(mult), head_mask))
     clip = oc.get("clip_norm")
     if clip is None:  # upstream: no clipping
         return tx
@@ -142,7 +161,8 @@ def loss_config(config) -> dict:
             "angle_weights": None if lc.angle_weights is None else tuple(lc.angle_weights),
             "width_weights": None if lc.width_weights is None else tuple(lc.width_weights),
             "fss_fg_weight": None if lc.get("fss_fg_weight") is None else float(lc.fss_fg_weight),
-            "quality_pos_weight": None if lc.get("quality_pos_weight") is None else float(lc.quality_pos_weight)}
+            "quality_pos_weight": None if lc.get("quality_pos_weight") is None else float(lc.quality_pos_weight),
+            "quality_loss": str(get_key(config, "loss.quality_loss"))}
 
 
 def params_of_new(tree):
@@ -187,7 +207,7 @@ def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, s
 # data
 
 
-HIGHER_IS_BETTER = ("iou", "acc")  # train.best_metric values maximised; any other (loss, ce, ...) minimised
+HIGHER_IS_BETTER = ("iou", "miou", "acc")  # train.best_metric values maximised; any other (loss, ce, ...) minimised
 
 
 def make_sampler(ds, config, stage: Stage, split: str, train: bool):
@@ -225,7 +245,7 @@ def open_dataset(config):
 
 
 DEVICE_KEYS = ("query_rgb", "query_depth_mm", "fss_label", "grasp", "angle", "width", "quality", "supports",
-               "support_masks", "seeds")
+               "support_masks", "seeds", "target_id")
 
 
 def device_batch(batch: dict, sharding=None) -> dict:
@@ -283,15 +303,24 @@ def _validate(eval_step, state_vars, frozen, sampler, steps: int, sharding) -> d
     for s in range(min(steps, sampler.steps_per_epoch)):
         m = jax.device_get(eval_step(state_vars, frozen, device_batch(sampler.batch(0, s), sharding)))
         for k, v in m.items():
-            acc.setdefault(k, []).append(float(v))
+            acc.setdefault(k, []).append(np.asarray(v, np.float64) if k in CLASS_SUMS else float(v))
     return _summarise(acc)
 
 
+CLASS_SUMS = ("class_inter", "class_union", "class_count")  # per-class vectors of the fss validation
+
+
 def _summarise(acc: dict) -> dict:
-    """Per-batch validation metrics {name: [values]} -> their means; inter / union sums become 'iou'."""
-    out = {k: float(np.mean(v)) for k, v in acc.items() if k not in ("inter", "union")}
+    """Per-batch validation metrics {name: [values]} -> their means; inter / union sums become 'iou' (pooled
+    over every episode) and the per-class sums 'miou': the mean, over the classes the episodes targeted, of
+    each class's IoU (upstream ASGNet / PFENet's class mIoU, the FSS literature's criterion)."""
+    out = {k: float(np.mean(v)) for k, v in acc.items() if k not in ("inter", "union", *CLASS_SUMS)}
     if "inter" in acc:
         out["iou"] = float(np.sum(acc["inter"]) / max(1.0, np.sum(acc["union"])))
+    if "class_inter" in acc:
+        inter, union, count = (np.sum(np.asarray(acc[k], np.float64).reshape(len(acc[k]), -1), 0) for k in CLASS_SUMS)
+        seen = count > 0
+        out["miou"] = float(np.mean(inter[seen] / np.maximum(union[seen], 1.0))) if seen.any() else 0.0
     return out
 
 
@@ -302,6 +331,8 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     """
     # ---- config and work dir ----
     validate_config(config)  # every key's type and range, before anything is built
+    if not config.data.get("toy", False):  # the in-memory toy dataset is the tests'
+        check_pretrained(config, workdir)  # no frozen or pretrained-trunk module silently random
     stage = get_stage(config.stage)
     tc = config.train
     check_output_dir(workdir, "--workdir")
@@ -336,6 +367,11 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     models = mark_frozen_trunk(models, mask)  # a frozen fss trunk normalises on running averages
 
     total_steps = int(tc.num_steps)
+    epochs = get_key(config, "train.num_epochs")
+    if epochs is not None:  # upstream's unit: epochs of the training split's episodes
+        total_steps = int(epochs) * sampler.steps_per_epoch
+        log(f"{stage.name}: {epochs} epochs x {sampler.steps_per_epoch} steps ({len(sampler.queries)} episodes // "
+            f"batch {tc.batch_size}) = {total_steps} steps")
     tx = make_optimizer(config.optimizer, total_steps)
     meta_model = json.loads(config.model.to_json_best_effort())
     best_key = tc.get("best_metric") or "loss"
@@ -353,12 +389,16 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
         log(f"resumed {stage.name} from {workdir}/ckpt at step {start_step}")
     else:
         for name, path in (config.get("init") or {}).items():
-            if not path:
+            if not path or name == "allow_random":
                 continue
             if name not in models:
                 raise ValueError(f"config.init.{name}: stage {stage.name!r} has no module {name!r} ({stage.modules})")
             loaded, meta = ckpt.load_module_variables(path, name)
-            ckpt.check_same_tree(partition.module_variables(variables, name), loaded, f"config.init.{name}={path}")
+            current = partition.module_variables(variables, name)
+            if name == "fss" and is_trunk_only(loaded, current):  # `import-weights --trunk-only`: ImageNet trunk
+                loaded = {c: {**current.get(c, {}), **loaded.get(c, {})} for c in current}
+                log(f"initialised the fss trunk (layer0..layer4) from {path}; its head starts random")
+            ckpt.check_same_tree(current, loaded, f"config.init.{name}={path}")
             variables = partition.with_module(variables, name, loaded)
             log(f"initialised {name} from {path} (stage {meta.get('stage', '?')}, step {meta.get('step', '?')})")
     log(parameter_overview(variables, mask))
@@ -403,7 +443,7 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
                                                                  bool(tc.fast_compile)))
     if val_sampler is not None:  # a wrong train.best_metric fails now, not at the first validation
         shapes = jax.eval_shape(eval_step, state["vars"], frozen, device_batch(val_sampler.batch(0, 0), sharding))
-        names = sorted(_summarise({k: [0.0] for k in shapes}))
+        names = sorted(_summarise({k: [np.zeros(shapes[k].shape)] for k in shapes}))
         if best_key not in names:
             raise ValueError(f"config.train.best_metric {best_key!r} is not a validation metric of stage "
                              f"{stage.name!r} ({names})")
@@ -439,7 +479,7 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
                     f"non-finite loss / gradient / parameters at step {step} of stage {stage.name} (loss "
                     f"{metrics['loss']}, grad norm {metrics['grad_norm']}); the state was not "
                     f"saved - the last good checkpoint in {workdir}/ckpt (step {mngr.latest_step()}) is kept")
-            last = {k: float(v) for k, v in metrics.items() if k not in ("inter", "union", "finite")}
+            last = {k: float(v) for k, v in metrics.items() if k not in ("inter", "union", "finite", *CLASS_SUMS)}
             rate = (ran - 1) / max(1e-9, time.perf_counter() - t0)
             if step % tc.log_every == 0 or step == total_steps:
                 if writer:

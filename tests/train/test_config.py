@@ -74,6 +74,10 @@ def test_a_bad_type_is_named(train_cli, override, named):
                                     "'prototype_fss', got 'psp'"),
     ("--config.data.quality_classes=some", "config.data.quality_classes must be one of 'unused', 'all'"),
     ("--config.stage=nope", "unknown stage 'nope'"),
+    ("--config.optimizer.head_lr_mult=0", "config.optimizer.head_lr_mult must be > 0, got 0"),
+    ("--config.loss.quality_loss=mse", "config.loss.quality_loss must be one of 'smooth_l1', 'ce', got 'mse'"),
+    ("--config.train.num_epochs=0", "config.train.num_epochs must be >= 1, got 0"),
+    ("--config.init.allow_random=1", "config.init.allow_random must be bool, got int 1"),
 ])
 def test_a_bad_range_is_named(train_cli, override, named):
     status, err = train_cli(BACKBONE, override)
@@ -106,6 +110,26 @@ def test_good_overrides_keep_the_field_types():
     assert c.data.crop_size == 64 and c.data.path == "123" and c.init.backbone == "runs/b"
     assert list(c.model.backbone.filters) == [2, 4, 8, 16, 32] and c.model.backbone.internal_size == 64
     assert list(c.train.trainable) == ["backbone"] and c.data.augment is False
+
+
+def test_optional_keys_default_and_the_paper_fss_recipe():
+    """Keys added later (optional: absent = default) and fss_asgnet's paper recipe in upstream's units."""
+    from fsg_jax.train.config import get_key
+
+    c = load_config(BACKBONE)
+    assert get_key(c, "train.num_epochs") is None and get_key(c, "optimizer.head_lr_mult") == 1.0
+    assert get_key(c, "loss.quality_loss") == "smooth_l1" and get_key(c, "init.allow_random") is False
+    assert "head_lr_mult" not in c.optimizer
+    assert load_config(BACKBONE, ["--config.optimizer.head_lr_mult=2"]).optimizer.head_lr_mult == 2
+    p = load_config(experiment_path("fss_asgnet.py"))
+    assert (p.train.num_epochs, p.train.batch_size, p.train.best_metric) == (15, 8, "miou")
+    assert (p.optimizer.lr, p.optimizer.head_lr_mult, p.optimizer.schedule) == (0.005, 10.0, "poly")
+    assert (p.optimizer.power, p.optimizer.momentum, p.optimizer.weight_decay) == (0.9, 0.9, 1e-4)
+    steps = load_config(experiment_path("fss_asgnet.py"),
+                        ["--config.train.num_epochs=None", "--config.train.num_steps=2"])
+    assert steps.train.num_epochs is None and steps.train.num_steps == 2
+    assert load_config(experiment_path("quality.py"), ["--config.loss.quality_loss=ce"]).loss.quality_loss == "ce"
+    assert load_config(experiment_path("quality.py:loss=ce")).loss.quality_loss == "ce"  # the paper's comparison
 
 
 def test_every_experiment_validates():

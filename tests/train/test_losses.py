@@ -101,6 +101,21 @@ def test_quality_pos_weight_hand_computed():
     assert np.isclose(losses.quality_loss(pred, target, pos_weight=None), err.mean(), rtol=1e-6)
 
 
+def test_quality_ce_hand_computed():
+    """The paper's CE alternative: binary CE of sigmoid(pred) vs the soft target, by hand; pos_weight too."""
+    pred = np.array([[[0.0, 2.0, -1.0]]], np.float32)
+    target = np.array([[[1.0, 0.25, 0.0]]], np.float32)
+    sig = 1 / (1 + np.exp(-pred.astype(np.float64)))
+    err = -(target * np.log(sig) + (1 - target) * np.log(1 - sig))
+    assert np.isclose(losses.quality_loss(pred, target, kind="ce"), err.mean(), rtol=1e-6)
+    assert np.isclose(losses.quality_loss(pred[..., None], target, kind="ce"), err.mean(), rtol=1e-6)
+    w = 1 + 4.0 * target
+    assert np.isclose(losses.quality_loss(pred, target, 4.0, "ce"), (w * err).sum() / w.sum(), rtol=1e-6)
+    assert np.isclose(losses.quality_loss(np.zeros((1, 1, 1)), np.zeros((1, 1, 1)), kind="ce"), np.log(2))
+    with pytest.raises(ValueError, match="quality loss kind"):
+        losses.quality_loss(pred, target, kind="mse")
+
+
 def test_fss_fg_weight_is_class_weighted_ce():
     logits = _rand(3, 2, 5, 6, 2)
     aux = [_rand(4, 2, 5, 6, 2)]
