@@ -257,6 +257,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--strict", action=argparse.BooleanOptionalAction, default=True,
                     help="exit 1 when a Table II check fails (default; --no-strict only reports it)")
     args = ap.parse_args(argv)
+    from fsg_jax import malloc_tuning
+
+    malloc_tuning.apply_if_enabled()  # the demo is a program: it opts in, as the fsg-jax CLI does
     fss_modules = [m.strip() for m in args.fss_modules.split(",") if m.strip()]
     unknown = sorted(set(fss_modules) - set(FSS_MODULES))
     if unknown:
