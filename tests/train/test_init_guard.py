@@ -131,3 +131,14 @@ def test_class_miou_is_the_mean_of_per_class_ious():
     out = trainer._summarise(acc)
     assert out["loss"] == 2.0 and out["iou"] == pytest.approx(7 / 12) and out["miou"] == pytest.approx(0.5)
     assert set(out) == {"loss", "iou", "miou"}
+
+
+def test_a_trunk_only_import_is_told_from_a_full_one():
+    """`import-weights --trunk-only` writes only layer0..layer4: the trainer merges it into the random head."""
+    current = {"params": {"layer0.0": {"kernel": 0}, "layer4": {"0": {"kernel": 0}}, "down_conv.0": {"kernel": 0}},
+               "batch_stats": {"layer0.1": {"mean": 0}}}
+    trunk = {"params": {"layer0.0": {"kernel": 1}, "layer4": {"0": {"kernel": 1}}},
+             "batch_stats": {"layer0.1": {"mean": 1}}}
+    assert trainer.is_trunk_only(trunk, current)
+    assert not trainer.is_trunk_only(current, current) and not trainer.is_trunk_only({}, current)
+    assert not trainer.is_trunk_only(trunk, trunk)  # a module that is all trunk: a full import
