@@ -126,6 +126,8 @@ def main(argv=None) -> int:
         wall, rss = run(fsg("train", "--config", os.path.join(ROOT, "experiments", file), "--workdir", workdir,
                             "--no-progress", *overrides), f"train {name}")
         report.append((name, step_seconds(workdir), wall, rss))
+        print(f"[paper-smoke] {name}: step 2 {report[-1][1]:.2f} s, wall {wall:.0f} s, peak RSS {rss:.2f} GiB",
+              flush=True)
     if "tables" in wanted or args.stages == p.get_default("stages"):
         wall, rss = run(fsg("tables", "--config", os.path.join(ROOT, "experiments", f"table2.py:runs={out}/runs"),
                             "--out", os.path.join(out, "tables"), "--no-progress", f"--config.data_path={data}",
