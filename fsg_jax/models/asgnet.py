@@ -1,6 +1,6 @@
 """ASGNet (Li et al., CVPR 2021; Reagan1311/ASGNet) as FSG-Net uses it, with static shapes. NHWC.
 
-Data flow (`../shared/reference/asgnet-pfenet-scl.md` §2):
+Data flow:
 
   image -> deep-stem dilated ResNet layer0..3 -> cat(layer3, layer2) -> down_conv (1x1, no bias, **no ReLU**)
         -> Dropout2d(0.5)                                    (one shared down_conv for query and supports)

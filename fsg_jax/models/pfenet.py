@@ -1,6 +1,6 @@
 """PFENet (Tian et al., TPAMI 2020; dvlab-research/PFENet), NHWC, same interface as `ASGNet`.
 
-Data flow (`../shared/reference/asgnet-pfenet-scl.md` §5.1):
+Data flow:
 
   query:   trunk layer0..4; Fq = Dropout2d(ReLU(down_query(cat(layer3, layer2))))
   support: trunk layer0..3; M = mask on the feature grid; S4 = layer4(layer3 * M) * M (masked twice, as

@@ -1,6 +1,6 @@
 """PSPNet-style deep-stem, dilated ResNet ("resnet50_v2" of hszhao/semseg), NHWC.
 
-This is the trunk shared by ASGNet, PFENet and SCL (`../shared/reference/asgnet-pfenet-scl.md` §1):
+This is the trunk shared by ASGNet, PFENet and SCL:
 
 * stem: three 3x3 convs 3->64 (stride 2) -> 64 -> 128, each with BN + ReLU, then max-pool 3/2/1;
 * Bottleneck blocks with the stride on the 3x3 conv (v1.5), downsample = 1x1 conv + BN;

@@ -1,6 +1,6 @@
 """SCL on PFENet (Zhang et al., CVPR 2021; zbf1991/SCL `SCL_PFENet`), NHWC, same interface as `ASGNet`.
 
-PFENet's trunk, prior and FEM, plus the self-guided module (`../shared/reference/asgnet-pfenet-scl.md` §5.2):
+PFENet's trunk, prior and FEM, plus the self-guided module:
 
   support pass 1: FEM(Fs; v_s, v_s) with `supp_init_merge` (768 -> 256), v_s = MAP(Fs, M);
                   y_hat = argmax of its logits on the feature grid

@@ -4,7 +4,7 @@ PFENet and SCL are eval forwards only. ASGNet also has a training mode (`ASGNetR
 iterations, active dropout, auxiliary logits, optionally a frozen trunk), the PyTorch side of the fss stage
 in `benchmarks/train_step.py`.
 
-Written for fsg_jax from the architecture facts in `../shared/reference/asgnet-pfenet-scl.md` (not copied
+Written for fsg_jax from the published ASGNet / PFENet / SCL architectures (not copied
 from upstream). The module names reproduce upstream's state_dict keys (layer0 Sequential, ModuleLists of
 Sequentials), so that `convert_state_dict(flax_template, ref.state_dict())` exercises the real naming.
 Loops over batch, shots and ROI pixels are kept deliberately naive (data-dependent sizes, Python branches)
