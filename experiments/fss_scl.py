@@ -35,6 +35,7 @@ def get_config(arg=None):
                [52, 58, 60, 61, 62, 63, 66]],
         fold=arg.fold, classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
         train_scenes=None, augment=True, depth_span_mm=400, workers=4, prefetch=2,
+        query_scale_rotate=True,  # ASGNet's scale / rotation of the query too (the supports always get it)
         toy=False, toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
     c.model = dict(fss_name="scl", fss={}, backbone={}, angle={}, width={}, quality={})
     # ASGNet's recipe (every few-shot module gets it): SGD momentum 0.9, wd 1e-4, poly 0.9, base lr 0.005 with
@@ -54,6 +55,7 @@ def get_config(arg=None):
         c.data.image_size, c.data.crop_size = 97, None
         c.data.folds = [[0, 1], [2, 3], [4, 5], [6, 7, 8]]  # `fsg-jax synth --classes 12` seen classes
         c.data.depth_span_mm, c.data.workers = 50, 2
+        c.data.query_scale_rotate = False  # the demo's measured recipe (docs/fidelity.md)
         c.model.fss = dict(layers=[1, 1, 1, 1], width=8, stem_width=8, reduce_dim=64,
                            feat_dropout_rate=0.1)  # with layer4: PFENet's prior reads it
         c.model.backbone = dict(filters=[4, 8, 16, 32, 64], internal_size=64)  # upstream's doubling, smaller

@@ -1,6 +1,8 @@
 """Host-side augmentation of queries and supports (numpy / OpenCV), upstream's recipe with its bugs fixed.
 
 Query (training), in upstream's order (`util/transform_graspnet.py`):
+  0. few-shot stages only (`data.query_scale_rotate`, as upstream's ASGNet training of the query): random
+     scale [0.8, 1.25] and rotation U[-10, 10] deg with p = 0.5, the grasp angles turned with the image;
   1. Gaussian blur 5x5 of the RGB, p = 0.5;
   2. horizontal and vertical flips, p = 0.5 each, of every map **with the angle map remapped**: an image flip
      mirrors a grasp's closing axis, theta -> -theta, i.e. bin b -> 17 - b (18 bins over [-pi/2, pi/2)).
@@ -27,7 +29,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from fsg_jax.data.bins import NUM_ANGLE_BINS
+from fsg_jax.data.bins import NUM_ANGLE_BINS, angle_bin_centres, angle_to_bin
+from fsg_jax.data.rects import wrap_angle
+
 IMAGENET_MEAN_255 = (0.485 * 255, 0.456 * 255, 0.406 * 255)
 IGNORE_LABEL = 255
 CROP_RETRIES = 31
@@ -128,18 +132,65 @@ def resize_sample(sample: dict, size: int) -> dict:
     return out
 
 
+def rotate_angles(sample: dict, angle_deg: float) -> dict:
+    """The grasp angles of a sample whose image was rotated `angle_deg` counter-clockwise: theta -> theta + phi
+    (wrapped to [-pi/2, pi/2)) on grasp pixels; the bins re-bin their centres, 'angle_rad' is exact."""
+    out = dict(sample)
+    phi = np.deg2rad(angle_deg)
+    grasp = out["owner"] > 0 if "owner" in out else None
+    if grasp is None:
+        return out
+    if "angle" in out:
+        moved = angle_to_bin(angle_bin_centres()[np.minimum(out["angle"], NUM_ANGLE_BINS - 1)] + phi)
+        out["angle"] = np.where(grasp, moved, out["angle"]).astype(out["angle"].dtype)
+    if "angle_rad" in out:
+        out["angle_rad"] = np.where(grasp, wrap_angle(out["angle_rad"] + phi), out["angle_rad"]).astype(np.float32)
+    return out
+
+
+def scale_rotate_sample(sample: dict, scale: float, angle_deg: float) -> dict:
+    """Every image of a query sample scaled then rotated `angle_deg` counter-clockwise about the centre (one
+    affine warp, ASGNet's RandScale + RandRotate): RGB linear, every map nearest, padded as `pad_to` pads;
+    the grasp angles turn with the image (`rotate_angles`); widths are metric and stay."""
+    h, w = sample["rgb"].shape[:2]
+    nh, nw = max(1, int(round(h * scale))), max(1, int(round(w * scale)))
+    m = cv2.getRotationMatrix2D((nw / 2, nh / 2), angle_deg, 1.0)
+    out = dict(sample)
+    for k, v in sample.items():
+        if not (isinstance(v, np.ndarray) and v.ndim >= 2 and v.shape[:2] == (h, w)):
+            continue
+        interp = cv2.INTER_LINEAR if k == "rgb" else cv2.INTER_NEAREST
+        v = cv2.resize(v, (nw, nh), interpolation=interp)
+        if angle_deg != 0.0:
+            pad = _pad_value(k)
+            v = cv2.warpAffine(v, m, (nw, nh), flags=interp, borderMode=cv2.BORDER_CONSTANT,
+                               borderValue=pad if isinstance(pad, tuple) else (pad,) * 4)
+        out[k] = v
+    return rotate_angles(out, angle_deg) if angle_deg != 0.0 else out
+
+
+def draw_scale_rotate(rng: np.random.Generator, scale_range=(0.8, 1.25), rotate_deg: float = 10.0) -> tuple[float, float]:
+    """ASGNet's draws: scale U[0.8, 1.25]; rotation U[-10, 10] deg with p = 0.5, else 0."""
+    scale = float(rng.uniform(*scale_range))
+    angle = float(rng.uniform(-rotate_deg, rotate_deg)) if rng.random() < 0.5 else 0.0
+    return scale, angle
+
+
 def augment_query(sample: dict, target_mask: np.ndarray | None, crop: int, size: int,
-                  rng: np.random.Generator | None, depth_span_mm: int = 400) -> dict:
+                  rng: np.random.Generator | None, depth_span_mm: int = 400, scale_rotate: bool = False) -> dict:
     """Query views: `sample` holds rgb (H,W,3), depth (H,W) mm and maps; rng None = deterministic eval view.
 
     `target_mask` (H, W) bool (the target's pixels, or None) drives the 85 % crop rule; it is carried as
-    'keep' so it follows the flips.
+    'keep' so it follows the flips. `scale_rotate` (training only) first applies ASGNet's scale / rotation
+    (`draw_scale_rotate`), as upstream's few-shot training does to its query.
     """
     s = dict(sample)
     s["depth"] = s["depth"].astype(np.float32)
     if target_mask is not None:
         s["keep"] = target_mask.astype(np.uint8)
     if rng is not None:
+        if scale_rotate:
+            s = scale_rotate_sample(s, *draw_scale_rotate(rng))
         if rng.random() < 0.5:
             s["rgb"] = blur_rgb(s["rgb"])
         if rng.random() < 0.5:
@@ -183,28 +234,12 @@ def view_window(shape: tuple[int, int], mask: np.ndarray | None, crop: int) -> t
     return place(h, None, None), place(w, None, None), side
 
 
-def scale_rotate(rgb: np.ndarray, mask: np.ndarray, scale: float, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """Scale then rotate about the centre (one affine warp); RGB padded with the mean, the mask with 0."""
-    h, w = mask.shape
-    nh, nw = max(1, int(round(h * scale))), max(1, int(round(w * scale)))
-    rgb = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR)
-    mask = cv2.resize(mask, (nw, nh), interpolation=cv2.INTER_NEAREST)
-    if angle_deg != 0.0:
-        m = cv2.getRotationMatrix2D((nw / 2, nh / 2), angle_deg, 1.0)
-        rgb = cv2.warpAffine(rgb, m, (nw, nh), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                             borderValue=IMAGENET_MEAN_255)
-        mask = cv2.warpAffine(mask, m, (nw, nh), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                              borderValue=0)
-    return rgb, mask
-
-
 def augment_support(rgb: np.ndarray, mask: np.ndarray, size: int, rng: np.random.Generator | None,
                     scale_range=(0.8, 1.25), rotate_deg: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
     """One support view: (size, size, 3) uint8 RGB and (size, size) uint8 mask (1 = target, 0 = not)."""
     if rng is not None:
-        scale = float(rng.uniform(*scale_range))
-        angle = float(rng.uniform(-rotate_deg, rotate_deg)) if rng.random() < 0.5 else 0.0
-        rgb, mask = scale_rotate(rgb, mask, scale, angle)
+        warped = scale_rotate_sample({"rgb": rgb, "label": mask}, *draw_scale_rotate(rng, scale_range, rotate_deg))
+        rgb, mask = warped["rgb"], warped["label"]
         if rng.random() < 0.5:
             rgb = blur_rgb(rgb)
         if rng.random() < 0.5:

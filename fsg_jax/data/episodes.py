@@ -93,6 +93,7 @@ class EpisodeSpec:
     min_support_frames: int | None = None  # None = shots (distinct); fewer allows repeats (tiny datasets)
     scenes: tuple[int, ...] | None = None  # only frames of these scene ids (queries and supports); None = all
     continuous_grasp: bool = False  # items also hold 'angle_rad' / 'width_mm' (GG-CNN / GR-ConvNet targets)
+    query_scale_rotate: bool = False  # ASGNet's query scale / rotation (few-shot training, `augment_query`)
 
 
 def _num_records(ds, split: str) -> int:
@@ -160,7 +161,7 @@ class EpisodeSampler:
             sample.update(continuous_grasp_maps(ex))
         crop = spec.crop_size or min(label.shape)
         q = augment.augment_query(sample, fss_label > 0 if target >= 0 else None, crop, spec.image_size, aug_rng,
-                                  spec.depth_span_mm)
+                                  spec.depth_span_mm, spec.query_scale_rotate)
         out = {
             "query_rgb": q["rgb"].astype(np.uint8),
             "query_depth_mm": q["depth"].astype(np.float32),

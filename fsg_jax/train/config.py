@@ -17,6 +17,8 @@ manner): the paper setting first, then a short ``if arg.quick:`` block. Keys (al
   data.train_scenes              None = every scene of train_split; a list = only those scenes' frames (the
                                  demo trains the few-shot module and the Quality module on disjoint scenes)
   data.augment, depth_span_mm    training augmentation on/off, depth translation span
+  data.query_scale_rotate        ASGNet's scale 0.8-1.25 / rotation +-10 deg of the training query (the paper
+                                 few-shot configs; the supports always get it; optional, default False)
   data.workers, data.prefetch    loader threads and batches in flight
   model.fss_name                 asgnet | pfenet | scl | prototype_fss
   model.<module>                 overrides of `fsg_jax.models.build(module, **overrides)`
@@ -204,6 +206,7 @@ OPTIONAL: dict[str, tuple] = {
     "loss.quality_loss": ("smooth_l1", (_STR,), _one_of("smooth_l1", "ce")),
     "train.num_epochs": (None, (_INT, _NONE), _at_least(1)),
     "init.allow_random": (False, (_BOOL,)),
+    "data.query_scale_rotate": (False, (_BOOL,)),
 }
 
 

@@ -227,7 +227,8 @@ def make_sampler(ds, config, stage: Stage, split: str, train: bool):
         class_agnostic=agnostic, with_supports=stage.needs_supports, seeds=fss_name == "asgnet", max_sp=d.max_sp,
         augment=train and d.augment, depth_span_mm=d.depth_span_mm, seed=config.seed + (0 if train else 1),
         min_support_frames=d.min_support_frames, continuous_grasp=stage.name in ("ggcnn", "grconvnet"),
-        scenes=tuple(d.train_scenes) if train and d.get("train_scenes") is not None else None)
+        scenes=tuple(d.train_scenes) if train and d.get("train_scenes") is not None else None,
+        query_scale_rotate=bool(get_key(config, "data.query_scale_rotate")))
     return EpisodeSampler(ds, spec)
 
 

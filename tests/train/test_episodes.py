@@ -149,6 +149,66 @@ def test_flipped_sample_decodes_to_flipped_grasps(axis):
     assert (raw[on] == expected["angle"][on]).mean() < 0.5
 
 
+def test_scaled_rotated_query_decodes_to_the_moved_grasps():
+    """ASGNet's query scale / rotation: every map warped alike, the angles turned with the image (checked
+    against maps painted from the rects moved by the same affine matrix)."""
+    import cv2
+
+    rng = np.random.default_rng(7)
+    shape, scale, phi = (60, 80), 1.1, 7.0
+    n = 10
+    c = np.stack([rng.uniform(20, 60, n), rng.uniform(18, 42, n)], 1)
+    theta = rng.uniform(-np.pi / 2, np.pi / 2, n)
+    half = rng.uniform(10, 18, n)
+    o = c + half[:, None] * np.stack([np.cos(theta), -np.sin(theta)], 1)
+    rects = np.concatenate([c, o, rng.uniform(8, 12, (n, 1)), rng.uniform(0.1, 1, (n, 1)),
+                            rng.integers(0, 3, (n, 1))], 1)
+    widths = rng.uniform(0.01, 0.14, n)
+    maps = grasp_maps(rects, widths, shape, continuous=True)
+    got = augment.scale_rotate_sample({"rgb": np.zeros(shape + (3,), np.uint8), **maps}, scale, phi)
+    nh, nw = round(shape[0] * scale), round(shape[1] * scale)
+    assert got["owner"].shape == (nh, nw) and got["rgb"].shape == (nh, nw, 3)
+    m = cv2.getRotationMatrix2D((nw / 2, nh / 2), phi, 1.0)
+    move = lambda p: (np.concatenate([p * scale, np.ones((len(p), 1))], 1) @ m.T)  # noqa: E731
+    moved = rects.copy()
+    moved[:, 0:2], moved[:, 2:4], moved[:, 4] = move(rects[:, 0:2]), move(rects[:, 2:4]), rects[:, 4] * scale
+    expected = grasp_maps(moved, widths, (nh, nw), continuous=True)
+    same = got["owner"] == expected["owner"]
+    assert same.mean() > 0.97
+    on = same & (expected["owner"] > 0)
+    assert on.sum() > 150
+    # the continuous angle turns exactly (a few pixels where overlapping rects of one object trade the win
+    # at the warped edges aside); the bins re-bin their centres (one bin off at most, mostly exact)
+    diff = (got["angle_rad"][on] - expected["angle_rad"][on] + np.pi / 2) % np.pi - np.pi / 2
+    exact = np.abs(diff) < 1e-5
+    assert exact.mean() > 0.95
+    off = np.abs(got["angle"][on].astype(int) - expected["angle"][on].astype(int))[exact]
+    off = np.minimum(off, 18 - off)
+    assert off.max() <= 1 and (off == 0).mean() > 0.2
+    np.testing.assert_array_equal(got["width"][on][exact], expected["width"][on][exact])  # metric: unmoved
+    # the bins did turn: without the remap, (7 / 10) of the pixels would sit in the old bin
+    stale = cv2.resize(maps["angle"], (nw, nh), interpolation=cv2.INTER_NEAREST)[on] == expected["angle"][on]
+    assert stale.mean() < 0.6
+    # the few-shot label pads with ignore (255), the RGB with the mean
+    sr = augment.scale_rotate_sample({"rgb": np.zeros(shape + (3,), np.uint8),
+                                      "fss_label": np.ones(shape, np.uint8)}, 1.0, 10.0)
+    assert sr["fss_label"][0, 0] == augment.IGNORE_LABEL and tuple(sr["rgb"][0, 0]) == (124, 116, 104)
+
+
+def test_query_scale_rotate_only_when_asked(ds):
+    plain = EpisodeSampler(ds, EpisodeSpec("train", 2, 33, seed=4))
+    turned = EpisodeSampler(ds, EpisodeSpec("train", 2, 33, seed=4, query_scale_rotate=True))
+    a, b = plain.batch(0, 0), turned.batch(0, 0)
+    assert not np.array_equal(a["query_rgb"], b["query_rgb"])
+    assert np.array_equal(a["frame"], b["frame"]) and np.array_equal(a["target_id"], b["target_id"])
+    # evaluation views stay deterministic either way
+    ev = dict(augment=False, seed=4, min_support_frames=1)
+    x = EpisodeSampler(ds, EpisodeSpec("test_seen", 2, 33, **ev)).batch(0, 0)
+    y = EpisodeSampler(ds, EpisodeSpec("test_seen", 2, 33, query_scale_rotate=True, **ev)).batch(0, 0)
+    for k in x:
+        np.testing.assert_array_equal(x[k], y[k])
+
+
 def test_real_offline_dataset_episode(fixture_root, tmp_path):
     from fsg_jax.data.convert import ConvertParams, convert
     from fsg_jax.data.dataset import OfflineDataset
