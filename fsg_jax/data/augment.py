@@ -9,7 +9,7 @@ Query (training), in upstream's order (`util/transform_graspnet.py`):
      Upstream flips the bin map spatially but never remaps it, so about half its samples carry mirrored
      angle labels; and it stores background as bin 9, which a remap would turn into 8. Here the remap is
      applied on grasp pixels only (owner > 0); owner-0 pixels keep angle 0;
-  3. depth translation: add randint(-span, span] mm to the non-zero depth pixels, clip at 0;
+  3. depth translation: add an integer drawn from [-span, span] mm to the non-zero depth pixels, clip at 0;
   4. pad-and-crop: pad to the crop size (RGB with the ImageNet mean, depth / label / maps with 0, the
      few-shot label with 255 = ignore) and take a random crop, retried up to 31 times until it keeps
      >= 85 % of the target's pixels (upstream `CropGrasp('rand')`);
@@ -236,7 +236,12 @@ def view_window(shape: tuple[int, int], mask: np.ndarray | None, crop: int) -> t
 
 def augment_support(rgb: np.ndarray, mask: np.ndarray, size: int, rng: np.random.Generator | None,
                     scale_range=(0.8, 1.25), rotate_deg: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
-    """One support view: (size, size, 3) uint8 RGB and (size, size) uint8 mask (1 = target, 0 = not)."""
+    """One support view: (size, size, 3) uint8 RGB and (size, size) uint8 mask (1 = target, 0 = not).
+
+    Training crops a square of the *unscaled* frame's short side from the scaled frame (padded when scaled
+    down), so the scale draw zooms the view as upstream's fixed-size crop does.
+    """
+    crop = min(rgb.shape[:2])
     if rng is not None:
         warped = scale_rotate_sample({"rgb": rgb, "label": mask}, *draw_scale_rotate(rng, scale_range, rotate_deg))
         rgb, mask = warped["rgb"], warped["label"]
@@ -245,11 +250,11 @@ def augment_support(rgb: np.ndarray, mask: np.ndarray, size: int, rng: np.random
         if rng.random() < 0.5:
             rgb, mask = rgb[:, ::-1], mask[:, ::-1]
     s = {"rgb": np.ascontiguousarray(rgb), "label": np.ascontiguousarray(mask)}
-    crop = min(s["rgb"].shape[:2])
     if rng is None:  # evaluation: a square holding the whole mask
         top, left, crop = view_window(s["rgb"].shape, s["label"] > 0, crop)
         s = pad_to(s, crop, crop)
     else:
+        s = pad_to(s, crop, crop)
         top, left = crop_window(s["rgb"].shape, s["label"] > 0, (crop, crop), rng)
     cut = crop_sample(s, top, left, (crop, crop))
     s = resize_sample(cut, size)

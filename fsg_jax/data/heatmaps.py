@@ -81,7 +81,7 @@ def grasp_maps(rects: np.ndarray, widths_m: np.ndarray, shape: tuple[int, int], 
     return out
 
 
-UPSTREAM_MAX_RECTS_PER_OBJECT = 300  # upstream's loader keeps a random 300 of each object's grasps
+UPSTREAM_MAX_RECTS_PER_OBJECT = 300  # upstream's loader keeps ~300 of each object's grasps (every N // 300-th)
 
 
 def subsample_per_object(object_ids: np.ndarray, max_per_object: int | None, seed: int, scene_id: int,

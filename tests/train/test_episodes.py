@@ -195,6 +195,21 @@ def test_scaled_rotated_query_decodes_to_the_moved_grasps():
     assert sr["fss_label"][0, 0] == augment.IGNORE_LABEL and tuple(sr["rgb"][0, 0]) == (124, 116, 104)
 
 
+@pytest.mark.parametrize("scale", [0.8, 1.25])
+def test_support_scale_zooms_the_view(scale):
+    """The support's scale draw changes the object's size in the view (area x scale^2), as upstream's
+    scale-then-fixed-crop does; a scaled-down frame is padded, not stretched back."""
+    shape = (60, 90)
+    mask = np.zeros(shape, np.uint8)
+    mask[24:36, 39:51] = 1
+    rgb = np.full(shape + (3,), 50, np.uint8)
+    areas = {}
+    for s in (1.0, scale):
+        _, out = augment.augment_support(rgb, mask, 30, np.random.default_rng(0), scale_range=(s, s), rotate_deg=0.0)
+        areas[s] = out.sum()
+    assert areas[scale] / areas[1.0] == pytest.approx(scale ** 2, rel=0.15)
+
+
 def test_query_scale_rotate_only_when_asked(ds):
     plain = EpisodeSampler(ds, EpisodeSpec("train", 2, 33, seed=4))
     turned = EpisodeSampler(ds, EpisodeSpec("train", 2, 33, seed=4, query_scale_rotate=True))
