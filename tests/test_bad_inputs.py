@@ -339,6 +339,26 @@ def test_no_readable_checkpoint_names_it_and_exits_cleanly(tmp_path):
     assert "Traceback" not in res.stderr and "Event loop is closed" not in res.stderr
 
 
+def test_a_broken_best_falls_back_to_the_newest_ckpt(capsys, tmp_path):
+    """A later stage's init (`load_module_variables`) from a work dir whose best/ cannot be read: ckpt/'s
+    newest readable step, with one warning naming both; nothing readable in either: the best/ error."""
+    from fsg_jax.train import checkpoint as ckpt
+
+    _two_checkpoints(tmp_path / "best")
+    _two_checkpoints(tmp_path / "ckpt")
+    for step in ("3", "6"):
+        _truncate_arrays(tmp_path / "best" / step)
+    variables, meta = ckpt.load_module_variables(str(tmp_path), "backbone")
+    assert meta["step"] == 6 and variables["params"]["w"].tolist() == [6.0] * 4
+    warnings = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning:")]
+    assert len(warnings) == 1 and str(tmp_path / "best") in warnings[0] and str(tmp_path / "ckpt") in warnings[0]
+    for step in ("3", "6"):
+        _truncate_arrays(tmp_path / "ckpt" / step)
+    with pytest.raises(ValueError) as err:
+        ckpt.load_module_variables(str(tmp_path), "backbone")
+    assert str(tmp_path / "best" / "6") in str(err.value) and str(tmp_path / "ckpt" / "6") in str(err.value)
+
+
 def test_empty_workdir_config_names_the_file(tmp_path):
     from fsg_jax.train import checkpoint as ckpt
 

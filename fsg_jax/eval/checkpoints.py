@@ -24,7 +24,7 @@ def load_modules(paths: Sequence[str], needed: Sequence[str] | None = None) -> t
         kind, mngr = ckpt.find_module_checkpoint(path)
         if kind != "workdir":
             raise FileNotFoundError(f"{path} is not a work dir with a best/ or ckpt/ checkpoint")
-        r = ckpt.restore(mngr, with_opt=False)
+        r = ckpt.restore_workdir(path, mngr)
         mc = r["meta"].get("model") or {}
         for name in partition.modules_of(r["params"]):
             over = dict(mc.get(name) or {})

@@ -196,11 +196,29 @@ def find_module_checkpoint(path: str) -> tuple[str, str]:
     return "variables", path
 
 
+def restore_workdir(path: str, where: str) -> dict:
+    """`restore(where, with_opt=False)` of work dir `path`'s best/ or ckpt/ (`find_module_checkpoint`); a best/
+    with no readable step falls back to ckpt/'s newest readable one, with one warning naming both."""
+    try:
+        return restore(where, with_opt=False)
+    except ValueError as err:
+        other = os.path.join(path, "ckpt")
+        if os.path.basename(os.path.normpath(where)) != "best" or not has_checkpoint(other):
+            raise
+        try:
+            r = restore(other, with_opt=False)
+        except ValueError as err2:
+            raise ValueError(f"{err}; nor can ckpt/: {err2}") from None
+        print(f"warning: {err}; using {other} step {r['step']} (the stage's newest checkpoint, not its best on "
+              f"validation)", file=sys.stderr)
+        return r
+
+
 def load_module_variables(path: str, module: str) -> tuple[dict, dict]:
     """(variables of `module`, meta) from an earlier stage's work dir or an `import-weights` directory."""
     kind, where = find_module_checkpoint(path)
     if kind == "workdir":
-        r = restore(where, with_opt=False)
+        r = restore_workdir(path, where)
         held = partition.modules_of(r["params"])
         if module not in held:
             raise ValueError(f"{path}: its checkpoint holds modules {sorted(held)}, not {module!r} "
