@@ -26,8 +26,11 @@ demo: $(STAMP)
 docs: $(STAMP)
 	$(PY) benchmarks/performance_doc.py
 
+# the test files on TEST_WORKERS pytest-xdist workers (a file's tests stay on one worker: they share its
+# compiled functions); TEST_WORKERS=0 runs them in this process
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile) $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	$(PY) benchmarks/convert.py
