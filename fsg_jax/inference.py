@@ -8,7 +8,7 @@ Conventions
 - Angle: `num_angle_bins` (18) bins of 10° over [-π/2, π/2); the decoded angle is the centre of the argmax
   bin, -π/2 + (b + 0.5)·π/18. Width: bins of `width_bin_mm` (10 mm) from 0; centre (b + 0.5)·10 mm
   (15 bins cover [0, 150] mm). Caveat for the released upstream 16-bin Width head: it was trained on
-  widths in *pixels* (10 px bins, >= 150 px -> bin 15, fsgnet-upstream.md §6.6), so with those weights the
+  widths in *pixels* (10 px bins, >= 150 px -> bin 15: docs/fidelity.md, width in mm vs px), so with those weights the
   'width_mm' values are pixel openings and 'width_px' is not meaningful.
 - Camera: `camera_k` is the 3x3 intrinsics *of the image given* (shift cx by the crop offset, e.g. 280 px
   for upstream's 721-wide validation crop). z = depth_mm/1000, x = (u - cx)·z/fx, y = (v - cy)·z/fy;

@@ -235,7 +235,7 @@ def load_torch_checkpoint(path: str | os.PathLike) -> dict[str, np.ndarray]:
 # Sub-models that the released FSG-Net head checkpoints embed (the head module holds them as attributes):
 # the Angle / Width / Quality files carry `backbone_model.*`, the Quality file also `few_shot_model.*`.
 # They are copies of the standalone modules (with BatchNorm statistics drifted by upstream's train-mode
-# "frozen" modules, fsgnet-upstream.md §6.4), so a head import ignores them; import the backbone and the
+# "frozen" modules, docs/fidelity.md), so a head import ignores them; import the backbone and the
 # few-shot module from their own files (or pass strip_prefix(sd, 'backbone_model.') explicitly).
 EMBEDDED_PREFIXES = ("backbone_model.", "few_shot_model.")
 _HEAD_NAMES = ("angle", "width", "quality")

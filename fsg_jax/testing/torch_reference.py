@@ -1,5 +1,5 @@
-"""PyTorch re-implementations of the upstream modules, written from the reference notes
-(`shared/reference/fsgnet-upstream.md` §2, `graspnet-format-and-planar-baselines.md` §6), not copied.
+"""PyTorch re-implementations of the upstream modules, written from their published architectures
+(FSG-Net, GG-CNN / GG-CNN2, GR-ConvNet), not copied.
 
 They are the "upstream-equivalent PyTorch forward pass" of the parity tests and the PyTorch side of
 `benchmarks/inference.py`. Module attribute names reproduce upstream's state_dict keys, so a state_dict of

@@ -39,7 +39,7 @@ def test_round_half_even_thresholds():
 
 
 def test_reference_vectors_rectangle_and_ellipse():
-    # asgnet-pfenet-scl.md 2.2(a): a rectangle gets bbox-corner seeds (EDT of the unpadded crop), an ellipse
+    # ASGNet's published seeding vectors: a rectangle gets bbox-corner seeds (EDT of the unpadded crop), an ellipse
     # sensible ones. The masks are the ones that reproduce the published vectors on the 60 x 60 grid.
     rect = np.zeros((60, 60)); rect[13:49, 16:46] = 1
     assert place_seed_points(rect, 60).tolist() == [[48, 45], [13, 16], [18, 45], [43, 16], [28, 28]]
