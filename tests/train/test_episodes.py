@@ -121,18 +121,22 @@ def _flip_rects(rects, shape, axis):
     return r
 
 
+def _random_rects(seed, n, xs, ys, halves, heights):
+    """`n` random GraspNet rect rows (centres in `xs` x `ys`, half-openings `halves`, jaw sizes `heights`,
+    3 objects) and their metric widths."""
+    rng = np.random.default_rng(seed)
+    c = np.stack([rng.uniform(*xs, n), rng.uniform(*ys, n)], 1)
+    theta = rng.uniform(-np.pi / 2, np.pi / 2, n)
+    o = c + rng.uniform(*halves, n)[:, None] * np.stack([np.cos(theta), -np.sin(theta)], 1)
+    rects = np.concatenate([c, o, rng.uniform(*heights, (n, 1)), rng.uniform(0.1, 1, (n, 1)),
+                            rng.integers(0, 3, (n, 1))], 1)
+    return rects, rng.uniform(0.01, 0.14, n)
+
+
 @pytest.mark.parametrize("axis", [0, 1])
 def test_flipped_sample_decodes_to_flipped_grasps(axis):
-    rng = np.random.default_rng(5)
     shape = (60, 80)
-    n = 12
-    c = np.stack([rng.uniform(10, 70, n), rng.uniform(10, 50, n)], 1)
-    theta = rng.uniform(-np.pi / 2, np.pi / 2, n)
-    half = rng.uniform(12, 30, n)
-    o = c + half[:, None] * np.stack([np.cos(theta), -np.sin(theta)], 1)
-    rects = np.concatenate([c, o, rng.uniform(8, 14, (n, 1)), rng.uniform(0.1, 1, (n, 1)),
-                            rng.integers(0, 3, (n, 1))], 1)
-    widths = rng.uniform(0.01, 0.14, n)
+    rects, widths = _random_rects(5, 12, (10, 70), (10, 50), (12, 30), (8, 14))
     maps = grasp_maps(rects, widths, shape)
     flipped = augment.flip_sample({"rgb": np.zeros(shape + (3,), np.uint8), **maps}, axis)
     expected = grasp_maps(_flip_rects(rects, shape, axis), widths, shape)
@@ -154,16 +158,8 @@ def test_scaled_rotated_query_decodes_to_the_moved_grasps():
     against maps painted from the rects moved by the same affine matrix)."""
     import cv2
 
-    rng = np.random.default_rng(7)
     shape, scale, phi = (60, 80), 1.1, 7.0
-    n = 10
-    c = np.stack([rng.uniform(20, 60, n), rng.uniform(18, 42, n)], 1)
-    theta = rng.uniform(-np.pi / 2, np.pi / 2, n)
-    half = rng.uniform(10, 18, n)
-    o = c + half[:, None] * np.stack([np.cos(theta), -np.sin(theta)], 1)
-    rects = np.concatenate([c, o, rng.uniform(8, 12, (n, 1)), rng.uniform(0.1, 1, (n, 1)),
-                            rng.integers(0, 3, (n, 1))], 1)
-    widths = rng.uniform(0.01, 0.14, n)
+    rects, widths = _random_rects(7, 10, (20, 60), (18, 42), (10, 18), (8, 12))
     maps = grasp_maps(rects, widths, shape, continuous=True)
     got = augment.scale_rotate_sample({"rgb": np.zeros(shape + (3,), np.uint8), **maps}, scale, phi)
     nh, nw = round(shape[0] * scale), round(shape[1] * scale)
