@@ -103,7 +103,7 @@ def make_inputs(batch, size, shots, avg_sp_area, seed=0):
 
 def setup_jax(args, dtype: str, x: dict) -> tuple[dict, dict]:
     """(row metadata, {"full": call, "query": call}) of the compiled JAX episode and cached-support query."""
-    model = models.build("fsgnet", fss=args.fss, dtype=dtype, internal_size=args.internal_size,
+    model = models.build("fsgnet", fss_name=args.fss, dtype=dtype, internal_size=args.internal_size,
                          width_classes=args.width_classes)
     template, _ = torch_import.template("fsgnet", model, inputs=(
         x["rgb"][:1], x["depth"][:1], x["supports"][:1], x["masks"][:1], x["seeds"][:1]))

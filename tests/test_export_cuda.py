@@ -200,7 +200,7 @@ def test_predictor_programs_for_cuda_have_only_xla_convolutions():
     auxiliary classifiers, 2 convolutions each), no custom call."""
     from fsg_jax.inference import Predictor
 
-    fsg = models.build("fsgnet", fss="asgnet", fss_overrides=dict(TINY_TRUNK, build_layer4=False), internal_size=16,
+    fsg = models.build("fsgnet", fss_name="asgnet", fss=dict(TINY_TRUNK, build_layer4=False), internal_size=16,
                        backbone={"filters": (4, 4, 4, 4, 4)}, angle={"filters": (4, 4, 4, 4, 4)},
                        width={"filters": (4, 4, 4, 4, 4)}, quality={"filters": (4, 4, 4)})
     b, k, s = 1, 2, S

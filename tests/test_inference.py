@@ -98,7 +98,7 @@ SIZE, SHOTS, BATCH = 33, 2, 3
 
 @pytest.fixture(scope="module")
 def predictor():
-    small = dict(fss="prototype_fss", fss_overrides={"filters": 8}, internal_size=27,
+    small = dict(fss_name="prototype_fss", fss={"filters": 8}, internal_size=27,
                  backbone={"filters": (2, 4, 8, 16, 32)}, angle={"filters": (2, 4, 8, 16, 32)},
                  width={"filters": (2, 4, 8, 16, 32)})
     model = models.build("fsgnet", **small)
@@ -160,7 +160,7 @@ def test_full_episode_equals_cached_support(predictor, data):
 
 def test_bfloat16_predictor_grasps_close_to_float32(predictor, data):
     """Same variables, bfloat16 compute: Q maps close, and each bfloat16 grasp is (near-)best under f32's Q."""
-    config = dict(fss="prototype_fss", fss_overrides={"filters": 8}, internal_size=27,
+    config = dict(fss_name="prototype_fss", fss={"filters": 8}, internal_size=27,
                   backbone={"filters": (2, 4, 8, 16, 32)}, angle={"filters": (2, 4, 8, 16, 32)},
                   width={"filters": (2, 4, 8, 16, 32)})
     half = Predictor.from_config({"name": "fsgnet", "dtype": "bfloat16", **config}, predictor.variables,
@@ -196,7 +196,7 @@ def test_bad_inputs_are_named(predictor, data):
 ASG_SIZE, ASG_SHOTS, ASG_BATCH, ASG_AREA = 57, 2, 2, 8
 TINY_HEADS = {"backbone": {"filters": (2, 4, 8, 16, 32)}, "angle": {"filters": (2, 4, 8, 16, 32)},
               "width": {"filters": (2, 4, 8, 16, 32)}}
-ASG_CONFIG = dict(fss="asgnet", fss_overrides={"layers": (1, 1, 1, 1), "width": 8, "stem_width": 8,
+ASG_CONFIG = dict(fss_name="asgnet", fss={"layers": (1, 1, 1, 1), "width": 8, "stem_width": 8,
                                                "reduce_dim": 16}, internal_size=27, **TINY_HEADS)
 
 
@@ -275,7 +275,7 @@ def test_predictor_computes_asgnet_seeds_and_decodes_the_models_q_argmax(asg):
 def test_fsgnet_with_pfenet_and_scl_traces_full_and_cached(fss):
     """Shapes only (eval_shape, nothing compiled): the composition's interface holds for PFENet and SCL;
     their cached-support numerics are checked at the few-shot level in tests/models/test_fewshot.py."""
-    config = {**ASG_CONFIG, "fss": fss}
+    config = {**ASG_CONFIG, "fss_name": fss}
     model = models.build("fsgnet", **config)
     s, k = ASG_SIZE, 1
     sds = jax.ShapeDtypeStruct

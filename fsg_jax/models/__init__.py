@@ -18,9 +18,12 @@
 | fsgnet        | fsgnet.FSGNet                           | rgb, depth, supports, masks, seeds              | dict of maps |
 
 Common overrides (where the class has the field): ``num_classes``, ``filters``, ``in_channels``,
-``internal_size``, ``dtype`` ('float32' / 'bfloat16' or a dtype). `fsgnet` takes ``fss`` (a registry name,
-default 'asgnet', or a module), ``dtype``, ``internal_size`` (Backbone and Quality), ``fss_overrides`` and
-per-part dicts ``backbone``, ``angle``, ``width``, ``quality``; ``width_classes`` sets Width's bins.
+``internal_size``, ``dtype`` ('float32' / 'bfloat16' or a dtype). `fsgnet` takes the names of an
+experiment's ``config.model`` section: ``fss_name`` (a few-shot registry name, default 'asgnet'), ``fss``
+(its overrides) and per-part dicts ``backbone``, ``angle``, ``width``, ``quality``; plus
+``dtype``, ``internal_size`` (Backbone and Quality) and ``width_classes`` (Width's bins).
+`build_modules(section, names)` builds named modules from such a section (a config's, or a checkpoint's
+meta['model']).
 """
 
 from __future__ import annotations
@@ -46,7 +49,12 @@ REGISTRY: dict[str, tuple[str, dict]] = {
     "fsgnet": ("fsg_jax.models.fsgnet:FSGNet", {}),
 }
 FEW_SHOT_NAMES = ("asgnet", "pfenet", "scl", "prototype_fss")
-_FSGNET_PARTS = ("backbone", "angle", "width", "quality")
+# The sub-trees of the variables: FSG-Net's five modules, then the class-agnostic Table II baselines. A
+# module's index in MODULES is fixed (its init and dropout rngs are folded in with it).
+FSGNET_MODULES = ("fss", "backbone", "angle", "width", "quality")
+HEAD_MODULES = FSGNET_MODULES[1:]  # FSG-Net's grasp heads, wired by `FSGNet.heads`
+BASELINE_MODULES = ("ggcnn", "grconvnet")
+MODULES = FSGNET_MODULES + BASELINE_MODULES
 
 
 def resolve_dtype(dtype: Any):
@@ -94,19 +102,33 @@ def build(name: str, **overrides):
     return cls(**kwargs)
 
 
-def _build_fsgnet(fss: Any = "asgnet", dtype: Any = None, internal_size: Any = None, fss_overrides=None,
+def build_module(section, name: str):
+    """Module `name` of MODULES from a ``config.model``-style section: the few-shot module is
+    ``build(section['fss_name'], **section['fss'])``, any other ``build(name, **section[name])``."""
+    if name not in MODULES:
+        raise ValueError(f"unknown module {name!r}; modules: {', '.join(MODULES)}")
+    if name == "fss":
+        return build(section.get("fss_name") or "asgnet", **dict(section.get("fss") or {}))
+    return build(name, **dict(section.get(name) or {}))
+
+
+def build_modules(section, names) -> dict:
+    """{name: module} of `names` (see `build_module`)."""
+    return {name: build_module(section, name) for name in names}
+
+
+def _build_fsgnet(fss_name: str = "asgnet", fss: Any = None, dtype: Any = None, internal_size: Any = None,
                   width_classes: int | None = None, **parts):
-    unknown = sorted(set(parts) - set(_FSGNET_PARTS))
+    unknown = sorted(set(parts) - set(HEAD_MODULES))
     if unknown:
-        raise ValueError(f"fsgnet has no override(s) {unknown}; use fss, dtype, internal_size, fss_overrides, "
-                         f"width_classes or per-part dicts {list(_FSGNET_PARTS)}")
+        raise ValueError(f"fsgnet has no override(s) {unknown}; use fss_name, fss, dtype, internal_size, "
+                         f"width_classes or per-part dicts {list(HEAD_MODULES)}")
     common = {} if dtype is None else {"dtype": dtype}
-    if isinstance(fss, str):
-        if fss not in FEW_SHOT_NAMES:
-            raise ValueError(f"fss must be one of {FEW_SHOT_NAMES} or a module, got {fss!r}")
-        fss = build(fss, **{**common, **(fss_overrides or {})})
+    if fss_name not in FEW_SHOT_NAMES:
+        raise ValueError(f"fss_name must be one of {FEW_SHOT_NAMES}, got {fss_name!r}")
+    fss = build(fss_name, **{**common, **dict(fss or {})})
     kwargs = {}
-    for part in _FSGNET_PARTS:
+    for part in HEAD_MODULES:
         o = dict(common)
         if internal_size is not None and part in ("backbone", "quality"):
             o["internal_size"] = internal_size

@@ -320,7 +320,7 @@ def convert(name: str, state_dict: Mapping[str, Any], *, strict: bool = True, tr
     ``prepare_torch_state_dict(sd) -> sd`` for model-specific quirks.
 
     `fsgnet` takes a mapping ``{'fss', 'backbone', 'angle', 'width', 'quality'} -> state_dict`` (each part
-    converted as its own registry name; the few-shot part as `build_overrides['fss']`, default 'asgnet').
+    converted as its own registry name; the few-shot part as `build_overrides['fss_name']`, default 'asgnet').
 
     `resnet50_v2` reads PSPNet's `resnet50_v2.pth` as it is (its `fc.*` classifier is dropped; with
     ``stem_layout='sequential'`` the stem keys are renamed to `layer0.N`). `trunk_only=True` (few-shot
@@ -376,9 +376,7 @@ def _convert_fsgnet(parts: Mapping[str, Mapping[str, Any]], *, strict: bool = Tr
     if missing:
         raise ValueError(f"fsgnet import needs state_dicts for {list(expected)}; missing {missing}")
     model = models.build("fsgnet", **build_overrides)
-    fss_name = build_overrides.get("fss", "asgnet")
-    if not isinstance(fss_name, str):
-        fss_name = _few_shot_name(model.fss)
+    fss_name = build_overrides.get("fss_name", "asgnet")
     out: dict = {"params": {}, "batch_stats": {}}
     for part in expected:
         kind = fss_name if part == "fss" else part
@@ -386,17 +384,6 @@ def _convert_fsgnet(parts: Mapping[str, Mapping[str, Any]], *, strict: bool = Tr
         out["params"][part] = v.get("params", {})
         out["batch_stats"][part] = v.get("batch_stats", {})
     return out
-
-
-def _few_shot_name(module) -> str:
-    """The registry name of a few-shot module instance (by class name)."""
-    from fsg_jax import models
-
-    for n in _FEW_SHOT_NAMES:
-        target = models.REGISTRY[n][0].split(":")[1]
-        if type(module).__name__ == target:
-            return n
-    raise ValueError(f"cannot tell the registry name of few-shot module {type(module).__name__}")
 
 
 # --------------------------------------------------------------------------------------------------------

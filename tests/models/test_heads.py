@@ -103,7 +103,7 @@ def test_angle_parity_through_winograd_convolutions(monkeypatch):
 def episode():
     """A tiny FSG-Net (PrototypeFSS + shrunk heads) in both frameworks, with the same random weights."""
     size, k = 33, 2
-    small = dict(fss="prototype_fss", fss_overrides={"filters": 8}, internal_size=27,
+    small = dict(fss_name="prototype_fss", fss={"filters": 8}, internal_size=27,
                  backbone={"filters": (2, 4, 8, 16, 32)}, angle={"filters": (2, 4, 8, 16, 32)},
                  width={"filters": (2, 4, 8, 16, 32)}, width_classes=15)
     model = models.build("fsgnet", **small)
@@ -156,7 +156,7 @@ def test_cached_support_equals_full_episode(episode):
 def test_bfloat16_close_to_float32(episode):
     _, _, variables, x, ref = episode
     args = (x["rgb"], x["depth"], x["supports"], x["masks"], x["seeds"])
-    small = dict(fss="prototype_fss", fss_overrides={"filters": 8}, internal_size=27,
+    small = dict(fss_name="prototype_fss", fss={"filters": 8}, internal_size=27,
                  backbone={"filters": (2, 4, 8, 16, 32)}, angle={"filters": (2, 4, 8, 16, 32)},
                  width={"filters": (2, 4, 8, 16, 32)}, width_classes=15)
     bf = models.build("fsgnet", dtype="bfloat16", **small)

@@ -200,7 +200,7 @@ def test_model_policy_runs_a_tiny_fsgnet(tmp_path):
     from fsg_jax.sim.policies import PredictorPolicy
     from fsg_jax.testing.random_variables import random_like
 
-    small = dict(fss="prototype_fss", fss_overrides={"filters": 8}, internal_size=27, backbone={"filters": (2, 4, 8, 16, 32)},
+    small = dict(fss_name="prototype_fss", fss={"filters": 8}, internal_size=27, backbone={"filters": (2, 4, 8, 16, 32)},
                  angle={"filters": (2, 4, 8, 16, 32)}, width={"filters": (2, 4, 8, 16, 32)})
     template, _ = torch_import.template("fsgnet", models.build("fsgnet", **small))
     ckpt_dir = save_variables(str(tmp_path / "tiny"), random_like(template, seed=0))
