@@ -149,6 +149,7 @@ TINY_ASGNET = ["--config.model.fss_name=asgnet", "--config.data.image_size=57",
 
 
 def _train_step_and_shapes(stage_name: str, *overrides):
+    from fsg_jax.models import variables as variables_layout
     from fsg_jax.train import partition, trainer
     from fsg_jax.train.config import load_config
     from fsg_jax.train.stages import get_stage, mark_frozen_trunk
@@ -162,7 +163,7 @@ def _train_step_and_shapes(stage_name: str, *overrides):
         v = jax.eval_shape(lambda k, m=model, n=name: m.init(k, *trainer.dummy_inputs(n, d.image_size, d.shots,
                                                                                         d.max_sp), train=False),
                            jax.random.PRNGKey(0))
-        variables = partition.with_module(variables, name, {c: dict(t) for c, t in v.items()})
+        variables = variables_layout.with_module(variables, name, {c: dict(t) for c, t in v.items()})
     mask = partition.frozen_mask(variables, stage.frozen, stage.freeze_patterns)
     train_modules = {p[0] for p, fz in mask.items() if not fz}
     built = mark_frozen_trunk(built, mask)

@@ -194,6 +194,12 @@ def dump(args) -> int:
     records: list = []
     scenario: list = [None]
     install_recorder(records, scenario)
+    import jax
+
+    # the recorder's `.lower().compile()` and the program's own first call then compile once, not twice
+    jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="hlo_cache_"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     from fsg_jax import malloc_tuning
 
     malloc_tuning.apply_if_enabled()

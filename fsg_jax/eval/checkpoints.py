@@ -17,7 +17,7 @@ def load_modules(paths: Sequence[str], needed: Sequence[str] | None = None) -> t
     checkpoint's meta['model'] (the stage config's model section)."""
     from fsg_jax.models import build
     from fsg_jax.train import checkpoint as ckpt
-    from fsg_jax.train import partition
+    from fsg_jax.models import variables as variables_layout
 
     models, variables, meta = {}, {}, {}
     for path in paths:
@@ -26,13 +26,13 @@ def load_modules(paths: Sequence[str], needed: Sequence[str] | None = None) -> t
             raise FileNotFoundError(f"{path} is not a work dir with a best/ or ckpt/ checkpoint")
         r = ckpt.restore_workdir(path, mngr)
         mc = r["meta"].get("model") or {}
-        for name in partition.modules_of(r["params"]):
+        for name in variables_layout.modules_of(r["params"]):
             over = dict(mc.get(name) or {})
             if name == "fss":
                 models[name] = build(mc.get("fss_name", "asgnet"), **over)
             else:
                 models[name] = build(name, **over)
-            variables = partition.with_module(variables, name, partition.module_variables(r["params"], name))
+            variables = variables_layout.with_module(variables, name, variables_layout.module_variables(r["params"], name))
         meta = {**meta, **{k: v for k, v in r["meta"].items() if k != "model"}}
         meta.setdefault("model", {}).update(mc)
         cfg = ckpt.read_workdir_config(path)

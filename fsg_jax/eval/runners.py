@@ -59,7 +59,7 @@ def _maps_fn(kind: str, models: Mapping[str, Any]):
     from fsg_jax.models.baseline_maps import baseline_inputs, resize_grasp_maps
     from fsg_jax.models.fewshot_common import normalize_rgb
     from fsg_jax.models.fsgnet import FSGNet, normalize_depth
-    from fsg_jax.train.partition import module_variables as own
+    from fsg_jax.models.variables import module_variables as own
 
     def fss_inputs(batch):
         return (normalize_rgb(batch["query_rgb"]), normalize_rgb(batch["supports"]), batch["support_masks"],

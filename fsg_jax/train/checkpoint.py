@@ -29,7 +29,7 @@ import sys
 import jax
 import numpy as np
 
-from fsg_jax.train import partition
+from fsg_jax.models import variables as variables_layout
 
 ITEMS = ("params", "opt_state", "meta")
 
@@ -142,9 +142,9 @@ def restore(mngr, step: int | None = None, with_opt: bool = True, set_aside_brok
 
 def as_layout(tree: dict) -> dict:
     """A restored variables tree in the one layout (older checkpoints are ``{module: {collection: ...}}``)."""
-    if set(tree) <= set(partition.COLLECTIONS):
+    if set(tree) <= set(variables_layout.COLLECTIONS):
         return tree
-    return partition.from_modules(tree)
+    return variables_layout.from_modules(tree)
 
 
 def rebuild_opt_state(template, leaves: dict):
@@ -219,11 +219,11 @@ def load_module_variables(path: str, module: str) -> tuple[dict, dict]:
     kind, where = find_module_checkpoint(path)
     if kind == "workdir":
         r = restore_workdir(path, where)
-        held = partition.modules_of(r["params"])
+        held = variables_layout.modules_of(r["params"])
         if module not in held:
             raise ValueError(f"{path}: its checkpoint holds modules {sorted(held)}, not {module!r} "
                              f"(stage {r['meta'].get('stage')!r})")
-        return partition.module_variables(r["params"], module), r["meta"]
+        return variables_layout.module_variables(r["params"], module), r["meta"]
     import orbax.checkpoint as ocp
 
     try:
@@ -257,5 +257,5 @@ def fsgnet_variables(sources: dict[str, str]) -> dict:
     'quality': 'runs/quality'}``."""
     out: dict = {}
     for module, path in sources.items():
-        out = partition.with_module(out, module, load_module_variables(path, module)[0])
+        out = variables_layout.with_module(out, module, load_module_variables(path, module)[0])
     return out

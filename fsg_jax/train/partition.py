@@ -1,8 +1,6 @@
 """Trainable / frozen partition of the variables (big_vision's freezing by structure).
 
-Variables have Flax's layout, the one `FSGNet` and every module of it use: ``{collection: {module: ...}}``,
-i.e. ``{'params': {'fss': ..., 'backbone': ...}, 'batch_stats': {...}}`` (`module_variables` takes one
-module's own ``{'params', 'batch_stats'}`` out of it). Each leaf is named ``module/path/to/leaf`` (the
+Variables have the one layout of `fsg_jax.models.variables`, ``{collection: {module: ...}}``. Each leaf is named ``module/path/to/leaf`` (the
 collection left out) and is frozen when its module is one of the stage's frozen modules or the name matches
 a freeze regex. `split` returns two trees of the same layout holding disjoint leaves; `merge` puts them
 back together. Every leaf lands in exactly one of them (asserted).
@@ -15,43 +13,7 @@ from typing import Iterable
 
 from flax import traverse_util
 
-COLLECTIONS = ("params", "batch_stats")
-
-
-def leaf_name(path: tuple) -> str:
-    _collection, module, *rest = path
-    return "/".join((module, *rest))
-
-
-def module_of(path: tuple) -> str:
-    """The module a flat variables path (collection, module, ...) belongs to."""
-    return path[1]
-
-
-def modules_of(tree: dict) -> list[str]:
-    """The modules holding variables in `tree`, in first-seen order."""
-    return list(dict.fromkeys(m for t in tree.values() for m in t))
-
-
-def module_variables(tree: dict, module: str) -> dict:
-    """One module's own variables ``{'params': ..., 'batch_stats': ...}`` (what its `apply` takes)."""
-    return {c: t[module] for c, t in tree.items() if module in t}
-
-
-def with_module(tree: dict, module: str, variables: dict) -> dict:
-    """`tree` with `module`'s variables replaced by `variables` (its own ``{'params', 'batch_stats'}``)."""
-    out = {c: {m: v for m, v in t.items() if m != module} for c, t in tree.items()}
-    for c, t in variables.items():
-        out.setdefault(c, {})[module] = t
-    return {c: t for c, t in out.items() if t}
-
-
-def from_modules(per_module: dict) -> dict:
-    """``{module: {collection: ...}}`` (checkpoints written before the layouts were unified) -> the layout."""
-    out: dict = {}
-    for m, v in per_module.items():
-        out = with_module(out, m, v)
-    return out
+from fsg_jax.models.variables import leaf_name, module_of
 
 
 def frozen_mask(variables: dict, frozen_modules: Iterable[str], patterns: Iterable[str] = ()) -> dict:
@@ -111,7 +73,3 @@ def restrict_like(new: dict, like: dict) -> dict:
     """Leaves of `new` at the paths `like` has (e.g. updated batch stats, trainable leaves only)."""
     fl, fn = traverse_util.flatten_dict(like), traverse_util.flatten_dict(new)
     return traverse_util.unflatten_dict({p: fn.get(p, v) for p, v in fl.items()})
-
-
-def count(tree: dict) -> int:
-    return int(sum(getattr(v, "size", 1) for v in traverse_util.flatten_dict(tree).values()))

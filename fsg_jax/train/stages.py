@@ -44,6 +44,7 @@ import jax.numpy as jnp
 from fsg_jax.models.baseline_maps import baseline_inputs, resize_grasp_maps
 from fsg_jax.models.fewshot_common import normalize_rgb
 from fsg_jax.models.fsgnet import HEAD_MODULES, FSGNet, normalize_depth
+from fsg_jax.models import variables as variables_layout
 from fsg_jax.train import losses, partition
 
 MODULE_ORDER = ("fss", "backbone", "angle", "width", "quality")
@@ -95,7 +96,7 @@ def mark_frozen_trunk(models: dict, mask: dict) -> dict:
     """
     trunk = [re.compile(p) for p in STAGES["fss"].freeze_patterns]
     leaves = [fz for p, fz in mask.items()
-              if partition.module_of(p) == "fss" and any(r.search(partition.leaf_name(p)) for r in trunk)]
+              if variables_layout.module_of(p) == "fss" and any(r.search(variables_layout.leaf_name(p)) for r in trunk)]
     model = models.get("fss")
     if model is None or not leaves or not all(leaves) or not hasattr(model, "frozen_trunk"):
         return models
@@ -117,7 +118,7 @@ class Runner:
         self.batch_stats: dict = {}
 
     def __call__(self, name: str, *inputs, **kwargs):
-        model, v = self.models[name], partition.module_variables(self.variables, name)
+        model, v = self.models[name], variables_layout.module_variables(self.variables, name)
         if name not in self.train_modules:
             return model.apply(v, *inputs, train=False, **kwargs)
         rng = jax.random.fold_in(self.rng, module_index(name))

@@ -37,6 +37,7 @@ import numpy as np
 import optax
 
 from fsg_jax.data.output_files import check_output_dir
+from fsg_jax.models import variables as variables_layout
 from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import distributed, partition
 from fsg_jax.train.config import check_pretrained, get_key, validate_config
@@ -94,7 +95,7 @@ def init_variables(models: dict, config) -> dict:
         init = _cached(("init", repr(model)), lambda model=model: jax.jit(
             lambda k, *x: model.init(k, *x, train=False), compiler_options=FAST_COMPILE))
         v = init(k, *dummy_inputs(name, d.image_size, d.shots, d.max_sp))
-        out = partition.with_module(out, name, jax.tree.map(np.asarray, {c: dict(t) for c, t in v.items()}))
+        out = variables_layout.with_module(out, name, jax.tree.map(np.asarray, {c: dict(t) for c, t in v.items()}))
     return out
 
 
@@ -288,9 +289,9 @@ def parameter_overview(variables: dict, mask: dict) -> str:
 
     rows = ["module      trainable      frozen   (parameters incl. batch stats)"]
     flat = traverse_util.flatten_dict(variables)
-    for m in partition.modules_of(variables):
-        t = sum(int(np.size(v)) for p, v in flat.items() if partition.module_of(p) == m and not mask[p])
-        f = sum(int(np.size(v)) for p, v in flat.items() if partition.module_of(p) == m and mask[p])
+    for m in variables_layout.modules_of(variables):
+        t = sum(int(np.size(v)) for p, v in flat.items() if variables_layout.module_of(p) == m and not mask[p])
+        f = sum(int(np.size(v)) for p, v in flat.items() if variables_layout.module_of(p) == m and mask[p])
         rows.append(f"{m:<10} {t:>10,} {f:>11,}")
     return "\n".join(rows)
 
@@ -395,12 +396,12 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
             if name not in models:
                 raise ValueError(f"config.init.{name}: stage {stage.name!r} has no module {name!r} ({stage.modules})")
             loaded, meta = ckpt.load_module_variables(path, name)
-            current = partition.module_variables(variables, name)
+            current = variables_layout.module_variables(variables, name)
             if name == "fss" and is_trunk_only(loaded, current):  # `import-weights --trunk-only`: ImageNet trunk
                 loaded = {c: {**current.get(c, {}), **loaded.get(c, {})} for c in current}
                 log(f"initialised the fss trunk (layer0..layer4) from {path}; its head starts random")
             ckpt.check_same_tree(current, loaded, f"config.init.{name}={path}")
-            variables = partition.with_module(variables, name, loaded)
+            variables = variables_layout.with_module(variables, name, loaded)
             log(f"initialised {name} from {path} (stage {meta.get('stage', '?')}, step {meta.get('step', '?')})")
     log(parameter_overview(variables, mask))
 

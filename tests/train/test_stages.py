@@ -26,7 +26,7 @@ def tiny(stage, *overrides):
 
 def own(variables, module):
     """One module's {'params', 'batch_stats'} out of the variables layout {collection: {module: ...}}."""
-    from fsg_jax.train.partition import module_variables
+    from fsg_jax.models.variables import module_variables
 
     return module_variables(variables, module)
 
@@ -178,11 +178,11 @@ def test_checkpoints_of_the_older_layout_still_load(runs, tmp_path):
     """Work dirs written before the variables layout was unified ({module: {collection: ...}}) restore in
     the one layout, for later stages' init paths and for the evaluation alike."""
     from fsg_jax.eval.checkpoints import load_modules
-    from fsg_jax.train import partition
+    from fsg_jax.models import variables as variables_layout
 
     w, out = runs
     new = out["angle"]["vars"]
-    old = {m: partition.module_variables(new, m) for m in partition.modules_of(new)}
+    old = {m: variables_layout.module_variables(new, m) for m in variables_layout.modules_of(new)}
     assert sorted(old) == ["angle", "backbone"] and set(old["angle"]) == {"params", "batch_stats"}
     mngr = ckpt.manager(str(tmp_path / "old" / "best"), 1, items=("params", "meta"))
     ckpt.save(mngr, 6, old, {"step": 6, "stage": "angle", "model": {}})
