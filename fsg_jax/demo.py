@@ -35,6 +35,18 @@ import os
 import sys
 import time
 
+from fsg_jax import malloc_tuning
+from fsg_jax.data import synthetic
+from fsg_jax.data.convert import ConvertParams, convert
+from fsg_jax.data.dataset import OfflineDataset, dataset_dir
+from fsg_jax.data.synth_library import class_groups
+from fsg_jax.eval.checkpoints import export_modules
+from fsg_jax.eval.run_tables import load_table_config, run_tables
+from fsg_jax.eval.tables import table2_markdown
+from fsg_jax.sim import report, trials as sim_trials
+from fsg_jax.train.config import experiment_path, load_config
+from fsg_jax.train.trainer import train
+
 TRAIN_SCENES = list(range(24))  # the synthetic generator cycles 6 groups of 4 train classes over scene ids
 FSS_SCENES, QUALITY_SCENES = TRAIN_SCENES[:12], TRAIN_SCENES[12:]  # disjoint, every train class twice in each
 # test_seen 100-105 show every train class once (6 frames each): every fold validates on 6 classes
@@ -62,8 +74,6 @@ def _phase(name: str):
 
 
 def generate(root: str, seed: int, workers: int, progress: bool = True) -> None:
-    from fsg_jax.data import synthetic
-
     if os.path.isfile(os.path.join(root, "synthetic.json")):
         print(f"kept {root}")
         return
@@ -79,8 +89,6 @@ def demo_folds(data: str, shots: int = 5) -> list[list[int]]:
     held-out classes include some that the few-shot stage can validate on; the other train classes follow
     round-robin, so the fold-3 few-shot module learns from three quarters of them.
     """
-    from fsg_jax.data.dataset import OfflineDataset
-
     ds = OfflineDataset(data)
     cf = ds.class_frames("test_seen")
     validated = sorted(c for c, f in cf.items() if len(f) >= shots + 1)
@@ -102,8 +110,6 @@ def config_spec(name: str) -> tuple[str, str]:
 
 
 def stage_config(name: str, data: str, runs: str, folds):
-    from fsg_jax.train.config import experiment_path, load_config
-
     file, arg = config_spec(name)
     cfg = load_config(experiment_path(f"{file}:{arg}"))
     cfg.data.path = data
@@ -127,8 +133,6 @@ def _done(workdir: str) -> bool:
 def train_all(data: str, runs: str, folds, fss_folds=(3,), progress: bool = True, fss_modules=("asgnet",)) -> dict:
     """Train every demo stage into `runs`; `fss_modules` other than ASGNet (FSG-Net's) are trained at fold 3
     after everything else, for the few-shot table only."""
-    from fsg_jax.train.trainer import train
-
     times = {}
     names = list(STAGES[:3]) + [f"fss_fold{f}" for f in sorted(set(fss_folds) | {3})] + ["quality"] + list(BASELINES)
     names += [f"{FSS_MODULES[m]}3" for m in fss_modules if m != "asgnet"]
@@ -203,12 +207,8 @@ def simulate(out: str, root: str, rows: dict, table2: dict, trials: int = DEMO_S
     a smaller resolution). Returns {'results': {model: results}, 'paths', 'markdown', 'seconds': {model: s}}."""
     import shutil
 
-    from fsg_jax.data.synth_library import class_groups
-    from fsg_jax.sim import report
-    from fsg_jax.sim import trials as sim
-
     sim_dir = os.path.join(out, "sim")
-    settings = {**sim.synthetic_settings(root), **overrides}
+    settings = {**sim_trials.synthetic_settings(root), **overrides}
     objects = len(class_groups(settings["num_classes"])["novel"])
     base = best_baseline(table2)
     print(f"models: fsgnet and the best baseline on test_novel A_SemGR ({base or 'none evaluated'}); {trials} trials "
@@ -230,7 +230,7 @@ def simulate(out: str, root: str, rows: dict, table2: dict, trials: int = DEMO_S
         partial = final + ".partial"
         shutil.rmtree(partial, ignore_errors=True)
         t = time.perf_counter()
-        results[model] = sim.run_trials(",".join(workdirs), model, trials, objects, seed, partial, progress, **settings)
+        results[model] = sim_trials.run_trials(",".join(workdirs), model, trials, objects, seed, partial, progress, **settings)
         seconds[model] = time.perf_counter() - t  # with loading and compiling the model
         shutil.rmtree(final, ignore_errors=True)
         os.replace(partial, final)
@@ -257,8 +257,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--strict", action=argparse.BooleanOptionalAction, default=True,
                     help="exit 1 when a Table II check fails (default; --no-strict only reports it)")
     args = ap.parse_args(argv)
-    from fsg_jax import malloc_tuning
-
     malloc_tuning.apply_if_enabled()  # the demo is a program: it opts in, as the fsg-jax CLI does
     fss_modules = [m.strip() for m in args.fss_modules.split(",") if m.strip()]
     unknown = sorted(set(fss_modules) - set(FSS_MODULES))
@@ -270,9 +268,6 @@ def main(argv: list[str] | None = None) -> int:
 
     t = _phase("1/4 data: synthetic GraspNet-format scenes -> offline dataset")
     generate(root, args.seed, args.workers, progress)
-    from fsg_jax.data.convert import ConvertParams, convert
-    from fsg_jax.data.dataset import dataset_dir
-
     try:
         dataset_dir(data)
         print(f"kept {data}")
@@ -288,10 +283,6 @@ def main(argv: list[str] | None = None) -> int:
     print(f"training done ({time.perf_counter() - t:.0f} s)")
 
     t = _phase("3/4 evaluate: Table II rows on test_similar + test_novel, tables, pictures")
-    from fsg_jax.eval.checkpoints import export_modules
-    from fsg_jax.eval.run_tables import load_table_config, run_tables
-    from fsg_jax.train.config import experiment_path
-
     cfg = load_table_config(experiment_path(f"table2.py:quick,runs={runs}"), [f"--config.data_path={data}"])
     for row in cfg.rows.values():  # demo work dirs carry no _quick suffix
         row.workdirs = [p[:-len("_quick")] if p.endswith("_quick") else p for p in row.workdirs]
@@ -310,8 +301,6 @@ def main(argv: list[str] | None = None) -> int:
         sim = simulate(args.out, root, {k: list(v.workdirs) for k, v in cfg.rows.items()}, r["results"]["table2"],
                        seed=args.seed, progress=progress)
         print(f"simulated trials done ({time.perf_counter() - t:.0f} s)\n")
-    from fsg_jax.eval.tables import table2_markdown
-
     print(table2_markdown(r["results"]))
     lines = checks(r["results"])
     print("\n".join(lines))

@@ -84,8 +84,6 @@ def test_sim_phase_runs_fsgnet_and_the_best_baseline_and_resumes(tmp_path, tmp_p
 
 
 def test_demo_folds_cover_every_train_class_and_each_fold_can_validate(monkeypatch):
-    import fsg_jax.data.dataset as dataset
-
     frames = {"train": {c: list(range(6)) for c in range(10)},
               "test_seen": {0: list(range(6)), 3: list(range(7)), 5: list(range(6)), 8: list(range(6)), 9: [0, 1]}}
 
@@ -96,7 +94,7 @@ def test_demo_folds_cover_every_train_class_and_each_fold_can_validate(monkeypat
         def class_frames(self, split):
             return frames[split]
 
-    monkeypatch.setattr(dataset, "OfflineDataset", FakeDataset)
+    monkeypatch.setattr(demo, "OfflineDataset", FakeDataset)
     folds = demo.demo_folds("somewhere")
     assert sorted(c for f in folds for c in f) == list(range(10))  # every train class, once
     assert [f[0] for f in folds] == [0, 3, 5, 8]  # each fold leads with a class test_seen validates (>= 6 frames)

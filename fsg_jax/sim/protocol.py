@@ -39,9 +39,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fsg_jax.data import synth_library, synth_render
+from fsg_jax.data.synth_library import texture_image
+from fsg_jax.data.synth_render import KINECT_K, KINECT_SIZE
+from fsg_jax.data.synth_writers import write_png
 from fsg_jax.sim import geometry
 from fsg_jax.sim.gripper import (OUTCOMES, AttemptResult, PhysicsConfig, create_gripper, down_rotation, execute_grasp,
                                  place_gripper)
+from fsg_jax.sim.policies import QueryTruth
 from fsg_jax.sim.report import config_dict, summarize
 
 PARK_POSITION = (1.5, 1.5, 1.0)  # out of every camera's view
@@ -72,8 +77,6 @@ class TrialConfig:
 
     @property
     def camk(self) -> np.ndarray:
-        from fsg_jax.data.synth_render import KINECT_K, KINECT_SIZE
-
         return geometry.scaled_camk(KINECT_K, KINECT_SIZE, self.resolution)
 
 
@@ -85,25 +88,18 @@ class Library:
     """The synthetic generator's classes (specs, convex models, textures written under `texture_dir`)."""
 
     def __init__(self, num_classes: int, library_seed: int, texture_dir: str):
-        from fsg_jax.data import synth_library
-
         self.specs = synth_library.build_class_specs(num_classes, library_seed)
         self.novel = synth_library.class_groups(num_classes)["novel"]
         self.texture_dir = texture_dir
         self._polys: dict = {}
 
     def poly(self, c: int):
-        from fsg_jax.data import synth_library
-
         if c not in self._polys:
             self._polys[c] = synth_library.class_polytope(self.specs[c])
         return self._polys[c]
 
     def texture(self, c: int) -> str:
         import cv2
-
-        from fsg_jax.data.synth_library import texture_image
-        from fsg_jax.data.synth_writers import write_png
 
         path = os.path.join(self.texture_dir, f"{c:03d}.png")
         if not os.path.isfile(path):
@@ -116,8 +112,6 @@ def render_view(pb, client: int, world_from_cam: np.ndarray, size: tuple[int, in
                 table: int | None = None):
     """RGB, metric depth, segmentation (-1 = none) of a camera; the table body (if any) counts as background
     and is painted analytically like the synthetic dataset's (`fsg_jax.data.synth_render.paint_table`)."""
-    from fsg_jax.data import synth_render
-
     rgb, depth, seg = synth_render.render(pb, client, world_from_cam, np.asarray(camk, np.float64), size)
     if table is not None:
         seg = np.where(seg == table, -1, seg)
@@ -154,8 +148,6 @@ class Scene:
 
 
 def build_scene(pb, client: int, library: Library, classes: list[int], rng: np.random.Generator, cfg: TrialConfig) -> Scene:
-    from fsg_jax.data import synth_render
-
     ph = cfg.physics
     polys = [library.poly(c) for c in classes]
     textures = [library.texture(c) for c in classes]
@@ -182,8 +174,6 @@ def reset_scene(pb, scene: Scene, cfg: TrialConfig) -> None:
 
 def support_set(pb, library: Library, c: int, cfg: TrialConfig) -> tuple[np.ndarray, np.ndarray]:
     """`shots` views (K,H,W,3) uint8 of class `c` with its masks (K,H,W) uint8, from other scenes."""
-    from fsg_jax.data import synth_render
-
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 21, c]))
     others = [k for k in library.novel if k != c]
     w, h = cfg.resolution
@@ -253,9 +243,6 @@ def _sigterm_as_exit():
 def _run_protocol(policy, cfg: TrialConfig, texture_dir: str, progress: bool) -> dict:
     import pybullet as pb
     from tqdm import tqdm
-
-    from fsg_jax.data import synth_render
-    from fsg_jax.sim.policies import QueryTruth
 
     t_start = time.perf_counter()
     timing = {"settle": 0.0, "supports": 0.0, "policy": 0.0, "physics": 0.0}
@@ -358,8 +345,6 @@ def _no_attempt(reason: str) -> AttemptResult:
 
 def strip_frame(pb, scene: Scene, target: int, cfg: TrialConfig) -> np.ndarray:
     """An oblique view (0.4 m away, 55 deg from vertical) of the target's surroundings, gripper included."""
-    from fsg_jax.data.synth_render import KINECT_K, KINECT_SIZE
-
     centre = scene.poses[target, :3, 3] * [1, 1, 0] + [0, 0, 0.1]
     eye = centre + 0.4 * np.array([0.0, -np.sin(np.deg2rad(55)), np.cos(np.deg2rad(55))])
     k = geometry.scaled_camk(KINECT_K, KINECT_SIZE, cfg.strip_resolution)

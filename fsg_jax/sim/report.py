@@ -16,6 +16,8 @@ from dataclasses import asdict
 
 import numpy as np
 
+from fsg_jax.data.synth_writers import write_png
+from fsg_jax.eval.metrics import accuracy_cell
 from fsg_jax.sim.gripper import OUTCOMES
 
 # ---------------------------------------------------------------------------------------------------------
@@ -26,8 +28,6 @@ METRIC_KEYS = (("A_Sem", "closed_on_target"), ("A_SemGR", "target_lifted"), ("A_
 
 def summarize(attempts: list[dict]) -> dict:
     """The three physical accuracies (counts, fraction, 95 % Wilson interval) and the outcome counts."""
-    from fsg_jax.eval.metrics import accuracy_cell
-
     n = len(attempts)
     out = {}
     for name, key in METRIC_KEYS:
@@ -135,8 +135,6 @@ def _json_default(obj):
 def write_strip(strip: list[dict], path: str) -> None:
     """One row per attempt: query + grasp | before | at closure | after lift, with a title line."""
     import cv2
-
-    from fsg_jax.data.synth_writers import write_png
 
     rows = []
     for item in strip:

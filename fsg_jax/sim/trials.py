@@ -26,7 +26,9 @@ import os
 
 import numpy as np
 
+from fsg_jax.data import synth_library, synth_render
 from fsg_jax.eval.runners import KINDS
+from fsg_jax.sim import policies
 from fsg_jax.sim.gripper import PhysicsConfig
 from fsg_jax.sim.protocol import TrialConfig, run_protocol
 from fsg_jax.sim.report import table_markdown, write_report
@@ -41,8 +43,6 @@ MODELS = KINDS  # the evaluation's model kinds (`fsg_jax.eval.runners`)
 def make_policy(policy_or_checkpoint, model_name: str, seed: int = 0, frame_width: int = 1280):
     """A policy from a callable (returned as is), a built-in name ('oracle' / 'random') or a checkpoint: work
     dirs for every model kind, or an orbax FSG-Net variables dir (`fsg_jax.sim.policies.model_policy`)."""
-    from fsg_jax.sim import policies
-
     if callable(policy_or_checkpoint):
         return policy_or_checkpoint
     if model_name == "oracle" or policy_or_checkpoint == "oracle":
@@ -84,8 +84,6 @@ def synthetic_settings(root: str) -> dict:
     its class library (classes, seed), resolution (hence camK) and frame width, and its scenes' geometry —
     the camera at the middle of the generator's 0.32-0.40 m / 5-35 deg views, objects dropped on its
     0.08 m disc (`synth_render.settle_objects`' default)."""
-    from fsg_jax.data import synth_library, synth_render
-
     path = os.path.join(root, "synthetic.json")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path} (--synthetic-root) is missing — give the root `fsg-jax synth --out` wrote")
