@@ -122,7 +122,7 @@ def stage_config(name: str, data: str, runs: str, folds):
     if cfg.stage == "fss":
         cfg.train.val_steps = FSS_VAL_STEPS
     if cfg.stage == "quality":
-        cfg.data.quality_classes = "all"  # SPEC 3.5's rule leaves it 6 classes here (docs/fidelity.md)
+        cfg.data.quality_classes = "all"  # the paper-size rule leaves it 6 classes here (docs/fidelity.md)
     return cfg
 
 

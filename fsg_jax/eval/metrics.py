@@ -29,8 +29,8 @@ but ``iou`` reads the corner ``points`` directly and never the centre, so GT rec
 centre ``(cy, cx)``. Truncation would only enter if a GT rectangle loaded from a file were converted back
 into a ``Grasp`` (``as_grasp``) before the IoU, which neither GG-CNN's nor our metric does.
 
-The three accuracies (SPEC §6)
-------------------------------
+The three accuracies (paper §VI-B)
+-----------------------------------
 For one episode (a query frame, a target object id and one predicted grasp) with the frame's GT rects:
 
 * ``sem_gr`` (A_SemGR): max IoU over the GT rects **of the target** ``> 0.25``;
@@ -38,7 +38,7 @@ For one episode (a query frame, a target object id and one predicted grasp) with
   angle condition still holds, since a failed angle test gives IoU 0);
 * ``agn_gr`` (A_AgnGR): max IoU over the GT rects of **any** object ``> 0.25``.
 
-Thresholds are strict (``>``) as GG-CNN's ``calculate_iou_match``. SPEC §6 writes ``|dtheta| < 30 deg``;
+Thresholds are strict (``>``) as GG-CNN's ``calculate_iou_match``. The paper writes ``|dtheta| < 30 deg``;
 GG-CNN lets exactly 30 deg pass and we follow GG-CNN (a measure-zero difference). An episode without a
 prediction (the predictor found no grasp) fails all three.
 
