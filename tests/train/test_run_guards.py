@@ -1,0 +1,92 @@
+"""The run guards: one writer per work dir, a resumed run's config changes, stop on a signal, TensorBoard."""
+
+from __future__ import annotations
+
+import glob
+import os
+import signal
+import struct
+import subprocess
+import sys
+
+import pytest
+from tensorboardX.proto import event_pb2
+
+from fsg_jax import workdir_lock
+from fsg_jax.train import run_guards
+
+
+def test_second_holder_is_refused_naming_the_first(tmp_path):
+    wd = str(tmp_path / "w")
+    with workdir_lock.hold(wd, "train"):
+        with pytest.raises(workdir_lock.WorkdirBusy, match=rf"{wd} is in use by pid {os.getpid()} on .*\(train, since"):
+            with workdir_lock.hold(wd, "tables"):
+                pass
+    with workdir_lock.hold(wd, "tables"):  # released at exit
+        pass
+
+
+def test_lock_of_a_killed_process_is_taken_over(tmp_path):
+    wd = str(tmp_path / "w")
+    code = ("import sys, time; from fsg_jax import workdir_lock\n"
+            f"with workdir_lock.hold({wd!r}, 'train'):\n    print('held', flush=True); time.sleep(60)")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "held"
+    with pytest.raises(workdir_lock.WorkdirBusy, match=f"pid {p.pid} "):
+        with workdir_lock.hold(wd, "train"):
+            pass
+    p.kill()
+    p.wait()
+    with workdir_lock.hold(wd, "train"):  # the dead holder's lock: taken over
+        assert f"pid {os.getpid()} " in open(os.path.join(wd, workdir_lock.LOCK_NAME)).read()
+
+
+def test_config_changes_name_each_key_and_both_values(tmp_path):
+    recorded = {"seed": 0, "train": {"batch_size": 4, "num_steps": 100, "frozen": ["^backbone/"]},
+                "data": {"path": "a"}}
+    current = {"seed": 0, "train": {"batch_size": 8, "num_steps": 100, "frozen": ("^backbone/",)},
+               "data": {"path": "a", "workers": 2}}
+    changes = run_guards.config_changes(recorded, current)
+    assert changes == [("data.workers", "<absent>", 2), ("train.batch_size", 4, 8)]  # the tuple equals the list
+    assert run_guards.config_changes(recorded, current, ignore=("data.", "train.batch")) == []
+    assert run_guards.describe_changes(changes) == "data.workers: '<absent>' -> 2; train.batch_size: 4 -> 8"
+    path = run_guards.append_history(str(tmp_path), 7, changes)
+    run_guards.append_history(str(tmp_path), 9, changes[1:])
+    rows = [__import__("json").loads(x) for x in open(path)]
+    assert [r["resumed_at_step"] for r in rows] == [7, 9]
+    assert rows[0]["changes"]["train.batch_size"] == {"was": 4, "now": 8}
+
+
+def test_signal_sets_a_flag_and_a_second_one_stops():
+    with run_guards.StopOnSignal() as stop:
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.signum == signal.SIGTERM and stop.exit_status == 143
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers are restored
+    with run_guards.StopOnSignal() as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.exit_status == 130
+        with pytest.raises(KeyboardInterrupt):  # the second one goes through (Python's default SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
+
+
+def _events(folder: str) -> list:
+    """(tag, step, value) of every scalar in the TFRecord-framed event files of `folder`."""
+    out = []
+    for path in sorted(glob.glob(os.path.join(folder, "events.out.tfevents.*"))):
+        data, i = open(path, "rb").read(), 0
+        while i < len(data):
+            (n,) = struct.unpack("<Q", data[i:i + 8])
+            ev = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
+            i += 12 + n + 4
+            out += [(v.tag, ev.step, v.simple_value) for v in ev.summary.value]
+    return out
+
+
+def test_tensorboard_scalars_are_readable_event_files(tmp_path):
+    tb = run_guards.TensorBoardScalars(str(tmp_path))
+    tb.write(1, "train", {"loss": 2.5, "lr": 0.001})
+    tb.write(2, "val", {"loss": 1.25})
+    tb.close()
+    events = sorted(_events(str(tmp_path / "tensorboard")))
+    assert [(t, s) for t, s, _ in events] == [("train/loss", 1), ("train/lr", 1), ("val/loss", 2)]
+    assert [v for _, _, v in events] == pytest.approx([2.5, 0.001, 1.25], rel=1e-7)  # float32 in the event
