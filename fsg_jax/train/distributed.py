@@ -14,6 +14,12 @@ Data. Every process builds the same global batch order (the samplers are pure fu
 step) and loads only its rows (`ProcessRows`: rows ``[I * B / N, (I + 1) * B / N)`` of every batch of B);
 `global_batch` assembles the global array from them (``jax.make_array_from_process_local_data``).
 
+Start. Before ``jax.distributed.initialize`` the processes meet on the coordinator's port (`rendezvous`, plain
+TCP: process 0 listens, the others connect and say who they are) for at most ``--init-timeout`` seconds, so
+that a coordinator that never comes up, or a peer that never joins, is one error line naming the address and
+the missing process ids instead of JAX's C++ abort after its own ``initialization_timeout`` (which cannot be
+caught in Python). JAX's service then takes over the same port.
+
 Failure. A process that dies makes the others' next collective fail (gloo: connection closed) or, when no
 collective is running, the coordination service's heartbeat time out; `exit_on_failure` turns either into
 one error line and a non-zero exit instead of a hang at interpreter shutdown.
@@ -22,12 +28,17 @@ one error line and a non-zero exit instead of a hang at interpreter shutdown.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
+import socket
 import sys
+import time
 
 import numpy as np
 
 HEARTBEAT_TIMEOUT_S = 30  # a process silent for this long counts as dead (jax's default is 100 s)
+INIT_TIMEOUT_S = 120  # how long every process waits for the others to join (jax's default is 300 s)
+HELLO = b"fsg-jax-join 1"  # a peer's greeting starts with this (name, protocol version), then "N I"
 
 
 def add_arguments(parser) -> None:
@@ -38,10 +49,13 @@ def add_arguments(parser) -> None:
     g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's index, 0..N-1")
     g.add_argument("--heartbeat-timeout", type=int, default=HEARTBEAT_TIMEOUT_S, metavar="S",
                    help=f"seconds after which a silent process counts as dead (default {HEARTBEAT_TIMEOUT_S})")
+    g.add_argument("--init-timeout", type=int, default=INIT_TIMEOUT_S, metavar="S",
+                   help=f"seconds every process waits for the coordinator and the other processes to join "
+                        f"(default {INIT_TIMEOUT_S})")
 
 
 def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
-               heartbeat_timeout_s: int = HEARTBEAT_TIMEOUT_S) -> int:
+               heartbeat_timeout_s: int = HEARTBEAT_TIMEOUT_S, init_timeout_s: int = INIT_TIMEOUT_S) -> int:
     """Start JAX's distributed runtime (before any JAX computation); returns the number of processes.
 
     All three of `coordinator`, `num_processes`, `process_id` or none of them (cluster auto-detection);
@@ -66,9 +80,14 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
             raise ValueError(f"--coordinator {coordinator!r} is not HOST:PORT")
     if heartbeat_timeout_s < 1:
         raise ValueError(f"--heartbeat-timeout must be >= 1 s, got {heartbeat_timeout_s}")
+    if init_timeout_s < 1:
+        raise ValueError(f"--init-timeout must be >= 1 s, got {init_timeout_s}")
+    if coordinator is not None:  # every process alive and agreed before jax's runtime (which aborts on a timeout)
+        rendezvous(coordinator, num_processes, process_id, init_timeout_s)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU processes talk through gloo
     s = int(heartbeat_timeout_s)
-    kwargs = {"heartbeat_timeout_seconds": s, "shutdown_timeout_seconds": s}
+    kwargs = {"heartbeat_timeout_seconds": s, "shutdown_timeout_seconds": s,
+              "initialization_timeout": int(init_timeout_s)}
     if coordinator is None:
         try:
             jax.distributed.initialize(**kwargs)
@@ -83,7 +102,137 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
 
 def initialize_from_args(args) -> int:
     return initialize(getattr(args, "coordinator", None), getattr(args, "num_processes", None),
-                      getattr(args, "process_id", None), getattr(args, "heartbeat_timeout", HEARTBEAT_TIMEOUT_S))
+                      getattr(args, "process_id", None), getattr(args, "heartbeat_timeout", HEARTBEAT_TIMEOUT_S),
+                      getattr(args, "init_timeout", INIT_TIMEOUT_S))
+
+
+# ---- the rendezvous before jax.distributed ----------------------------------------------------------------
+
+
+def rendezvous(coordinator: str, num_processes: int, process_id: int, timeout_s: float) -> None:
+    """Wait (at most `timeout_s`) until all `num_processes` processes reached this point with the same
+    `coordinator` and `num_processes`. Raises TimeoutError naming the address and the process ids that did
+    not join, ValueError for a peer with other flags. The port is free again when this returns."""
+    host, _, port = coordinator.rpartition(":")
+    deadline = time.monotonic() + timeout_s
+    if process_id == 0:
+        _gather(int(port), coordinator, num_processes, deadline, timeout_s)
+    else:
+        _join(host.strip("[]"), int(port), coordinator, num_processes, process_id, deadline, timeout_s)
+
+
+def _listen(port: int, coordinator: str) -> socket.socket:
+    """A listening socket on `port` of every interface (IPv6 and IPv4 where the host has both)."""
+    try:
+        try:
+            return socket.create_server(("", port), family=socket.AF_INET6, dualstack_ipv6=True)
+        except OSError as err:
+            if err.errno == errno.EADDRINUSE or not socket.has_ipv6:
+                raise
+            return socket.create_server(("", port))  # no IPv6 on this host
+    except OSError as err:
+        raise OSError(f"--coordinator {coordinator}: process 0 cannot listen on port {port} ({err.strerror or err}); "
+                      f"is another run using it?") from None
+
+
+def _gather(port: int, coordinator: str, n: int, deadline: float, timeout_s: float) -> None:
+    """Process 0: accept every peer's greeting, then tell each the outcome (b"go", or the error line)."""
+    peers: dict[int, socket.socket] = {}
+    server = _listen(port, coordinator)
+    error = None
+    try:
+        while len(peers) < n - 1 and error is None:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                missing = [i for i in range(1, n) if i not in peers]
+                error = TimeoutError(f"process{'es' if len(missing) > 1 else ''} {', '.join(map(str, missing))} "
+                                     f"did not join the coordinator {coordinator} within {timeout_s:g} s "
+                                     f"(--init-timeout); start every process with the same --coordinator and "
+                                     f"--num-processes")
+                break
+            server.settimeout(left)
+            try:
+                conn, _ = server.accept()
+            except TimeoutError:
+                continue
+            pid, problem = _read_greeting(conn, n, peers, deadline)
+            if problem:
+                _send_and_close(conn, f"error coordinator {coordinator}: {problem}")
+                if pid is not None:  # a process with other flags: every process is told, the run cannot start
+                    error = ValueError(f"coordinator {coordinator}: {problem}")
+                continue
+            peers[pid] = conn
+        verdict = "go" if error is None else f"{'timeout' if isinstance(error, TimeoutError) else 'error'} {error}"
+        for conn in peers.values():
+            _send_and_close(conn, verdict)
+    finally:
+        server.close()
+    if error is not None:
+        raise type(error)(f"process 0 of {n}: {error}")
+
+
+def _read_greeting(conn: socket.socket, n: int, peers: dict, deadline: float) -> tuple[int | None, str | None]:
+    """(process id, None) of a well-formed greeting; (id or None, the problem) otherwise."""
+    conn.settimeout(max(0.1, min(5.0, deadline - time.monotonic())))
+    try:
+        words = conn.recv(256).split()
+    except OSError:
+        return None, "no greeting"
+    if len(words) != 4 or b" ".join(words[:2]) != HELLO or not all(w.isdigit() for w in words[2:]):
+        return None, "not an fsg-jax process"
+    their_n, pid = int(words[2]), int(words[3])
+    if their_n != n:
+        return pid, f"process {pid} was started with --num-processes {their_n}, process 0 with {n}"
+    if not 0 < pid < n or pid in peers:
+        return pid, f"process id {pid} was given twice or is out of 1..{n - 1}"
+    return pid, None
+
+
+def _send_and_close(conn: socket.socket, text: str) -> None:
+    """Send one line and wait briefly for the peer to close first (so that the port is not left in TIME_WAIT)."""
+    try:
+        conn.settimeout(2.0)
+        conn.sendall(text.encode() + b"\n")
+        conn.shutdown(socket.SHUT_WR)
+        conn.recv(16)
+    except OSError:
+        pass
+    finally:
+        conn.close()
+
+
+def _join(host: str, port: int, coordinator: str, n: int, pid: int, deadline: float, timeout_s: float) -> None:
+    """Process 1..N-1: connect (retrying until process 0 listens), greet, wait for process 0's verdict."""
+    conn = None
+    while conn is None:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError(f"process {pid} of {n}: no coordinator at {coordinator} within {timeout_s:g} s "
+                               f"(--init-timeout): process 0 did not start, or the address is wrong or unreachable")
+        try:
+            conn = socket.create_connection((host, port), timeout=min(left, 5.0))
+        except OSError:
+            time.sleep(min(0.2, max(left, 0.0)))
+    with conn:
+        # process 0 answers by its own deadline; wait a little longer, so that its line (naming who is missing) wins
+        conn.settimeout(max(0.1, deadline - time.monotonic()) + 5.0)
+        try:
+            conn.sendall(HELLO + f" {n} {pid}\n".encode())
+            reply = conn.recv(4096).decode(errors="replace").strip()
+        except TimeoutError:
+            reply = "timeout " + (f"joined the coordinator {coordinator}, but not every process joined within "
+                                  f"{timeout_s:g} s (--init-timeout)")
+        except OSError:
+            reply = ""
+    kind, _, text = reply.partition(" ")
+    if kind == "go":
+        return
+    if kind == "timeout":
+        raise TimeoutError(f"process {pid} of {n}: {text}")
+    if kind == "error":
+        raise ValueError(f"process {pid} of {n}: {text}")
+    raise ConnectionError(f"process {pid} of {n}: the coordinator {coordinator} closed the connection before every "
+                          f"process joined (did process 0 stop?)")
 
 
 def process_index() -> int:
