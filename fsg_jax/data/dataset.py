@@ -7,6 +7,11 @@ the rect rows with their metric widths, object ids with their pixel counts, camK
 Dataset metadata (``metadata.json``): the conversion parameters, the frames of each split in order
 (``frames[split][i] = [scene, ann]``; shuffling is disabled so record i is frame i), and the class index
 ``class_frames[split][obj_id] = [record indices where the class covers >= min_class_pixels]``.
+
+Reading checks: the first read of a split checks each of its shard files (it opens, holds the record count
+``dataset_info.json`` gives, its first and last records read); a record that cannot be read or decoded later
+is an error naming the shard file, the split and the record. `OfflineDataset.check` with ``every_record``
+reads and decodes everything (``fsg-jax inspect --verify``).
 """
 
 from __future__ import annotations
@@ -38,10 +43,10 @@ def encode_png(image: np.ndarray, what: str = "image") -> bytes:
     return buf.tobytes()
 
 
-def decode_png(data: bytes) -> np.ndarray:
+def decode_png(data: bytes, what: str = "image") -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise ValueError("corrupt PNG bytes in the offline dataset")
+        raise ValueError(f"corrupt PNG bytes ({what})")
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     return img
@@ -53,7 +58,7 @@ def decode_example(example: dict) -> dict:
     for name in PNG_FIELDS:
         key = f"{name}_png"
         if key in out:
-            out[name] = decode_png(out.pop(key))
+            out[name] = decode_png(out.pop(key), key)
     return out
 
 
@@ -176,6 +181,72 @@ def dataset_dir(out: str) -> str:
     return path
 
 
+def _first_line(err) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def check_shard(path: str, records: int, split: str, every_record: bool = False) -> None:
+    """Raise ValueError naming `path` and `split` unless the array_record shard opens, holds `records`
+    records and its first and last (with `every_record`: all) records read back."""
+    from array_record.python import array_record_module as ar
+
+    where = f"{path} (split {split!r})"
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{where}: shard file is missing; convert the dataset again")
+    if every_record:
+        spans = [(lo, min(lo + 64, records)) for lo in range(0, records, 64)]
+    else:
+        spans = [(0, 1), (records - 1, records)] if records else []
+    reader = ar.ArrayRecordReader(path)
+    problem, count = None, None
+    try:
+        if reader.ok():
+            count = reader.num_records()
+            if count == records:
+                for lo, hi in spans:
+                    reader.read(lo, hi)
+    except RuntimeError as err:
+        problem = err
+    try:
+        reader.close()
+    except RuntimeError as err:  # a reader that failed to open says why here
+        problem = problem or err
+    if problem is not None or count is None:
+        raise ValueError(f"{where}: corrupt or truncated array_record shard ({_first_line(problem or 'unreadable')}); "
+                         f"convert the dataset again")
+    if count != records:
+        raise ValueError(f"{where}: holds {count} records, dataset_info.json says {records}; convert the dataset "
+                         f"again")
+
+
+class _NamedReads:
+    """A split's tfds data source whose read errors name the shard file, the split and the record."""
+
+    def __init__(self, source, split: str, shards: list[tuple[str, int]]):
+        self.source, self.split, self.shards = source, split, shards
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def where(self, index: int) -> str:
+        first = 0
+        for path, n in self.shards:
+            if index < first + n:
+                return f"{path} (split {self.split!r}, record {index})"
+            first += n
+        return f"split {self.split!r}, record {index}"
+
+    def __getitem__(self, index: int) -> dict:
+        try:
+            return self.source[index]
+        except IndexError:
+            raise
+        except Exception as err:  # noqa: BLE001 - Riegeli, protobuf and tfds decoding each raise their own
+            raise ValueError(f"{self.where(index)}: corrupt record ({_first_line(err)}); convert the dataset "
+                             f"again") from None
+
+
 class OfflineDataset:
     """Read access to a converted dataset: ``ds.split('train')[i]`` is a decoded example."""
 
@@ -195,18 +266,41 @@ class OfflineDataset:
             s for s in self.builder.info.splits if s not in SPLIT_ORDER
         )
 
-    def raw(self, split: str):
+    def shards(self, split: str) -> list[tuple[str, int]]:
+        """(file, record count) of each shard of `split`, in record order."""
         if split not in self.builder.info.splits:
             raise ValueError(f"split {split!r} is not in {self.path}; it has {self.splits}")
+        info = self.builder.info.splits[split]
+        return [(os.fspath(p), int(n)) for p, n in zip(info.filepaths, info.shard_lengths)]
+
+    def check(self, split: str, every_record: bool = False) -> int:
+        """Check every shard of `split` (`check_shard`; with `every_record` also decode every record);
+        returns the number of records. Errors name the shard file and the split."""
+        shards = self.shards(split)
+        for path, n in shards:
+            check_shard(path, n, split, every_record)
+        if every_record:
+            for i in range(len(self.raw(split))):
+                self.example(split, i)
+        return sum(n for _, n in shards)
+
+    def raw(self, split: str):
         if split not in self._sources:
-            self._sources[split] = self.builder.as_data_source(split=split)
+            self.check(split)
+            self._sources[split] = _NamedReads(self.builder.as_data_source(split=split), split, self.shards(split))
         return self._sources[split]
 
     def __len__(self) -> int:
         return sum(len(self.raw(s)) for s in self.splits)
 
     def example(self, split: str, index: int) -> dict:
-        return decode_example(self.raw(split)[index])
+        source = self.raw(split)
+        try:
+            return decode_example(source[index])
+        except ValueError as err:
+            if str(err).startswith("corrupt PNG"):
+                raise ValueError(f"{source.where(index)}: {err}; convert the dataset again") from None
+            raise
 
     def frames(self, split: str) -> list[tuple[int, int]]:
         return [tuple(x) for x in self.metadata["frames"][split]]

@@ -90,12 +90,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default=None, help="split of the frame to draw (default: the first)")
     p.add_argument("--index", type=int, default=0, help="record index of the frame to draw")
     p.add_argument("--png", default=None, help="where to write the picture (default: <dataset>/inspect.png)")
+    p.add_argument("--verify", action="store_true",
+                   help="first read and decode every record of every split (a corrupt shard is named)")
 
 
 def run(args: argparse.Namespace) -> int:
     png = args.png or os.path.join(args.dataset, "inspect.png")
     ds = OfflineDataset(args.dataset)
     check_output_file(png, "--png")
+    if args.verify:
+        for split in ds.splits:
+            n = ds.check(split, every_record=True)
+            print(f"verified [{split}]: {n} records in {len(ds.shards(split))} shard(s)", file=sys.stderr)
     print(summary(ds))
     split = args.split or ds.splits[0]
     n = len(ds.raw(split))

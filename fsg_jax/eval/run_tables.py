@@ -7,7 +7,9 @@ outcomes go to ``DIR/episodes/<row>__<split>.jsonl``. For each few-shot module o
 (``{module: {fold: workdir}}``) the fold's work dir is evaluated on ``config.fss_split`` (test_seen) with
 the fold's held-out classes (``data.folds[fold]`` of that work dir's config.json) as targets, with
 ``config.eval.fss_shots`` support shots (None = the work dir's training shots).
-A row or fold whose work dir does not exist is skipped with a note and printed as "—".
+A row or fold whose work dir does not exist is skipped with a note and printed as "—"; when no row or fold
+is left, or none could be computed, the command fails (nothing is written). Every split that will be read
+is checked (`OfflineDataset.check`) before any evaluation starts.
 
 Outputs (DIR): ``results.json`` (the `fsg_jax.eval.tables` input + per-row summaries), the files of
 `write_tables` (tables.md, table2.csv, fss_miou.csv, tables.json, table2.png) and, with
@@ -42,6 +44,50 @@ def _exists(paths) -> list[str]:
     return [p for p in paths if not os.path.isdir(p)]
 
 
+def check_table_config(config) -> None:
+    """The counts a tables config must get right, each named by its key (ValueError)."""
+    counts = {"eval.episodes": (config.eval.get("episodes"), 1), "eval.batch_size": (config.eval.get("batch_size"), 1),
+              "pictures": (config.get("pictures", 0), 0)}
+    if config.get("fss"):
+        counts["eval.fss_episodes"] = (config.eval.get("fss_episodes"), 1)
+    for key, (value, low) in counts.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"config.{key} must be an integer >= {low}, got {value!r}")
+
+
+def _planned(config) -> tuple[list[str], list[str], list[str]]:
+    """(rows whose work dirs exist, 'module fold' of folds whose work dir exists, every missing work dir)."""
+    rows, folds, missing = [], [], []
+    for row, rc in config.rows.items():
+        gone = _exists(rc.workdirs)
+        missing += gone
+        if not gone:
+            rows.append(row)
+    for module, by_fold in (config.get("fss") or {}).items():
+        for fold, wd in by_fold.items():
+            if _exists([wd]):
+                missing.append(wd)
+            else:
+                folds.append(f"{module} {fold}")
+    return rows, folds, missing
+
+
+def check_splits(config, ds) -> None:
+    """Fail before any evaluation when no row can run, or when a split that will be read is unreadable."""
+    rows, folds, missing = _planned(config)
+    if not rows and not folds:
+        raise ValueError(f"no row to compute: every work dir of config.rows and config.fss is missing "
+                         f"({', '.join(missing[:3]) or 'none configured'}{', ...' if len(missing) > 3 else ''}); "
+                         f"train them first or fix the work dirs")
+    splits = (list(config.splits) if rows else []) + ([config.fss_split] if folds else [])
+    check = getattr(ds, "check", None)  # an in-memory dataset has no files to check
+    for split in dict.fromkeys(splits):
+        if check is not None:
+            check(split)
+        elif split not in ds.splits:
+            raise ValueError(f"split {split!r} is not in the dataset; it has {ds.splits}")
+
+
 def _spec(config, split, meta, classes=None):
     from fsg_jax.eval.evaluate import EvalSpec
 
@@ -61,7 +107,9 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
     from fsg_jax.eval.checkpoints import load_modules
     from fsg_jax.eval.tables import write_tables
 
+    check_table_config(config)
     ds = OfflineDataset(config.data_path) if ds is None else ds
+    check_splits(config, ds)
     primary = distributed.is_primary()
     if not primary:  # process 0 logs, shows progress and writes the tables
         log, progress = (lambda m: None), False
@@ -140,6 +188,8 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
                 f"({s['n']} episodes)")
         if entry["fold_miou"]:
             results["fss"][module] = entry
+    if not results["table2"] and not results["fss"]:
+        raise ValueError("no row computed (every row and fold was skipped: see the notes above); nothing written")
     if not primary:
         return {"results": results, "summaries": summaries, "paths": {}}
     os.makedirs(out, exist_ok=True)
@@ -153,7 +203,9 @@ def load_table_config(spec: str, overrides=()):
     """`experiments/table2.py[:arg]` -> its get_config(arg) with `--config.key=value` overrides (no stage)."""
     from fsg_jax.train.config import load_config
 
-    return load_config(spec, overrides, what="tables config", check_stage=False)
+    config = load_config(spec, overrides, what="tables config", check_stage=False)
+    check_table_config(config)
+    return config
 
 
 def run(args) -> int:
