@@ -11,6 +11,7 @@ import numpy as np
 from fsg_jax.data.dataset import OfflineDataset
 from fsg_jax.data.heatmaps import compact_patch_corners
 from fsg_jax.data.output_files import atomic_path, check_output_file
+from fsg_jax.data.plausibility import depth_warnings
 
 
 def summary(ds) -> str:
@@ -108,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.index < n:
         raise ValueError(f"--index {args.index} is outside 0..{n - 1} for split {split}")
     ex = ds.example(split, args.index)
+    for line in depth_warnings(ex["depth"], f"{split} #{args.index} (scene {ex['scene_id']} frame {ex['ann_id']})"):
+        print(line, file=sys.stderr)
     draw_frame(ex, png, f"{split} #{args.index}: scene {ex['scene_id']} frame {ex['ann_id']}, {len(ex['rects'])} rects")
     print(f"\nwrote {png}", file=sys.stderr)
     return 0

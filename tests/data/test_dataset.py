@@ -142,3 +142,73 @@ def test_identical_conversions_give_identical_bytes(converted, tmp_path):
     assert any(n.endswith("array_record-00000-of-00001") for n in names) and any(n.endswith(".npz") for n in names)
     assert names == sorted(p.relative_to(out).as_posix() for p in pathlib.Path(out).rglob("*") if p.is_file())
     assert [n for n in names if (out2 / n).read_bytes() != (pathlib.Path(out) / n).read_bytes()] == []
+
+
+# ---- damaged shards: named by file and split --------------------------------------------------------------
+
+
+def _damaged_copy(out, tmp_path, split, damage):
+    """A copy of the converted dataset whose `split` shard is truncated to `damage` bytes, or has 400 bytes
+    overwritten at offset 200 when `damage` is 'flip'."""
+    dst = tmp_path / "damaged"
+    shutil.copytree(out, dst)
+    (shard,) = [p for p in dst.rglob(f"*-{split}.array_record-*")]
+    if damage == "flip":
+        data = bytearray(shard.read_bytes())
+        data[200:600] = bytes(400)
+        shard.write_bytes(bytes(data))
+    else:
+        os.truncate(shard, damage)
+    return str(dst), str(shard)
+
+
+@pytest.mark.parametrize("damage", [0, 1000, 100_000, "flip"])
+def test_a_damaged_shard_is_named_with_its_split(converted, tmp_path, damage):
+    _, out = converted
+    dst, shard = _damaged_copy(out, tmp_path, "test_similar", damage)
+    ds = OfflineDataset(dst)
+    assert ds.check("train") == 2 and ds.example("train", 1)["ann_id"] == 1  # the other split reads
+    with pytest.raises(ValueError) as err:
+        ds.example("test_similar", 0)
+    line = str(err.value)
+    assert line.startswith(f"{shard} (split 'test_similar'): corrupt or truncated array_record shard (")
+    assert "\n" not in line and line.endswith("convert the dataset again")
+
+
+def test_check_every_record_and_a_count_mismatch(converted, tmp_path, monkeypatch):
+    from fsg_jax.data import dataset
+
+    _, out = converted
+    ds = OfflineDataset(out)
+    assert [ds.check(s, every_record=True) for s in ds.splits] == [2, 2]
+    (path, n), = ds.shards("train")
+    with pytest.raises(ValueError, match=r"holds 2 records, dataset_info.json says 3"):
+        dataset.check_shard(path, 3, "train")
+    # a record the reader returns but that does not decode: named with its record index
+    monkeypatch.setattr(dataset, "decode_png", lambda data, what: (_ for _ in ()).throw(ValueError(
+        f"corrupt PNG bytes ({what})")))
+    with pytest.raises(ValueError) as err:
+        OfflineDataset(out).check("test_similar", every_record=True)
+    assert str(err.value).startswith(f"{ds.shards('test_similar')[0][0]} (split 'test_similar', record 0): "
+                                     "corrupt PNG bytes (rgb_png)")
+
+
+def test_read_errors_name_the_shard_and_record():
+    from fsg_jax.data.dataset import _NamedReads
+
+    class Broken:
+        def __len__(self):
+            return 5
+
+        def __getitem__(self, i):
+            if i >= 5:
+                raise IndexError(i)
+            raise RuntimeError("Corrupted Riegeli/records file: chunk data hash mismatch\nmore detail")
+
+    src = _NamedReads(Broken(), "train", [("a.array_record-00000-of-00002", 2), ("a.array_record-00001-of-00002", 3)])
+    with pytest.raises(ValueError) as err:
+        src[3]
+    assert str(err.value) == ("a.array_record-00001-of-00002 (split 'train', record 3): corrupt record (Corrupted "
+                              "Riegeli/records file: chunk data hash mismatch); convert the dataset again")
+    with pytest.raises(IndexError):
+        src[5]
