@@ -422,3 +422,147 @@ def test_every_command_has_a_case_here():
     text = open(__file__).read()
     assert [c for c in COMMANDS if c != "train-baseline" and f'"{c}"' not in text] == []
 
+
+
+# ==== issue 31, items 2 / 7 / 8: bounded start, damaged shards, implausible tables configs =================
+# (kept as one block at the end of the file)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _process_flags(port: int, n: int, i: int) -> list[str]:
+    return ["--coordinator", f"localhost:{port}", "--num-processes", str(n), "--process-id", str(i),
+            "--init-timeout", "1"]
+
+
+def test_train_without_a_coordinator_is_one_line_within_the_init_timeout(capsys, tmp_path):
+    port = _free_port()
+    argv = ["--config", f"{TINY_EXPERIMENT}:backbone", "--workdir", str(tmp_path / "w"), "--no-progress"]
+    line = cli_error(capsys, "train", *argv, *_process_flags(port, 2, 1))
+    assert line == (f"fsg-jax train: error: process 1 of 2: no coordinator at localhost:{port} within 1 s "
+                    "(--init-timeout): process 0 did not start, or the address is wrong or unreachable")
+    line = cli_error(capsys, "train", *argv, *_process_flags(port, 3, 0))
+    assert line == (f"fsg-jax train: error: process 0 of 3: processes 1, 2 did not join the coordinator "
+                    f"localhost:{port} within 1 s (--init-timeout); start every process with the same "
+                    "--coordinator and --num-processes")
+    assert "--init-timeout" in cli_error(capsys, "train", *argv, *_process_flags(port, 2, 0)[:-1], "0")
+    assert os.listdir(tmp_path) == []
+
+
+def test_a_missing_or_mismatched_peer_is_named_to_every_process():
+    import threading
+
+    from fsg_jax.train.distributed import rendezvous
+
+    def run(port, n, i, out):
+        try:
+            rendezvous(f"localhost:{port}", n, i, 1.0)
+            out[i] = "joined"
+        except (OSError, ValueError) as err:
+            out[i] = f"{type(err).__name__}: {err}"
+
+    for ns, expect in (((3, 3), "TimeoutError: process {i} of 3: process 2 did not join the coordinator"),
+                       ((2, 3), "ValueError: process {i} of {n}: coordinator localhost:{port}: process 1 was "
+                                "started with --num-processes 3, process 0 with 2")):
+        port, out = _free_port(), {}
+        threads = [threading.Thread(target=run, args=(port, n, i, out)) for i, n in enumerate(ns)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(10)
+        for i, n in enumerate(ns):
+            assert out[i].startswith(expect.format(i=i, n=n, port=port)), out
+    port, out = _free_port(), {}
+    threads = [threading.Thread(target=run, args=(port, 2, i, out)) for i in (1, 0)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert out == {0: "joined", 1: "joined"}
+
+
+@pytest.fixture()
+def damaged(converted, tmp_path):
+    """A copy of the converted fixture whose test_similar shard is cut to 1000 bytes; (dataset, shard)."""
+    _, out = converted
+    dst = tmp_path / "damaged"
+    shutil.copytree(out, dst)
+    (shard,) = dst.rglob("*-test_similar.array_record-*")
+    os.truncate(shard, 1000)
+    return str(dst), str(shard)
+
+
+def test_inspect_names_a_truncated_shard(capsys, damaged):
+    ds, shard = damaged
+    for extra in ([], ["--verify"]):
+        line = cli_error(capsys, "inspect", ds, "--png", os.path.join(ds, "x.png"), *extra)
+        assert line.startswith(f"fsg-jax inspect: error: {shard} (split 'test_similar'): corrupt or truncated "
+                               "array_record shard (")
+    assert not os.path.exists(os.path.join(ds, "x.png"))
+
+
+def test_inspect_verify_reads_every_record(capsys, converted, tmp_path):
+    _, out = converted
+    assert main(["inspect", out, "--verify", "--png", str(tmp_path / "x.png")]) == 0
+    err = capsys.readouterr().err
+    assert "verified [train]: 2 records in 1 shard(s)" in err and "verified [test_similar]: 2 records" in err
+
+
+TABLES_CONFIG = '''
+import ml_collections
+def get_config(arg=None):
+    c = ml_collections.ConfigDict()
+    c.data_path = {data!r}
+    c.splits = ["train", "test_similar"]
+    c.eval = dict(episodes=2, fss_episodes=2, fss_shots=5, seed=1, batch_size=2, image_size=None,
+                  crop_size=None, min_support_frames=None)
+    c.rows = dict(fsgnet=dict(kind="fsgnet", workdirs=[{workdir!r}]))
+    c.fss = dict(asgnet={{"0": {workdir!r}}})
+    c.fss_split = "train"
+    c.pictures = 0
+    c.oracle = False
+    return c
+'''
+
+
+def _tables_config(tmp_path, data: str) -> str:
+    (tmp_path / "wd").mkdir(exist_ok=True)  # exists, so the row will run; it is never loaded
+    path = tmp_path / "tables_cfg.py"
+    path.write_text(TABLES_CONFIG.format(data=data, workdir=str(tmp_path / "wd")))
+    return str(path)
+
+
+def test_tables_checks_every_split_before_evaluating_any(capsys, damaged, tmp_path):
+    ds, shard = damaged
+    cfg = _tables_config(tmp_path, ds)
+    line = cli_error(capsys, "tables", "--config", cfg, "--out", str(tmp_path / "t"))
+    assert line.startswith(f"fsg-jax tables: error: {shard} (split 'test_similar'): corrupt or truncated")
+    assert not (tmp_path / "t").exists()
+
+
+@pytest.mark.parametrize("override, message", [
+    ("--config.eval.episodes=0", "config.eval.episodes must be an integer >= 1, got 0"),
+    ("--config.eval.fss_episodes=-1", "config.eval.fss_episodes must be an integer >= 1, got -1"),
+    ("--config.eval.batch_size=0", "config.eval.batch_size must be an integer >= 1, got 0"),
+    ("--config.splits=['train','test_novel']", "split 'test_novel' is not in "),
+])
+def test_tables_config_ranges_are_one_line(capsys, converted, tmp_path, override, message):
+    cfg = _tables_config(tmp_path, converted[1])
+    line = cli_error(capsys, "tables", "--config", cfg, "--out", str(tmp_path / "t"), override)
+    assert line.startswith(f"fsg-jax tables: error: {message}")
+    assert not (tmp_path / "t").exists()
+
+
+def test_tables_with_no_row_to_compute_fails(capsys, converted, tmp_path):
+    cfg = _tables_config(tmp_path, converted[1])
+    os.rmdir(tmp_path / "wd")
+    line = cli_error(capsys, "tables", "--config", cfg, "--out", str(tmp_path / "t"))
+    assert line == (f"fsg-jax tables: error: no row to compute: every work dir of config.rows and config.fss is "
+                    f"missing ({tmp_path / 'wd'}); train them first or fix the work dirs")
+    assert not (tmp_path / "t").exists()

@@ -75,6 +75,7 @@ def _planned(config) -> tuple[list[str], list[str], list[str]]:
 def check_splits(config, ds) -> None:
     """Fail before any evaluation when no row can run, or when a split that will be read is unreadable."""
     rows, folds, missing = _planned(config)
+    missing = list(dict.fromkeys(missing))
     if not rows and not folds:
         raise ValueError(f"no row to compute: every work dir of config.rows and config.fss is missing "
                          f"({', '.join(missing[:3]) or 'none configured'}{', ...' if len(missing) > 3 else ''}); "
