@@ -507,6 +507,15 @@ def test_inspect_names_a_truncated_shard(capsys, damaged):
     assert not os.path.exists(os.path.join(ds, "x.png"))
 
 
+def test_train_names_a_truncated_shard_before_building_anything(capsys, damaged, tmp_path):
+    ds, shard = damaged
+    line = cli_error(capsys, "train", "--config", f"{TINY_EXPERIMENT}:backbone", "--workdir", str(tmp_path / "w"),
+                     "--no-progress", "--config.data.toy=False", f"--config.data.path={ds}",
+                     "--config.data.train_split=test_similar", "--config.data.val_split=train")
+    assert line.startswith(f"fsg-jax train: error: {shard} (split 'test_similar'): corrupt or truncated")
+    assert not (tmp_path / "w" / "ckpt").exists()
+
+
 def test_inspect_verify_reads_every_record(capsys, converted, tmp_path):
     _, out = converted
     assert main(["inspect", out, "--verify", "--png", str(tmp_path / "x.png")]) == 0

@@ -8,7 +8,7 @@ Dataset metadata (``metadata.json``): the conversion parameters, the frames of e
 (``frames[split][i] = [scene, ann]``; shuffling is disabled so record i is frame i), and the class index
 ``class_frames[split][obj_id] = [record indices where the class covers >= min_class_pixels]``.
 
-Reading checks: the first read of a split checks each of its shard files (it opens, holds the record count
+Reading checks: the first use of a split (its frames, class index or records) checks each of its shard files (it opens, holds the record count
 ``dataset_info.json`` gives, its first and last records read); a record that cannot be read or decoded later
 is an error naming the shard file, the split and the record. `OfflineDataset.check` with ``every_record``
 reads and decodes everything (``fsg-jax inspect --verify``).
@@ -286,7 +286,7 @@ class OfflineDataset:
 
     def raw(self, split: str):
         if split not in self._sources:
-            self.check(split)
+            self.check(split)  # the first use of a split: before a sampler is built on it, before training
             self._sources[split] = _NamedReads(self.builder.as_data_source(split=split), split, self.shards(split))
         return self._sources[split]
 
@@ -303,8 +303,12 @@ class OfflineDataset:
             raise
 
     def frames(self, split: str) -> list[tuple[int, int]]:
+        self.raw(split)
         return [tuple(x) for x in self.metadata["frames"][split]]
 
     def class_frames(self, split: str) -> dict[int, list[int]]:
-        """obj_id -> record indices of `split` where the class covers >= min_class_pixels."""
+        """obj_id -> record indices of `split` where the class covers >= min_class_pixels ({} for a split the
+        dataset does not have)."""
+        if split in self.builder.info.splits:
+            self.raw(split)
         return {int(k): v for k, v in self.metadata["class_frames"].get(split, {}).items()}

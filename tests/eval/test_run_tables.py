@@ -141,3 +141,38 @@ def test_fss_configs_match_the_table_work_dirs():
         load_config(os.path.join(exp, "fss_scl.py") + ":quick,flod=1")
     with pytest.raises(SystemExit):
         main(["--out", "unused", "--fss-modules", "asgnet,psp"])
+
+
+def test_tables_config_and_split_checks_come_before_any_evaluation(tmp_path):
+    """Counts out of range name their key; no row to run, or a split the dataset lacks, fails before any
+    work dir is loaded (the work dir here is an empty folder: loading it would fail differently)."""
+    import ml_collections
+
+    from fsg_jax.eval.run_tables import run_tables
+
+    ds = InMemoryDataset({"test_similar": [frame(i) for i in range(3)]}, min_class_pixels=100)
+    (tmp_path / "wd").mkdir()
+
+    def config(**changes):
+        c = ml_collections.ConfigDict(type_safe=False)
+        c.data_path, c.splits, c.fss_split, c.pictures, c.fss = "unused", ["test_similar"], "test_seen", 0, {}
+        c.eval = dict(episodes=3, fss_episodes=2, seed=3, batch_size=2)
+        c.rows = dict(fsgnet=dict(kind="fsgnet", workdirs=[str(tmp_path / "wd")]))
+        for key, value in changes.items():
+            section, _, leaf = key.rpartition("__")
+            (c[section] if section else c)[leaf] = value
+        return c
+
+    cases = [(config(eval__episodes=0), r"^config.eval.episodes must be an integer >= 1, got 0$"),
+             (config(eval__batch_size=True), r"^config.eval.batch_size must be an integer >= 1, got True$"),
+             (config(pictures=-1), r"^config.pictures must be an integer >= 0, got -1$"),
+             (config(splits=["test_similar", "test_novel"]), r"^split 'test_novel' is not in the dataset"),
+             (config(rows={}), r"^no row to compute: every work dir of config.rows and config.fss is missing "
+                               r"\(none configured\)"),
+             (config(fss={"asgnet": {"0": str(tmp_path / "wd")}}, eval__fss_episodes=0),
+              r"^config.eval.fss_episodes must be an integer >= 1, got 0$"),
+             (config(rows={}, fss={"asgnet": {"0": str(tmp_path / "wd")}}), r"^split 'test_seen' is not in")]
+    for c, message in cases:
+        with pytest.raises(ValueError, match=message):
+            run_tables(c, str(tmp_path / "out"), progress=False, log=lambda m: None, ds=ds)
+    assert sorted(os.listdir(tmp_path)) == ["wd"]
