@@ -8,10 +8,10 @@ Dataset metadata (``metadata.json``): the conversion parameters, the frames of e
 (``frames[split][i] = [scene, ann]``; shuffling is disabled so record i is frame i), and the class index
 ``class_frames[split][obj_id] = [record indices where the class covers >= min_class_pixels]``.
 
-Reading checks: the first use of a split (its frames, class index or records) checks each of its shard files (it opens, holds the record count
-``dataset_info.json`` gives, its first and last records read); a record that cannot be read or decoded later
-is an error naming the shard file, the split and the record. `OfflineDataset.check` with ``every_record``
-reads and decodes everything (``fsg-jax inspect --verify``).
+Reading checks: the first use of a split (its frames, class index or records) checks each of its shard
+files (it opens, holds the record count ``dataset_info.json`` gives, its first and last records read); a
+record that cannot be read or decoded later is an error naming the shard file, the split and the record.
+`OfflineDataset.check` with ``every_record`` reads and decodes everything (``fsg-jax inspect --verify``).
 """
 
 from __future__ import annotations
