@@ -11,6 +11,7 @@ import numpy as np
 from fsg_jax.data.dataset import OfflineDataset
 from fsg_jax.data.heatmaps import compact_patch_corners
 from fsg_jax.data.output_files import atomic_path, check_output_file
+from fsg_jax.data.plausibility import depth_warnings
 
 
 def summary(ds) -> str:
@@ -90,18 +91,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default=None, help="split of the frame to draw (default: the first)")
     p.add_argument("--index", type=int, default=0, help="record index of the frame to draw")
     p.add_argument("--png", default=None, help="where to write the picture (default: <dataset>/inspect.png)")
+    p.add_argument("--verify", action="store_true",
+                   help="first read and decode every record of every split (a corrupt shard is named)")
 
 
 def run(args: argparse.Namespace) -> int:
     png = args.png or os.path.join(args.dataset, "inspect.png")
     ds = OfflineDataset(args.dataset)
     check_output_file(png, "--png")
+    if args.verify:
+        for split in ds.splits:
+            n = ds.check(split, every_record=True)
+            print(f"verified [{split}]: {n} records in {len(ds.shards(split))} shard(s)", file=sys.stderr)
     print(summary(ds))
     split = args.split or ds.splits[0]
     n = len(ds.raw(split))
     if not 0 <= args.index < n:
         raise ValueError(f"--index {args.index} is outside 0..{n - 1} for split {split}")
     ex = ds.example(split, args.index)
+    for line in depth_warnings(ex["depth"], f"{split} #{args.index} (scene {ex['scene_id']} frame {ex['ann_id']})"):
+        print(line, file=sys.stderr)
     draw_frame(ex, png, f"{split} #{args.index}: scene {ex['scene_id']} frame {ex['ann_id']}, {len(ex['rects'])} rects")
     print(f"\nwrote {png}", file=sys.stderr)
     return 0
