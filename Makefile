@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO_DIR ?= demo_out
 
-.PHONY: demo test venv clean bench quick-data quick-train bench-train docs paper-smoke
+.PHONY: demo test venv clean bench quick-data quick-train bench-train bench-input docs paper-smoke
 
 # pyproject.toml declares compatible ranges; constraints.txt holds the exact set the tests ran with.
 $(STAMP): pyproject.toml constraints.txt
@@ -61,6 +61,15 @@ paper-smoke: $(STAMP)
 
 bench-train: $(STAMP)
 	$(PY) benchmarks/train_step.py --torch-threads 1 --json benchmarks/results/train_step.json
+
+# Items/s and CPU ms per item of every stage's training batches at paper size (the paper configs, the trainer's
+# sampler and loader) for INPUT_WORKERS workers, on a small synthetic 1280 x 720 dataset written to
+# INPUT_BENCH_DIR on first use, next to the items/s a GPU consumes (the train steps' FLOPs, H100 peaks).
+INPUT_BENCH_DIR ?= /tmp/fsg_input_bench
+INPUT_WORKERS ?= 1,2
+bench-input: $(STAMP)
+	$(PY) benchmarks/input_pipeline.py --make-data $(INPUT_BENCH_DIR) --workers $(INPUT_WORKERS) \
+	  --json benchmarks/results/input_pipeline.json
 
 clean:
 	rm -rf $(DEMO_DIR) .pytest_cache
