@@ -21,13 +21,15 @@ is the items/s a GPU consumes. `--device-measured FILE` (JSON ``{"device": ..., 
 {"items_per_s": x}}}`` or ``{"steps_per_s": s, "batch_size": b}`` per stage) adds measured rates.
 
 Data. `--make-data DIR` writes a small synthetic GraspNet-format set (`fsg-jax synth`: 4 train and 2
-test_seen scenes, 6 views, 1280 x 720) and converts it (`fsg-jax convert`); `--data DIR` reuses one.
+test_seen scenes, 6 views, 1280 x 720) and converts it (`fsg_jax.data.convert.convert`, what `fsg-jax convert`
+runs, with the class-index threshold scaled to the frame area); `--data DIR` reads an existing dataset.
 `--tiny` is the end-to-end smoke run: 320 x 180 frames, 97 px items, 4 items per setting.
 """
 
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import math
 import os
@@ -119,21 +121,23 @@ def fsg(*argv) -> list[str]:
 
 
 def make_data(out: str, tiny: bool) -> str:
-    """A small synthetic dataset in `out` (kept when already there); returns its converted folder."""
+    """A small synthetic dataset in `out` (kept once converted); returns its converted folder."""
     root, data = os.path.join(out, "synthetic_root"), os.path.join(out, "dataset")
-    if os.path.isdir(data):
+    if glob.glob(os.path.join(data, "**", "dataset_info.json"), recursive=True):
         return data
     min_pixels = 128 if tiny else 2048  # the dataset's class index threshold (2048 at 1280 x 720), by area
-    steps = [fsg("synth", "--out", root, "--scene-ids", SYNTH_SCENES, "--frames", "6", "--objects", "4",
-                 "--classes", "12", "--points", "8", "--resolution", "320x180" if tiny else "1280x720",
-                 "--workers", "1", "--no-progress", "--force"),
-             [sys.executable, "-c", "from fsg_jax.data.convert import convert, ConvertParams; "  # = fsg-jax convert
-              f"convert({root!r}, {data!r}, params=ConvertParams(min_class_pixels={min_pixels}), progress=False)"]]
-    for cmd in steps:
+    steps = {"synth": fsg("synth", "--out", root, "--scene-ids", SYNTH_SCENES, "--frames", "6", "--objects", "4",
+                          "--classes", "12", "--points", "8", "--resolution", "320x180" if tiny else "1280x720",
+                          "--workers", "1", "--no-progress", "--force"),
+             "convert": [sys.executable, "-c", "from fsg_jax.data.convert import convert, ConvertParams; "
+                         f"convert({root!r}, {data!r}, params=ConvertParams(min_class_pixels={min_pixels}), "
+                         "progress=False)"]}
+    for what, cmd in steps.items():
         print("[input-pipeline]", " ".join(cmd), flush=True)
         done = subprocess.run(cmd, stdout=subprocess.DEVNULL)
         if done.returncode:
-            sys.exit(f"[input-pipeline] {cmd[-1][:60]} failed (exit {done.returncode}); see its output above")
+            sys.exit(f"[input-pipeline] {what} of the synthetic dataset in {out} failed (exit {done.returncode}); "
+                     "see its output above")
     return data
 
 
@@ -243,7 +247,10 @@ def main(argv=None) -> int:
         raise SystemExit("--items must be >= 1 and --peak-fraction in (0, 1]")
     measured_device, measured = measured_rates(args.device_measured)
     data = make_data(os.path.abspath(args.make_data), args.tiny) if args.make_data else args.data
-    ds = trainer.open_dataset(stage_config(stages[0], data, args.tiny))
+    try:
+        ds = trainer.open_dataset(stage_config(stages[0], data, args.tiny))
+    except FileNotFoundError as e:
+        raise SystemExit(f"--data {data}: {e}") from None
 
     load_start = os.getloadavg()
     rows, device = [], {}
