@@ -161,9 +161,14 @@ class BaselinePredictor:
             raise ValueError(f"--model {name!r}: a baseline is one of {', '.join(BASELINES)}")
         if not os.path.isdir(checkpoint):
             raise FileNotFoundError(f"{checkpoint} (--checkpoint, an import-weights directory) does not exist")
+        model = import_cli.read_meta(checkpoint).get("model") or {}
+        if model.get("name") != name:
+            got = f"--name {model['name']}" if model.get("name") else f"no {import_cli.META_FILE}"
+            raise ValueError(f"{checkpoint} (--checkpoint) is not an `fsg-jax import-weights --name {name}` "
+                             f"directory ({got}); import the weights with it")
+        overrides = {k: v for k, v in model.items() if k != "name"}
         try:
             variables = import_cli.load_variables(checkpoint)
-            overrides = torch_import.infer_overrides_from_variables(name, variables)
         except Exception as err:  # orbax's errors span lines and do not say what was expected
             first = (str(err).strip().splitlines() or [type(err).__name__])[0]
             raise ValueError(f"{checkpoint} (--checkpoint) is not an `fsg-jax import-weights --name {name}` "

@@ -34,6 +34,44 @@ def check_output_dir(path: str, what: str) -> None:
         raise ValueError(f"{what} {path}: {probe} is not writable")
 
 
+def _is_temporary(name: str) -> bool:
+    return name.startswith(".") and ".partial-" in name  # `temporary_sibling` names
+
+
+def _protected(path: str) -> str | None:
+    """Why `path` may never be written over: the current folder, the project folder or one above them."""
+    real = os.path.realpath(path)
+    project = os.path.dirname(os.path.dirname(os.path.dirname(os.path.realpath(__file__))))
+    for place, what in ((os.getcwd(), "the current folder"), (project, "the project folder")):
+        place = os.path.realpath(place)
+        if real == place:
+            return f"is {what}"
+        if place.startswith(real.rstrip(os.sep) + os.sep):
+            return f"is a parent of {what}"
+    return None
+
+
+def check_replaceable(path: str, what: str, markers: tuple[str, ...], force: bool = False) -> None:
+    """The one overwrite rule of every command that writes a folder: `path` may be new, empty, or a folder
+    of our own output (it holds one of `markers`, e.g. the metadata file the command writes), the latter
+    only with `force` (a resumable command passes True). Anything else, a file in the way, the current or
+    the project folder or a parent of them, is refused with a one-line ValueError naming `what` and `path`:
+    we never delete or write into what we did not write, and never turn a file into a folder."""
+    why = _protected(path)
+    if why:
+        raise ValueError(f"{what} {path} {why}; refusing to write there (name a new folder)")
+    if os.path.lexists(path) and not os.path.isdir(path):
+        raise ValueError(f"{what} {path} is a file, not a folder; refusing to replace it")
+    check_output_dir(path, what)
+    if not os.path.isdir(path) or all(_is_temporary(n) for n in os.listdir(path)):
+        return
+    if not any(os.path.lexists(os.path.join(path, m)) for m in markers):
+        raise ValueError(f"{what} {path} holds files fsg-jax did not write (no {markers[0]}); refusing to write "
+                         f"into it, even with --force (name a new or empty folder)")
+    if not force:
+        raise ValueError(f"{what} {path} exists (an earlier output); pass --force to replace it")
+
+
 def check_output_file(path: str, what: str) -> None:
     """Raise a one-line error naming `what` when the file `path` cannot be written: its folder is missing
     (FileNotFoundError), not a folder or read-only, or `path` itself is a folder (ValueError)."""

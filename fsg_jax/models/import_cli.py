@@ -16,15 +16,24 @@ The file may be a state dict (plain, ``{'state_dict': ...}``, ``module.``-prefix
 (`torch_import.read_torch_file`). The build overrides the weights determine (channel sizes, input and
 output channels, dropout) are read from them (`torch_import.infer_overrides`); ``--override`` adds others.
 
-The written tree is ``{'params', 'batch_stats'}`` (empty sub-trees dropped: orbax cannot store them);
-`load_variables(DIR)` restores it with both collections present. JAX is imported only inside `run`.
+The written folder holds the orbax tree ``{'params', 'batch_stats'}`` (empty sub-trees dropped: orbax
+cannot store them) and `META_FILE`, which records the model name and every build override used (read from the
+weights or given), so a later reader builds the same model without looking at the weights
+(`read_meta`); it is also what marks the folder as ours, the only kind ``--force`` replaces.
+`load_variables(DIR)` restores the tree with both collections present. JAX is imported only inside `run`.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import json
 import os
+import sys
+
+from fsg_jax.data.output_files import check_replaceable, remove_path, replace_path, temporary_sibling
+
+META_FILE = "import_weights.json"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,7 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a build override, e.g. dtype=bfloat16 or internal_size=256; repeatable. Channel "
                              "sizes, input/output channels and dropout are read from the weights; an override "
                              "that contradicts them is an error")
-    parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    parser.add_argument("--force", action="store_true",
+                        help=f"replace --out if it is an earlier import-weights output (it holds {META_FILE}); "
+                             "anything else is never replaced")
     parser.add_argument("--trunk-only", action="store_true",
                         help="asgnet/pfenet/scl: convert only the ResNet trunk (layer0..4), e.g. from PSPNet's "
                              "resnet50_v2.pth (the ImageNet initialisation)")
@@ -65,16 +76,48 @@ def prune_empty(tree):
     return {k: v for k, v in pruned.items() if not (isinstance(v, dict) and not v)}
 
 
-def save_variables(path: str, variables: dict, force: bool = False) -> str:
+def save_variables(path: str, variables: dict, meta: dict | None = None, force: bool = False) -> str:
+    """Write `variables` and `meta` (`META_FILE`) as the folder `path`, all or nothing: into a temporary
+    sibling, then renamed into place. An existing `path` is replaced only with `force` and only when it is an
+    earlier output of this function (`check_replaceable`)."""
     import orbax.checkpoint as ocp
 
     path = os.path.abspath(path)
-    if os.path.exists(path) and not force:
-        raise ValueError(f"{path} (output checkpoint) exists; pass --force to overwrite")
-    ckpt = ocp.StandardCheckpointer()
-    ckpt.save(path, prune_empty(variables), force=force)
-    ckpt.wait_until_finished()
+    check_replaceable(path, "--out", (META_FILE,), force)
+    tmp = temporary_sibling(path, is_dir=True)
+    try:
+        os.rmdir(tmp)  # orbax creates the folder itself
+        ckpt = ocp.StandardCheckpointer()
+        ckpt.save(tmp, prune_empty(variables))
+        ckpt.wait_until_finished()
+        with open(os.path.join(tmp, META_FILE), "w") as f:
+            json.dump({"format": 1, **(meta or {})}, f, indent=1, default=str)
+        replace_path(tmp, path)
+    except BaseException:
+        remove_path(tmp)
+        raise
     return path
+
+
+def _tuples(value):
+    if isinstance(value, dict):
+        return {k: _tuples(v) for k, v in value.items()}
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
+
+
+def read_meta(path: str) -> dict:
+    """`META_FILE` of an import-weights folder (JSON lists back as tuples); {} when it has none."""
+    meta_path = os.path.join(path, META_FILE)
+    if not os.path.isfile(meta_path):
+        return {}
+    try:
+        with open(meta_path) as f:
+            meta = json.load(f)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{meta_path} (import-weights metadata) is not readable JSON: {err}") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{meta_path} (import-weights metadata) is not a JSON object")
+    return _tuples(meta)
 
 
 def load_variables(path: str) -> dict:
@@ -90,27 +133,54 @@ def load_variables(path: str) -> dict:
     return restored
 
 
-def import_file(name: str, pth: str, explicit: dict | None = None, trunk_only: bool = False):
-    """(variables, TorchFile, overrides read from the weights) of one upstream file, as `run` imports it."""
+def _looks_like(name: str, f) -> str:
+    """What a file that does not fit --name holds: its pickled class, the registry layouts its keys fit."""
+    from fsg_jax.models import torch_import
+
+    fits = [n for n in torch_import.closest_layouts(f.state_dict, f.modules) if n != name]
+    parts = [f"it holds a pickled {f.class_name}"] if f.class_name else []
+    if fits:
+        parts.append(f"its keys fit --name {' or '.join(fits)}")
+    elif not f.class_name:
+        parts.append("its keys fit none of the supported layouts")
+    return ", ".join(parts)
+
+
+def import_file(name: str, pth: str, explicit: dict | None = None, trunk_only: bool = False, log=None):
+    """(variables, TorchFile, build overrides used, overrides read from the weights) of one upstream file.
+
+    Errors name the file: a mismatch names its first key then a few lines, and what the file holds."""
     from fsg_jax.models import torch_import
 
     f = torch_import.read_torch_file(pth)
     inferred = (torch_import.infer_trunk_overrides(f.state_dict) if trunk_only
                 else torch_import.infer_overrides(name, f.state_dict, f.modules))
     overrides = torch_import.resolve_overrides(name, inferred, explicit or {}, pth)
-    return torch_import.convert(name, f.state_dict, trunk_only=trunk_only, **overrides), f, inferred
+    try:
+        variables = torch_import.convert(name, f.state_dict, trunk_only=trunk_only, log=log, **overrides)
+    except torch_import.KeyMismatch as err:
+        first, *rest = str(err).split("\n")
+        looks = "" if trunk_only else _looks_like(name, f)
+        raise ValueError("\n".join([f"{pth}: {first}" + (f" ({looks})" if looks else "")] + rest)) from None
+    except ValueError as err:
+        raise ValueError(f"{pth}: {err}") from None
+    return variables, f, overrides, inferred
 
 
 def run(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
-    variables, f, inferred = import_file(args.name, args.pth, parse_overrides(args.override),
-                                         getattr(args, "trunk_only", False))
-    out = save_variables(args.out, variables, force=args.force)
+    trunk_only = getattr(args, "trunk_only", False)
+    check_replaceable(os.path.abspath(args.out), "--out", (META_FILE,), args.force)  # before any work
+    warn = lambda msg: print(f"warning: {args.pth}: {msg}", file=sys.stderr)  # noqa: E731
+    variables, f, overrides, inferred = import_file(args.name, args.pth, parse_overrides(args.override),
+                                                    trunk_only, log=warn)
+    meta = {"model": {"name": args.name, **overrides}, "trunk_only": trunk_only,
+            "source": os.path.abspath(args.pth), "kind": "pickled nn.Module" if f.modules is not None else "state_dict"}
+    out = save_variables(args.out, variables, meta, force=args.force)
     n = sum(int(np.prod(np.shape(x))) for x in jax.tree.leaves(variables["params"]))
-    kind = "pickled nn.Module" if f.modules is not None else "state_dict"
     read = ", ".join(f"{k}={v!r}" for k, v in inferred.items())
-    print(f"{args.name}: {len(f.state_dict)} tensors ({kind}) from {args.pth} -> {n:,} parameters in {out}"
+    print(f"{args.name}: {len(f.state_dict)} tensors ({meta['kind']}) from {args.pth} -> {n:,} parameters in {out}"
           + (f"; from the weights: {read}" if read else ""))
     return 0

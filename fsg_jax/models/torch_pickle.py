@@ -35,6 +35,7 @@ import pickle
 import pickletools
 import sys
 import zipfile
+import zlib
 from typing import Any
 
 import numpy as np
@@ -166,42 +167,47 @@ def refusal(path: str, names) -> ValueError:
 
 
 def _main_pickle(path: str) -> tuple[bytes, zipfile.ZipFile | None, str]:
-    """(bytes to unpickle, open zip or None, zip record prefix) of a torch file."""
-    with open(path, "rb") as f:
-        is_zip = f.read(4) == b"PK\x03\x04"  # torch's own test: a zip's local-file header first
-    if is_zip:
-        z = zipfile.ZipFile(path)
+    """(bytes to unpickle, open zip or None, zip record prefix) of a torch file; a damaged or truncated file
+    is one ValueError line naming it."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+        if not data.startswith(b"PK\x03\x04"):  # torch's own test: a zip's local-file header first
+            return data, None, ""
+        z = zipfile.ZipFile(io.BytesIO(data))
         names = [n for n in z.namelist() if n == "data.pkl" or n.endswith("/data.pkl")]
         if not names:
-            z.close()
             raise ValueError(f"{path} is a zip file without data.pkl: not a torch.save file")
         return z.read(names[0]), z, names[0][: -len("data.pkl")]
-    with open(path, "rb") as f:
-        return f.read(), None, ""
+    except (zipfile.BadZipFile, EOFError, zlib.error, OSError) as err:
+        raise ValueError(f"{path} is not a readable PyTorch checkpoint: a truncated or damaged zip file "
+                         f"({type(err).__name__}: {err})") from None
 
 
 def pickle_globals(path: str | os.PathLike) -> set[str]:
     """Every global ``module.name`` the file's pickles name (GLOBAL / INST opcodes), found by disassembly.
 
     Legacy files hold four pickles in a row (magic number, protocol, system info, the object); the scan
-    stops at the first thing that is not a pickle. STACK_GLOBAL (protocol 4+) names its global through the
-    stack; `load_module_file`'s find_class still gates it.
+    stops at the first thing after the first pickle that is not a pickle. A first pickle that does not
+    disassemble (an unknown opcode, a cut) is one ValueError line naming the file. STACK_GLOBAL (protocol 4+)
+    names its global through the stack; `load_module_file`'s find_class still gates it.
     """
     path = os.fspath(path)
     data, z, _ = _main_pickle(path)
-    if z is not None:
-        z.close()
     stream = io.BytesIO(data)
     found: set[str] = set()
-    for _ in range(1 if z is not None else 4):
+    for i in range(1 if z is not None else 4):
         try:
             for op, arg, _pos in pickletools.genops(stream):
                 if op.name in ("GLOBAL", "INST"):
                     found.add(_global_name(*str(arg).split(" ", 1)))
                 elif op.name in ("STACK_GLOBAL", "OBJ"):
                     found.add(f"<{op.name}>")
-        except Exception:  # not (or no more) pickle data: the loader reports what is wrong
-            break
+        except Exception as err:  # noqa: BLE001 - pickletools raises ValueError and others on bad bytes
+            if i == 0:
+                raise ValueError(f"{path} is not a readable PyTorch checkpoint: its pickle does not parse "
+                                 f"({err})") from None
+            break  # the legacy format's raw storage bytes, or a file of one pickle
     return found
 
 
@@ -292,13 +298,14 @@ def _resolve(obj: Any, seen: dict[int, Any]) -> Any:
     return obj
 
 
-def load_module_file(path: str | os.PathLike) -> Any:
+def load_module_file(path: str | os.PathLike, names: set[str] | None = None) -> Any:
     """Unpickle a torch.save file with the restricted unpickler: module classes become `StandIn`s, tensors
-    numpy arrays. Refused globals and malformed files raise one-line ValueErrors naming the file."""
+    numpy arrays. `names`: the file's `pickle_globals` when the caller has scanned it already. Refused
+    globals and malformed files raise one-line ValueErrors naming the file."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path} (PyTorch checkpoint) does not exist")
-    refused = sorted(n for n in pickle_globals(path)
+    refused = sorted(n for n in (pickle_globals(path) if names is None else names)
                      if not n.startswith("<") and n not in REBUILD_GLOBALS and not is_module_class(n))
     if refused:
         raise refusal(path, refused)

@@ -45,7 +45,7 @@ def test_pth_round_trip_with_state_dict_wrapper_and_module_prefix(tmp_path, back
     path = tmp_path / "asgnet_style.pth"
     # DataParallel-style keys inside {'state_dict': ...}, num_batches_tracked buffers included.
     torch.save({"state_dict": {f"module.{k}": v for k, v in tm.state_dict().items()}, "epoch": 3}, path)
-    sd = torch_import.load_torch_checkpoint(path)
+    sd = torch_import.read_torch_file(path).state_dict
     assert "inc.double_conv.1.num_batches_tracked" in sd and not any(k.startswith("module.") for k in sd)
     variables = torch_import.convert("backbone", sd, internal_size=19)
     assert tr.relative_l2(run(variables, depth), want) < 1e-5
@@ -87,11 +87,11 @@ def test_mismatch_lists_every_offending_key():
 
 def test_load_torch_checkpoint_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.pth"):
-        torch_import.load_torch_checkpoint(tmp_path / "missing.pth")
+        torch_import.read_torch_file(tmp_path / "missing.pth").state_dict
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="bad.pth"):
-        torch_import.load_torch_checkpoint(bad)
+        torch_import.read_torch_file(bad).state_dict
 
 
 def test_unknown_name_and_override_are_clear_errors():
@@ -176,20 +176,21 @@ def test_import_weights_asgnet_with_wrapper_and_module_prefix(tmp_path, asgnet_r
     assert "0" in restored["params"]["layer4"] and "corr_conv.3.0" in restored["params"]
 
 
-def test_asgnet_mismatch_lists_every_offending_key(asgnet_ref):
+def test_asgnet_mismatch_names_the_first_key_then_a_few_lines(asgnet_ref):
     sd = tr.state_dict_numpy(asgnet_ref)
     del sd["layer2.0.conv2.weight"], sd["cls.3.bias"]
     sd["aux_head.weight"] = np.zeros(3, np.float32)
-    with pytest.raises(ValueError) as err:
+    with pytest.raises(torch_import.KeyMismatch) as err:
         torch_import.convert("asgnet", sd, **TINY_FS, reduce_dim=32)  # every FEM conv is the wrong size
-    msg = str(err.value)
-    assert msg.startswith("state_dict does not match asgnet (ASGNet):")
-    assert "missing key: layer2.0.conv2.weight" in msg and "missing key: cls.3.bias" in msg
-    assert "unexpected key: aux_head.weight" in msg
-    assert "shape mismatch: down_conv.0.weight: checkpoint (1, 1, 192, 16) vs model (1, 1, 192, 32)" in msg
+    lines = str(err.value).splitlines()
+    assert lines[0].startswith("state_dict does not match asgnet (ASGNet): missing key: ")
+    problems = err.value.problems  # every one is kept on the exception, the message shows a few
+    assert len(lines) == torch_import.MAX_PROBLEM_LINES + 1 and lines[-1] == f"  ... and {len(problems) - 5} more"
+    assert {"missing key: layer2.0.conv2.weight", "missing key: cls.3.bias", "unexpected key: aux_head.weight",
+            "shape mismatch: down_conv.0.weight: checkpoint (1, 1, 192, 16) vs model (1, 1, 192, 32)"} <= set(problems)
     fem = [k for k in sd if k.startswith(("corr_conv", "beta_conv", "alpha_conv", "res1", "res2", "inner_cls"))
            and k.endswith("weight")]
-    assert all(f"shape mismatch: {k}:" in msg for k in fem), msg
+    assert all(any(p.startswith(f"shape mismatch: {k}:") for p in problems) for k in fem), problems
 
 
 def test_import_weights_resnet50_v2_and_trunk_only_from_pspnet_keys(tmp_path, asgnet_ref):
