@@ -44,6 +44,8 @@ import os
 
 import numpy as np
 
+from fsg_jax.data.output_files import check_output_dir
+
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 BASELINES = ("ggcnn", "ggcnn2", "grconvnet")  # = fsg_jax.baselines.BASELINES (not imported here: no JAX)
 
@@ -320,9 +322,25 @@ def predict_baseline(args, queries, camk, camk_source, batch) -> list[dict] | di
     return out if batch else out[0]
 
 
+def check_outputs(args, batch: bool) -> None:
+    """--overlay (a folder in batch mode, else an image file) and --json can be written: checked before any
+    inference, one line naming the argument."""
+    if args.overlay and batch:
+        check_output_dir(args.overlay, "--overlay")
+    for what, path in (("--overlay", None if batch else args.overlay), ("--json", getattr(args, "json", None))):
+        if not path:
+            continue
+        if os.path.isdir(path):
+            raise ValueError(f"{what} {path} is a folder, not a file")
+        if what == "--overlay" and os.path.splitext(path)[1].lower() not in IMAGE_EXTS:
+            raise ValueError(f"--overlay {path}: not an image file name (one of {', '.join(IMAGE_EXTS)})")
+        check_output_dir(os.path.dirname(os.path.abspath(path)), what)
+
+
 def predict_files(args) -> list[dict] | dict:
     model = getattr(args, "model", "fsgnet")
     pairs, batch = query_pairs(args.rgb, args.depth)
+    check_outputs(args, batch)
     # Check every input before loading the model (fast, clear failures).
     queries = read_queries(pairs)
     camk, camk_source = None, "default Azure Kinect intrinsics scaled to the image"

@@ -38,7 +38,7 @@ from fsg_jax.data.graspnet import GraspNetFormatError, GraspNetRoot, scene_split
 from fsg_jax.data.grasps import scene_rects
 from fsg_jax.data.grasps import FrameRects
 from fsg_jax.data.heatmaps import UPSTREAM_MAX_RECTS_PER_OBJECT, grasp_maps, subsample_per_object
-from fsg_jax.data.output_files import check_output_dir, remove_stale_siblings
+from fsg_jax.data.output_files import check_replaceable, remove_stale_siblings
 from fsg_jax.data.shards import SHARD_DIR, read_shard_source, scene_source, shard_index, shard_path, write_shard
 
 MIN_CLASS_PIXELS = 2048
@@ -193,7 +193,7 @@ def convert(root: str, out: str, splits: Sequence[str] | None = None, scenes: Se
     Beam pipeline flags (`convert_beam.pipeline_args`) to convert the scenes on a Beam runner instead."""
     from tqdm import tqdm
 
-    check_output_dir(out, "--out")
+    check_replaceable(out, "--out", (SHARD_DIR, BUILDER_NAME), resumable=True)  # resumes only its own output
     gn = GraspNetRoot(root, params.camera)
     wanted, rebuilt = select_scenes(gn, root, splits, scenes, params.camera)
     kept = {split: ids for split, ids in previous_splits(out).items() if split not in rebuilt}

@@ -51,12 +51,14 @@ def _protected(path: str) -> str | None:
     return None
 
 
-def check_replaceable(path: str, what: str, markers: tuple[str, ...], force: bool = False) -> None:
+def check_replaceable(path: str, what: str, markers: tuple[str, ...], force: bool = False,
+                      resumable: bool = False) -> None:
     """The one overwrite rule of every command that writes a folder: `path` may be new, empty, or a folder
     of our own output (it holds one of `markers`, e.g. the metadata file the command writes), the latter
-    only with `force` (a resumable command passes True). Anything else, a file in the way, the current or
-    the project folder or a parent of them, is refused with a one-line ValueError naming `what` and `path`:
-    we never delete or write into what we did not write, and never turn a file into a folder."""
+    only with `force` (or for a `resumable` command, which reuses its own output). Anything else (a folder
+    of other files, a file in the way, the current or the project folder or a parent of them) is refused
+    with a one-line ValueError naming `what` and `path`: we never delete or write into what we did not
+    write, and never turn a file into a folder."""
     why = _protected(path)
     if why:
         raise ValueError(f"{what} {path} {why}; refusing to write there (name a new folder)")
@@ -67,8 +69,8 @@ def check_replaceable(path: str, what: str, markers: tuple[str, ...], force: boo
         return
     if not any(os.path.lexists(os.path.join(path, m)) for m in markers):
         raise ValueError(f"{what} {path} holds files fsg-jax did not write (no {markers[0]}); refusing to write "
-                         f"into it, even with --force (name a new or empty folder)")
-    if not force:
+                         f"into it{'' if resumable else ', even with --force'} (name a new or empty folder)")
+    if not (force or resumable):
         raise ValueError(f"{what} {path} exists (an earlier output); pass --force to replace it")
 
 

@@ -62,7 +62,7 @@ import numpy as np
 from fsg_jax.data import antipodal
 from fsg_jax.data.fixture import write_annotation_xml
 from fsg_jax.data.graspnet import SPLITS
-from fsg_jax.data.output_files import (check_output_dir, make_dirs, remove_created, remove_path, remove_stale_siblings,
+from fsg_jax.data.output_files import (check_replaceable, make_dirs, remove_created, remove_path, remove_stale_siblings,
                                        replace_path, savez_deterministic, temporary_sibling)
 from fsg_jax.data.synth_library import FEW_SHOT_FOLDS, ClassSpec, build_class_specs, class_groups, class_polytope
 from fsg_jax.data.synth_render import (KINECT_SIZE, kinect_camk, kinect_noise, look_at_cameras, render,
@@ -305,9 +305,7 @@ def generate(
     """Write a synthetic GraspNet root at `out`; returns the synthetic.json contents. Nothing appears at
     `out` unless the whole dataset was written (see the module docstring)."""
     validate(scene_ids, frames, objects, num_classes, points, workers, resolution)
-    check_output_dir(out, "--out")
-    if os.path.isdir(out) and [n for n in os.listdir(out) if not n.startswith(".synthetic.partial-")] and not force:
-        raise ValueError(f"--out {out} exists and is not empty; pass --force to write into it (replacing what it rewrites)")
+    check_replaceable(out, "--out", ("synthetic.json",), force)  # only an earlier synth output, with --force
     specs = build_class_specs(num_classes, seed)
     groups = class_groups(num_classes)
     scene_objects = {sid: scene_object_ids(sid, objects, groups, seed) for sid in scene_ids}

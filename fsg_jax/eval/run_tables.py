@@ -26,9 +26,13 @@ import os
 import sys
 import time
 
+from fsg_jax.data.output_files import check_replaceable
 from fsg_jax.train import distributed
 
 ACCEPTS_CONFIG_OVERRIDES = True
+
+
+TABLES_MARKERS = ("results.json", "episodes", "pictures")  # what run_tables writes into --out
 
 
 def add_arguments(parser) -> None:
@@ -157,6 +161,7 @@ def load_table_config(spec: str, overrides=()):
 
 
 def run(args) -> int:
+    check_replaceable(args.out, "--out", TABLES_MARKERS, resumable=True)  # resumes only its own output
     config = load_table_config(args.config, getattr(args, "overrides", []))
     distributed.initialize_from_args(args)  # before any JAX computation
     with distributed.exit_on_failure("tables"):

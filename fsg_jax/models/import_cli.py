@@ -13,7 +13,7 @@ Examples (the released FSG-Net files and the baselines):
 
 The file may be a state dict (plain, ``{'state_dict': ...}``, ``module.``-prefixed) or a whole pickled
 ``nn.Module`` (``torch.save(model)``, zip or legacy format), read without running code from it
-(`torch_import.read_torch_file`). The build overrides the weights determine (channel sizes, input and
+(`torch_pickle.read_torch_file`). The build overrides the weights determine (channel sizes, input and
 output channels, dropout) are read from them (`torch_import.infer_overrides`); ``--override`` adds others.
 
 The written folder holds the orbax tree ``{'params', 'batch_stats'}`` (empty sub-trees dropped: orbax
@@ -32,6 +32,7 @@ import os
 import sys
 
 from fsg_jax.data.output_files import check_replaceable, remove_path, replace_path, temporary_sibling
+from fsg_jax.models import torch_pickle
 
 META_FILE = "import_weights.json"
 
@@ -133,15 +134,51 @@ def load_variables(path: str) -> dict:
     return restored
 
 
-def _looks_like(name: str, f) -> str:
-    """What a file that does not fit --name holds: its pickled class, the registry layouts its keys fit."""
-    from fsg_jax.models import torch_import
+def _plain(value):
+    return tuple(_plain(v) for v in value) if isinstance(value, (list, tuple)) else value
 
-    fits = [n for n in torch_import.closest_layouts(f.state_dict, f.modules) if n != name]
+
+def resolve_overrides(name: str, inferred: dict, explicit: dict, what: str) -> dict:
+    """`explicit` build overrides on top of the `inferred` ones; an explicit value the weights contradict
+    is one ValueError line naming it (`what` names the file)."""
+    wrong = [f"{k}={explicit[k]!r} but the weights have {k}={inferred[k]!r}"
+             for k in explicit if k in inferred and _plain(explicit[k]) != _plain(inferred[k])]
+    if wrong:
+        raise ValueError(f"{what}: --override {'; '.join(wrong)} ({name})")
+    return {**inferred, **explicit}
+
+
+def closest_layouts(state_dict: dict, modules=None) -> list[str]:
+    """Registry names whose layout fits `state_dict` best (key overlap with the model their rule builds from
+    it; more than half); [] when none does. What a file holds, for an error message."""
+    from flax.traverse_util import flatten_dict
+
+    from fsg_jax import models
+    from fsg_jax.models import torch_import as ti
+
+    keys, scores = {k for k in torch_pickle.normalise_keys(state_dict) if not k.endswith("num_batches_tracked")}, {}
+    for name in ti.LAYOUTS:
+        overrides = ti.infer_overrides(name, state_dict, modules)
+        if not overrides:
+            continue  # its rule does not find its keys
+        try:
+            variables, _ = ti.template(name, models.build(name, **overrides))
+        except Exception:  # noqa: BLE001 - the weights' sizes do not build this model
+            continue
+        want = {ti.torch_key(c, tuple(p)) for c, *p in flatten_dict(variables)}
+        have = set(ti.prepare_state_dict(name, dict.fromkeys(keys)))
+        scores[name] = len(want & have) / len(want | have)
+    best = max(scores.values(), default=0.0)
+    return [n for n, s in scores.items() if s == best and s > 0.5]
+
+
+def _looks_like(name: str, f, mismatch) -> str:
+    """What a file that does not fit --name holds: its pickled class, the registry layouts its keys fit."""
+    fits = closest_layouts(f.state_dict, f.modules)
     parts = [f"it holds a pickled {f.class_name}"] if f.class_name else []
-    if fits:
+    if fits and name not in fits:
         parts.append(f"its keys fit --name {' or '.join(fits)}")
-    elif not f.class_name:
+    elif not fits and len(mismatch.problems) > mismatch.model_keys / 2:  # not a few damaged keys of `name`
         parts.append("its keys fit none of the supported layouts")
     return ", ".join(parts)
 
@@ -152,15 +189,14 @@ def import_file(name: str, pth: str, explicit: dict | None = None, trunk_only: b
     Errors name the file: a mismatch names its first key then a few lines, and what the file holds."""
     from fsg_jax.models import torch_import
 
-    f = torch_import.read_torch_file(pth)
-    inferred = (torch_import.infer_trunk_overrides(f.state_dict) if trunk_only
-                else torch_import.infer_overrides(name, f.state_dict, f.modules))
-    overrides = torch_import.resolve_overrides(name, inferred, explicit or {}, pth)
+    f = torch_pickle.read_torch_file(pth)
+    inferred = torch_import.infer_overrides(name, f.state_dict, f.modules, trunk_only=trunk_only)
+    overrides = resolve_overrides(name, inferred, explicit or {}, pth)
     try:
         variables = torch_import.convert(name, f.state_dict, trunk_only=trunk_only, log=log, **overrides)
     except torch_import.KeyMismatch as err:
         first, *rest = str(err).split("\n")
-        looks = "" if trunk_only else _looks_like(name, f)
+        looks = "" if trunk_only else _looks_like(name, f, err)
         raise ValueError("\n".join([f"{pth}: {first}" + (f" ({looks})" if looks else "")] + rest)) from None
     except ValueError as err:
         raise ValueError(f"{pth}: {err}") from None
@@ -172,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     trunk_only = getattr(args, "trunk_only", False)
-    check_replaceable(os.path.abspath(args.out), "--out", (META_FILE,), args.force)  # before any work
+    check_replaceable(args.out, "--out", (META_FILE,), args.force)  # before any work
     warn = lambda msg: print(f"warning: {args.pth}: {msg}", file=sys.stderr)  # noqa: E731
     variables, f, overrides, inferred = import_file(args.name, args.pth, parse_overrides(args.override),
                                                     trunk_only, log=warn)

@@ -9,15 +9,12 @@ Leaf rules: params/kernel <- weight (4-D: (O, I, kh, kw) -> (kh, kw, I, O); 2-D:
 params/bias <- bias, params/scale <- weight (norm affine), batch_stats/mean <- running_mean,
 batch_stats/var <- running_var; ``num_batches_tracked`` is ignored.
 
-Files (`read_torch_file`): a state dict (plain, ``{'state_dict': ...}``, ``module.``-prefixed) or a whole
-pickled ``nn.Module`` (read by `torch_pickle` without running anything from the file). `infer_overrides`
-reads the build overrides the weights determine; torch is imported only to read a state-dict file.
+Files are read by `torch_pickle.read_torch_file`; `infer_overrides` reads the build overrides the weights
+determine.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import os
 from typing import Any, Callable, Mapping
 
 import flax.linen as nn
@@ -27,8 +24,9 @@ import numpy as np
 from flax.traverse_util import flatten_dict, unflatten_dict
 
 from fsg_jax import models
-from fsg_jax.models import resnet, torch_pickle
+from fsg_jax.models import resnet
 from fsg_jax.models.conv_transpose import ConvTranspose2d
+from fsg_jax.models.torch_pickle import normalise_keys, to_numpy
 
 _LEAF_TO_TORCH = {("params", "kernel"): "weight", ("params", "bias"): "bias", ("params", "scale"): "weight",
                   ("batch_stats", "mean"): "running_mean", ("batch_stats", "var"): "running_var"}
@@ -36,27 +34,10 @@ _IGNORED_SUFFIX = "num_batches_tracked"
 MAX_PROBLEM_LINES = 5  # a mismatch names its first key, then at most this many lines in all
 
 
-def normalise_keys(tree: Mapping[str, Any]) -> dict[str, Any]:
-    """Keys without DataParallel's ``module.`` prefix (state dicts and pickled module paths alike)."""
-    return {(k[len("module."):] if isinstance(k, str) and k.startswith("module.") else k): v for k, v in tree.items()}
-
-
-def to_numpy(value: Any) -> np.ndarray:
-    """A torch tensor or array-like as a numpy array of its own dtype (no torch import needed)."""
-    return np.asarray(value.detach().cpu().numpy() if hasattr(value, "detach") else value)
-
-
 def conv_transpose_kernel(value: np.ndarray) -> np.ndarray:
     """torch ConvTranspose2d weight (I, O, kh, kw) -> the (kh, kw, I, O) kernel of our `ConvTranspose2d`,
     which flips the kernel in its forward pass (PyTorch's definition): only the axes move."""
     return np.transpose(value, (2, 3, 0, 1))
-
-
-def default_transform(collection: str, leaf: str, value: np.ndarray) -> np.ndarray:
-    """Torch layout -> Flax layout for one leaf (see the module docstring)."""
-    if collection == "params" and leaf == "kernel" and value.ndim in (2, 4):
-        return value.T if value.ndim == 2 else np.transpose(value, (2, 3, 1, 0))
-    return value
 
 
 def torch_key(collection: str, path: tuple[str, ...]) -> str:
@@ -70,8 +51,8 @@ def torch_key(collection: str, path: tuple[str, ...]) -> str:
 class KeyMismatch(ValueError):
     """A state dict that does not fit a model: its first offending key first, then a few more lines."""
 
-    def __init__(self, what: str, problems: list[str]):
-        self.problems = problems
+    def __init__(self, what: str, problems: list[str], model_keys: int):
+        self.problems, self.model_keys = problems, model_keys
         more = len(problems) - MAX_PROBLEM_LINES
         lines = [f"state_dict does not match {what}: {problems[0]}"]
         lines += [f"  {p}" for p in problems[1:MAX_PROBLEM_LINES]]
@@ -98,8 +79,10 @@ def convert_state_dict(template: Mapping[str, Mapping], state_dict: Mapping[str,
             continue
         used.add(key)
         value = to_numpy(sd[key])
-        fn = overrides.get(key)
-        value = fn(value) if fn is not None else default_transform(collection, path[-1], value)
+        if key in overrides:
+            value = overrides[key](value)
+        elif collection == "params" and path[-1] == "kernel" and value.ndim in (2, 4):  # OIHW -> HWIO, (O, I) -> (I, O)
+            value = value.T if value.ndim == 2 else np.transpose(value, (2, 3, 1, 0))
         if tuple(value.shape) != tuple(np.shape(leaf)):
             shapes.append(f"shape mismatch: {key}: checkpoint {tuple(value.shape)} vs model {tuple(np.shape(leaf))}")
             continue
@@ -113,7 +96,7 @@ def convert_state_dict(template: Mapping[str, Mapping], state_dict: Mapping[str,
         out[(collection, *path)] = value
     unexpected = [f"unexpected key: {k}" for k in sorted(set(sd) - used)] if strict else []
     if missing or shapes or unexpected:
-        raise KeyMismatch(what, missing + shapes + unexpected)
+        raise KeyMismatch(what, missing + shapes + unexpected, len(used) + len(missing))
     if casts and log is not None:
         log(f"{what}: cast " + "; ".join(f"{len(keys)} {kind} tensor(s) (first {keys[0]})"
                                          for kind, keys in casts.items()))
@@ -123,70 +106,6 @@ def convert_state_dict(template: Mapping[str, Mapping], state_dict: Mapping[str,
 def strip_prefix(state_dict: Mapping[str, Any], prefix: str) -> dict[str, Any]:
     """Entries whose key starts with `prefix`, with it removed (e.g. 'backbone_model.' of the FSG-Net heads)."""
     return {k[len(prefix):]: v for k, v in state_dict.items() if k.startswith(prefix)}
-
-
-# -------------------------------------------------------------------------------------------------- files
-
-
-@dataclasses.dataclass(frozen=True)
-class TorchFile:
-    """What a `.pth` file holds: its flat state dict, and for a pickled `nn.Module` its module tree."""
-
-    state_dict: dict[str, np.ndarray]
-    modules: dict[str, Any] | None = None  # {module path: torch_pickle.PickledModule}; None for a state dict
-
-    @property
-    def class_name(self) -> str | None:
-        """The pickled root module's upstream class path (None for a state dict)."""
-        return self.modules[""].class_name if self.modules and "" in self.modules else None
-
-
-def _torch_load_safe(path: str, names: set[str]) -> Any:
-    """``torch.load(weights_only=True)``; its refusals as one line naming the globals the scan found."""
-    try:
-        import torch
-    except ImportError as err:  # pragma: no cover - depends on the environment
-        raise ImportError("reading .pth state dicts needs PyTorch: pip install 'fsg_jax[torch]'") from err
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        unknown = sorted(n for n in names if n not in torch_pickle.REBUILD_GLOBALS)
-        if unknown:
-            raise torch_pickle.refusal(path, unknown) from None
-        lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
-        raise ValueError(f"{path} is not a readable PyTorch checkpoint: "
-                         f"{lines[0] if lines else type(err).__name__}") from None
-
-
-def read_torch_file(path: str | os.PathLike) -> TorchFile:
-    """Read a `.pth` / `.pt` file of any release layout without running code from it.
-
-    Layouts: a state dict, ``{'state_dict': ...}`` (ASGNet / PFENet), DataParallel ``module.`` prefixes, and
-    a whole pickled ``nn.Module`` (zip or legacy format; GR-ConvNet, GG-CNN). The pickle is scanned once
-    (`torch_pickle.pickle_globals`); state dicts then go through ``torch.load(weights_only=True)``, modules
-    through `torch_pickle`'s restricted unpickler. Unreadable or refused files raise one line naming the file.
-    """
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path} (PyTorch checkpoint) does not exist")
-    names = torch_pickle.pickle_globals(path)
-    if torch_pickle.module_classes(names) or any(n.startswith("<") for n in names):
-        obj = torch_pickle.load_module_file(path, names)
-    else:
-        obj = _torch_load_safe(path, names)
-    wrapped = obj.get("state_dict") if isinstance(obj, Mapping) else None
-    if isinstance(wrapped, (Mapping, torch_pickle.StandIn)):  # {'state_dict': ..., 'epoch': ...}
-        obj = wrapped
-    modules = None
-    if isinstance(obj, torch_pickle.StandIn):
-        obj, modules = torch_pickle.module_tree(obj)
-        modules = normalise_keys(modules)
-    if not isinstance(obj, Mapping):
-        raise ValueError(f"{path} holds a {type(obj).__name__}, neither a state_dict nor a pickled nn.Module")
-    for key, value in obj.items():
-        if not isinstance(key, str) or not (hasattr(value, "shape") or hasattr(value, "detach")):
-            raise ValueError(f"{path}: entry {key!r} is a {type(value).__name__}, not a tensor; not a state_dict")
-    return TorchFile({k: to_numpy(v) for k, v in normalise_keys(obj).items()}, modules)
 
 
 # ------------------------------------------------------------------- registry models: convert(name, sd)
@@ -213,10 +132,10 @@ def example_inputs(name: str, module) -> tuple:
         return (z(1, s, s, 2), z(1, s, s, 2))
     if name in ("ggcnn", "ggcnn2", "grconvnet"):
         return (z(1, 96, 96, cin),)
-    if name in models.FEW_SHOT_NAMES or name == "fsgnet":
+    if name in models.FEW_SHOT_NAMES or name == "fsgnet":  # query (fsgnet: + depth), supports, masks, seeds
         k = int(getattr(module, "shots", 1) or 1)
-        few_shot = (z(1, k, s, s, 3), z(1, k, s, s), z(1, k, 5, 2, dtype=jnp.int32))  # supports, masks, seeds
-        return (z(1, s, s, 3),) + ((z(1, s, s, 1),) if name == "fsgnet" else ()) + few_shot
+        depth = (z(1, s, s, 1),) if name == "fsgnet" else ()
+        return (z(1, s, s, 3), *depth, z(1, k, s, s, 3), z(1, k, s, s), z(1, k, 5, 2, dtype=jnp.int32))
     raise ValueError(f"no example inputs for model {name!r}")
 
 
@@ -253,23 +172,19 @@ def prepare_state_dict(name: str, state_dict: Mapping[str, Any]) -> dict[str, An
 
 def convert(name: str, state_dict: Mapping[str, Any], *, strict: bool = True, trunk_only: bool = False,
             log: Callable[[str], None] | None = None, **build_overrides) -> dict:
-    """Upstream `state_dict` -> Flax variables ``{'params', 'batch_stats'}`` for registry model `name`.
+    """Upstream `state_dict` -> Flax variables ``{'params', 'batch_stats'}`` for registry model `name`:
+    ``models.build(name, **infer_overrides(...), **build_overrides)``'s init shapes filled by
+    `convert_state_dict`. A module class may define ``torch_overrides()`` / ``prepare_torch_state_dict(sd)``.
 
-    Builds ``models.build(name, **overrides)`` (the sizes `infer_overrides` reads from `state_dict`, then
-    `build_overrides` on top; a contradiction shows up as shape mismatches), takes its init's shapes as the
-    template and converts with `convert_state_dict`. A module class may define ``torch_overrides()`` and
-    ``prepare_torch_state_dict(sd)`` for model-specific quirks.
-
-    `fsgnet` takes ``{'fss', 'backbone', 'angle', 'width', 'quality'} -> state_dict`` (the few-shot part as
-    `build_overrides['fss_name']`). `resnet50_v2` reads PSPNet's `resnet50_v2.pth` (its `fc.*` dropped);
-    `trunk_only=True` (asgnet / pfenet / scl) converts only the ResNet trunk (layer0..layer4) from such a file
-    or a full few-shot checkpoint: upstream's ImageNet initialisation.
+    `fsgnet` takes ``{'fss', 'backbone', 'angle', 'width', 'quality'} -> state_dict``. `resnet50_v2` reads
+    PSPNet's `resnet50_v2.pth` (`fc.*` dropped); `trunk_only` (asgnet / pfenet / scl) converts only the ResNet
+    trunk (layer0..layer4) from such a file or a few-shot checkpoint: upstream's ImageNet initialisation.
     """
+    if trunk_only and name not in TRUNK_NAMES:
+        raise ValueError(f"trunk_only applies to the few-shot models (asgnet, pfenet, scl), not {name!r}")
     if name == "fsgnet":
-        if trunk_only:
-            raise ValueError("trunk_only applies to the few-shot models (asgnet, pfenet, scl), not fsgnet")
         return _convert_fsgnet(state_dict, strict=strict, log=log, **build_overrides)
-    inferred = infer_trunk_overrides(state_dict) if trunk_only else infer_overrides(name, state_dict)
+    inferred = infer_overrides(name, state_dict, trunk_only=trunk_only)
     module = models.build(name, **{**inferred, **build_overrides})
     return convert_module(name, module, state_dict, strict=strict, trunk_only=trunk_only, log=log)
 
@@ -277,8 +192,6 @@ def convert(name: str, state_dict: Mapping[str, Any], *, strict: bool = True, tr
 def convert_module(name: str, module, state_dict: Mapping[str, Any], *, strict: bool = True,
                    trunk_only: bool = False, log: Callable[[str], None] | None = None) -> dict:
     """`convert` for an already-built `module` of registry kind `name`."""
-    if trunk_only and name not in TRUNK_NAMES:
-        raise ValueError(f"trunk_only applies to the few-shot models (asgnet, pfenet, scl), not {name!r}")
     variables, overrides = template(name, module)
     sd = prepare_state_dict(name, state_dict)
     if (trunk_only or getattr(module, "stem_layout", "") == "sequential") and "conv1.weight" in sd:
@@ -387,54 +300,15 @@ _INFER = {"grconvnet": _grconvnet, "ggcnn": _ggcnn, "ggcnn2": _ggcnn2,
           "resnet50_v2": _trunk}  # resnet101_v2.pth too: its depth is read from the file
 
 
-def infer_overrides(name: str, state_dict: Mapping[str, Any], modules=None) -> dict:
+def infer_overrides(name: str, state_dict: Mapping[str, Any], modules=None, trunk_only: bool = False) -> dict:
     """The build overrides of registry model `name` that its weights determine (channel sizes, input and
-    output channels, decoder kind; dropout and dilations from a pickled module's attributes).
-
-    {} for models without a rule, or when a key the rule reads is absent (`convert` then names it).
-    """
+    output channels, decoder kind; dropout and dilations from a pickled module's attributes); with
+    `trunk_only`, the ResNet trunk's. {} without a rule or when a key it reads is absent (`convert` names it)."""
+    rule = _trunk if trunk_only else _INFER.get(name)
     try:
-        return _INFER[name](prepare_state_dict(name, state_dict), modules) if name in _INFER else {}
+        return rule(prepare_state_dict(name, state_dict), modules) if rule else {}
     except KeyError:
         return {}
 
 
-def infer_trunk_overrides(state_dict: Mapping[str, Any]) -> dict:
-    """`_trunk` of a file (the overrides of a ``trunk_only`` import); {} when a key is absent."""
-    try:
-        return _trunk(normalise_keys(state_dict))
-    except KeyError:
-        return {}
-
-
-def _plain(value: Any) -> Any:
-    return tuple(_plain(v) for v in value) if isinstance(value, (list, tuple)) else value
-
-
-def resolve_overrides(name: str, inferred: Mapping[str, Any], explicit: Mapping[str, Any], what: str) -> dict:
-    """`explicit` build overrides on top of the `inferred` ones; an explicit value the weights contradict
-    is one ValueError line naming it (`what` names the file)."""
-    wrong = [f"{k}={explicit[k]!r} but the weights have {k}={inferred[k]!r}"
-             for k in explicit if k in inferred and _plain(explicit[k]) != _plain(inferred[k])]
-    if wrong:
-        raise ValueError(f"{what}: --override {'; '.join(wrong)} ({name})")
-    return {**inferred, **explicit}
-
-
-def closest_layouts(state_dict: Mapping[str, Any], modules=None) -> list[str]:
-    """Registry names whose layout fits `state_dict` best (key overlap with the model their rule builds from
-    it); [] when none of them reads its keys. For an error message: what a file holds."""
-    keys, scores = {k for k in normalise_keys(state_dict) if not k.endswith(_IGNORED_SUFFIX)}, {}
-    for name in _INFER:
-        overrides = infer_overrides(name, state_dict, modules)
-        if not overrides:
-            continue
-        try:
-            variables, _ = template(name, models.build(name, **overrides))
-        except Exception:  # noqa: BLE001 - the weights' sizes do not build this model
-            continue
-        want = {torch_key(c, tuple(p)) for c, *p in flatten_dict(variables)}
-        have = {k for k in prepare_state_dict(name, {k: 0 for k in keys})}
-        scores[name] = len(want & have) / len(want | have)
-    best = max(scores.values(), default=0.0)
-    return [n for n, s in scores.items() if s == best and s > 0.5]
+LAYOUTS = tuple(_INFER)  # the registry names whose layout is read from the weights

@@ -1,27 +1,27 @@
-"""Read a PyTorch file that pickles a whole `nn.Module` (``torch.save(model)``) without running its code.
+"""Read PyTorch `.pth` / `.pt` files without running their code: `read_torch_file` for every release layout.
 
-Several released anchor weights are whole modules, not state dicts (GR-ConvNet's
-``trained-models/*/epoch_30_iou_0.97``, GG-CNN's ``ggcnn_epoch_23_cornell``). Unpickling one the usual way
+State dicts (plain, ``{'state_dict': ...}``, ``module.``-prefixed) go through
+``torch.load(weights_only=True)``. Several released anchor weights are whole pickled `nn.Module`s instead
+(GR-ConvNet's ``epoch_30_iou_0.97``, GG-CNN's ``ggcnn_epoch_23_cornell``); unpickling one the usual way
 imports the upstream classes and lets the pickle call whatever it names. Here instead:
 
 1. `pickle_globals` lists every global the file's pickle names by disassembling it (`pickletools`; nothing
-   runs), for both torch formats: zip (``*/data.pkl`` + ``*/data/<key>``) and legacy (four pickles, then
-   the storages' raw bytes).
+   runs), once per file, for both torch formats: zip (``*/data.pkl`` + ``*/data/<key>``) and legacy (four
+   pickles, then the storages' raw bytes).
 2. A global must be a tensor-rebuild global (`REBUILD_GLOBALS`, a subset of torch's ``weights_only``
    allowlist) or a *module class*: a class of ``torch.nn.modules.*`` / ``torch.nn.backends.*`` or of an
    anchor's package (`ANCHOR_PACKAGES`). Anything else is refused with one line naming it.
-3. `load_module_file` unpickles with a restricted `pickle.Unpickler`: its ``find_class`` returns only inert
+3. `load_module_file` unpickles with a restricted `pickle.Unpickler` whose ``find_class`` returns only inert
    objects of this module: a `StandIn` per module class (``__setstate__`` stores the dict), and for the
    rebuild globals functions that record (storage, offset, size, stride). No callable of torch, of the
-   upstream code or of the file is reachable. The storages' bytes are then read as numpy arrays.
-   (torch's own ``weights_only`` loader refuses the legacy format's ``('module', cls, ...)`` persistent
-   ids that every legacy whole-module file holds, so it cannot be the reader here; state-dict files still
-   go through it, see `torch_import.load_torch_checkpoint`.)
+   upstream code or of the file is reachable. The storages' bytes are then read as numpy arrays. (torch's
+   ``weights_only`` loader refuses the legacy format's ``('module', cls, ...)`` persistent ids that every
+   legacy whole-module file holds, so it cannot be the reader here.)
 4. `module_tree` walks the stand-ins (``_parameters``, ``_buffers``, ``_modules``) into a flat state dict
    and each module's plain attributes (kernel sizes, dropout flags, ...), which `torch_import` reads build
    overrides from.
 
-Only numpy is needed: torch does not have to be installed to read these files.
+Pickled modules need only numpy; torch is imported only to read a state-dict file.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ import pickletools
 import sys
 import zipfile
 import zlib
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -364,3 +364,77 @@ def module_tree(root: StandIn) -> tuple[dict[str, np.ndarray], dict[str, Pickled
         root = vars(root)["_modules"]["module"]  # a pickled (Distributed)DataParallel wrapper: its module
     visit(root, "")
     return state, modules
+
+
+# ------------------------------------------------------------------------------ any .pth file: read_torch_file
+
+
+def normalise_keys(tree: Mapping[str, Any]) -> dict[str, Any]:
+    """Keys without DataParallel's ``module.`` prefix (state dicts and pickled module paths alike)."""
+    return {(k[len("module."):] if isinstance(k, str) and k.startswith("module.") else k): v for k, v in tree.items()}
+
+
+def to_numpy(value: Any) -> np.ndarray:
+    """A torch tensor or array-like as a numpy array of its own dtype (no torch import needed)."""
+    return np.asarray(value.detach().cpu().numpy() if hasattr(value, "detach") else value)
+
+
+@dataclasses.dataclass(frozen=True)
+class TorchFile:
+    """What a `.pth` file holds: its flat state dict, and for a pickled `nn.Module` its module tree."""
+
+    state_dict: dict[str, np.ndarray]
+    modules: dict[str, Any] | None = None  # {module path: PickledModule}; None for a state dict
+
+    @property
+    def class_name(self) -> str | None:
+        """The pickled root module's upstream class path (None for a state dict)."""
+        return self.modules[""].class_name if self.modules and "" in self.modules else None
+
+
+def _torch_load_safe(path: str, names: set[str]) -> Any:
+    """``torch.load(weights_only=True)``; its refusals as one line naming the globals the scan found."""
+    try:
+        import torch
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise ImportError("reading .pth state dicts needs PyTorch: pip install 'fsg_jax[torch]'") from err
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        unknown = sorted(n for n in names if n not in REBUILD_GLOBALS)
+        if unknown:
+            raise refusal(path, unknown) from None
+        lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+        raise ValueError(f"{path} is not a readable PyTorch checkpoint: "
+                         f"{lines[0] if lines else type(err).__name__}") from None
+
+
+def read_torch_file(path: str | os.PathLike) -> TorchFile:
+    """Read a `.pth` / `.pt` file of any release layout without running code from it.
+
+    Layouts: a state dict, ``{'state_dict': ...}`` (ASGNet / PFENet), DataParallel ``module.`` prefixes, and
+    a whole pickled ``nn.Module`` (zip or legacy format; GR-ConvNet, GG-CNN). The pickle is scanned once
+    (`pickle_globals`); state dicts then go through ``torch.load(weights_only=True)``, modules
+    through `torch_pickle`'s restricted unpickler. Unreadable or refused files raise one line naming the file.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} (PyTorch checkpoint) does not exist")
+    names = pickle_globals(path)
+    if module_classes(names) or any(n.startswith("<") for n in names):
+        obj = load_module_file(path, names)
+    else:
+        obj = _torch_load_safe(path, names)
+    wrapped = obj.get("state_dict") if isinstance(obj, Mapping) else None
+    if isinstance(wrapped, (Mapping, StandIn)):  # {'state_dict': ..., 'epoch': ...}
+        obj = wrapped
+    modules = None
+    if isinstance(obj, StandIn):
+        obj, modules = module_tree(obj)
+        modules = normalise_keys(modules)
+    if not isinstance(obj, Mapping):
+        raise ValueError(f"{path} holds a {type(obj).__name__}, neither a state_dict nor a pickled nn.Module")
+    for key, value in obj.items():
+        if not isinstance(key, str) or not (hasattr(value, "shape") or hasattr(value, "detach")):
+            raise ValueError(f"{path}: entry {key!r} is a {type(value).__name__}, not a tensor; not a state_dict")
+    return TorchFile({k: to_numpy(v) for k, v in normalise_keys(obj).items()}, modules)

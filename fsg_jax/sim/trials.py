@@ -26,6 +26,7 @@ import os
 
 import numpy as np
 
+from fsg_jax.data.output_files import check_replaceable
 from fsg_jax.eval.runners import KINDS
 from fsg_jax.sim.gripper import PhysicsConfig
 from fsg_jax.sim.protocol import TrialConfig, run_protocol
@@ -181,6 +182,7 @@ def physics_config(overrides: list[str]) -> PhysicsConfig:
 def run(args: argparse.Namespace) -> int:
     if args.trials < 1 or args.objects < 1:
         raise ValueError(f"--trials and --objects must be >= 1, got {args.trials}, {args.objects}")
+    check_replaceable(args.out, "--out", ("results.json", "table.md"), resumable=True)  # a rerun rewrites its report
     results = run_trials(args.checkpoint, args.model, args.trials, args.objects, args.seed, args.out,
                          progress=not args.no_progress, physics=physics_config(args.physics),
                          depth_noise=args.depth_noise, strip_attempts=args.strip_attempts, **config_overrides(args))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fsg_jax import models
-from fsg_jax.models import import_cli, torch_import
+from fsg_jax.models import import_cli, torch_import, torch_pickle
 from fsg_jax.models.conv_transpose import ConvTranspose2d
 
 torch = pytest.importorskip("torch")
@@ -45,7 +45,7 @@ def test_pth_round_trip_with_state_dict_wrapper_and_module_prefix(tmp_path, back
     path = tmp_path / "asgnet_style.pth"
     # DataParallel-style keys inside {'state_dict': ...}, num_batches_tracked buffers included.
     torch.save({"state_dict": {f"module.{k}": v for k, v in tm.state_dict().items()}, "epoch": 3}, path)
-    sd = torch_import.read_torch_file(path).state_dict
+    sd = torch_pickle.read_torch_file(path).state_dict
     assert "inc.double_conv.1.num_batches_tracked" in sd and not any(k.startswith("module.") for k in sd)
     variables = torch_import.convert("backbone", sd, internal_size=19)
     assert tr.relative_l2(run(variables, depth), want) < 1e-5
@@ -87,11 +87,11 @@ def test_mismatch_lists_every_offending_key():
 
 def test_load_torch_checkpoint_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.pth"):
-        torch_import.read_torch_file(tmp_path / "missing.pth").state_dict
+        torch_pickle.read_torch_file(tmp_path / "missing.pth").state_dict
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="bad.pth"):
-        torch_import.read_torch_file(bad).state_dict
+        torch_pickle.read_torch_file(bad).state_dict
 
 
 def test_unknown_name_and_override_are_clear_errors():
@@ -234,7 +234,7 @@ def test_import_weights_resnet101_v2_trunk_reads_its_depth(tmp_path):
     assert "layer3.22.conv3.weight" in psp and "layer3.23.conv1.weight" not in psp and "fc.weight" in psp
     pth = tmp_path / "resnet101_v2.pth"
     torch.save(psp, pth)
-    assert torch_import.infer_trunk_overrides(psp) == {"layers": (3, 4, 23, 3), "width": 8, "stem_width": 8}
+    assert torch_import.infer_overrides("asgnet", psp, trunk_only=True) == {"layers": (3, 4, 23, 3), "width": 8, "stem_width": 8}
     assert _import_weights(["--name", "asgnet", "--trunk-only", "--pth", str(pth), "--out", str(tmp_path / "t")]) == 0
     t = import_cli.load_variables(str(tmp_path / "t"))
     assert sorted(t["params"]["layer3"], key=int) == [str(i) for i in range(23)]

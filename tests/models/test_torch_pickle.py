@@ -151,21 +151,21 @@ def test_overrides_read_from_the_weights():
 def test_pickled_module_attributes_give_dropout_and_dilations(tmp_path):
     tm = tr.TorchGRConvNet(4, 8, dropout=True, prob=0.25)
     tr.save_as_upstream(tm, tmp_path / "g.pt", legacy=True)
-    f = torch_import.read_torch_file(tmp_path / "g.pt")
+    f = torch_pickle.read_torch_file(tmp_path / "g.pt")
     assert f.modules[""].class_name == "inference.models.grconvnet3.GenerativeResnet"
     assert f.modules["res1"].class_name == "inference.models.grconvnet3.ResidualBlock"
     assert f.modules["conv4"].attributes["output_padding"] == (1, 1)
     assert torch_import.infer_overrides("grconvnet", f.state_dict, f.modules) == {
         "in_channels": 4, "filters": 8, "num_classes": 1, "dropout": True, "dropout_prob": 0.25}
     tr.save_as_upstream(tr.TorchGGCNN2(1), tmp_path / "g2.pt")
-    f2 = torch_import.read_torch_file(tmp_path / "g2.pt")
+    f2 = torch_pickle.read_torch_file(tmp_path / "g2.pt")
     assert torch_import.infer_overrides("ggcnn2", f2.state_dict, f2.modules)["dilations"] == (2, 4)
 
 
 def test_pickled_data_parallel_wrapper(tmp_path):
     tm = tr.randomize_(tr.TorchGGCNN(1), seed=4)
     tr.save_as_upstream(torch.nn.DataParallel(tm), tmp_path / "dp.pt", legacy=True)
-    f = torch_import.read_torch_file(tmp_path / "dp.pt")
+    f = torch_pickle.read_torch_file(tmp_path / "dp.pt")
     assert f.modules[""].class_name == "models.ggcnn.GGCNN"
     sd = tr.state_dict_numpy(tm)
     assert f.state_dict.keys() == sd.keys() and all(np.array_equal(f.state_dict[k], sd[k]) for k in sd)
@@ -263,7 +263,7 @@ def test_crafted_pickle_is_refused_without_running(kind, tmp_path, capsys):
     assert str(pth) in err and abused in err and "refusing" in err, err
     assert not os.path.exists(marker) and not (tmp_path / "o").exists()
     with pytest.raises(ValueError, match="refusing"):  # the reader itself, not only the command
-        (torch_pickle.load_module_file if kind.startswith("module") else torch_import.read_torch_file)(pth)
+        (torch_pickle.load_module_file if kind.startswith("module") else torch_pickle.read_torch_file)(pth)
     assert not os.path.exists(marker)
 
 
@@ -285,11 +285,11 @@ def test_malformed_files_are_one_line_errors(tmp_path):
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="bad.pth") as err:
-        torch_import.read_torch_file(bad)
+        torch_pickle.read_torch_file(bad)
     assert "\n" not in str(err.value)
     tr.save_as_upstream(tr.TorchGGCNN(1), tmp_path / "g.pt", legacy=True)
     data = (tmp_path / "g.pt").read_bytes()
     (tmp_path / "cut.pt").write_bytes(data[: len(data) - 100])
     with pytest.raises(ValueError, match="cut.pt") as err:
-        torch_import.read_torch_file(tmp_path / "cut.pt")
+        torch_pickle.read_torch_file(tmp_path / "cut.pt")
     assert "\n" not in str(err.value)
