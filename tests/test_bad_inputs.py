@@ -416,6 +416,146 @@ def test_sim_trials_garbage_synthetic_json(capsys, tmp_path):
     assert str(tmp_path / "synthetic.json") in line and not (tmp_path / "s").exists()
 
 
+# ---- the overwrite rule (every command that writes a folder) ---------------------------------------------
+
+
+def _victim(tmp_path):
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "mine.txt").write_text("mine")
+    return victim
+
+
+WRITERS = {  # command -> its arguments besides --out; each fails at the overwrite check, before any work
+    "import-weights": ["--name", "ggcnn", "--pth", "none.pth", "--force"],
+    "synth": [*SYNTH_TINY, "--force"],
+    "convert": ["--root", "none"],
+    "tables": ["--config", "none.py"],
+    "sim-trials": ["--model", "random"],
+}
+
+
+@pytest.mark.parametrize("cmd", list(WRITERS))
+def test_no_command_writes_into_a_folder_it_did_not_write(capsys, tmp_path, cmd):
+    victim = _victim(tmp_path)
+    line = cli_error(capsys, cmd, "--out", str(victim), *WRITERS[cmd])
+    assert str(victim) in line and "did not write" in line, line
+    assert tree(victim) == {"mine.txt": b"mine"} and sorted(os.listdir(tmp_path)) == ["victim"]
+
+
+@pytest.mark.parametrize("cmd", ["import-weights", "synth"])
+def test_force_never_turns_a_file_into_a_folder(capsys, tmp_path, cmd):
+    q = tmp_path / "q.png"
+    q.write_bytes(b"an image")
+    line = cli_error(capsys, cmd, "--out", str(q), *WRITERS[cmd])
+    assert str(q) in line and "is a file" in line, line
+    assert q.read_bytes() == b"an image"
+
+
+@pytest.mark.parametrize("where", [".", "..", "project"])
+def test_out_is_never_the_current_or_project_folder_or_a_parent(capsys, tmp_path, monkeypatch, where):
+    (tmp_path / "cwd").mkdir()
+    monkeypatch.chdir(tmp_path / "cwd")
+    out = os.path.dirname(os.path.dirname(os.path.abspath(__file__))) if where == "project" else where
+    line = cli_error(capsys, "import-weights", "--out", out, *WRITERS["import-weights"])
+    assert "refusing to write there" in line and ("current folder" in line or "project folder" in line), line
+    assert os.listdir(tmp_path) == ["cwd"] and os.listdir(tmp_path / "cwd") == []
+
+
+def test_predict_checks_overlay_and_json_before_inference(capsys, tmp_path):
+    args = ["predict", "--rgb", str(tmp_path / "q.png"), "--depth", str(tmp_path / "d.png"), "--support",
+            str(tmp_path), "--checkpoint", str(tmp_path / "w")]  # none exists: the output check comes first
+    (tmp_path / "dir.png").mkdir()
+    assert "is a folder" in cli_error(capsys, *args, "--overlay", str(tmp_path / "dir.png"))
+    assert "not an image file name" in cli_error(capsys, *args, "--overlay", str(tmp_path / "o.txt"))
+    assert "--json" in cli_error(capsys, *args, "--json", str(tmp_path / "dir.png"))
+    if not IS_ROOT:
+        ro = tmp_path / "ro"
+        ro.mkdir(mode=0o555)
+        line = cli_error(capsys, *args, "--overlay", str(ro / "o.png"))
+        assert str(ro) in line and "not writable" in line, line
+
+
+# ---- import-weights: bad weights, named --------------------------------------------------------------------
+
+
+def test_truncated_zip_and_unknown_opcode_name_the_file(capsys, tmp_path):
+    cut, op = tmp_path / "cut.pth", tmp_path / "op.pth"
+    cut.write_bytes(b"PK\x03\x04" + b"\x00" * 40)  # a zip's first bytes, then nothing usable
+    op.write_bytes(b"\x80\x02\xff\x00")  # protocol 2, then opcode 0xff, which pickle does not know
+    for pth, needle in ((cut, "truncated or damaged zip"), (op, "opcode")):
+        line = cli_error(capsys, "import-weights", "--name", "ggcnn", "--pth", str(pth), "--out", str(tmp_path / "o"))
+        assert str(pth) in line and needle in line, line
+    assert sorted(os.listdir(tmp_path)) == ["cut.pth", "op.pth"]
+
+
+@pytest.fixture()
+def ggcnn_sd():
+    torch = pytest.importorskip("torch")
+    from fsg_jax.testing import torch_reference as tr
+
+    return torch, tr, tr.randomize_(tr.TorchGGCNN(1), seed=1).state_dict()
+
+
+def _import(capsys, tmp_path, name, sd_or_module, *extra):
+    torch, tr = pytest.importorskip("torch"), pytest.importorskip("fsg_jax.testing.torch_reference")
+    pth = tmp_path / "w.pt"
+    if isinstance(sd_or_module, dict):
+        torch.save(sd_or_module, pth)
+    else:
+        tr.save_as_upstream(sd_or_module, pth)
+    rc = main(["import-weights", "--name", name, "--pth", str(pth), "--out", str(tmp_path / "o"), *extra])
+    return rc, capsys.readouterr().err.splitlines(), pth
+
+
+def test_non_finite_tensor_is_refused_naming_its_key(capsys, tmp_path, ggcnn_sd):
+    _, _, sd = ggcnn_sd
+    sd["conv2.weight"][0, 0, 0, 0] = float("nan")
+    rc, err, pth = _import(capsys, tmp_path, "ggcnn", sd)
+    assert rc == 2 and len(err) == 1 and str(pth) in err[0] and "conv2.weight" in err[0] and "non-finite" in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_dtype_cast_is_said_in_one_line(capsys, tmp_path, ggcnn_sd):
+    from fsg_jax.models import import_cli
+
+    _, _, sd = ggcnn_sd
+    sd["conv1.weight"], sd["conv2.bias"] = sd["conv1.weight"].double(), sd["conv2.bias"].round().long()
+    rc, err, _ = _import(capsys, tmp_path, "ggcnn", sd)
+    warnings = [ln for ln in err if ln.startswith("warning:")]
+    assert rc == 0 and len(warnings) == 1, err
+    assert "float64 -> float32" in warnings[0] and "int64 -> float32" in warnings[0] and "conv2.bias" in warnings[0]
+    got = import_cli.load_variables(str(tmp_path / "o"))["params"]["conv2"]["bias"]
+    np.testing.assert_array_equal(got, sd["conv2.bias"].numpy().astype(np.float32))
+    # the build overrides used are recorded next to the weights, and --force replaces our own output
+    assert import_cli.read_meta(str(tmp_path / "o"))["model"] == {"name": "ggcnn", "in_channels": 1,
+                                                                  "filters": (32, 16, 8, 8, 16, 32)}
+    assert _import(capsys, tmp_path, "ggcnn", sd)[0] == 2
+    assert _import(capsys, tmp_path, "ggcnn", sd, "--force")[0] == 0
+
+
+def test_wrong_name_says_what_the_file_holds(capsys, tmp_path, ggcnn_sd):
+    _, tr, sd = ggcnn_sd
+    rc, err, pth = _import(capsys, tmp_path, "ggcnn2", sd)
+    assert rc == 2 and 1 < len(err) <= 6 and str(pth) in err[0] and "its keys fit --name ggcnn" in err[0], err
+    rc, err, _ = _import(capsys, tmp_path, "ggcnn", tr.TorchGRConvNet(4, 8))  # a pickled GR-ConvNet
+    assert rc == 2 and len(err) <= 6 and "pickled inference.models.grconvnet3.GenerativeResnet" in err[0], err
+    assert "--name grconvnet" in err[0]
+
+
+@pytest.mark.parametrize("damage", ["missing", "mis-shaped"])
+def test_a_bad_key_is_named_first(capsys, tmp_path, ggcnn_sd, damage):
+    torch, _, sd = ggcnn_sd
+    if damage == "missing":
+        del sd["conv3.weight"]
+    else:
+        sd["conv3.bias"] = torch.zeros(5)
+    rc, err, pth = _import(capsys, tmp_path, "ggcnn", sd)
+    want = "missing key: conv3.weight" if damage == "missing" else "shape mismatch: conv3.bias: checkpoint (5,)"
+    assert rc == 2 and len(err) == 1 and str(pth) in err[0] and want in err[0], err
+    assert not (tmp_path / "o").exists()
+
+
 def test_every_command_has_a_case_here():
     from fsg_jax.cli import COMMANDS
 
