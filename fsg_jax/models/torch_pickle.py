@@ -171,17 +171,19 @@ def _main_pickle(path: str) -> tuple[bytes, zipfile.ZipFile | None, str]:
     is one ValueError line naming it."""
     try:
         with open(path, "rb") as f:
-            data = f.read()
-        if not data.startswith(b"PK\x03\x04"):  # torch's own test: a zip's local-file header first
-            return data, None, ""
-        z = zipfile.ZipFile(io.BytesIO(data))
+            if f.read(4) != b"PK\x03\x04":  # torch's own test: a zip's local-file header first
+                f.seek(0)
+                return f.read(), None, ""
+        z = zipfile.ZipFile(path)
         names = [n for n in z.namelist() if n == "data.pkl" or n.endswith("/data.pkl")]
         if not names:
             raise ValueError(f"{path} is a zip file without data.pkl: not a torch.save file")
         return z.read(names[0]), z, names[0][: -len("data.pkl")]
-    except (zipfile.BadZipFile, EOFError, zlib.error, OSError) as err:
+    except (zipfile.BadZipFile, EOFError, zlib.error) as err:
         raise ValueError(f"{path} is not a readable PyTorch checkpoint: a truncated or damaged zip file "
                          f"({type(err).__name__}: {err})") from None
+    except OSError as err:
+        raise ValueError(f"{path} is not a readable PyTorch checkpoint: {err}") from None
 
 
 def pickle_globals(path: str | os.PathLike) -> set[str]:
@@ -194,6 +196,8 @@ def pickle_globals(path: str | os.PathLike) -> set[str]:
     """
     path = os.fspath(path)
     data, z, _ = _main_pickle(path)
+    if z is not None:
+        z.close()
     stream = io.BytesIO(data)
     found: set[str] = set()
     for i in range(1 if z is not None else 4):
