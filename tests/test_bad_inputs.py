@@ -543,15 +543,18 @@ def test_wrong_name_says_what_the_file_holds(capsys, tmp_path, ggcnn_sd):
     assert "--name grconvnet" in err[0]
 
 
-@pytest.mark.parametrize("damage", ["missing", "mis-shaped"])
+@pytest.mark.parametrize("damage", ["missing", "mis-shaped", "mis-shaped size key"])
 def test_a_bad_key_is_named_first(capsys, tmp_path, ggcnn_sd, damage):
     torch, _, sd = ggcnn_sd
     if damage == "missing":
         del sd["conv3.weight"]
-    else:
+    elif damage == "mis-shaped":
         sd["conv3.bias"] = torch.zeros(5)
+    else:  # a key the sizes are read from: the bad key is named, not the ones the wrong size then misfits
+        sd["conv1.weight"] = torch.zeros(33, 1, 9, 9)
     rc, err, pth = _import(capsys, tmp_path, "ggcnn", sd)
-    want = "missing key: conv3.weight" if damage == "missing" else "shape mismatch: conv3.bias: checkpoint (5,)"
+    want = {"missing": "missing key: conv3.weight", "mis-shaped": "shape mismatch: conv3.bias: checkpoint (5,)",
+            "mis-shaped size key": "shape mismatch: conv1.weight: checkpoint (9, 9, 1, 33) vs model (9, 9, 1, 32)"}[damage]
     assert rc == 2 and len(err) == 1 and str(pth) in err[0] and want in err[0], err
     assert not (tmp_path / "o").exists()
 

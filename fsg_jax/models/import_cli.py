@@ -187,6 +187,7 @@ def import_file(name: str, pth: str, explicit: dict | None = None, trunk_only: b
     """(variables, TorchFile, build overrides used, overrides read from the weights) of one upstream file.
 
     Errors name the file: a mismatch names its first key then a few lines, and what the file holds."""
+    from fsg_jax import models
     from fsg_jax.models import torch_import
 
     f = torch_pickle.read_torch_file(pth)
@@ -195,6 +196,13 @@ def import_file(name: str, pth: str, explicit: dict | None = None, trunk_only: b
     try:
         variables = torch_import.convert(name, f.state_dict, trunk_only=trunk_only, log=log, **overrides)
     except torch_import.KeyMismatch as err:
+        if inferred and not trunk_only:  # a damaged key misleads the sizes read from it: is the default build closer?
+            try:
+                torch_import.convert_module(name, models.build(name, **(explicit or {})), f.state_dict)
+            except torch_import.KeyMismatch as plain:
+                err = plain if len(plain.problems) < len(err.problems) else err
+            except ValueError:
+                pass
         first, *rest = str(err).split("\n")
         looks = "" if trunk_only else _looks_like(name, f, err)
         raise ValueError("\n".join([f"{pth}: {first}" + (f" ({looks})" if looks else "")] + rest)) from None

@@ -85,7 +85,7 @@ def test_mismatch_lists_every_offending_key():
     assert msg.startswith("state_dict does not match ggcnn (GGCNN):")
 
 
-def test_load_torch_checkpoint_errors(tmp_path):
+def test_read_torch_file_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.pth"):
         torch_pickle.read_torch_file(tmp_path / "missing.pth").state_dict
     bad = tmp_path / "bad.pth"
