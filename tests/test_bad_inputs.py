@@ -532,6 +532,7 @@ def test_a_dtype_cast_is_said_in_one_line(capsys, tmp_path, ggcnn_sd):
                                                                   "filters": (32, 16, 8, 8, 16, 32)}
     assert _import(capsys, tmp_path, "ggcnn", sd)[0] == 2
     assert _import(capsys, tmp_path, "ggcnn", sd, "--force")[0] == 0
+    assert sorted(os.listdir(tmp_path)) == ["o", "w.pt"]  # no temporary left beside it
 
 
 def test_wrong_name_says_what_the_file_holds(capsys, tmp_path, ggcnn_sd):

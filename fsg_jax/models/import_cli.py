@@ -31,7 +31,8 @@ import json
 import os
 import sys
 
-from fsg_jax.data.output_files import check_replaceable, remove_path, replace_path, temporary_sibling
+from fsg_jax.data.output_files import (check_replaceable, make_dirs, remove_created, remove_path, replace_path,
+                                       temporary_sibling)
 from fsg_jax.models import torch_pickle
 
 META_FILE = "import_weights.json"
@@ -85,6 +86,7 @@ def save_variables(path: str, variables: dict, meta: dict | None = None, force: 
 
     path = os.path.abspath(path)
     check_replaceable(path, "--out", (META_FILE,), force)
+    created = make_dirs(os.path.dirname(path))
     tmp = temporary_sibling(path, is_dir=True)
     try:
         os.rmdir(tmp)  # orbax creates the folder itself
@@ -96,6 +98,7 @@ def save_variables(path: str, variables: dict, meta: dict | None = None, force: 
         replace_path(tmp, path)
     except BaseException:
         remove_path(tmp)
+        remove_created(created)
         raise
     return path
 
