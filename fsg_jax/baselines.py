@@ -10,9 +10,9 @@ and `utils/dataset_processing/grasp.py`, read, not copied):
   first (`fill_missing_depth`), as upstream's datasets do before normalising. This is the normalisation
   the released weights were trained with (the datasets' ``DepthImage``); GR-ConvNet's offline / realtime
   ``CameraData`` instead normalises depth with the RGB rule (``/255`` minus the mean), which we do not copy.
-* `post_process`: Q, angle = atan2(sin, cos) / 2 and width = 150 x the width map, each smoothed by
-  skimage's ``gaussian`` (sigma 2, 2, 1; mode 'nearest', truncate 4), here `scipy.ndimage.gaussian_filter`
-  with the same settings.
+* `post_process` (`fsg_jax.models.baseline_maps`, shared with the evaluation's baseline rows): Q, angle =
+  atan2(sin, cos) / 2 and width = 150 x the width map, each smoothed by skimage's ``gaussian`` (sigma 2, 2,
+  1; mode 'nearest', truncate 4).
 * `best_grasp`: ``peak_local_max(Q, min_distance=20, threshold_abs=0.2, num_peaks=1)`` (skimage's defaults:
   a peak is the maximum of its 41 x 41 window, strictly above 0.2, at least 20 px from every edge of the
   view); the grasp's opening is the width map there (px), its jaw half of it.
@@ -25,26 +25,13 @@ import os
 
 import numpy as np
 
+from fsg_jax.models.baseline_maps import post_process
+
 BASELINES = ("ggcnn", "ggcnn2", "grconvnet")
 VIEW_SIZE = {"ggcnn": 300, "ggcnn2": 300, "grconvnet": 224}  # upstream's network input (crop side, px)
-WIDTH_SCALE_PX = 150.0  # the width map is opening_px / 150
-Q_SIGMA, ANGLE_SIGMA, WIDTH_SIGMA = 2.0, 2.0, 1.0
+WIDTH_SCALE_PX = 150.0  # the width map is opening_px / 150 (`post_process` scales by WIDTH_SCALE_MM, the same 150)
 PEAK_MIN_DISTANCE = 20
 PEAK_THRESHOLD = 0.2
-
-
-def _gaussian(img: np.ndarray, sigma: float) -> np.ndarray:
-    from scipy.ndimage import gaussian_filter
-
-    # skimage.filters.gaussian(img, sigma, preserve_range=True): float64, mode 'nearest', truncate 4
-    return gaussian_filter(np.asarray(img, np.float64), sigma, mode="nearest", truncate=4.0)
-
-
-def post_process(pos, cos, sin, width) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Raw (H, W) network maps -> (Q, angle_rad, opening_px), smoothed as upstream (float64)."""
-    angle = np.arctan2(np.asarray(sin, np.float64), np.asarray(cos, np.float64)) / 2.0
-    return (_gaussian(pos, Q_SIGMA), _gaussian(angle, ANGLE_SIGMA),
-            _gaussian(np.asarray(width, np.float64) * WIDTH_SCALE_PX, WIDTH_SIGMA))
 
 
 def best_peak(q: np.ndarray, min_distance: int = PEAK_MIN_DISTANCE,

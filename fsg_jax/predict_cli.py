@@ -127,8 +127,8 @@ def support_pairs(folder: str) -> list[tuple[str, str]]:
 
 
 def load_supports(folder: str, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """(K, size, size, 3) uint8 and (K, size, size) uint8 model-view supports (centred square crop)."""
-    from fsg_jax.data.augment import augment_support
+    """(K, size, size, 3) uint8 and (K, size, size) uint8 model-view supports (`inference.support_views`)."""
+    from fsg_jax.inference import support_views
 
     rgbs, masks = [], []
     for img_path, mask_path in support_pairs(folder):
@@ -137,7 +137,7 @@ def load_supports(folder: str, size: int) -> tuple[np.ndarray, np.ndarray]:
         if m.shape != rgb.shape[:2]:
             raise ValueError(f"{mask_path} (support mask) is {m.shape[1]}x{m.shape[0]} but {img_path} is "
                              f"{rgb.shape[1]}x{rgb.shape[0]}")
-        r, mv = augment_support(rgb, m, size, None)
+        (r,), (mv,) = support_views([rgb], [m], size)
         if not mv.any():
             raise ValueError(f"{mask_path} (support mask): its foreground lies outside the centred square crop "
                              f"the model sees; centre the object")
@@ -183,51 +183,6 @@ def grasp_pose(x, y, theta, z, k) -> dict:
     rot = np.stack([closing, np.cross(approach, closing), approach], axis=1)
     return {"position_m": [float(v) for v in p], "rotation": rot.round(9).tolist(),
             "approach": approach.tolist(), "closing_axis": closing.round(9).tolist()}
-
-
-# ------------------------------------------------------------------------------------------------------
-# prediction
-
-
-class GraspPredictor:
-    """FSG-Net from work dirs + the model view of their config: `predict(rgb, depth_mm, supports, masks, camk)`."""
-
-    def __init__(self, checkpoints, batch_size: int = 1):
-        from fsg_jax.eval.checkpoints import load_modules
-        from fsg_jax.eval.runners import MODULES_OF_KIND, make_runner
-
-        models, variables, meta = load_modules(list(checkpoints), MODULES_OF_KIND["fsgnet"])
-        self.runner = make_runner("fsgnet", models, variables)
-        d = meta.get("data", {})
-        self.image_size = int(d.get("image_size") or 65)
-        self.crop_size = d.get("crop_size")
-        self.max_sp = int(d.get("max_sp", 5))
-        self.asgnet = meta.get("model", {}).get("fss_name", "asgnet") == "asgnet"
-
-    def view(self, rgb, depth):
-        from fsg_jax.data.augment import augment_query
-        from fsg_jax.eval.evaluate import ViewGeometry
-
-        crop = self.crop_size or min(depth.shape)
-        q = augment_query({"rgb": rgb, "depth": depth}, None, crop, self.image_size, None, 0)
-        return q["rgb"], q["depth"].astype(np.float32), ViewGeometry.of_frame(depth.shape, self.image_size, crop)
-
-    def seeds(self, masks):
-        from fsg_jax.data.seeds import feature_grid_size, place_seed_points
-
-        if not self.asgnet:
-            return np.zeros((masks.shape[0], self.max_sp, 2), np.int32)
-        grid = feature_grid_size(self.image_size)
-        return np.stack([place_seed_points(m, grid, self.max_sp) for m in masks]).astype(np.int32)
-
-    def predict(self, rgb, depth, supports, masks, camk) -> tuple[dict, dict]:
-        from fsg_jax.eval.evaluate import decode_grasp, upstream_border_px
-
-        vr, vd, geom = self.view(rgb, depth)
-        batch = {"query_rgb": vr[None], "query_depth_mm": vd[None], "supports": supports[None],
-                 "support_masks": masks[None], "seeds": self.seeds(masks)[None]}
-        maps = {k: v[0] for k, v in self.runner(batch).items()}
-        return decode_grasp(maps, geom, depth, camk, vd, upstream_border_px(self.image_size)), maps
 
 
 def draw_overlay(path: str, rgb: np.ndarray, g: dict | None, view=None) -> None:
@@ -342,12 +297,14 @@ def predict_files(args) -> list[dict] | dict:
     pairs_s = support_pairs(args.support)
     for _, mask_path in pairs_s:  # fail on a bad mask before the model loads
         read_mask(mask_path)
-    predictor = GraspPredictor(args.checkpoint)
+    from fsg_jax.eval.checkpoints import load_predictor
+
+    predictor = load_predictor(args.checkpoint, "fsgnet")
     supports, masks = load_supports(args.support, predictor.image_size)
     out = []
     for rp, dp, rgb, depth in queries:
         k = camk if camk is not None else default_camk(depth.shape)
-        g, _ = predictor.predict(rgb, depth, supports, masks, k)
+        g, _ = predictor.grasp(rgb, depth, supports, masks, k)
         res = {"query": {"rgb": rp, "depth": dp, "width": int(depth.shape[1]), "height": int(depth.shape[0])},
                "grasp": {"x": g["x"], "y": g["y"], "theta_rad": g["theta"], "theta_deg": float(np.rad2deg(g["theta"])),
                          "width_px": g["width_px"], "width_mm": g["width_mm"], "jaw_px": g["jaw_px"],

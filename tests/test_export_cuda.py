@@ -199,24 +199,24 @@ def test_predictor_programs_for_cuda_have_only_xla_convolutions():
     """The Predictor's episode, support-encoding and cached-query programs (a tiny FSG-Net with ASGNet)
     exported for CUDA: one convolution per layer call whose result is used (FSG-Net drops ASGNet's four
     auxiliary classifiers, 2 convolutions each), no custom call."""
-    from fsg_jax.inference import Predictor
+    from fsg_jax.inference.predictor import Predictor
 
     fsg = models.build("fsgnet", fss_name="asgnet", fss=dict(TINY_TRUNK, build_layer4=False), internal_size=16,
                        backbone={"filters": (4, 4, 4, 4, 4)}, angle={"filters": (4, 4, 4, 4, 4)},
                        width={"filters": (4, 4, 4, 4, 4)}, quality={"filters": (4, 4, 4)})
     b, k, s = 1, 2, S
-    rgb, depth, cam = f32(b, s, s, 3), f32(b, s, s), f32(b, 3, 3)
+    rgb, depth = f32(b, s, s, 3), f32(b, s, s)
     supports, masks, seeds = f32(b, k, s, s, 3), f32(b, k, s, s), i32(b, k, 5, 2)
-    valid, rows = jax.ShapeDtypeStruct((b, s, s), jnp.bool_), jax.ShapeDtypeStruct((b,), jnp.bool_)
+    batch = {"query_rgb": rgb, "query_depth_mm": depth, "supports": supports, "support_masks": masks, "seeds": seeds}
     shapes = jax.eval_shape(lambda key, *x: fsg.init(key, *x), jax.random.PRNGKey(0), rgb, f32(b, s, s, 1),
                             supports, masks, seeds)
     variables = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), shapes)
     predictor = Predictor(fsg, variables, batch_size=b)
     code = jax.eval_shape(predictor._encode_fn, variables, supports, masks, seeds)
     unused_aux = 8
-    for fn, args, unused in ((predictor._episode_fn, (rgb, depth, supports, masks, seeds, cam, valid, rows), unused_aux),
+    for fn, args, unused in ((predictor._episode_fn, (batch,), unused_aux),
                              (predictor._encode_fn, (supports, masks, seeds), 0),
-                             (predictor._predict_fn, (rgb, depth, code, cam, valid, rows), unused_aux)):
+                             (predictor._predict_fn, (rgb, depth, code), unused_aux)):
         text = export(fn, variables, *args)
         assert convolutions(text) == len(conv_calls(fn, variables, *args)) - unused, fn.__name__
         assert not custom_call_targets(text), (fn.__name__, custom_call_targets(text))

@@ -6,49 +6,65 @@ import numpy as np
 import pytest
 
 from fsg_jax import models
-from fsg_jax.inference import BoundProgram, Predictor, angle_bin_centres, decode_grasp, decode_maps, normalize_rgb
+from fsg_jax.data.bins import angle_bin_centres
+from fsg_jax.inference import ViewGeometry, argmax_pixel, decode_grasp, support_seeds, support_views
+from fsg_jax.inference.predictor import BoundProgram, Predictor
 from fsg_jax.models import torch_import
+from fsg_jax.models.fewshot_common import normalize_rgb
 from fsg_jax.models.fsgnet import normalize_depth
 from fsg_jax.testing.random_variables import random_like
 
 K = np.array([[600.0, 0.0, 10.0], [0.0, 610.0, 8.0], [0.0, 0.0, 1.0]], np.float32)
 
 
-def _one_hot(shape, index, n):
-    x = np.zeros(shape + (n,), np.float32)
-    x[..., index] = 1.0
-    return x
-
-
 def test_decode_grasp_on_hand_made_maps():
+    """A view of 12 x 16 px cut at (top 4, left 6) of a 20 x 30 frame, scale 2: the argmax skips missing depth
+    and the border, maps back to the frame, and takes the frame's depth there."""
     h, w = 12, 16
-    q = np.zeros((2, h, w, 1), np.float32)
-    q[0, 5, 7] = 0.9
-    q[0, 2, 2] = 5.0          # higher, but depth is missing there -> not a valid pixel
-    q[1, 3, 4] = 0.4
-    depth = np.full((2, h, w), 800.0, np.float32)
-    depth[0, 2, 2] = 0.0
-    ang = _one_hot((2, h, w), 3, 18)
-    wid = _one_hot((2, h, w), 4, 15)
-    wid[1] = _one_hot((h, w), 14, 15)
-    maps = decode_maps(jnp.asarray(q), jnp.asarray(ang), jnp.asarray(wid))
-    g = jax.tree.map(np.asarray, decode_grasp(maps, jnp.asarray(depth), jnp.asarray(np.stack([K, K]))))
-    np.testing.assert_array_equal(g["u"], [7, 4])
-    np.testing.assert_array_equal(g["v"], [5, 3])
-    np.testing.assert_allclose(g["angle_rad"], -np.pi / 2 + 3.5 * np.pi / 18, rtol=1e-6)
-    np.testing.assert_allclose(g["width_mm"], [45.0, 145.0])
-    np.testing.assert_allclose(g["width_px"], [0.045 * 600 / 0.8, 0.145 * 600 / 0.8], rtol=1e-6)
-    np.testing.assert_allclose(g["point_m"][0], [(7 - 10) * 0.8 / 600, (5 - 8) * 0.8 / 610, 0.8], rtol=1e-6)
-    np.testing.assert_allclose(g["quality"], [0.9, 0.4])
+    score = np.zeros((h, w), np.float32)
+    score[5, 7] = 0.9
+    score[2, 2] = 5.0          # higher, but depth is missing there -> not a valid pixel
+    score[0, 9] = 7.0          # higher, but on the 1 px border
+    view_depth = np.full((h, w), 800.0, np.float32)
+    view_depth[2, 2] = 0.0
+    maps = {"score": score, "angle_rad": np.full((h, w), 0.25, np.float32), "width_mm": np.full((h, w), 45.0)}
+    geom = ViewGeometry(top=4, left=6, crop=24, size=12)
+    frame = np.full((40, 40), 700.0)
+    g = decode_grasp(maps, geom, frame, K, view_depth, border_px=1)
+    x, y = 6 + 7.5 * 2 - 0.5, 4 + 5.5 * 2 - 0.5
+    assert (g["u"], g["v"], g["x"], g["y"]) == (7, 5, x, y)
+    assert g["depth_m"] == 0.7 and g["theta"] == 0.25 and g["score"] == pytest.approx(0.9)
+    assert g["width_px"] == pytest.approx(0.045 * 600 / 0.7) and g["jaw_px"] == pytest.approx(0.02 * 600 / 0.7)
+    assert g["point_m"] == pytest.approx([(x - 10) * 0.7 / 600, (y - 8) * 0.7 / 610, 0.7])
+    assert decode_grasp(maps, geom, frame, K, view_depth, border_px=0)["v"] == 0  # the border peak wins
+    # no frame depth there: the view's; none at all: the frame's median
+    assert decode_grasp(maps, geom, np.zeros((40, 40)), K, view_depth, 1)["depth_m"] == 0.8
+    frame[:20] = 0.0
+    frame[20:] = 600.0
+    assert decode_grasp(maps, geom, frame, K, None, 1)["depth_m"] == 0.6
 
 
 def test_decode_grasp_without_valid_depth_falls_back_to_all_pixels():
-    q = np.zeros((1, 4, 4, 1), np.float32)
-    q[0, 1, 2] = 1.0
-    maps = decode_maps(jnp.asarray(q), jnp.asarray(_one_hot((1, 4, 4), 0, 18)), jnp.asarray(_one_hot((1, 4, 4), 0, 15)))
-    g = decode_grasp(maps, jnp.zeros((1, 4, 4)), jnp.asarray(K[None]))
-    assert (int(g["u"][0]), int(g["v"][0])) == (2, 1)
-    assert np.isnan(float(g["width_px"][0]))
+    score = np.zeros((4, 4), np.float32)
+    score[1, 2] = 1.0
+    maps = {"score": score, "angle_rad": np.zeros((4, 4)), "width_mm": np.full((4, 4), 5.0)}
+    g = decode_grasp(maps, ViewGeometry(0, 0, 4, 4), np.zeros((4, 4)), K, np.zeros((4, 4)))
+    assert (g["u"], g["v"], g["depth_m"]) == (2, 1, 1.0)  # 1 m when no depth is known
+    nan = np.full((4, 4), np.nan)
+    assert argmax_pixel(nan) == (0, 0) and argmax_pixel(score, np.zeros((4, 4), bool)) == (2, 1)
+
+
+def test_support_seeds_and_views():
+    from fsg_jax.data.seeds import feature_grid_size, place_seed_points
+
+    masks = np.zeros((2, 57, 57), np.uint8)
+    masks[0, 4:50, 6:52] = 1
+    masks[1, 10:40, 20:44] = 1
+    want = np.stack([place_seed_points(m, feature_grid_size(57), 5, avg_sp_area=8) for m in masks])
+    np.testing.assert_array_equal(support_seeds(masks, 5, avg_sp_area=8), want)
+    assert support_seeds(masks, 5, uses_seeds=False).shape == (2, 5, 2) and not support_seeds(masks, 5, False).any()
+    rgb, m = support_views(np.zeros((1, 40, 100, 3), np.uint8), np.pad(np.ones((1, 4, 4), np.uint8), ((0, 0), (5, 31), (2, 94))), 20)
+    assert rgb.shape == (1, 20, 20, 3) and m.sum() > 0
 
 
 def test_bin_centres_and_normalisations():
@@ -136,14 +152,17 @@ def test_partial_batches_match_full_batch_and_never_recompile(predictor, data):
     assert predictor.trace_counts["encode_support"] == 1
     if hasattr(predictor._predict, "_cache_size"):  # jax's own compilation cache agrees
         assert predictor._predict._cache_size() == 1
-    # The grasp is the argmax of the returned Q over pixels with depth.
+    # The grasp is the argmax of the returned Q over pixels with depth, 1 px inside the border (20 of 721 px).
+    inner = np.zeros((SIZE, SIZE), bool)
+    inner[1:-1, 1:-1] = True
     for i in range(5):
-        q = np.where(data["depth"][i] > 0, many["maps"]["quality"][i], -np.inf)
+        q = np.where((data["depth"][i] > 0) & inner, many["maps"]["quality"][i], -np.inf)
         v, u = np.unravel_index(np.argmax(q), q.shape)
-        assert (many["grasp"]["u"][i], many["grasp"]["v"][i]) == (u, v)
+        assert (many["grasp"]["u"][i], many["grasp"]["v"][i]) == (u, v) == (many["grasp"]["x"][i], many["grasp"]["y"][i])
         z = data["depth"][i, v, u] / 1000
         np.testing.assert_allclose(many["grasp"]["point_m"][i], [(u - K[0, 2]) * z / K[0, 0],
-                                                                 (v - K[1, 2]) * z / K[1, 1], z], rtol=1e-5)
+                                                                 (v - K[1, 2]) * z / K[1, 1], z], rtol=1e-6)
+        assert many["grasp"]["score"][i] == q[v, u]
 
 
 def test_full_episode_equals_cached_support(predictor, data):
@@ -176,7 +195,7 @@ def test_bfloat16_predictor_grasps_close_to_float32(predictor, data):
     for i in range(n):
         u, v = out16["grasp"]["u"][i], out16["grasp"]["v"][i]
         assert data["depth"][i, v, u] > 0
-        best = q32[i][data["depth"][i] > 0].max()
+        best = q32[i][1:-1, 1:-1][data["depth"][i][1:-1, 1:-1] > 0].max()  # the argmax skips a 1 px border
         assert q32[i, v, u] >= best - 0.05 * (best - q32[i].min()), i
     assert np.mean(out16["maps"]["angle_rad"] == out32["maps"]["angle_rad"]) > 0.9  # per-pixel argmax bins
     assert np.mean(out16["maps"]["width_mm"] == out32["maps"]["width_mm"]) > 0.9
@@ -254,9 +273,13 @@ def test_predictor_computes_asgnet_seeds_and_decodes_the_models_q_argmax(asg):
     code = predictor.encode_support(data["supports"], data["masks"])  # seeds computed on the host
     out = predictor.predict(data["rgb"], data["depth"], code, K)      # 2 + 1 (padded) rows
     np.testing.assert_allclose(out["maps"]["quality"], full["quality"][..., 0], rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(out["maps"]["target_logit"], full["fss"][..., 1], rtol=1e-5, atol=1e-5)
+    fg = 1 / (1 + np.exp(full["fss"][..., 0] - full["fss"][..., 1]))  # softmax of two logits
+    np.testing.assert_allclose(out["maps"]["fss_fg"], fg, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(out["maps"]["fss_mask"], full["fss"][..., 1] > full["fss"][..., 0])
+    inner = np.zeros((ASG_SIZE, ASG_SIZE), bool)
+    inner[2:-2, 2:-2] = True  # upstream's 20 px of 721, at 57 px
     for i in range(3):
-        q = np.where(data["depth"][i] > 0, full["quality"][i, ..., 0], -np.inf)
+        q = np.where((data["depth"][i] > 0) & inner, full["quality"][i, ..., 0], -np.inf)
         v, u = np.unravel_index(np.argmax(q), q.shape)
         assert (out["grasp"]["u"][i], out["grasp"]["v"][i]) == (u, v)
     # the seeds matter: all-zero seeds (MAP prototypes) give another support code

@@ -1,6 +1,7 @@
-"""Loading the evaluated modules from stage work dirs, and exporting them as one FSG-Net work dir.
+"""Loading the evaluated modules from stage work dirs (and a `Predictor` of them), and exporting them as
+one FSG-Net work dir.
 
-Variables come back in the one layout ``{collection: {module: ...}}`` (`fsg_jax.train.partition`), whatever
+Variables come back in the one layout ``{collection: {module: ...}}`` (`fsg_jax.models.variables`), whatever
 layout the checkpoint was written in (`fsg_jax.train.checkpoint.restore` converts older ones).
 """
 
@@ -8,17 +9,20 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Sequence
+from typing import Callable, Sequence
+
+from fsg_jax import models as models_lib
+from fsg_jax.inference import MODULES_OF_KIND
+from fsg_jax.inference.predictor import Predictor, plain_program
+from fsg_jax.models import import_cli
+from fsg_jax.models import variables as variables_layout
+from fsg_jax.train import checkpoint as ckpt
 
 
 def load_modules(paths: Sequence[str], needed: Sequence[str] | None = None) -> tuple[dict, dict, dict]:
     """(models, variables, meta) from stage work dirs (trainer layout, best/ then ckpt/) or an exported
     FSG-Net dir; later paths override earlier ones module by module. Models are rebuilt from each
     checkpoint's meta['model'] (the stage config's model section)."""
-    from fsg_jax.models import build
-    from fsg_jax.train import checkpoint as ckpt
-    from fsg_jax.models import variables as variables_layout
-
     models, variables, meta = {}, {}, {}
     for path in paths:
         kind, mngr = ckpt.find_module_checkpoint(path)
@@ -29,9 +33,9 @@ def load_modules(paths: Sequence[str], needed: Sequence[str] | None = None) -> t
         for name in variables_layout.modules_of(r["params"]):
             over = dict(mc.get(name) or {})
             if name == "fss":
-                models[name] = build(mc.get("fss_name", "asgnet"), **over)
+                models[name] = models_lib.build(mc.get("fss_name", "asgnet"), **over)
             else:
-                models[name] = build(name, **over)
+                models[name] = models_lib.build(name, **over)
             variables = variables_layout.with_module(variables, name, variables_layout.module_variables(r["params"], name))
         meta = {**meta, **{k: v for k, v in r["meta"].items() if k != "model"}}
         meta.setdefault("model", {}).update(mc)
@@ -50,8 +54,6 @@ def load_modules(paths: Sequence[str], needed: Sequence[str] | None = None) -> t
 def export_modules(out: str, paths: Sequence[str], modules: Sequence[str] | None = None) -> str:
     """One work-dir-layout checkpoint (``out/best/<step>``) holding the modules of `paths` (e.g. the full
     FSG-Net for `fsg-jax predict --checkpoint out`)."""
-    from fsg_jax.train import checkpoint as ckpt
-
     _, variables, meta = load_modules(paths, modules)
     if modules:
         variables = {c: {m: t[m] for m in modules if m in t} for c, t in variables.items()}
@@ -62,3 +64,36 @@ def export_modules(out: str, paths: Sequence[str], modules: Sequence[str] | None
     with open(os.path.join(out, "config.json"), "w") as fh:
         json.dump({"data": meta.get("data", {}), "model": meta.get("model", {}), "sources": list(paths)}, fh, indent=2)
     return out
+
+
+def load_predictor(paths: Sequence[str], kind: str = "fsgnet", batch_size: int = 1,
+                   program: Callable = plain_program) -> Predictor:
+    """The `Predictor` of model `kind` from work dirs (`load_modules`), with the evaluation's model view
+    (data.image_size, default 65, and crop_size), seeds (data.max_sp; ASGNet's when model.fss_name is
+    asgnet) and programs: what `fsg-jax tables`, `fsg-jax predict` and the simulated trials run."""
+    if kind not in MODULES_OF_KIND:
+        raise ValueError(f"unknown model kind {kind!r}; known: {tuple(MODULES_OF_KIND)}")
+    models, variables, meta = load_modules(list(paths), MODULES_OF_KIND[kind])
+    data = meta.get("data") or {}
+    return Predictor(models, variables, batch_size, kind=kind, image_size=int(data.get("image_size") or 65),
+                     crop_size=data.get("crop_size"), max_sp=int(data.get("max_sp", 5)),
+                     uses_seeds=(meta.get("model") or {}).get("fss_name", "asgnet") == "asgnet", program=program)
+
+
+def load_imported_predictor(path: str, model_config: dict | None = None, variables=None,
+                            program: Callable = plain_program) -> Predictor:
+    """An FSG-Net `Predictor` from an orbax variables directory (`fsg-jax import-weights` layout, e.g.
+    converted upstream weights); `model_config` = `models.build('fsgnet', ...)` overrides, over the 'model'
+    section of a config.json next to the weights. No model view is recorded there: the view is the frame's
+    centred square at its own resolution."""
+    if variables is None:
+        found = dict((ckpt.read_workdir_config(path) or {}).get("model") or {})
+        variables = import_cli.load_variables(path)
+        model_config = {**found, **(model_config or {})}
+    cfg = {k: v for k, v in dict(model_config or {}).items() if k != "name"}
+    return Predictor.from_config({"name": "fsgnet", **cfg}, variables, 1, program=program)
+
+
+def is_workdir(path: str) -> bool:
+    """Whether `path` is a `fsg-jax train` work dir (best/ or ckpt/ with a saved step)."""
+    return ckpt.find_module_checkpoint(path)[0] == "workdir"

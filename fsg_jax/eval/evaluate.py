@@ -8,14 +8,16 @@ query view is the deterministic one (`fsg_jax.data.augment.view_window`): the sq
 target mask (larger than ``crop`` only when the mask is), resized to the model's ``image_size``; each support
 is the same window around its own mask, so no support's mask is cut or empty.
 
-A runner (`fsg_jax.eval.runners`: the model kinds fsgnet / backbone_fss / ggcnn_fss / grconvnet_fss / fss,
-and the oracle) turns a batch of episode items into per-pixel maps; its modules come from work dirs
-(`fsg_jax.eval.checkpoints`). The grasp is the argmax of the 'score' map over pixels with depth > 0 outside a
-border of the view (upstream's peak picking excludes 20 px of its 721 px view; scaled, at least 1 px).
+A runner (`fsg_jax.eval.runners`: a `Predictor`'s maps for the model kinds fsgnet / backbone_fss /
+ggcnn_fss / grconvnet_fss / fss, and the oracle) turns a batch of episode items into per-pixel maps; its
+modules come from work dirs (`fsg_jax.eval.checkpoints`). The grasp is `fsg_jax.inference.decode_grasp`
+of the maps, the decoder `fsg-jax predict` and the simulated trials use: the argmax of the 'score' map over
+pixels with depth > 0 outside a border of the view (upstream's peak picking excludes 20 px of its 721 px
+view; scaled, at least 1 px), mapped back to the frame (x = left + (u + 0.5) s - 0.5, s = crop /
+image_size), with the frame's depth there (the model view's if 0), width in pixels = width_m fx / z and
+jaw = 0.02 m fx / z, all with the frame's camK.
 
-Scoring. The argmax pixel (u, v) of the model view is mapped back to the full frame (x = left + (u + 0.5) s
-- 0.5, s = crop / image_size), the grasp's depth is the frame's depth there (the model view's if 0), width
-in pixels = width_m fx / z and jaw = 0.02 m fx / z (`jaw_px_at_depth`), all with the frame's camK. The
+Scoring. The
 rect (`pred_rect`, in the crop window's pixels: x - left, y - top, at the frame's resolution, as upstream
 scores its 721 px view) is scored with `grasp_outcomes` against the frame's GT rects (already filtered by the
 converter with the training friction / approach thresholds) mapped into the same coordinates
@@ -41,8 +43,9 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from fsg_jax.eval.metrics import AccuracyTable, SegmentationIoU, grasp_outcomes, jaw_px_at_depth, pred_rect
+from fsg_jax.eval.metrics import AccuracyTable, SegmentationIoU, grasp_outcomes, pred_rect
 from fsg_jax.eval.runners import Runner
+from fsg_jax.inference import ViewGeometry, decode_grasp, upstream_border_px
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,15 +68,6 @@ class EvalSpec:
         return upstream_border_px(self.image_size) if self.border_px is None else int(self.border_px)
 
 
-UPSTREAM_PEAK_MIN_DISTANCE = 20  # px of upstream's 721-px view: peak_local_max(min_distance=20) excludes that border
-UPSTREAM_VIEW = 721
-
-
-def upstream_border_px(size: int) -> int:
-    """Upstream's excluded border (20 px of 721) scaled to a view of `size` px (1 px at least)."""
-    return max(1, int(round(UPSTREAM_PEAK_MIN_DISTANCE * size / UPSTREAM_VIEW)))
-
-
 def eval_sampler(ds, spec: EvalSpec):
     from fsg_jax.data.episodes import EpisodeSampler, EpisodeSpec
 
@@ -87,99 +81,6 @@ def eval_sampler(ds, spec: EvalSpec):
 def episode_item(sampler, i: int) -> dict:
     q = len(sampler.queries)
     return sampler.item(i // q, i % q)
-
-
-# ------------------------------------------------------------------------------------------------------
-# geometry: model view <-> frame
-
-
-@dataclasses.dataclass(frozen=True)
-class ViewGeometry:
-    """The deterministic view: the square crop (top, left, crop) of the (bottom/right padded) frame given by
-    `augment.view_window` (centred, or around the target's mask), resized to `size`."""
-
-    top: int
-    left: int
-    crop: int
-    size: int
-
-    @classmethod
-    def of_frame(cls, shape: tuple[int, int], size: int, crop: int | None = None,
-                 mask: np.ndarray | None = None) -> "ViewGeometry":
-        from fsg_jax.data.augment import view_window
-
-        top, left, c = view_window(shape, mask, int(crop or min(shape[:2])))
-        return cls(top, left, c, int(size))
-
-    @property
-    def scale(self) -> float:
-        return self.crop / self.size
-
-    def to_frame(self, u: float, v: float) -> tuple[float, float]:
-        """Model-view pixel (column u, row v) -> frame (x, y), pixel centres at integers."""
-        s = self.scale
-        return self.left + (u + 0.5) * s - 0.5, self.top + (v + 0.5) * s - 0.5
-
-    def rects_to_view(self, rects: np.ndarray, resize: bool = True) -> np.ndarray:
-        """Frame rect rows [cx, cy, ox, oy, h, score, obj] -> model-view pixels (the inverse of `to_frame`), or
-        with ``resize=False`` the crop window's pixels at the frame's resolution (where episodes are scored);
-        only the rects whose centre lies inside the view are kept."""
-        r = np.array(rects, np.float64)
-        r = r.reshape(-1, r.shape[-1] if r.ndim == 2 else 7)
-        s = self.scale if resize else 1.0
-        for cols, origin in (((0, 2), self.left), ((1, 3), self.top)):
-            r[:, cols] = (r[:, cols] - origin + 0.5) / s - 0.5
-        r[:, 4] /= s
-        n = self.crop / s
-        inside = (r[:, 0] >= -0.5) & (r[:, 0] < n - 0.5) & (r[:, 1] >= -0.5) & (r[:, 1] < n - 0.5)
-        return r[inside]
-
-
-def argmax_pixel(score: np.ndarray, valid: np.ndarray | None = None) -> tuple[int, int]:
-    """(u, v) of the max of `score` (H, W) over finite, valid pixels (falls back to finite, then all)."""
-    s = np.asarray(score, np.float64)
-    ok = np.isfinite(s)
-    if valid is not None and (ok & valid).any():
-        ok = ok & valid
-    if not ok.any():
-        ok = np.ones_like(ok)
-        s = np.nan_to_num(s, nan=-np.inf)
-    flat = int(np.argmax(np.where(ok, s, -np.inf)))
-    v, u = divmod(flat, s.shape[1])
-    return u, v
-
-
-def decode_grasp(maps: Mapping[str, np.ndarray], geom: ViewGeometry, frame_depth_mm: np.ndarray,
-                 camk: np.ndarray, view_depth_mm: np.ndarray | None = None, border_px: int = 0) -> dict:
-    """The episode's grasp in frame coordinates from model-view maps 'score', 'angle_rad', 'width_mm'.
-
-    The argmax runs over pixels with depth > 0 at least `border_px` from every edge of the view (upstream's
-    `peak_local_max(min_distance=20)` excludes a 20 px border of its 721 px view; `upstream_border_px`).
-    """
-    shape = np.shape(maps["score"])
-    valid = np.ones(shape, bool) if view_depth_mm is None else np.asarray(view_depth_mm) > 0
-    if border_px > 0 and min(shape) > 2 * border_px:
-        inner = np.zeros(shape, bool)
-        inner[border_px:-border_px, border_px:-border_px] = True
-        valid = valid & inner
-    u, v = argmax_pixel(maps["score"], valid)
-    x, y = geom.to_frame(u, v)
-    h, w = frame_depth_mm.shape
-    r, c = int(np.clip(round(y), 0, h - 1)), int(np.clip(round(x), 0, w - 1))
-    z_mm = float(frame_depth_mm[r, c])
-    if z_mm <= 0 and view_depth_mm is not None:
-        z_mm = float(view_depth_mm[v, u])
-    if z_mm <= 0:
-        pos = frame_depth_mm[frame_depth_mm > 0]
-        z_mm = float(np.median(pos)) if pos.size else 1000.0
-    z = z_mm / 1000.0
-    fx, fy, cx, cy = float(camk[0, 0]), float(camk[1, 1]), float(camk[0, 2]), float(camk[1, 2])
-    theta = float(maps["angle_rad"][v, u])
-    width_mm = float(maps["width_mm"][v, u])
-    return {"u": int(u), "v": int(v), "x": float(x), "y": float(y), "theta": theta, "width_mm": width_mm,
-            "width_px": width_mm / 1000.0 * fx / z, "jaw_px": float(jaw_px_at_depth(z, fx)), "depth_m": z,
-            "score": float(maps["score"][v, u]) if np.isfinite(maps["score"][v, u]) else None,
-            "point_m": [(x - cx) * z / fx, (y - cy) * z / fy, z]}
 
 
 def score_episode(grasp: dict, gt_rects: np.ndarray, target_id: int, geom: ViewGeometry | None = None) -> dict:

@@ -67,10 +67,10 @@ import numpy as np
 
 from fsg_jax.data.rects import rasterize_polygons, rect_angle, rect_opening_px
 from fsg_jax.data.rect_spans import is_degenerate, mask_overlap, pixel_counts, row_spans
+from fsg_jax.inference import GRASPNET_JAW_M, jaw_px_at_depth  # noqa: F401  (the rect's jaw, decoded there)
 
 ANGLE_THRESHOLD = np.pi / 6  # 30 deg, GG-CNN's default
 GRASP_IOU_THRESHOLD = 0.25  # GG-CNN's hard-coded threshold, strict
-GRASPNET_JAW_M = 0.02  # GraspNet's finger size across the closing axis (K2 - K3 = 2 x 0.01 m)
 METRICS = ("A_Sem", "A_SemGR", "A_AgnGR")
 _OUTCOME_KEY = {"A_Sem": "sem", "A_SemGR": "sem_gr", "A_AgnGR": "agn_gr"}
 
@@ -78,21 +78,6 @@ _OUTCOME_KEY = {"A_Sem": "sem", "A_SemGR": "sem_gr", "A_AgnGR": "agn_gr"}
 # --------------------------------------------------------------------------------------------------------
 # Predicted grasp -> rect row
 # --------------------------------------------------------------------------------------------------------
-
-
-def jaw_px_at_depth(z_m, fx: float, jaw_m: float = GRASPNET_JAW_M):
-    """Projected size in pixels of GraspNet's 0.02 m finger at depth ``z_m`` (metres): ``jaw_m * fx / z_m``.
-
-    GraspNet's rect ``height_px`` is the projection of the two key points 1 cm either side of the jaw's
-    centre line, so the predicted rectangle gets the same physical jaw. ``z_m`` is the depth at which the jaw
-    is measured; the predictor's natural choice is the (valid) depth at the grasp pixel.
-    """
-    z = np.asarray(z_m, np.float64)
-    if not np.all(np.isfinite(z)) or np.any(z <= 0):
-        raise ValueError(f"jaw_px_at_depth: depth must be finite and > 0 metres, got {z_m!r}")
-    if not (np.isfinite(fx) and fx > 0):
-        raise ValueError(f"jaw_px_at_depth: focal length fx must be > 0 pixels, got {fx!r}")
-    return jaw_m * fx / z
 
 
 def pred_rect(x, y, theta, opening_px, jaw_px, score: float = np.nan, object_id: float = -1.0) -> np.ndarray:

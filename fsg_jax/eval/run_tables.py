@@ -60,6 +60,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
     from fsg_jax.eval import runners
     from fsg_jax.eval.checkpoints import load_modules
     from fsg_jax.eval.tables import write_tables
+    from fsg_jax.inference import FSS_KIND
 
     ds = OfflineDataset(config.data_path) if ds is None else ds
     primary = distributed.is_primary()
@@ -126,7 +127,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
             if not classes:
                 log(f"[tables] fss {module} fold {fold}: no class of the fold in {config.fss_split}; skipped")
                 continue
-            runner = runners.make_runner(runners.FSS_KIND, models, variables)
+            runner = runners.make_runner(FSS_KIND, models, variables)
             spec = _spec(config, config.fss_split, meta, classes)
             shots = config.eval.get("fss_shots") or spec.shots  # one protocol for every module (SCL trains 1-shot)
             spec = type(spec)(**{**spec.__dict__, "episodes": int(config.eval.fss_episodes), "shots": int(shots)})

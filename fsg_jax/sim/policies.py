@@ -13,14 +13,11 @@ are references, look at it). ``needs_supports = False`` lets the protocol skip r
   "the right object, a sensible grasp"; it also exercises the physics in the tests).
 * `RandomObjectPolicy`: the same rule on a uniformly random object of the scene (lower bound: A_SemGR
   ~ 1/N, A_AgnGR like the oracle's).
-* `RunnerPolicy`: a trained model (fsgnet, backbone_fss, ggcnn_fss, grconvnet_fss) from `fsg-jax train`
-  work dirs, through the rectangle evaluation's own code (`fsg_jax.eval.checkpoints.load_modules`,
-  `make_runner`, the deterministic model view and `decode_grasp`), so a simulated attempt and a Table II
-  episode decode a grasp the same way;
-* `PredictorPolicy`: FSG-Net from an orbax variables directory (`fsg-jax import-weights`) through
-  `fsg_jax.inference.Predictor`.
+* `ModelPolicy`: a trained model (fsgnet, backbone_fss, ggcnn_fss, grconvnet_fss) from `fsg-jax train`
+  work dirs, or FSG-Net from an orbax variables directory (`fsg-jax import-weights`), through its
+  `Predictor`: the path `fsg-jax predict` and the Table II evaluation take from a frame to a grasp.
 
-`model_policy(checkpoint, model)` picks one of the two; JAX is imported only when one is built.
+`model_policy(checkpoint, model)` builds it; JAX is imported only when one is built.
 """
 
 from __future__ import annotations
@@ -159,142 +156,67 @@ def checkpoint_paths(checkpoint) -> list[str]:
     return paths
 
 
-class RunnerPolicy:
-    """A model through the rectangle evaluation's own code path (`fsg_jax.eval.evaluate`): the jitted
-    `make_runner` of its kind, the evaluation's deterministic model view (centred square crop, resized to
-    `spec.image_size`; supports by `augment_support`, ASGNet seeds by `place_seed_points` when
-    `spec.asgnet_seeds`), and `decode_grasp` with the evaluation's border exclusion (`spec.border`). So a
-    simulated attempt sees exactly what a Table II episode sees, except that the frame is rendered live.
+class ModelPolicy:
+    """A trained model through its `Predictor` (`fsg_jax.inference.predictor`): the evaluation's model view
+    (the centred square crop, resized to the predictor's `image_size`; supports by `support_views`, ASGNet
+    seeds on the host), the evaluation's programs and `decode_grasp` with its border, so a simulated attempt
+    sees what a Table II episode sees, except that the frame is rendered live.
 
-    `frame_width`: the width of the frames the model was trained on; `spec.crop_size` (in those frames'
-    pixels) is rescaled to the rendered width (None: no crop size, min(H, W) as in the evaluation)."""
+    `frame_width`: the width of the frames the model was trained on; the predictor's `crop_size` (in those
+    frames' pixels) is rescaled to the rendered width (None: no rescaling)."""
 
     uses_truth = False
     needs_supports = True
 
-    def __init__(self, runner, spec, name: str = "model", frame_width: int | None = None):
-        self.runner, self.spec, self.name = runner, spec, name
-        self.frame_width = frame_width
+    def __init__(self, predictor, name: str = "model", frame_width: int | None = None):
+        self.predictor, self.name, self.frame_width = predictor, name, frame_width
 
     @classmethod
-    def from_workdirs(cls, checkpoint, model: str = "fsgnet", frame_width: int | None = KINECT_FRAME_WIDTH) -> "RunnerPolicy":
-        """Load `model`'s modules from work dirs exactly as `fsg-jax tables` loads a Table II row
-        (`checkpoints.load_modules`, later dirs override earlier ones) and build its runner."""
-        from fsg_jax.eval.checkpoints import load_modules
-        from fsg_jax.eval.runners import KINDS, MODULES_OF_KIND, make_runner
+    def from_workdirs(cls, checkpoint, model: str = "fsgnet", frame_width: int | None = KINECT_FRAME_WIDTH) -> "ModelPolicy":
+        """`model`'s Predictor from work dirs exactly as `fsg-jax tables` loads a Table II row
+        (`checkpoints.load_predictor`, later dirs override earlier ones)."""
+        from fsg_jax.eval.checkpoints import load_predictor
+        from fsg_jax.inference import KINDS
 
         if model not in KINDS:
             raise ValueError(f"--model {model!r}: a model kind is one of {', '.join(KINDS)}")
-        paths = checkpoint_paths(checkpoint)
-        models, variables, meta = load_modules(paths, MODULES_OF_KIND[model])
-        return cls(make_runner(model, models, variables), view_spec(meta, paths), model, frame_width)
+        return cls(load_predictor(checkpoint_paths(checkpoint), model), model, frame_width)
 
-    def view(self, shape: tuple[int, int]):
-        from fsg_jax.eval.evaluate import ViewGeometry
+    @classmethod
+    def from_variables(cls, checkpoint, model_config: dict | None = None, variables=None) -> "ModelPolicy":
+        """FSG-Net from an orbax variables directory (`fsg-jax import-weights`, `checkpoints.load_imported_predictor`);
+        no model view is recorded there, so the view is the rendered frame's centred square, unresized."""
+        from fsg_jax.eval.checkpoints import load_imported_predictor
 
-        h, w = shape
-        crop = self.spec.crop_size
+        (path,) = checkpoint_paths(checkpoint)[:1]
+        return cls(load_imported_predictor(path, model_config, variables), "fsgnet", None)
+
+    def crop(self, shape: tuple[int, int]) -> int | None:
+        """The view's crop side in the rendered frame (the predictor's crop_size rescaled by `frame_width`)."""
+        crop = self.predictor.crop_size
         if crop is not None and self.frame_width:
-            crop = max(1, int(round(crop * w / self.frame_width)))
-        return ViewGeometry.of_frame((h, w), self.spec.image_size, crop)
-
-    def batch(self, query_rgb, query_depth_mm, supports, masks, geom) -> dict:
-        """The runner's inputs (batch of one), built like `EpisodeSampler.make_item` without augmentation."""
-        from fsg_jax.data import augment
-        from fsg_jax.data.seeds import feature_grid_size, place_seed_points
-
-        size = self.spec.image_size
-        q = augment.augment_query({"rgb": np.asarray(query_rgb), "depth": np.asarray(query_depth_mm, np.float32)}, None,
-                                  geom.crop, size, None)
-        views = [augment.augment_support(r, m, size, None) for r, m in zip(supports, masks)]
-        s_mask = np.stack([v[1] for v in views])
-        if self.spec.asgnet_seeds:
-            seeds = np.stack([place_seed_points(m, feature_grid_size(size), self.spec.max_sp) for m in s_mask])
-        else:
-            seeds = np.zeros((len(views), self.spec.max_sp, 2), np.int32)
-        return {"query_rgb": q["rgb"][None].astype(np.uint8), "query_depth_mm": q["depth"][None].astype(np.float32),
-                "supports": np.stack([v[0] for v in views])[None], "support_masks": s_mask[None],
-                "seeds": seeds[None].astype(np.int32)}
+            crop = max(1, int(round(crop * shape[1] / self.frame_width)))
+        return crop
 
     def __call__(self, query_rgb, query_depth_mm, camk, supports, masks) -> PixelGrasp:
-        from fsg_jax.eval.evaluate import decode_grasp
-
         depth = np.asarray(query_depth_mm, np.float32)
-        geom = self.view(depth.shape)
-        b = self.batch(query_rgb, depth, np.asarray(supports), np.asarray(masks), geom)
-        maps = {k: np.asarray(v)[0] for k, v in self.runner(b).items()}
-        g = decode_grasp(maps, geom, depth, camk, b["query_depth_mm"][0], self.spec.border)
+        crop = self.crop(depth.shape)
+        size = self.predictor.view_size(depth.shape, crop)
+        views, view_masks = self.predictor.support_views(np.asarray(supports), np.asarray(masks), size)
+        g, _ = self.predictor.grasp(np.asarray(query_rgb), depth, views, view_masks, camk, crop)
         return PixelGrasp(float(g["x"]), float(g["y"]), float(g["theta"]), width_px=float(g["width_px"]))
 
 
-def view_spec(meta: dict, paths=()):
-    """The evaluation's `EvalSpec` view settings from work-dir meta (as `fsg_jax.eval.run_tables` builds them)."""
-    from fsg_jax.eval.evaluate import EvalSpec
-
-    data = meta.get("data") or {}
-    if not data.get("image_size"):
-        raise ValueError(f"{list(paths)}: the work dirs' config.json has no data.image_size (the model's input side)")
-    return EvalSpec(split="sim", image_size=int(data["image_size"]), crop_size=data.get("crop_size"),
-                    shots=int(data.get("shots", 5)), max_sp=int(data.get("max_sp", 5)),
-                    asgnet_seeds=(meta.get("model") or {}).get("fss_name", "asgnet") == "asgnet")
-
-
-class PredictorPolicy:
-    """FSG-Net from an orbax variables directory (`fsg-jax import-weights` layout, e.g. converted upstream
-    weights) through `fsg_jax.inference.Predictor` on the full rendered image; `model_config` = the
-    `models.build('fsgnet', ...)` overrides (or a `config.json` with a 'model' section next to the weights)."""
-
-    uses_truth = False
-    needs_supports = True
-    name = "fsgnet"
-
-    def __init__(self, checkpoint, model_config: dict | None = None, variables=None):
-        from fsg_jax.inference import Predictor
-
-        if variables is None:
-            from fsg_jax.models.import_cli import load_variables
-            from fsg_jax.train.checkpoint import read_workdir_config
-
-            (path,) = checkpoint_paths(checkpoint)[:1]
-            found = dict((read_workdir_config(path) or {}).get("model") or {})
-            variables = load_variables(path)
-            model_config = {**found, **(model_config or {})}
-        cfg = {k: v for k, v in dict(model_config or {}).items() if k != "name"}
-        self.predictor = Predictor.from_config({"name": "fsgnet", **cfg}, variables, batch_size=1)
-        self._codes: dict = {}
-
-    def _code(self, supports, masks):
-        from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
-
-        key = (supports.shape, hash(supports.tobytes()), hash(np.asarray(masks, np.uint8).tobytes()))
-        if key not in self._codes:
-            h, w = masks.shape[1:]
-            seeds = place_seed_points_batch(np.asarray(masks), (feature_grid_size(h), feature_grid_size(w)))
-            self._codes = {key: self.predictor.encode_support(supports, masks, seeds)}  # keep one: the current target
-        return self._codes[key]
-
-    def __call__(self, query_rgb, query_depth_mm, camk, supports, masks) -> PixelGrasp | None:
-        code = self._code(np.asarray(supports), np.asarray(masks))
-        out = self.predictor.predict(np.asarray(query_rgb)[None], np.asarray(query_depth_mm, np.float32)[None], code, camk)
-        g = {k: np.asarray(v)[0] for k, v in out["grasp"].items()}
-        return PixelGrasp(float(g["u"]), float(g["v"]), float(g["angle_rad"]), width_m=float(g["width_mm"]) / 1000.0)
-
-
-def is_workdir(path: str) -> bool:
-    """Whether `path` is a `fsg-jax train` work dir (best/ or ckpt/ with a saved step)."""
-    from fsg_jax.train.checkpoint import find_module_checkpoint
-
-    return find_module_checkpoint(path)[0] == "workdir"
-
-
 def model_policy(checkpoint, model: str = "fsgnet", frame_width: int | None = KINECT_FRAME_WIDTH,
-                 model_config: dict | None = None):
-    """A policy for `--model` from `--checkpoint`: work dirs (every model kind) -> `RunnerPolicy`; an orbax
-    FSG-Net variables directory (fsgnet only) -> `PredictorPolicy`."""
+                 model_config: dict | None = None) -> ModelPolicy:
+    """A policy for `--model` from `--checkpoint`: work dirs (every model kind), or an orbax FSG-Net
+    variables directory (fsgnet only)."""
+    from fsg_jax.eval.checkpoints import is_workdir
+
     paths = checkpoint_paths(checkpoint)
     if all(is_workdir(p) for p in paths):
-        return RunnerPolicy.from_workdirs(paths, model, frame_width)
+        return ModelPolicy.from_workdirs(paths, model, frame_width)
     if model != "fsgnet" or len(paths) != 1:
         raise ValueError(f"--checkpoint {','.join(paths)}: --model {model} needs `fsg-jax train` work dirs (with best/ or "
                          "ckpt/); only fsgnet also runs from a single orbax variables directory")
-    return PredictorPolicy(paths[0], model_config)
+    return ModelPolicy.from_variables(paths[0], model_config)

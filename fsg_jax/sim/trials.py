@@ -7,7 +7,7 @@
 
 Models. `--checkpoint` = the work dirs of the model's Table II row (experiments/table2.py: fsgnet and
 backbone_fss = quality,angle,width; ggcnn_fss = fss_fold3,ggcnn; grconvnet_fss = fss_fold3,grconvnet),
-loaded and run exactly as `fsg-jax tables` does (`fsg_jax.sim.policies.RunnerPolicy`).
+loaded and run exactly as `fsg-jax tables` does (`fsg_jax.sim.policies.ModelPolicy`).
 
 Matching the training data. The trials are only meaningful when they look like the frames the model was
 trained on: the same class library (else the "novel" objects are other shapes and textures), resolution
@@ -26,7 +26,7 @@ import os
 
 import numpy as np
 
-from fsg_jax.eval.runners import KINDS
+from fsg_jax.inference import KINDS
 from fsg_jax.sim.gripper import PhysicsConfig
 from fsg_jax.sim.protocol import TrialConfig, run_protocol
 from fsg_jax.sim.report import table_markdown, write_report
@@ -35,7 +35,7 @@ from fsg_jax.sim.report import table_markdown, write_report
 # entry points
 
 BUILTIN_POLICIES = ("oracle", "random")
-MODELS = KINDS  # the evaluation's model kinds (`fsg_jax.eval.runners`)
+MODELS = KINDS  # the evaluation's model kinds (`fsg_jax.inference`)
 
 
 def make_policy(policy_or_checkpoint, model_name: str, seed: int = 0, frame_width: int = 1280):
@@ -123,8 +123,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         + "; ".join(f"{m}: {p}" for m, p in ROW_CHECKPOINTS.items())
                         + "; fsgnet also takes an orbax FSG-Net variables dir. Not needed for --model oracle/random")
     parser.add_argument("--model", default="fsgnet", choices=MODELS + BUILTIN_POLICIES,
-                        help="policy: a model, run through the same runners as `fsg-jax tables` "
-                        "(fsg_jax.eval.runners.make_runner), or oracle / random (default fsgnet)")
+                        help="policy: a model, run through the same Predictor as `fsg-jax tables` "
+                        "(fsg_jax.inference.predictor), or oracle / random (default fsgnet)")
     parser.add_argument("--synthetic-root", default=None, help="the `fsg-jax synth` root the model was trained on: "
                         "take its class library, resolution and scene geometry (camera 0.36 m / 20 deg, 0.08 m "
                         "spread) from ROOT/synthetic.json; the flags below override it")
