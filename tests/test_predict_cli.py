@@ -247,3 +247,45 @@ def test_predict_baseline_argument_errors(grconvnet_release, inputs, tmp_path, c
     rc, err = _err(capsys, ["predict", "--model", "ggcnn", "--checkpoint", ckpt, "--rgb", inputs["rgb"],
                             "--depth", inputs["depth"]])  # GR-ConvNet weights are not GG-CNN's
     assert rc == 2 and err.count("\n") == 1 and ckpt in err, err
+
+
+# ------------------------------------------------- one path: predict, the evaluation and the simulator agree
+def test_predict_evaluation_and_simulator_give_the_same_grasp(workdir, inputs):
+    """One query, one support folder, one work dir through `predict_files` (the CLI's function), the
+    evaluation's runner and `episode_record`, and the simulated trials' policy: the same grasp."""
+    import argparse
+
+    from fsg_jax.eval import evaluate as ev
+    from fsg_jax.eval.checkpoints import load_modules
+    from fsg_jax.eval.runners import make_runner
+    from fsg_jax.inference import query_view
+    from fsg_jax.predict_cli import load_supports, predict_files, read_image, read_mask, support_pairs
+    from fsg_jax.sim.policies import model_policy
+
+    args = argparse.Namespace(rgb=inputs["rgb"], depth=inputs["depth"], support=inputs["support"], model="fsgnet",
+                              checkpoint=[workdir], camk=inputs["camk"], overlay=None, json=None, size=None)
+    cli = predict_files(args)["grasp"]
+
+    rgb = read_image(inputs["rgb"], "query")
+    depth = read_image(inputs["depth"], "depth", depth=True)
+    k = inputs["K"]
+    supports, masks = load_supports(inputs["support"], SIZE)
+    view_rgb, view_depth, _ = query_view(rgb, depth, SIZE)
+    models, variables, _ = load_modules([workdir])
+    batch = {"query_rgb": view_rgb[None], "query_depth_mm": view_depth[None], "supports": supports[None],
+             "support_masks": masks[None], "seeds": np.zeros((1, 5, 5, 2), np.int32)}  # prototype_fss: no seeds
+    maps = {key: v[0] for key, v in make_runner("fsgnet", models, variables)(batch).items()}
+    item = {"target_id": -1, "frame": 0, "query_depth_mm": view_depth, "fss_label": np.zeros((SIZE, SIZE), np.uint8)}
+    frame = {"depth": depth, "camK": k, "rects": np.zeros((0, 7)), "object_ids": [], "object_pixels": []}
+    spec = ev.EvalSpec(split="test", image_size=SIZE, asgnet_seeds=False)
+    evaluated = ev.episode_record(0, item, maps, frame, spec)["grasp"]
+
+    pairs = support_pairs(inputs["support"])
+    frames_rgb = np.stack([read_image(p, "support") for p, _ in pairs])
+    frames_mask = np.stack([read_mask(m) for _, m in pairs])
+    policy = model_policy(workdir, "fsgnet", frame_width=None)
+    sim = policy(rgb, depth.astype(np.float32), k, frames_rgb, frames_mask)
+
+    assert (cli["x"], cli["y"], cli["theta_rad"], cli["width_px"]) == \
+        (evaluated["x"], evaluated["y"], evaluated["theta"], evaluated["width_px"]) == (sim.u, sim.v, sim.theta, sim.width_px)
+    assert cli["score"] == evaluated["score"] == float(maps["score"][evaluated["v"], evaluated["u"]])

@@ -29,6 +29,7 @@ predict` and the simulated trials are computed.
 from __future__ import annotations
 
 import collections
+import functools
 import math
 from typing import Any, Callable, Mapping
 
@@ -305,6 +306,7 @@ class Predictor:
 
     # ---- traced programs (Python side effects run once per trace) ----
     def _counted(self, name: str, fn: Callable) -> Callable:
+        @functools.wraps(fn)  # the program's argument names are fn's
         def traced(*args, **kwargs):
             self.trace_counts[name] += 1
             return fn(*args, **kwargs)

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from fsg_jax import baselines
-from fsg_jax.eval import evaluate as ev
-from fsg_jax.eval.runners import baseline_maps_of
+from fsg_jax.inference import argmax_pixel
+from fsg_jax.inference.predictor import baseline_maps_of
+from fsg_jax.models import baseline_maps
 from fsg_jax.models.baseline_maps import WIDTH_SCALE_MM
 
 N = 24
@@ -44,10 +45,10 @@ def test_baseline_rows_are_post_processed_as_upstream():
     # width: 40 mm, plus 60 mm x the sigma-1 kernel around (5, 5)
     assert out["width_mm"][0, 5, 5] == pytest.approx(40 + 60 * k1[4] ** 2, rel=1e-5)
     assert out["width_mm"][0, 5, 7] == pytest.approx(40 + 60 * k1[4] * k1[6], rel=1e-5)
-    q, a, w = baselines.post_process(raw["pos"][0], raw["cos"][0], raw["sin"][0], raw["width"][0])
+    q, a, w = baseline_maps.post_process(raw["pos"][0], raw["cos"][0], raw["sin"][0], raw["width"][0])
     for got, want in ((out["quality"], q), (out["angle_rad"], a), (out["width_mm"], w)):
         np.testing.assert_allclose(got[0], want, rtol=1e-6, atol=1e-7)
     # the score is the smoothed Q inside the few-shot mask, -inf outside; its argmax is the spike
     assert np.isneginf(out["score"][0, 0, 0]) and out["fss_mask"][0, 8:17, 6:15].all()
     assert out["fss_mask"].sum() == 81 and np.isfinite(out["score"]).sum() == 81
-    assert ev.argmax_pixel(out["score"][0]) == (10, 12)
+    assert argmax_pixel(out["score"][0]) == (10, 12)

@@ -10,6 +10,7 @@ import pytest
 
 from fsg_jax.data.episodes import InMemoryDataset
 from fsg_jax.eval import evaluate as ev
+from fsg_jax.inference import argmax_pixel
 
 S = 64  # frame and model view are both 64 x 64: the view geometry is the identity
 FX = 500.0  # with depth 500 mm: 1 mm of width = 1 px, jaw = 0.02 m * 500 / 0.5 m = 20 px
@@ -125,8 +126,8 @@ def test_argmax_skips_missing_depth():
     score[0, 0], score[2, 3] = 5.0, 1.0
     valid = np.ones((4, 4), bool)
     valid[0, 0] = False
-    assert ev.argmax_pixel(score, valid) == (3, 2)
-    assert ev.argmax_pixel(score, np.zeros((4, 4), bool)) == (0, 0)  # no valid pixel: all of them
+    assert argmax_pixel(score, valid) == (3, 2)
+    assert argmax_pixel(score, np.zeros((4, 4), bool)) == (0, 0)  # no valid pixel: all of them
 
 
 def test_mask_score_restricts_and_falls_back():
@@ -136,15 +137,15 @@ def test_mask_score_restricts_and_falls_back():
     logits = jnp.zeros((2, 2, 2, 2))
     logits = logits.at[0, 1, 0, 1].set(4.0)  # image 0: mask = pixel (1, 0) only
     logits = logits.at[1, :, :, 1].set(jnp.array([[-3.0, -1.0], [-2.0, -4.0]]))  # image 1: empty mask
-    from fsg_jax.eval.runners import mask_score
+    from fsg_jax.inference.predictor import mask_score
 
     score, fg, mask = mask_score(jnp, q, logits)
     score = np.asarray(score)
     assert np.isneginf(score[0]).sum() == 3 and score[0, 1, 0] == 2.0
-    assert ev.argmax_pixel(score[0]) == (0, 1)
+    assert argmax_pixel(score[0]) == (0, 1)
     assert not np.asarray(mask[1]).any()
     assert np.allclose(score[1], np.asarray(q[1] * fg[1]))
-    assert ev.argmax_pixel(score[1]) == (1, 0)  # 5 * sigmoid(-1) beats 3 * sigmoid(-4) and 2 * sigmoid(-2)
+    assert argmax_pixel(score[1]) == (1, 0)  # 5 * sigmoid(-1) beats 3 * sigmoid(-4) and 2 * sigmoid(-2)
     assert math.isclose(float(fg[1, 0, 1]), 1 / (1 + math.exp(1.0)), rel_tol=1e-6)
 
 

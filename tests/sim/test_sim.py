@@ -193,22 +193,23 @@ def test_texture_dir_removed_on_sigterm(tmp_path):
 
 
 def test_model_policy_runs_a_tiny_fsgnet(tmp_path):
-    """The model path end to end (Predictor back end) with a tiny random FSG-Net saved like `import-weights`."""
+    """The model path end to end with a tiny random FSG-Net saved like `import-weights` (no model view recorded:
+    the rendered frame's centred square at its own resolution)."""
     from fsg_jax import models
     from fsg_jax.models import torch_import
     from fsg_jax.models.import_cli import save_variables
-    from fsg_jax.sim.policies import PredictorPolicy
+    from fsg_jax.sim.policies import ModelPolicy
     from fsg_jax.testing.random_variables import random_like
 
     small = dict(fss_name="prototype_fss", fss={"filters": 8}, internal_size=27, backbone={"filters": (2, 4, 8, 16, 32)},
                  angle={"filters": (2, 4, 8, 16, 32)}, width={"filters": (2, 4, 8, 16, 32)})
     template, _ = torch_import.template("fsgnet", models.build("fsgnet", **small))
     ckpt_dir = save_variables(str(tmp_path / "tiny"), random_like(template, seed=0))
-    policy = PredictorPolicy(ckpt_dir, model_config=small)
+    policy = ModelPolicy.from_variables(ckpt_dir, model_config=small)
     r = trials.run_trials(policy, "fsgnet", trials=1, objects=2, seed=0, resolution=(160, 96), strip_attempts=0, progress=False)
     assert len(r["attempts"]) == 2 and all(a["pixel_grasp"] is not None for a in r["attempts"])
     g = r["attempts"][0]["pixel_grasp"]
-    assert 0 <= g["u"] < 160 and 0 <= g["v"] < 96 and -np.pi / 2 <= g["theta"] < np.pi / 2 and g["width_m"] > 0
+    assert 32 <= g["u"] < 128 and 0 <= g["v"] < 96 and -np.pi / 2 <= g["theta"] < np.pi / 2 and g["width_px"] > 0
 
 
 def test_combined_table(tmp_path):

@@ -1,18 +1,23 @@
-"""Trained models in the simulated trials: `RunnerPolicy` decodes like the Table II evaluation, work dirs
-load through `fsg_jax.eval.checkpoints.load_modules`, and the policies run the protocol."""
+"""Trained models in the simulated trials: `ModelPolicy` decodes like the Table II evaluation, work dirs
+load through `fsg_jax.eval.checkpoints.load_predictor`, and the policies run the protocol."""
 
 from __future__ import annotations
 
 import os
 import sys
 
+import types
+
 import numpy as np
 import pytest
 
 pytest.importorskip("pybullet")
 
-from fsg_jax.eval import evaluate as ev  # noqa: E402
+from fsg_jax import models  # noqa: E402
+from fsg_jax.inference.predictor import Predictor  # noqa: E402
+from fsg_jax.models import torch_import  # noqa: E402
 from fsg_jax.sim import policies, protocol, trials  # noqa: E402
+from fsg_jax.testing.random_variables import random_like  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import test_predict_cli  # noqa: E402
@@ -50,38 +55,47 @@ def scene(h=SIM_SIZE[1], w=SIM_SIZE[0], shots=5):
     return rgb, depth, supports, masks
 
 
-def test_runner_policy_maps_the_view_argmax_back_like_the_evaluation():
+def peak_predictor(size: int, u: int, v: int) -> Predictor:
+    """A tiny FSG-Net Predictor (nothing compiled) whose maps are `PeakRunner`'s."""
+    small = dict(fss_name="prototype_fss", fss={"filters": 8}, internal_size=27, backbone={"filters": (2, 4, 8, 16, 32)},
+                 angle={"filters": (2, 4, 8, 16, 32)}, width={"filters": (2, 4, 8, 16, 32)})
+    fsg = models.build("fsgnet", **small)
+    template, _ = torch_import.template("fsgnet", fsg)
+    predictor = Predictor(fsg, random_like(template), image_size=size, uses_seeds=False)
+    predictor.maps = PeakRunner(size, u, v)
+    return predictor
+
+
+def test_model_policy_maps_the_view_argmax_back_like_the_evaluation():
     size = 65
-    spec = ev.EvalSpec(split="sim", image_size=size, asgnet_seeds=False)
-    assert spec.border == 2  # upstream's 20 px of 721, scaled
-    runner = PeakRunner(size, u=40, v=12)
-    policy = policies.RunnerPolicy(runner, spec, "fsgnet")
+    predictor = peak_predictor(size, u=40, v=12)
+    policy = policies.ModelPolicy(predictor, "fsgnet")
     rgb, depth, supports, masks = scene()
     camk = protocol.TrialConfig(resolution=SIM_SIZE).camk
     g = policy(rgb, depth, camk, supports, masks)
-    s = 90 / size  # centred 90 px crop of the 160 px wide frame: left = 35
+    s = 90 / size  # centred 90 px crop of the 160 px wide frame: left = 35; the border is 2 px (20 of 721)
     assert (g.u, g.v) == pytest.approx((35 + (40 + 0.5) * s - 0.5, (12 + 0.5) * s - 0.5))  # not the border spike
     assert g.theta == pytest.approx(0.3)
     assert g.width_px == pytest.approx(0.040 * camk[0, 0] / 0.4)  # 40 mm at the frame's 0.4 m depth
-    b = runner.batches[0]
+    b = predictor.maps.batches[0]
     assert b["query_rgb"].shape == (1, size, size, 3) and b["supports"].shape == (1, 5, size, size, 3)
     assert b["support_masks"].shape == (1, 5, size, size) and b["support_masks"].max() == 1
     assert not b["seeds"].any()  # no ASGNet seeds for a non-ASGNet few-shot module, as in the evaluation
     np.testing.assert_allclose(b["query_depth_mm"], 400.0)
 
 
-def test_runner_policy_rescales_the_crop_from_the_training_frames():
-    spec = ev.EvalSpec(split="sim", image_size=17, crop_size=640)
-    assert policies.RunnerPolicy(None, spec, frame_width=1280).view((90, 160)).crop == 80  # half the width
-    assert policies.RunnerPolicy(None, spec, frame_width=None).view((720, 1280)).crop == 640
+def test_model_policy_rescales_the_crop_from_the_training_frames():
+    predictor = types.SimpleNamespace(crop_size=640)
+    assert policies.ModelPolicy(predictor, frame_width=1280).crop((90, 160)) == 80  # half the width
+    assert policies.ModelPolicy(predictor, frame_width=None).crop((720, 1280)) == 640
 
 
 def test_work_dir_policies_run_the_protocol(workdir):
-    """A baseline from a work dir, through make_runner, in one short trial (FSG-Net: tests/test_demo.py)."""
+    """A baseline from a work dir, through its Predictor, in one short trial (FSG-Net: tests/test_demo.py)."""
     for kind in ("backbone_fss",):
         policy = trials.make_policy(workdir, kind)
-        assert isinstance(policy, policies.RunnerPolicy) and policy.runner.kind == kind
-        assert policy.spec.image_size == test_predict_cli.SIZE and not policy.spec.asgnet_seeds
+        assert isinstance(policy, policies.ModelPolicy) and policy.predictor.kind == kind
+        assert policy.predictor.image_size == test_predict_cli.SIZE and not policy.predictor.uses_seeds
         r = trials.run_trials(policy, kind, trials=1, objects=2, num_classes=32, resolution=SIM_SIZE, strip_attempts=0,
                               progress=False)
         assert len(r["attempts"]) == 2
