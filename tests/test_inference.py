@@ -63,7 +63,8 @@ def test_support_seeds_and_views():
     want = np.stack([place_seed_points(m, feature_grid_size(57), 5, avg_sp_area=8) for m in masks])
     np.testing.assert_array_equal(support_seeds(masks, 5, avg_sp_area=8), want)
     assert support_seeds(masks, 5, uses_seeds=False).shape == (2, 5, 2) and not support_seeds(masks, 5, False).any()
-    rgb, m = support_views(np.zeros((1, 40, 100, 3), np.uint8), np.pad(np.ones((1, 4, 4), np.uint8), ((0, 0), (5, 31), (2, 94))), 20)
+    corner = np.pad(np.ones((1, 4, 4), np.uint8), ((0, 0), (5, 31), (2, 94)))  # a 40 x 100 frame's left edge
+    rgb, m = support_views(np.zeros((1, 40, 100, 3), np.uint8), corner, 20)
     assert rgb.shape == (1, 20, 20, 3) and m.sum() > 0
 
 
@@ -158,7 +159,8 @@ def test_partial_batches_match_full_batch_and_never_recompile(predictor, data):
     for i in range(5):
         q = np.where((data["depth"][i] > 0) & inner, many["maps"]["quality"][i], -np.inf)
         v, u = np.unravel_index(np.argmax(q), q.shape)
-        assert (many["grasp"]["u"][i], many["grasp"]["v"][i]) == (u, v) == (many["grasp"]["x"][i], many["grasp"]["y"][i])
+        g = {key: many["grasp"][key][i] for key in ("u", "v", "x", "y")}
+        assert (g["u"], g["v"]) == (u, v) == (g["x"], g["y"])
         z = data["depth"][i, v, u] / 1000
         np.testing.assert_allclose(many["grasp"]["point_m"][i], [(u - K[0, 2]) * z / K[0, 0],
                                                                  (v - K[1, 2]) * z / K[1, 1], z], rtol=1e-6)

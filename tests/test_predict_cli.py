@@ -287,5 +287,6 @@ def test_predict_evaluation_and_simulator_give_the_same_grasp(workdir, inputs):
     sim = policy(rgb, depth.astype(np.float32), k, frames_rgb, frames_mask)
 
     assert (cli["x"], cli["y"], cli["theta_rad"], cli["width_px"]) == \
-        (evaluated["x"], evaluated["y"], evaluated["theta"], evaluated["width_px"]) == (sim.u, sim.v, sim.theta, sim.width_px)
+        (evaluated["x"], evaluated["y"], evaluated["theta"], evaluated["width_px"]) == \
+        (sim.u, sim.v, sim.theta, sim.width_px)
     assert cli["score"] == evaluated["score"] == float(maps["score"][evaluated["v"], evaluated["u"]])

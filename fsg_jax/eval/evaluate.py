@@ -39,7 +39,7 @@ import json
 import math
 import os
 import sys
-from typing import Mapping, Sequence
+from typing import Sequence
 
 import numpy as np
 

@@ -39,7 +39,7 @@ import numpy as np
 
 from fsg_jax import models as models_lib
 from fsg_jax.data.bins import angle_bin_centres, width_bin_centres_mm
-from fsg_jax.inference import (KINDS, MODULES_OF_KIND, SEED_AVG_SP_AREA, ViewGeometry, decode_grasp, query_view,
+from fsg_jax.inference import (MODULES_OF_KIND, SEED_AVG_SP_AREA, ViewGeometry, decode_grasp, query_view,
                                support_seeds, support_views, upstream_border_px)
 from fsg_jax.models.baseline_maps import baseline_inputs, post_process, resize_grasp_maps
 from fsg_jax.models.fewshot_common import normalize_rgb
@@ -207,7 +207,9 @@ class PlainProgram:
         return self.jitted._cache_size()
 
 
-plain_program = PlainProgram
+def plain_program(fn: Callable, variables, key=None) -> PlainProgram:
+    """The evaluation's programs (`PlainProgram`): what `fsg-jax tables`, `predict` and `sim-trials` run."""
+    return PlainProgram(fn, variables, key)
 
 
 def _pad_rows(x: np.ndarray, batch: int) -> np.ndarray:
@@ -251,6 +253,8 @@ class Predictor:
     Frames: `grasp(rgb, depth_mm, support_rgb, support_masks, camk)` takes a whole frame, cuts the model
     view (`image_size`, `crop_size`) and maps the grasp back, as `fsg-jax predict`, the simulated trials and
     the evaluation do; `maps(batch)` is the evaluation's runner (a batch of episode items -> maps).
+    `trace_counts` counts the traces of each program ('episode', 'encode_support', 'predict'; a shared
+    `plain_program` counts in the Predictor that first built it).
     """
 
     def __init__(self, model, variables: Mapping[str, Any], batch_size: int = 1, *, kind: str = "fsgnet",

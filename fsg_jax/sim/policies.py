@@ -172,7 +172,8 @@ class ModelPolicy:
         self.predictor, self.name, self.frame_width = predictor, name, frame_width
 
     @classmethod
-    def from_workdirs(cls, checkpoint, model: str = "fsgnet", frame_width: int | None = KINECT_FRAME_WIDTH) -> "ModelPolicy":
+    def from_workdirs(cls, checkpoint, model: str = "fsgnet",
+                      frame_width: int | None = KINECT_FRAME_WIDTH) -> "ModelPolicy":
         """`model`'s Predictor from work dirs exactly as `fsg-jax tables` loads a Table II row
         (`checkpoints.load_predictor`, later dirs override earlier ones)."""
         from fsg_jax.eval.checkpoints import load_predictor

@@ -57,8 +57,8 @@ def scene(h=SIM_SIZE[1], w=SIM_SIZE[0], shots=5):
 
 def peak_predictor(size: int, u: int, v: int) -> Predictor:
     """A tiny FSG-Net Predictor (nothing compiled) whose maps are `PeakRunner`'s."""
-    small = dict(fss_name="prototype_fss", fss={"filters": 8}, internal_size=27, backbone={"filters": (2, 4, 8, 16, 32)},
-                 angle={"filters": (2, 4, 8, 16, 32)}, width={"filters": (2, 4, 8, 16, 32)})
+    heads = {"filters": (2, 4, 8, 16, 32)}
+    small = dict(fss_name="prototype_fss", fss={"filters": 8}, internal_size=27, backbone=heads, angle=heads, width=heads)
     fsg = models.build("fsgnet", **small)
     template, _ = torch_import.template("fsgnet", fsg)
     predictor = Predictor(fsg, random_like(template), image_size=size, uses_seeds=False)
