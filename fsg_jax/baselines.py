@@ -23,9 +23,15 @@ from __future__ import annotations
 import dataclasses
 import os
 
+import cv2
+import jax
 import numpy as np
+from scipy.ndimage import maximum_filter
 
+from fsg_jax import models
+from fsg_jax.models import import_cli, torch_import
 from fsg_jax.models.baseline_maps import post_process
+from fsg_jax.models.ggcnn import normalize_depth_ggcnn
 
 BASELINES = ("ggcnn", "ggcnn2", "grconvnet")
 VIEW_SIZE = {"ggcnn": 300, "ggcnn2": 300, "grconvnet": 224}  # upstream's network input (crop side, px)
@@ -38,8 +44,6 @@ def best_peak(q: np.ndarray, min_distance: int = PEAK_MIN_DISTANCE,
               threshold: float = PEAK_THRESHOLD) -> tuple[int, int] | None:
     """(row, col) of the highest peak of `q` as skimage's ``peak_local_max(q, min_distance, threshold_abs,
     num_peaks=1)`` finds it (ties: the first in row-major order), or None when there is none."""
-    from scipy.ndimage import maximum_filter
-
     q = np.asarray(q)
     peaks = (q == maximum_filter(q, size=2 * min_distance + 1, mode="nearest")) & (q > threshold)
     b = min_distance
@@ -68,8 +72,6 @@ class CentreCrop:
         return cls((h - crop) // 2, (w - crop) // 2, crop, size)
 
     def cut(self, img: np.ndarray, interpolation: int) -> np.ndarray:
-        import cv2
-
         out = img[self.top:self.top + self.crop, self.left:self.left + self.crop]
         return out if self.crop == self.size else cv2.resize(out, (self.size, self.size), interpolation=interpolation)
 
@@ -81,8 +83,6 @@ class CentreCrop:
 
 def fill_missing_depth(depth_mm: np.ndarray) -> np.ndarray:
     """Depth with its zeros filled by OpenCV's Navier-Stokes inpainting (radius 1), float32 mm."""
-    import cv2
-
     d = np.asarray(depth_mm, np.float32)
     missing = d <= 0
     if not missing.any():
@@ -96,10 +96,6 @@ def fill_missing_depth(depth_mm: np.ndarray) -> np.ndarray:
 def network_input(rgb: np.ndarray, depth_mm: np.ndarray, view: CentreCrop, in_channels: int) -> np.ndarray:
     """(1, size, size, in_channels) float32: [depth] (1), [R, G, B] (3) or [depth, R, G, B] (4), upstream's
     normalisation per crop."""
-    import cv2
-
-    from fsg_jax.models.ggcnn import normalize_depth_ggcnn
-
     d = np.asarray(normalize_depth_ggcnn(view.cut(fill_missing_depth(depth_mm), cv2.INTER_NEAREST)))[..., None]
     c = view.cut(np.asarray(rgb), cv2.INTER_LINEAR).astype(np.float32) / 255.0
     c = c - c.mean()
@@ -112,8 +108,6 @@ def network_input(rgb: np.ndarray, depth_mm: np.ndarray, view: CentreCrop, in_ch
 def decode(maps: dict, view: CentreCrop) -> dict | None:
     """Raw network maps {'pos', 'cos', 'sin', 'width'} ((H, W) or (1, H, W, 1)) -> the best grasp in frame
     pixels, or None when Q has no peak above `PEAK_THRESHOLD` (upstream then returns no grasp)."""
-    import cv2
-
     raw = {k: np.asarray(v, np.float32) for k, v in maps.items()}
     raw = {k: v[0, ..., 0] if v.ndim == 4 else v for k, v in raw.items()}
     if raw["pos"].shape != (view.size, view.size):  # GG-CNN gives other sizes than its input's off 300 px
@@ -130,8 +124,6 @@ def decode(maps: dict, view: CentreCrop) -> dict | None:
 
 
 def _leaf_shapes(tree) -> dict:
-    import jax
-
     return {jax.tree_util.keystr(p): tuple(np.shape(x)) for p, x in jax.tree_util.tree_leaves_with_path(tree)}
 
 
@@ -139,11 +131,6 @@ class BaselinePredictor:
     """A released baseline from an `import-weights` checkpoint: `predict(rgb, depth_mm) -> grasp dict | None`."""
 
     def __init__(self, name: str, checkpoint: str, size: int | None = None):
-        import jax
-
-        from fsg_jax import models
-        from fsg_jax.models import import_cli, torch_import
-
         if name not in BASELINES:
             raise ValueError(f"--model {name!r}: a baseline is one of {', '.join(BASELINES)}")
         if not os.path.isdir(checkpoint):

@@ -35,6 +35,7 @@ Resumable: one JSON line per episode in ``<out>/<row>__<split>.jsonl``; episodes
 from __future__ import annotations
 
 import dataclasses
+import glob
 import json
 import math
 import os
@@ -42,7 +43,9 @@ import sys
 from typing import Sequence
 
 import numpy as np
+from tqdm import tqdm
 
+from fsg_jax.data.episodes import EpisodeSampler, EpisodeSpec
 from fsg_jax.eval.metrics import AccuracyTable, SegmentationIoU, grasp_outcomes, pred_rect
 from fsg_jax.eval.runners import Runner
 from fsg_jax.inference import ViewGeometry, decode_grasp, upstream_border_px
@@ -69,8 +72,6 @@ class EvalSpec:
 
 
 def eval_sampler(ds, spec: EvalSpec):
-    from fsg_jax.data.episodes import EpisodeSampler, EpisodeSpec
-
     es = EpisodeSpec(split=spec.split, batch_size=1, image_size=spec.image_size, crop_size=spec.crop_size,
                      shots=spec.shots, classes=spec.classes, class_agnostic=False, with_supports=True,
                      seeds=spec.asgnet_seeds, max_sp=spec.max_sp, augment=False, seed=spec.seed,
@@ -132,8 +133,6 @@ def _part_path(path: str, index: int) -> str:
 
 
 def _parts(path: str) -> list[str]:
-    import glob
-
     return sorted(glob.glob(glob.escape(path[:-len(".jsonl")]) + ".process*.jsonl"))
 
 
@@ -205,8 +204,6 @@ def evaluate(ds, runner: Runner, spec: EvalSpec, out_dir: str | None = None, row
     if path:
         os.makedirs(out_dir, exist_ok=True)
         f = open(path if count == 1 else _part_path(path, index), "a")
-    from tqdm import tqdm
-
     bar = tqdm(total=spec.episodes, initial=spec.episodes - len([i for i in todo if i not in done]),
                desc=f"{row} {spec.split}", disable=not progress, dynamic_ncols=True, file=sys.stderr)
     try:

@@ -41,6 +41,7 @@ UPSTREAM_PEAK_MIN_DISTANCE = 20  # px of upstream's 721-px view: peak_local_max(
 UPSTREAM_VIEW = 721
 GRASPNET_JAW_M = 0.02  # GraspNet's finger size across the closing axis (K2 - K3 = 2 x 0.01 m)
 SEED_AVG_SP_AREA = 100  # upstream's feature-grid cells per superpixel
+UNKNOWN_DEPTH_MM = 1000.0  # a frame without any valid depth: the grasp is placed 1 m away
 
 
 def upstream_border_px(size: int) -> int:
@@ -168,7 +169,7 @@ def decode_grasp(maps: Mapping[str, np.ndarray], geom: ViewGeometry, frame_depth
         z_mm = float(view_depth_mm[v, u])
     if z_mm <= 0:
         pos = frame_depth_mm[frame_depth_mm > 0]
-        z_mm = float(np.median(pos)) if pos.size else 1000.0
+        z_mm = float(np.median(pos)) if pos.size else UNKNOWN_DEPTH_MM
     z = z_mm / 1000.0
     fx, fy, cx, cy = float(camk[0, 0]), float(camk[1, 1]), float(camk[0, 2]), float(camk[1, 2])
     theta = float(maps["angle_rad"][v, u])

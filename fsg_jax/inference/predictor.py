@@ -48,6 +48,7 @@ from fsg_jax.models.variables import module_variables
 from fsg_jax.xla_options import RUN_FAST
 
 BATCH_KEYS = ("query_rgb", "query_depth_mm", "supports", "support_masks", "seeds")
+FSS_WIDTH_MM = 50.0  # the fss kind has no Width head: a constant width keeps its grasp records well formed
 
 
 # ------------------------------------------------------------------------------------------ the maps
@@ -100,7 +101,7 @@ def maps_fn(kind: str, modules: Mapping[str, Any]) -> Callable:
             fg = softmax(jnp, fss)[..., 1]
             zero = jnp.zeros_like(fg)
             return {"score": fg, "fss_fg": fg, "fss_mask": jnp.argmax(fss, -1) == 1, "angle_rad": zero,
-                    "width_mm": zero + 50.0}
+                    "width_mm": zero + FSS_WIDTH_MM}
         net = kind[:-len("_fss")]  # the same inputs and resize as its training stage
         x = baseline_inputs(batch["query_depth_mm"], batch["query_rgb"], net)
         raw = resize_grasp_maps(modules[net].apply(module_variables(vs, net), x, train=False), x.shape[1:3])

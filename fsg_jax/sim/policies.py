@@ -25,9 +25,11 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from fsg_jax.data.antipodal import FINGER_HEIGHT, FINGER_WIDTH, MAX_WIDTH_M
+from fsg_jax.inference import KINDS
 from fsg_jax.sim.geometry import PixelGrasp
 
 ORACLE_ANGLES = np.arange(18) * np.pi / 18 - np.pi / 2  # candidate closing directions, 10 deg apart
@@ -79,8 +81,6 @@ def mask_antipodal_grasp(mask: np.ndarray, depth_mm: np.ndarray, camk: np.ndarra
     distance-transform maximum), closing direction the narrowest chord through it (18 directions) whose
     width fits the gripper and whose two finger spots are free — their depth at least `reach_m` beyond the
     centre's, i.e. not on top of this or another object. Width = 2·(longer half-chord) + 2·margin."""
-    import cv2
-
     mask = np.asarray(mask, bool) & (depth_mm > 0)
     if mask.sum() < 4:
         return None
@@ -177,7 +177,6 @@ class ModelPolicy:
         """`model`'s Predictor from work dirs exactly as `fsg-jax tables` loads a Table II row
         (`checkpoints.load_predictor`, later dirs override earlier ones)."""
         from fsg_jax.eval.checkpoints import load_predictor
-        from fsg_jax.inference import KINDS
 
         if model not in KINDS:
             raise ValueError(f"--model {model!r}: a model kind is one of {', '.join(KINDS)}")
