@@ -10,9 +10,9 @@ and `utils/dataset_processing/grasp.py`, read, not copied):
   first (`fill_missing_depth`), as upstream's datasets do before normalising. This is the normalisation
   the released weights were trained with (the datasets' ``DepthImage``); GR-ConvNet's offline / realtime
   ``CameraData`` instead normalises depth with the RGB rule (``/255`` minus the mean), which we do not copy.
-* `post_process`: Q, angle = atan2(sin, cos) / 2 and width = 150 x the width map, each smoothed by
-  skimage's ``gaussian`` (sigma 2, 2, 1; mode 'nearest', truncate 4), here `scipy.ndimage.gaussian_filter`
-  with the same settings.
+* `post_process` (`fsg_jax.models.baseline_maps`, shared with the evaluation's baseline rows): Q, angle =
+  atan2(sin, cos) / 2 and width = 150 x the width map, each smoothed by skimage's ``gaussian`` (sigma 2, 2,
+  1; mode 'nearest', truncate 4).
 * `best_grasp`: ``peak_local_max(Q, min_distance=20, threshold_abs=0.2, num_peaks=1)`` (skimage's defaults:
   a peak is the maximum of its 41 x 41 window, strictly above 0.2, at least 20 px from every edge of the
   view); the grasp's opening is the width map there (px), its jaw half of it.
@@ -23,36 +23,27 @@ from __future__ import annotations
 import dataclasses
 import os
 
+import cv2
+import jax
 import numpy as np
+from scipy.ndimage import maximum_filter
+
+from fsg_jax import models
+from fsg_jax.models import import_cli, torch_import
+from fsg_jax.models.baseline_maps import post_process
+from fsg_jax.models.ggcnn import normalize_depth_ggcnn
 
 BASELINES = ("ggcnn", "ggcnn2", "grconvnet")
 VIEW_SIZE = {"ggcnn": 300, "ggcnn2": 300, "grconvnet": 224}  # upstream's network input (crop side, px)
-WIDTH_SCALE_PX = 150.0  # the width map is opening_px / 150
-Q_SIGMA, ANGLE_SIGMA, WIDTH_SIGMA = 2.0, 2.0, 1.0
+WIDTH_SCALE_PX = 150.0  # the width map is opening_px / 150 (`post_process` scales by WIDTH_SCALE_MM, the same 150)
 PEAK_MIN_DISTANCE = 20
 PEAK_THRESHOLD = 0.2
-
-
-def _gaussian(img: np.ndarray, sigma: float) -> np.ndarray:
-    from scipy.ndimage import gaussian_filter
-
-    # skimage.filters.gaussian(img, sigma, preserve_range=True): float64, mode 'nearest', truncate 4
-    return gaussian_filter(np.asarray(img, np.float64), sigma, mode="nearest", truncate=4.0)
-
-
-def post_process(pos, cos, sin, width) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Raw (H, W) network maps -> (Q, angle_rad, opening_px), smoothed as upstream (float64)."""
-    angle = np.arctan2(np.asarray(sin, np.float64), np.asarray(cos, np.float64)) / 2.0
-    return (_gaussian(pos, Q_SIGMA), _gaussian(angle, ANGLE_SIGMA),
-            _gaussian(np.asarray(width, np.float64) * WIDTH_SCALE_PX, WIDTH_SIGMA))
 
 
 def best_peak(q: np.ndarray, min_distance: int = PEAK_MIN_DISTANCE,
               threshold: float = PEAK_THRESHOLD) -> tuple[int, int] | None:
     """(row, col) of the highest peak of `q` as skimage's ``peak_local_max(q, min_distance, threshold_abs,
     num_peaks=1)`` finds it (ties: the first in row-major order), or None when there is none."""
-    from scipy.ndimage import maximum_filter
-
     q = np.asarray(q)
     peaks = (q == maximum_filter(q, size=2 * min_distance + 1, mode="nearest")) & (q > threshold)
     b = min_distance
@@ -81,8 +72,6 @@ class CentreCrop:
         return cls((h - crop) // 2, (w - crop) // 2, crop, size)
 
     def cut(self, img: np.ndarray, interpolation: int) -> np.ndarray:
-        import cv2
-
         out = img[self.top:self.top + self.crop, self.left:self.left + self.crop]
         return out if self.crop == self.size else cv2.resize(out, (self.size, self.size), interpolation=interpolation)
 
@@ -94,8 +83,6 @@ class CentreCrop:
 
 def fill_missing_depth(depth_mm: np.ndarray) -> np.ndarray:
     """Depth with its zeros filled by OpenCV's Navier-Stokes inpainting (radius 1), float32 mm."""
-    import cv2
-
     d = np.asarray(depth_mm, np.float32)
     missing = d <= 0
     if not missing.any():
@@ -109,10 +96,6 @@ def fill_missing_depth(depth_mm: np.ndarray) -> np.ndarray:
 def network_input(rgb: np.ndarray, depth_mm: np.ndarray, view: CentreCrop, in_channels: int) -> np.ndarray:
     """(1, size, size, in_channels) float32: [depth] (1), [R, G, B] (3) or [depth, R, G, B] (4), upstream's
     normalisation per crop."""
-    import cv2
-
-    from fsg_jax.models.ggcnn import normalize_depth_ggcnn
-
     d = np.asarray(normalize_depth_ggcnn(view.cut(fill_missing_depth(depth_mm), cv2.INTER_NEAREST)))[..., None]
     c = view.cut(np.asarray(rgb), cv2.INTER_LINEAR).astype(np.float32) / 255.0
     c = c - c.mean()
@@ -125,8 +108,6 @@ def network_input(rgb: np.ndarray, depth_mm: np.ndarray, view: CentreCrop, in_ch
 def decode(maps: dict, view: CentreCrop) -> dict | None:
     """Raw network maps {'pos', 'cos', 'sin', 'width'} ((H, W) or (1, H, W, 1)) -> the best grasp in frame
     pixels, or None when Q has no peak above `PEAK_THRESHOLD` (upstream then returns no grasp)."""
-    import cv2
-
     raw = {k: np.asarray(v, np.float32) for k, v in maps.items()}
     raw = {k: v[0, ..., 0] if v.ndim == 4 else v for k, v in raw.items()}
     if raw["pos"].shape != (view.size, view.size):  # GG-CNN gives other sizes than its input's off 300 px
@@ -143,8 +124,6 @@ def decode(maps: dict, view: CentreCrop) -> dict | None:
 
 
 def _leaf_shapes(tree) -> dict:
-    import jax
-
     return {jax.tree_util.keystr(p): tuple(np.shape(x)) for p, x in jax.tree_util.tree_leaves_with_path(tree)}
 
 
@@ -152,11 +131,6 @@ class BaselinePredictor:
     """A released baseline from an `import-weights` checkpoint: `predict(rgb, depth_mm) -> grasp dict | None`."""
 
     def __init__(self, name: str, checkpoint: str, size: int | None = None):
-        import jax
-
-        from fsg_jax import models
-        from fsg_jax.models import import_cli, torch_import
-
         if name not in BASELINES:
             raise ValueError(f"--model {name!r}: a baseline is one of {', '.join(BASELINES)}")
         if not os.path.isdir(checkpoint):
