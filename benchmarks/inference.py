@@ -44,7 +44,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from fsg_jax import malloc_tuning, models  # noqa: E402
-from fsg_jax.inference.predictor import BoundProgram  # noqa: E402
+from fsg_jax.inference import BoundProgram  # noqa: E402
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch  # noqa: E402
 from fsg_jax.xla_options import RUN_FAST  # noqa: E402
 from fsg_jax.models import torch_import  # noqa: E402

@@ -130,7 +130,7 @@ def support_pairs(folder: str) -> list[tuple[str, str]]:
 
 def load_supports(folder: str, size: int) -> tuple[np.ndarray, np.ndarray]:
     """(K, size, size, 3) uint8 and (K, size, size) uint8 model-view supports (`inference.support_views`)."""
-    from fsg_jax.inference import support_views
+    from fsg_jax.data.decode import support_views
 
     rgbs, masks = [], []
     for img_path, mask_path in support_pairs(folder):

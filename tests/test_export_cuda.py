@@ -199,7 +199,7 @@ def test_predictor_programs_for_cuda_have_only_xla_convolutions():
     """The Predictor's episode, support-encoding and cached-query programs (a tiny FSG-Net with ASGNet)
     exported for CUDA: one convolution per layer call whose result is used (FSG-Net drops ASGNet's four
     auxiliary classifiers, 2 convolutions each), no custom call."""
-    from fsg_jax.inference.predictor import Predictor
+    from fsg_jax.inference import Predictor
 
     fsg = models.build("fsgnet", fss_name="asgnet", fss=dict(TINY_TRUNK, build_layer4=False), internal_size=16,
                        backbone={"filters": (4, 4, 4, 4, 4)}, angle={"filters": (4, 4, 4, 4, 4)},

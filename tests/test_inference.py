@@ -7,8 +7,8 @@ import pytest
 
 from fsg_jax import models
 from fsg_jax.data.bins import angle_bin_centres
-from fsg_jax.inference import ViewGeometry, argmax_pixel, decode_grasp, support_seeds, support_views
-from fsg_jax.inference.predictor import BoundProgram, Predictor
+from fsg_jax.data.decode import ViewGeometry, argmax_pixel, decode_grasp, support_seeds, support_views
+from fsg_jax.inference import BoundProgram, Predictor
 from fsg_jax.models import torch_import
 from fsg_jax.models.fewshot_common import normalize_rgb
 from fsg_jax.models.fsgnet import normalize_depth

@@ -258,7 +258,7 @@ def test_predict_evaluation_and_simulator_give_the_same_grasp(workdir, inputs):
     from fsg_jax.eval import evaluate as ev
     from fsg_jax.eval.checkpoints import load_modules
     from fsg_jax.eval.runners import make_runner
-    from fsg_jax.inference import query_view
+    from fsg_jax.data.decode import query_view
     from fsg_jax.predict_cli import load_supports, predict_files, read_image, read_mask, support_pairs
     from fsg_jax.sim.policies import model_policy
 

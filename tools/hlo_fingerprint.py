@@ -165,7 +165,7 @@ def run_predictor(data: str) -> None:
     import numpy as np
 
     from fsg_jax import models
-    from fsg_jax.inference.predictor import Predictor
+    from fsg_jax.inference import Predictor
 
     parts = dict(backbone={"filters": (4, 8, 16, 32, 64), "internal_size": 64}, angle={"filters": (4, 8, 16, 32, 64)},
                  width={"filters": (4, 8, 16, 32, 64)}, quality={"filters": (8, 8, 8)})

@@ -10,7 +10,7 @@ is the same window around its own mask, so no support's mask is cut or empty.
 
 A runner (`fsg_jax.eval.runners`: a `Predictor`'s maps for the model kinds fsgnet / backbone_fss /
 ggcnn_fss / grconvnet_fss / fss, and the oracle) turns a batch of episode items into per-pixel maps; its
-modules come from work dirs (`fsg_jax.eval.checkpoints`). The grasp is `fsg_jax.inference.decode_grasp`
+modules come from work dirs (`fsg_jax.eval.checkpoints`). The grasp is `fsg_jax.data.decode.decode_grasp`
 of the maps, the decoder `fsg-jax predict` and the simulated trials use: the argmax of the 'score' map over
 pixels with depth > 0 outside a border of the view (upstream's peak picking excludes 20 px of its 721 px
 view; scaled, at least 1 px), mapped back to the frame (x = left + (u + 0.5) s - 0.5, s = crop /
@@ -48,7 +48,7 @@ from tqdm import tqdm
 from fsg_jax.data.episodes import EpisodeSampler, EpisodeSpec
 from fsg_jax.eval.metrics import AccuracyTable, SegmentationIoU, grasp_outcomes, pred_rect
 from fsg_jax.eval.runners import Runner
-from fsg_jax.inference import ViewGeometry, decode_grasp, upstream_border_px
+from fsg_jax.data.decode import ViewGeometry, decode_grasp, upstream_border_px
 
 
 @dataclasses.dataclass(frozen=True)

@@ -43,7 +43,7 @@ GG-CNN lets exactly 30 deg pass and we follow GG-CNN (a measure-zero difference)
 prediction (the predictor found no grasp) fails all three.
 
 The predicted rectangle's size: opening = the decoded width in pixels, jaw = GraspNet's 0.02 m finger
-projected at the grasp's depth (:func:`jaw_px_at_depth`). Upstream FSG-Net's ``calculate_iou_match`` in its
+projected at the grasp's depth (`fsg_jax.data.decode.jaw_px_at_depth`). Upstream FSG-Net's ``calculate_iou_match`` in its
 FSS mode instead overwrote the predicted jaw with each compared GT's jaw (``overwrite_w``); we do not, so
 the prediction is one fixed rectangle, as in GG-CNN (whose jaw is length / 2).
 
@@ -67,7 +67,6 @@ import numpy as np
 
 from fsg_jax.data.rects import rasterize_polygons, rect_angle, rect_opening_px
 from fsg_jax.data.rect_spans import is_degenerate, mask_overlap, pixel_counts, row_spans
-from fsg_jax.inference import GRASPNET_JAW_M, jaw_px_at_depth  # noqa: F401  (the rect's jaw, decoded there)
 
 ANGLE_THRESHOLD = np.pi / 6  # 30 deg, GG-CNN's default
 GRASP_IOU_THRESHOLD = 0.25  # GG-CNN's hard-coded threshold, strict

@@ -111,7 +111,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
     from fsg_jax.eval import runners
     from fsg_jax.eval.checkpoints import load_modules
     from fsg_jax.eval.tables import write_tables
-    from fsg_jax.inference import FSS_KIND
+    from fsg_jax.data.decode import FSS_KIND
 
     check_table_config(config)
     ds = OfflineDataset(config.data_path) if ds is None else ds

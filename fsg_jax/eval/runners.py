@@ -1,6 +1,6 @@
 """Runners of the evaluation: a batch of episode items (numpy, model view) -> per-pixel maps (numpy).
 
-A model runner is `Predictor.maps` (`fsg_jax.inference.predictor`: the device program of each model kind,
+A model runner is `Predictor.maps` (`fsg_jax.inference`: the device program of each model kind,
 fsgnet / backbone_fss / ggcnn_fss / grconvnet_fss / fss, with the programs `fsg-jax predict` and the simulated
 trials use); the oracle gives the episode's ground truth as maps.
 """
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fsg_jax.data.bins import NUM_ANGLE_BINS, NUM_WIDTH_BINS, angle_bin_centres, width_bin_centres_mm
-from fsg_jax.inference.predictor import Predictor, plain_program
+from fsg_jax.inference import Predictor, plain_program
 
 # A runner gets the stacked episode items (query_rgb, query_depth_mm, supports, support_masks, seeds, and the
 # sampler's targets fss_label / grasp / angle / width / quality, which only oracle runners may use) and returns

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from fsg_jax.data.antipodal import FINGER_HEIGHT, FINGER_WIDTH, MAX_WIDTH_M
-from fsg_jax.inference import KINDS
+from fsg_jax.data.decode import KINDS
 from fsg_jax.sim.geometry import PixelGrasp
 
 ORACLE_ANGLES = np.arange(18) * np.pi / 18 - np.pi / 2  # candidate closing directions, 10 deg apart
@@ -157,7 +157,7 @@ def checkpoint_paths(checkpoint) -> list[str]:
 
 
 class ModelPolicy:
-    """A trained model through its `Predictor` (`fsg_jax.inference.predictor`): the evaluation's model view
+    """A trained model through its `Predictor` (`fsg_jax.inference`): the evaluation's model view
     (the centred square crop, resized to the predictor's `image_size`; supports by `support_views`, ASGNet
     seeds on the host), the evaluation's programs and `decode_grasp` with its border, so a simulated attempt
     sees what a Table II episode sees, except that the frame is rendered live.

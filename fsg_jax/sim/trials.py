@@ -28,7 +28,7 @@ import numpy as np
 
 from fsg_jax.data import synth_library, synth_render
 from fsg_jax.data.output_files import check_replaceable
-from fsg_jax.inference import KINDS
+from fsg_jax.data.decode import KINDS
 from fsg_jax.sim import policies
 from fsg_jax.sim.gripper import PhysicsConfig
 from fsg_jax.sim.protocol import TrialConfig, run_protocol
@@ -38,7 +38,7 @@ from fsg_jax.sim.report import table_markdown, write_report
 # entry points
 
 BUILTIN_POLICIES = ("oracle", "random")
-MODELS = KINDS  # the evaluation's model kinds (`fsg_jax.inference`)
+MODELS = KINDS  # the evaluation's model kinds (`fsg_jax.data.decode`)
 
 
 def make_policy(policy_or_checkpoint, model_name: str, seed: int = 0, frame_width: int = 1280):
@@ -123,7 +123,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         + "; fsgnet also takes an orbax FSG-Net variables dir. Not needed for --model oracle/random")
     parser.add_argument("--model", default="fsgnet", choices=MODELS + BUILTIN_POLICIES,
                         help="policy: a model, run through the same Predictor as `fsg-jax tables` "
-                        "(fsg_jax.inference.predictor), or oracle / random (default fsgnet)")
+                        "(fsg_jax.inference), or oracle / random (default fsgnet)")
     parser.add_argument("--synthetic-root", default=None, help="the `fsg-jax synth` root the model was trained on: "
                         "take its class library, resolution and scene geometry (camera 0.36 m / 20 deg, 0.08 m "
                         "spread) from ROOT/synthetic.json; the flags below override it")

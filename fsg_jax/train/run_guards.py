@@ -9,8 +9,6 @@ import os
 import signal
 import time
 
-from tensorboardX import SummaryWriter
-
 # exit statuses of a run stopped by a signal (the shell's 128 + signal number)
 EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
@@ -100,6 +98,8 @@ class TensorBoardScalars:
     TensorFlow), one tag per `split/name`; `tensorboard --logdir runs` then shows every work dir."""
 
     def __init__(self, workdir: str, purge_step: int | None = None):
+        from tensorboardX import SummaryWriter  # here, not at import: importing it sets CRC32C_SW_MODE
+
         # purge_step: a resumed run hides the events past its restored step, as metrics.jsonl drops them
         self.writer = SummaryWriter(os.path.join(workdir, "tensorboard"), purge_step=purge_step,
                                     flush_secs=30)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from fsg_jax import baselines
-from fsg_jax.inference import argmax_pixel
-from fsg_jax.inference.predictor import baseline_maps_of
+from fsg_jax.data.decode import argmax_pixel
+from fsg_jax.inference import baseline_maps_of
 from fsg_jax.models import baseline_maps
 from fsg_jax.models.baseline_maps import WIDTH_SCALE_MM
 

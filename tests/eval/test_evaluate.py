@@ -10,7 +10,7 @@ import pytest
 
 from fsg_jax.data.episodes import InMemoryDataset
 from fsg_jax.eval import evaluate as ev
-from fsg_jax.inference import argmax_pixel
+from fsg_jax.data.decode import argmax_pixel
 
 S = 64  # frame and model view are both 64 x 64: the view geometry is the identity
 FX = 500.0  # with depth 500 mm: 1 mm of width = 1 px, jaw = 0.02 m * 500 / 0.5 m = 20 px
@@ -137,7 +137,7 @@ def test_mask_score_restricts_and_falls_back():
     logits = jnp.zeros((2, 2, 2, 2))
     logits = logits.at[0, 1, 0, 1].set(4.0)  # image 0: mask = pixel (1, 0) only
     logits = logits.at[1, :, :, 1].set(jnp.array([[-3.0, -1.0], [-2.0, -4.0]]))  # image 1: empty mask
-    from fsg_jax.inference.predictor import mask_score
+    from fsg_jax.inference import mask_score
 
     score, fg, mask = mask_score(jnp, q, logits)
     score = np.asarray(score)

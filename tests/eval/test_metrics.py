@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from fsg_jax.data.rects import rect_angle, rect_opening_px, wrap_angle
+from fsg_jax.data.decode import jaw_px_at_depth
 from fsg_jax.eval import metrics as M
 
 # --------------------------------------------------------------------------------------------------------
@@ -224,12 +225,12 @@ def test_pred_rect_round_trip():
 def test_jaw_px_at_depth():
     # Kinect fx ~ 631.5 px: a 2 cm finger at 0.5 m is 25.26 px (graspnetAPI's test vector gives 26.30 at
     # 0.48 m, the key points' depth 2 cm in front of t = 0.5 m).
-    assert M.jaw_px_at_depth(0.5, 631.5) == pytest.approx(25.26)
-    assert M.jaw_px_at_depth(0.48, 631.2) == pytest.approx(26.30, abs=1e-2)
-    np.testing.assert_allclose(M.jaw_px_at_depth(np.array([0.25, 1.0]), 600.0), [48.0, 12.0])
+    assert jaw_px_at_depth(0.5, 631.5) == pytest.approx(25.26)
+    assert jaw_px_at_depth(0.48, 631.2) == pytest.approx(26.30, abs=1e-2)
+    np.testing.assert_allclose(jaw_px_at_depth(np.array([0.25, 1.0]), 600.0), [48.0, 12.0])
     for bad in (0.0, -1.0, np.nan):
         with pytest.raises(ValueError, match="depth"):
-            M.jaw_px_at_depth(bad, 600.0)
+            jaw_px_at_depth(bad, 600.0)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("pybullet")
 
 from fsg_jax import models  # noqa: E402
-from fsg_jax.inference.predictor import Predictor  # noqa: E402
+from fsg_jax.inference import Predictor  # noqa: E402
 from fsg_jax.models import torch_import  # noqa: E402
 from fsg_jax.sim import policies, protocol, trials  # noqa: E402
 from fsg_jax.testing.random_variables import random_like  # noqa: E402

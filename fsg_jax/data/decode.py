@@ -1,8 +1,8 @@
-"""One path from a frame to a grasp: the model view, the device program of each model kind
-(`fsg_jax.inference.predictor`), and one host decoder (`decode_grasp`: border, validity, fallbacks, camera
+"""The host side of the one path from a frame to a grasp: the model view, the model kinds (whose device
+programs are `fsg_jax.inference`'s) and one host decoder (`decode_grasp`: border, validity, fallbacks, camera
 geometry) that `fsg-jax predict`, `fsg-jax sim-trials`, the Table II evaluation and the Python API share.
 
-This module is the host side (numpy, no JAX at import); `fsg_jax.inference.predictor.Predictor` is the
+numpy only, no JAX at import (the simulator and `--help` load it); `fsg_jax.inference.Predictor` is the
 public face that runs the programs and calls it.
 
 Conventions

@@ -1,4 +1,4 @@
-"""`Predictor`: the device program of each model kind (maps) and the host decoder of `fsg_jax.inference`.
+"""`Predictor`: the device program of each model kind (maps), then the host decoder of `fsg_jax.data.decode`.
 
 Programs. `maps_fn(kind, modules)` is the one traced function of a kind, (variables, episode batch) ->
 maps, with raw inputs (RGB 0..255, depth in mm; `normalize_rgb` / `normalize_depth` run inside):
@@ -39,7 +39,7 @@ import numpy as np
 
 from fsg_jax import models as models_lib
 from fsg_jax.data.bins import angle_bin_centres, width_bin_centres_mm
-from fsg_jax.inference import (MODULES_OF_KIND, SEED_AVG_SP_AREA, ViewGeometry, decode_grasp, query_view,
+from fsg_jax.data.decode import (MODULES_OF_KIND, SEED_AVG_SP_AREA, ViewGeometry, decode_grasp, query_view,
                                support_seeds, support_views, upstream_border_px)
 from fsg_jax.models.baseline_maps import baseline_inputs, post_process, resize_grasp_maps
 from fsg_jax.models.fewshot_common import normalize_rgb
@@ -234,7 +234,7 @@ def _stack_grasps(grasps: list[dict]) -> dict:
 
 
 class Predictor:
-    """Maps and grasps of one model kind (see the module doc for the maps and `fsg_jax.inference` for the
+    """Maps and grasps of one model kind (see the module doc for the maps and `fsg_jax.data.decode` for the
     decoding rules).
 
     >>> p = Predictor.from_config({'name': 'fsgnet', 'fss_name': 'asgnet'}, variables, batch_size=4)
@@ -344,7 +344,7 @@ class Predictor:
 
     def support_views(self, supports, masks, size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Frame-sized supports and masks -> their model views of side `size` (default `image_size`;
-        `fsg_jax.inference.support_views`)."""
+        `fsg_jax.data.decode.support_views`)."""
         return support_views(supports, masks, int(size or self._need_image_size()))
 
     def view_size(self, shape: tuple[int, int], crop: int | None = None) -> int:
