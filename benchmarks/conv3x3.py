@@ -1,5 +1,5 @@
 """3x3 convolutions on XLA:CPU: direct (`lax.conv_general_dilated`) against Winograd F(4x4, 3x3)
-(`fsg_jax.models.winograd`), forward only (inference) and forward + gradient, in the same run.
+(`fsg_jax.models.cpu.winograd`), forward only (inference) and forward + gradient, in the same run.
 
     PYTHONPATH=. python benchmarks/conv3x3.py                # the shapes of FSG-Net's trunk and heads
     PYTHONPATH=. python benchmarks/conv3x3.py --shapes 1x91x256x256d2,4x128x32x32
@@ -25,7 +25,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fsg_jax.models import winograd  # noqa: E402
+from fsg_jax.models.cpu import winograd  # noqa: E402
 from fsg_jax.xla_options import RUN_FAST  # noqa: E402
 
 # N x side x Cin x Cout [d dilation]: ResNet stem / layer1 / layer2 / layer3 at 721 px, UNet levels.

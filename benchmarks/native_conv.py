@@ -1,5 +1,5 @@
 """3x3 "same" convolutions: XLA's (`lax.conv_general_dilated`) against the native kernels
-(`fsg_jax.models.native_conv`) and PyTorch's (oneDNN, if installed), forward, input gradient and kernel
+(`fsg_jax.models.cpu.native_conv`) and PyTorch's (oneDNN, if installed), forward, input gradient and kernel
 gradient, in the same run.
 
     PYTHONPATH=. python benchmarks/native_conv.py                      # FSG-Net UNet levels, batch 4
@@ -24,7 +24,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fsg_jax import native  # noqa: E402
-from fsg_jax.models import native_conv  # noqa: E402
+from fsg_jax.models.cpu import native_conv  # noqa: E402
 
 # N x side x Cin x Cout: the paper-size Backbone (512 px internal) and Width / Angle (721 px) levels.
 DEFAULT_SHAPES = ("4x512x8x8,4x512x16x8,4x256x16x16,4x256x32x16,4x128x32x32,4x64x64x64,4x64x128x64,"

@@ -1,6 +1,6 @@
 """Programs lowered for a GPU are plain XLA: exported for CUDA (`jax.export`, which needs no GPU and compiles
 nothing), every convolution layer of every module is one `stablehlo.convolution` and no custom call of
-ours (the native CPU kernels) appears; the CPU rewrites of `fsg_jax.models.conv_dispatch` are only in the
+ours (the native CPU kernels) appears; the CPU rewrites of `fsg_jax.models.cpu` are only in the
 CPU lowering. Shapes only (`jax.eval_shape`), so no variable is ever computed."""
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import flax.linen as nn  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from fsg_jax import models, native  # noqa: E402
+from fsg_jax.models import cpu as models_cpu  # noqa: E402
 from fsg_jax.models.conv_transpose import ConvTranspose2d  # noqa: E402
 
 OURS = tuple(native.TARGETS)
@@ -125,10 +126,8 @@ def test_the_cpu_program_of_the_same_module_holds_the_rewrites():
 
 
 def test_large_image_asgnet_batch_is_one_batched_program_for_cuda():
-    """ASGNet's eval trunk loops over images only on the CPU (`conv_dispatch.per_image`)."""
-    from fsg_jax.models.asgnet import PER_IMAGE_MIN_PIXELS
-
-    side = int(np.ceil(np.sqrt(PER_IMAGE_MIN_PIXELS) / 8)) * 8 + 1
+    """ASGNet's eval trunk loops over images only on the CPU (`models.cpu.map_images`)."""
+    side = int(np.ceil(np.sqrt(models_cpu.PER_IMAGE_MIN_PIXELS) / 8)) * 8 + 1
     module = models.build("asgnet", **TINY_TRUNK, build_layer4=False)
     args = (f32(1, side, side, 3), f32(1, 2, side, side, 3), f32(1, 2, side, side), i32(1, 2, 5, 2))
     variables = jax.eval_shape(lambda k, *x: module.init(k, *x), jax.random.PRNGKey(0), *args)

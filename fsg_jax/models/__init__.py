@@ -1,7 +1,10 @@
 """Flax Linen modules of FSG-Net, its few-shot modules and the planar-grasp baselines (NHWC).
 
 `build(name, **overrides)` is the one way to make a module by name; every module is then called as
-``module.apply(variables, *inputs, train=False)``. Modules are imported lazily, inside `build`.
+``module.apply(variables, *inputs, train=False)``. Modules are imported lazily, inside `build`. `build`
+passes each module that has such a field the ops of `fsg_jax.models.cpu` (``conv``, ``norm``,
+``map_images``): the plain ops, except where a program is lowered for the CPU; an override replaces them
+(``conv=flax.linen.Conv`` gives the plain one everywhere).
 
 | name          | class                                   | inputs (NHWC)                                   | output |
 |---------------|-----------------------------------------|-------------------------------------------------|--------|
@@ -55,6 +58,8 @@ FSGNET_MODULES = ("fss", "backbone", "angle", "width", "quality")
 HEAD_MODULES = FSGNET_MODULES[1:]  # FSG-Net's grasp heads, wired by `FSGNet.heads`
 BASELINE_MODULES = ("ggcnn", "grconvnet")
 MODULES = FSGNET_MODULES + BASELINE_MODULES
+# {field: op} that `build` passes to every module with that field
+DEFAULT_OPS = "fsg_jax.models.cpu:OPS"
 
 
 def resolve_dtype(dtype: Any):
@@ -69,17 +74,20 @@ def resolve_dtype(dtype: Any):
     return dtype
 
 
+def _load(target: str, what: str):
+    mod_name, attr = target.split(":")
+    try:
+        mod = importlib.import_module(mod_name)
+    except ModuleNotFoundError as err:
+        raise ValueError(f"{what} needs {mod_name}, which is not available here: {err}") from err
+    return getattr(mod, attr)
+
+
 def module_class(name: str):
     """The class registered under `name` (imports its module)."""
     if name not in REGISTRY:
         raise ValueError(f"unknown model name {name!r}; known: {', '.join(REGISTRY)}")
-    target = REGISTRY[name][0]
-    mod_name, cls_name = target.split(":")
-    try:
-        mod = importlib.import_module(mod_name)
-    except ModuleNotFoundError as err:
-        raise ValueError(f"model {name!r} needs {mod_name}, which is not available here: {err}") from err
-    return getattr(mod, cls_name)
+    return _load(REGISTRY[name][0], f"model {name!r}")
 
 
 def _fields(cls) -> set[str]:
@@ -91,7 +99,8 @@ def build(name: str, **overrides):
     if name == "fsgnet":
         return _build_fsgnet(**overrides)
     cls = module_class(name)
-    kwargs = {**REGISTRY[name][1], **overrides}
+    ops = {k: v for k, v in _load(DEFAULT_OPS, "build").items() if k in _fields(cls)}
+    kwargs = {**ops, **REGISTRY[name][1], **overrides}
     if "dtype" in kwargs:
         kwargs["dtype"] = resolve_dtype(kwargs["dtype"])
     if "filters" in kwargs and isinstance(kwargs["filters"], list):

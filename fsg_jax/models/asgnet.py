@@ -30,16 +30,16 @@ identical. Dropout needs `rngs={'dropout': key}` when `train=True`.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from fsg_jax.models.conv_dispatch import per_image
+from fsg_jax.models.batchnorm import BatchNorm
 from fsg_jax.models.fewshot_common import (FEM, check_episode, down_project, geometry_dtype, masked_average_pool,
                                            support_mask_on_grid, trunk_train, unit, upsample_logits)
-from fsg_jax.models.resnet import ResNet, conv
+from fsg_jax.models.resnet import ModuleDef, ResNet, torch_conv
 
 SPATIAL_WEIGHT = 1.0 / 100.0  # ||xy_p - xy_i||^2 / 100 in the SGC distance
 
@@ -106,8 +106,9 @@ def allocate_prototypes(query_feat: jnp.ndarray, prototypes: jnp.ndarray, valid:
     return guide, prob
 
 
-# Eval trunk passes over images of at least this many pixels run one image at a time on the CPU (`_features`).
-PER_IMAGE_MIN_PIXELS = 361 * 361
+def apply_batched(fn: Callable, images: jnp.ndarray) -> jnp.ndarray:
+    """`fn(images)`: the default `map_images` of `ASGNet` (the whole batch at once)."""
+    return fn(images)
 
 
 class ASGNet(nn.Module):
@@ -121,7 +122,9 @@ class ASGNet(nn.Module):
     the CPU quick configs use 0.1 with 64 channels, see `fsg_jax.train.config`), `frozen_trunk` (the ResNet
     trunk runs with train=False, BatchNorm on its running averages, even when the module is called with
     train=True: the fss stage sets it when it freezes the trunk; the head keeps dropout and the training
-    SGC iterations), `dtype`.
+    SGC iterations), `dtype`; `conv` / `norm` (the convolution and BatchNorm modules, see `resnet.ResNet`)
+    and `map_images` (``map_images(fn, images)`` runs the eval trunk `fn`, which treats images
+    independently, on a batch; default `apply_batched`); `models.build` passes the `models.cpu` ones.
 
     Inputs (every method): RGB normalised with `fewshot_common.normalize_rgb` (ImageNet mean/std x 255 on
     0..255 RGB), NHWC, sides with (size - 1) % 8 == 0. `support_masks` are labels: 1 = target, 0 =
@@ -149,25 +152,25 @@ class ASGNet(nn.Module):
     feat_dropout_rate: float = 0.5
     frozen_trunk: bool = False
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv
+    norm: ModuleDef = BatchNorm
+    map_images: Callable = apply_batched
 
     def setup(self):
         self.trunk = ResNet(self.layers, self.width, self.stem_width, last_layer=4 if self.build_layer4 else 3,
-                            stem_layout="sequential", dtype=self.dtype)
+                            stem_layout="sequential", dtype=self.dtype, conv=self.conv, norm=self.norm)
         nn.share_scope(self, self.trunk)  # trunk params at the top: 'layer0.0', 'layer1.0.conv1', ...
-        setattr(self, "down_conv.0", conv(self.reduce_dim, 1, dtype=self.dtype))
+        setattr(self, "down_conv.0", torch_conv(self.conv, self.reduce_dim, 1, dtype=self.dtype))
         self.feat_dropout = nn.Dropout(self.feat_dropout_rate, broadcast_dims=(1, 2))
-        self.fem = FEM(self.reduce_dim, self.num_classes, self.ppm_scales, self.dtype)
+        self.fem = FEM(self.reduce_dim, self.num_classes, self.ppm_scales, self.dtype, self.conv)
         nn.share_scope(self, self.fem)
 
     def _features(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:
-        if (not train and not self.is_initializing() and x.shape[0] > 1
-                and x.shape[1] * x.shape[2] >= PER_IMAGE_MIN_PIXELS):
-            # Eval on large images: on the CPU one image at a time (`conv_dispatch.per_image`; XLA:CPU runs
-            # large batches slower per image), elsewhere the batch. Eval only reads the variables, so the
-            # trunk runs as a pure function of them.
-            module, variables = self.clone(parent=None), self.variables
-            return per_image(lambda xb: module.apply(variables, xb, False, method=ASGNet._features_one), x)
-        return self._features_one(x, train)
+        if train or self.is_initializing():
+            return self._features_one(x, train)
+        # eval only reads the variables, so the trunk is a pure function of them that `map_images` may apply
+        module, variables = self.clone(parent=None), self.variables
+        return self.map_images(lambda xb: module.apply(variables, xb, False, method=ASGNet._features_one), x)
 
     def _features_one(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:
         t = trunk_train(train, self.frozen_trunk)

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fsg_jax.models.layers import adaptive_avg_pool, resize_bilinear
-from fsg_jax.models.resnet import conv
+from fsg_jax.models.resnet import ModuleDef, torch_conv
 
 # hszhao/semseg (and PFENet/ASGNet/SCL/FSG-Net) normalise RGB in 0..255 with ImageNet statistics x 255.
 IMAGENET_MEAN_255 = np.array([0.485, 0.456, 0.406], np.float32) * 255.0
@@ -128,15 +128,18 @@ class FEM(nn.Module):
     ModuleList: 'corr_conv' (ASGNet), 'init_merge' (PFENet, SCL query), 'supp_init_merge' (SCL support).
     `alpha_inputs` replaces the per-scale features fed to the alpha merge (SCL's second support pass reuses
     those of the first). Returns (logits (B, h, w, classes), aux list at bin sizes, per-scale list at h x w).
+    `conv` is the convolution module (`nn.Conv`; the model passes its own).
     """
 
     reduce_dim: int = 256
     num_classes: int = 2
     ppm_scales: Sequence[float] = (1.0, 0.5, 0.25, 0.125)
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv
 
-    def _conv(self, features: int, kernel: int, name: str, use_bias: bool = False) -> nn.Conv:
-        return conv(features, kernel, padding=kernel // 2, use_bias=use_bias, dtype=self.dtype, name=name)
+    def _conv(self, features: int, kernel: int, name: str, use_bias: bool = False) -> nn.Module:
+        return torch_conv(self.conv, features, kernel, padding=kernel // 2, use_bias=use_bias, dtype=self.dtype,
+                          name=name)
 
     def _classifier(self, x: jnp.ndarray, prefix: str, train: bool) -> jnp.ndarray:
         x = nn.relu(self._conv(self.reduce_dim, 3, f"{prefix}.0")(x))

@@ -11,6 +11,9 @@ Depth input: every module takes the *normalised* depth of `normalize_depth` as (
 
 Resizes are PyTorch's ``F.interpolate(mode='bilinear', align_corners=False)`` without antialiasing
 (`resize_bilinear`), the Up-block upsampling is align_corners=True; both as upstream.
+
+Each head's `conv` / `norm` fields are its UNet's convolution and BatchNorm modules (`nn.Conv`,
+`batchnorm.BatchNorm`; `models.build` passes the `models.cpu` ones).
 """
 
 from __future__ import annotations
@@ -21,8 +24,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from fsg_jax.models.batchnorm import BatchNorm
 from fsg_jax.models.layers import resize_bilinear
-from fsg_jax.models.unet import unet3, unet5
+from fsg_jax.models.unet import ModuleDef, unet3, unet5
 
 DEPTH_SCALE_MM = 256.0  # upstream util/transform_graspnet.py NormalizeGrasp: depth = depth / 256
 
@@ -69,6 +73,8 @@ class Backbone(nn.Module):
     in_channels: int = 1
     internal_size: Any = 512
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv
+    norm: ModuleDef = BatchNorm
 
     @nn.compact
     def __call__(self, depth: jnp.ndarray, train: bool = False) -> jnp.ndarray:
@@ -79,7 +85,7 @@ class Backbone(nn.Module):
         out_size = x.shape[1:3]
         internal = _size(self.internal_size) or out_size
         x = resize_bilinear(x, internal, align_corners=False)
-        logits = unet5(x, self.filters, self.num_classes, self.dtype, train)
+        logits = unet5(x, self.filters, self.num_classes, self.dtype, train, self.conv, self.norm)
         return resize_bilinear(logits, out_size, align_corners=False)
 
 
@@ -96,6 +102,8 @@ class _DepthLogitsHead(nn.Module):
     in_channels: int = 3
     internal_size: Any = None
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv
+    norm: ModuleDef = BatchNorm
 
     @nn.compact
     def __call__(self, depth: jnp.ndarray, backbone_logits: jnp.ndarray, train: bool = False) -> jnp.ndarray:
@@ -106,7 +114,7 @@ class _DepthLogitsHead(nn.Module):
         internal = _size(self.internal_size)
         if internal is not None:
             x = resize_bilinear(x, internal, align_corners=False)
-        logits = unet5(x, self.filters, self.num_classes, self.dtype, train)
+        logits = unet5(x, self.filters, self.num_classes, self.dtype, train, self.conv, self.norm)
         return resize_bilinear(logits, out_size, align_corners=False)
 
 
@@ -143,6 +151,8 @@ class Quality(nn.Module):
     in_channels: int = 4
     internal_size: Any = 512
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv
+    norm: ModuleDef = BatchNorm
 
     @nn.compact
     def __call__(self, backbone_logits: jnp.ndarray, fss_logits: jnp.ndarray, train: bool = False) -> jnp.ndarray:
@@ -155,7 +165,7 @@ class Quality(nn.Module):
         out_size = x.shape[1:3]
         internal = _size(self.internal_size) or out_size
         x = resize_bilinear(x, internal, align_corners=False)
-        q = unet3(x, self.filters, self.num_classes, self.dtype, train)
+        q = unet3(x, self.filters, self.num_classes, self.dtype, train, self.conv, self.norm)
         return resize_bilinear(q, out_size, align_corners=False)
 
 

@@ -4,10 +4,9 @@
 align-corners mode), and PyTorch's adaptive pooling uses overlapping bins. These helpers build the 1-D
 interpolation / pooling matrices on the host (shapes are static) and apply them along the width, then the
 height axis. A matrix with few non-zeros per row (bilinear: 2) is applied as that many static gathers and a
-weighted sum, with the transposed matrix's gathers as its gradient (`_axis_op`): a dense matmul
-would multiply mostly zeros, and the gather's own gradient is a scatter, slow on XLA:CPU. Wider matrices
-(adaptive pooling to few bins) stay dense matmuls. Both are exact to float32 rounding. (Convolutions and
-their CPU rewrites: `conv_dispatch`.)
+weighted sum (a dense matmul would multiply mostly zeros), with the transposed matrix's gathers as its
+gradient (`_axis_op`): the exact transpose, without the scatter-add that differentiating a gather gives.
+Wider matrices (adaptive pooling to few bins) stay dense matmuls. Both are exact to float32 rounding.
 """
 
 from __future__ import annotations
@@ -40,8 +39,8 @@ def bilinear_matrix(in_size: int, out_size: int, align_corners: bool) -> np.ndar
     else:
         scale = f32(in_size) / f32(out_size)
         # ATen's `scale * (i + 0.5) - 0.5` is contracted to one fused multiply-add in torch's CPU build
-        # (measured: rounding the product first differs by up to 1.5e-5 at 512 -> 721). The float64
-        # product of two float32 values is exact, so this rounds once, like the FMA.
+        # (docs/fidelity.md). The float64 product of two float32 values is exact, so this rounds once,
+        # like the FMA.
         src = np.maximum((np.float64(scale) * (i + f32(0.5)).astype(np.float64) - 0.5).astype(f32), f32(0.0))
     src = src.astype(f32)
     i0 = np.minimum(np.floor(src).astype(np.int64), in_size - 1)
@@ -170,13 +169,11 @@ def _window_corners(x: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
 def max_pool_2x2(x: jnp.ndarray) -> jnp.ndarray:
     """`nn.MaxPool2d(2)` on NHWC: 2x2 windows, stride 2, odd sizes floored (last row / column dropped).
 
-    The forward pass is the maximum of the four strided slices, one XLA loop fusion (XLA:CPU's
-    reduce_window is slower on wide inputs). The gradient is PyTorch's: each window's gradient goes to its
-    first maximum in row-major order, the dropped row / column get zero. It is a one-hot of the argmax
-    that the forward pass saves (the reduce_window gradient, select_and_scatter, is slow on XLA:CPU). The
-    index is saved rather than found again from ``x == max`` in the backward pass: XLA may recompute ``x``
-    there with other rounding, and then no element equals the saved maximum. Both forms are plain XLA on
-    every backend.
+    The forward pass is the maximum of the four strided slices. The gradient is PyTorch's: each window's
+    gradient goes to its first maximum in row-major order (differentiating `jnp.maximum` would split ties),
+    the dropped row / column get zero. It is a one-hot of the argmax that the forward pass saves, rather
+    than found again from ``x == max`` in the backward pass: XLA may recompute ``x`` there with other
+    rounding, and then no element equals the saved maximum.
     """
     v0, v1, v2, v3 = _window_corners(x)
     return jnp.maximum(jnp.maximum(v0, v1), jnp.maximum(v2, v3))
@@ -185,9 +182,7 @@ def max_pool_2x2(x: jnp.ndarray) -> jnp.ndarray:
 def _max_pool_fwd(x):
     v0, v1, v2, v3 = _window_corners(x)
     m01, m23 = jnp.maximum(v0, v1), jnp.maximum(v2, v3)
-    # first maximum in row-major order, as PyTorch: strict comparisons keep the earlier of equal values.
-    # Elementwise selects, not jnp.argmax: XLA:CPU's (value, index) reduction is slower fused with the
-    # BN + ReLU before it
+    # first maximum in row-major order, as PyTorch: strict comparisons keep the earlier of equal values
     index = jnp.where(m23 > m01, jnp.where(v3 > v2, 3, 2), jnp.where(v1 > v0, 1, 0)).astype(jnp.int8)
     return jnp.maximum(m01, m23), (index, x.shape)
 

@@ -26,7 +26,8 @@ import jax.numpy as jnp
 
 from fsg_jax.models.fewshot_common import (COSINE_EPS, FEM, check_episode, down_project, geometry_dtype, masked_average_pool,
                                            support_mask_on_grid, trunk_train, upsample_logits)
-from fsg_jax.models.resnet import ResNet, conv
+from fsg_jax.models.batchnorm import BatchNorm
+from fsg_jax.models.resnet import ModuleDef, ResNet, torch_conv
 
 
 def prior_mask(query_l4: jnp.ndarray, support_l4: jnp.ndarray) -> jnp.ndarray:
@@ -79,15 +80,17 @@ class PFENet(nn.Module):
     feat_dropout_rate: float = 0.5  # Dropout2d after the 1x1 reductions (upstream 0.5; see ASGNet's field)
     frozen_trunk: bool = False  # trunk (layer0..4) on BatchNorm running averages even when train=True
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv  # the convolution and BatchNorm modules (see `resnet.ResNet`)
+    norm: ModuleDef = BatchNorm
 
     def setup(self):
         self.trunk = ResNet(self.layers, self.width, self.stem_width, last_layer=4, stem_layout="sequential",
-                            dtype=self.dtype)
+                            dtype=self.dtype, conv=self.conv, norm=self.norm)
         nn.share_scope(self, self.trunk)
-        setattr(self, "down_query.0", conv(self.reduce_dim, 1, dtype=self.dtype))
-        setattr(self, "down_supp.0", conv(self.reduce_dim, 1, dtype=self.dtype))
+        setattr(self, "down_query.0", torch_conv(self.conv, self.reduce_dim, 1, dtype=self.dtype))
+        setattr(self, "down_supp.0", torch_conv(self.conv, self.reduce_dim, 1, dtype=self.dtype))
         self.feat_dropout = nn.Dropout(self.feat_dropout_rate, broadcast_dims=(1, 2))
-        self.fem = FEM(self.reduce_dim, self.num_classes, self.ppm_scales, self.dtype)
+        self.fem = FEM(self.reduce_dim, self.num_classes, self.ppm_scales, self.dtype, self.conv)
         nn.share_scope(self, self.fem)
 
     def _query_features(self, query, train):

@@ -24,13 +24,15 @@ trunk is called with ``train=False`` by its few-shot module (their `frozen_trunk
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Mapping, Sequence
 
 import flax.linen as nn
 import jax.numpy as jnp
 
 from fsg_jax.models.batchnorm import BatchNorm
-from fsg_jax.models.conv_dispatch import conv_general_dilated
+
+ModuleDef = Any  # a Linen module class, or a functools.partial of one (as flax's examples/imagenet)
 
 _STEM_NAMES = {
     # (conv1, bn1, conv2, bn2, conv3, bn3)
@@ -39,17 +41,19 @@ _STEM_NAMES = {
 }
 
 
-def conv(features: int, kernel: int, *, stride: int = 1, dilation: int = 1, padding: int = 0,
-         use_bias: bool = False, dtype: Any = jnp.float32, name: str | None = None) -> nn.Conv:
-    """`nn.Conv2d(..., padding=padding)` with PyTorch's explicit symmetric padding (HWIO kernel)."""
-    return nn.Conv(features, (kernel, kernel), strides=(stride, stride), kernel_dilation=(dilation, dilation),
-                   padding=((padding, padding), (padding, padding)), use_bias=use_bias, dtype=dtype,
-                   param_dtype=jnp.float32, name=name, conv_general_dilated=conv_general_dilated)
+def torch_conv(conv: ModuleDef, features: int, kernel: int, *, stride: int = 1, dilation: int = 1,
+               padding: int = 0, use_bias: bool = False, dtype: Any = jnp.float32, name: str | None = None):
+    """`nn.Conv2d(..., padding=padding)` as a `conv` (`nn.Conv`-like) module, with PyTorch's explicit
+    symmetric padding (HWIO kernel)."""
+    return conv(features, (kernel, kernel), strides=(stride, stride), kernel_dilation=(dilation, dilation),
+                padding=((padding, padding), (padding, padding)), use_bias=use_bias, dtype=dtype,
+                param_dtype=jnp.float32, name=name)
 
 
-def batch_norm(train: bool | None, dtype: Any, name: str | None = None) -> BatchNorm:
-    """`nn.BatchNorm2d` (PyTorch's defaults are BatchNorm's); `train=None`: the mode is given at call time."""
-    return BatchNorm(use_running_average=None if train is None else not train, dtype=dtype, name=name)
+def batch_norm(norm: ModuleDef, train: bool | None, dtype: Any, name: str | None = None):
+    """`nn.BatchNorm2d` as a `norm` (`BatchNorm`-like) module (PyTorch's defaults are BatchNorm's);
+    `train=None`: the mode is given at call time."""
+    return norm(use_running_average=None if train is None else not train, dtype=dtype, name=name)
 
 
 class Bottleneck(nn.Module):
@@ -60,19 +64,23 @@ class Bottleneck(nn.Module):
     dilation: int = 1
     downsample: bool = False
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv
+    norm: ModuleDef = BatchNorm
 
     @nn.compact
     def __call__(self, x: jnp.ndarray, train: bool = False) -> jnp.ndarray:
         d = self.dtype
-        out = nn.relu(batch_norm(train, d, "bn1")(conv(self.planes, 1, dtype=d, name="conv1")(x)))
-        out = conv(self.planes, 3, stride=self.stride, dilation=self.dilation, padding=self.dilation, dtype=d,
+        conv = functools.partial(torch_conv, self.conv, dtype=d)
+        norm = functools.partial(batch_norm, self.norm, train, d)
+        out = nn.relu(norm("bn1")(conv(self.planes, 1, name="conv1")(x)))
+        out = conv(self.planes, 3, stride=self.stride, dilation=self.dilation, padding=self.dilation,
                    name="conv2")(out)
-        out = nn.relu(batch_norm(train, d, "bn2")(out))
-        out = batch_norm(train, d, "bn3")(conv(self.planes * 4, 1, dtype=d, name="conv3")(out))
+        out = nn.relu(norm("bn2")(out))
+        out = norm("bn3")(conv(self.planes * 4, 1, name="conv3")(out))
         residual = x
         if self.downsample:
-            residual = conv(self.planes * 4, 1, stride=self.stride, dtype=d, name="downsample.0")(x)
-            residual = batch_norm(train, d, "downsample.1")(residual)
+            residual = conv(self.planes * 4, 1, stride=self.stride, name="downsample.0")(x)
+            residual = norm("downsample.1")(residual)
         return nn.relu(out + residual)
 
 
@@ -85,13 +93,16 @@ class ResLayer(nn.Module):
     dilation: int = 1
     in_channels: int = 0  # channels entering the layer; decides whether block 0 needs a downsample
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv
+    norm: ModuleDef = BatchNorm
 
     @nn.compact
     def __call__(self, x: jnp.ndarray, train: bool = False) -> jnp.ndarray:
         needs_ds = self.stride != 1 or self.in_channels != self.planes * 4
         for i in range(self.blocks):
             x = Bottleneck(self.planes, stride=self.stride if i == 0 else 1, dilation=self.dilation,
-                           downsample=needs_ds and i == 0, dtype=self.dtype, name=str(i))(x, train)
+                           downsample=needs_ds and i == 0, dtype=self.dtype, conv=self.conv, norm=self.norm,
+                           name=str(i))(x, train)
         return x
 
 
@@ -105,6 +116,8 @@ class ResNet(nn.Module):
       last_layer: the deepest stage built and run by `__call__` (0..4). ASGNet needs 3, PFENet 4.
       stem_layout: 'pspnet' or 'sequential' parameter names (module docstring).
       dtype: computation dtype (parameters stay float32).
+      conv, norm: the convolution and BatchNorm modules (`nn.Conv`, `batchnorm.BatchNorm`; `models.build`
+        passes the `models.cpu` ones).
 
     Input: NHWC images, already normalised (`fewshot_common.normalize_rgb`).
     """
@@ -115,6 +128,8 @@ class ResNet(nn.Module):
     last_layer: int = 4
     stem_layout: str = "pspnet"
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv
+    norm: ModuleDef = BatchNorm
 
     def setup(self):
         if self.stem_layout not in _STEM_NAMES:
@@ -129,15 +144,16 @@ class ResNet(nn.Module):
         # Dotted names ('layer0.0') are fine for Flax and make the path equal the torch key prefix.
         for conv_name, bn_name, out in zip(names[0::2], names[1::2], (sw, sw, 2 * sw)):
             stride = 2 if conv_name == names[0] else 1
-            setattr(self, conv_name, conv(out, 3, stride=stride, padding=1, dtype=d))
-            setattr(self, bn_name, batch_norm(None, d))  # mode given at call time
+            setattr(self, conv_name, torch_conv(self.conv, out, 3, stride=stride, padding=1, dtype=d))
+            setattr(self, bn_name, batch_norm(self.norm, None, d))  # mode given at call time
         in_ch = 2 * sw
         strides = (1, 2, 1, 1)  # layer3/4: stride 1 and dilation 2/4 instead of stride 2 (output stride 8)
         dilations = (1, 1, 2, 4)
         for i in range(self.last_layer):
             planes = self.width * 2 ** i
             setattr(self, f"layer{i + 1}", ResLayer(planes, self.layers[i], stride=strides[i],
-                                                    dilation=dilations[i], in_channels=in_ch, dtype=d))
+                                                    dilation=dilations[i], in_channels=in_ch, dtype=d,
+                                                    conv=self.conv, norm=self.norm))
             in_ch = planes * 4
 
     def stem(self, x: jnp.ndarray, train: bool = False) -> jnp.ndarray:

@@ -8,23 +8,29 @@ Submodule names are the PyTorch key prefixes (see `torch_import`), e.g. ``inc.do
 - `Up`: x2 bilinear upsample with align_corners=True, zero-pad to the skip's size (diff//2 left/top, the
   rest right/bottom), concat [skip, upsampled], ``conv`` = DoubleConv(cin -> cout, mid cin//2).
 - `OutConv`: ``conv`` = Conv1x1 with bias, no activation.
+
+The 3x3 convolutions and BatchNorms are the blocks' `conv` / `norm` modules (`nn.Conv`,
+`batchnorm.BatchNorm`; `models.build` passes the `models.cpu` ones), as flax's examples/imagenet binds them.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
 import jax.numpy as jnp
 
 from fsg_jax.models.batchnorm import BatchNorm
-from fsg_jax.models.conv_dispatch import conv_general_dilated
 from fsg_jax.models.layers import max_pool_2x2, resize_bilinear
 
+ModuleDef = Any  # a Linen module class, or a functools.partial of one (as flax's examples/imagenet)
 
-def batch_norm(train: bool, dtype: Any, name: str) -> BatchNorm:
-    """`nn.BatchNorm2d` (PyTorch's defaults are BatchNorm's); running averages unless `train`."""
-    return BatchNorm(use_running_average=not train, dtype=dtype, name=name)
+
+def batch_norm(norm: ModuleDef, train: bool, dtype: Any, name: str):
+    """`nn.BatchNorm2d` as a `norm` (`BatchNorm`-like) module (PyTorch's defaults are BatchNorm's);
+    running averages unless `train`."""
+    return norm(use_running_average=not train, dtype=dtype, name=name)
 
 
 def pad_to(x: jnp.ndarray, height: int, width: int) -> jnp.ndarray:
@@ -41,16 +47,17 @@ class DoubleConv(nn.Module):
     features: int
     mid_features: int | None = None
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv
+    norm: ModuleDef = BatchNorm
 
     @nn.compact
     def __call__(self, x: jnp.ndarray, train: bool = False) -> jnp.ndarray:
         mid = self.mid_features or self.features
-        x = nn.Conv(mid, (3, 3), padding=1, use_bias=False, dtype=self.dtype, name="double_conv.0",
-                    conv_general_dilated=conv_general_dilated)(x)
-        x = nn.relu(batch_norm(train, self.dtype, "double_conv.1")(x))
-        x = nn.Conv(self.features, (3, 3), padding=1, use_bias=False, dtype=self.dtype, name="double_conv.3",
-                    conv_general_dilated=conv_general_dilated)(x)
-        return nn.relu(batch_norm(train, self.dtype, "double_conv.4")(x))
+        conv = functools.partial(self.conv, kernel_size=(3, 3), padding=1, use_bias=False, dtype=self.dtype)
+        x = conv(mid, name="double_conv.0")(x)
+        x = nn.relu(batch_norm(self.norm, train, self.dtype, "double_conv.1")(x))
+        x = conv(self.features, name="double_conv.3")(x)
+        return nn.relu(batch_norm(self.norm, train, self.dtype, "double_conv.4")(x))
 
 
 class Down(nn.Module):
@@ -58,10 +65,13 @@ class Down(nn.Module):
 
     features: int
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv
+    norm: ModuleDef = BatchNorm
 
     @nn.compact
     def __call__(self, x: jnp.ndarray, train: bool = False) -> jnp.ndarray:
-        return DoubleConv(self.features, dtype=self.dtype, name="maxpool_conv.1")(max_pool_2x2(x), train)
+        return DoubleConv(self.features, dtype=self.dtype, conv=self.conv, norm=self.norm,
+                          name="maxpool_conv.1")(max_pool_2x2(x), train)
 
 
 class Up(nn.Module):
@@ -69,13 +79,16 @@ class Up(nn.Module):
 
     features: int
     dtype: Any = jnp.float32
+    conv: ModuleDef = nn.Conv
+    norm: ModuleDef = BatchNorm
 
     @nn.compact
     def __call__(self, deep: jnp.ndarray, skip: jnp.ndarray, train: bool = False) -> jnp.ndarray:
         up = resize_bilinear(deep, (2 * deep.shape[1], 2 * deep.shape[2]), align_corners=True)
         up = pad_to(up, skip.shape[1], skip.shape[2])
         x = jnp.concatenate([skip.astype(self.dtype), up.astype(self.dtype)], axis=-1)
-        return DoubleConv(self.features, x.shape[-1] // 2, dtype=self.dtype, name="conv")(x, train)
+        return DoubleConv(self.features, x.shape[-1] // 2, dtype=self.dtype, conv=self.conv, norm=self.norm,
+                          name="conv")(x, train)
 
 
 class OutConv(nn.Module):
@@ -89,7 +102,8 @@ class OutConv(nn.Module):
         return nn.Conv(self.features, (1, 1), use_bias=True, dtype=self.dtype, name="conv")(x)
 
 
-def unet5(x: jnp.ndarray, filters, num_classes: int, dtype: Any, train: bool) -> jnp.ndarray:
+def unet5(x: jnp.ndarray, filters, num_classes: int, dtype: Any, train: bool, conv: ModuleDef = nn.Conv,
+          norm: ModuleDef = BatchNorm) -> jnp.ndarray:
     """The 4-downsampling UNet of FSG-Net's Backbone / Angle / Width (upstream `filters_size[1:6]`).
 
     Call it inside a compact method: its layers become direct children of the caller (``inc``, ``down1``
@@ -98,21 +112,23 @@ def unet5(x: jnp.ndarray, filters, num_classes: int, dtype: Any, train: bool) ->
     `filters` = (f1, f2, f3, f4, f5) exactly as upstream's list (the bilinear factor 2 halves f5 and the
     decoder widths): inc f1, down1 f2, down2 f3, down3 f4, down4 f5//2, up1 f4//2, up2 f3//2, up3 f2//2,
     up4 f1, outc `num_classes`. Backbone (8, 16, 32, 64, 128) -> encoder channels 8-16-32-64-64.
+    `conv` / `norm`: the blocks' 3x3 convolution and BatchNorm modules.
     """
     f1, f2, f3, f4, f5 = _check_filters(filters, 5)
-    x1 = DoubleConv(f1, dtype=dtype, name="inc")(x, train)
-    x2 = Down(f2, dtype=dtype, name="down1")(x1, train)
-    x3 = Down(f3, dtype=dtype, name="down2")(x2, train)
-    x4 = Down(f4, dtype=dtype, name="down3")(x3, train)
-    x5 = Down(f5 // 2, dtype=dtype, name="down4")(x4, train)
-    y = Up(f4 // 2, dtype=dtype, name="up1")(x5, x4, train)
-    y = Up(f3 // 2, dtype=dtype, name="up2")(y, x3, train)
-    y = Up(f2 // 2, dtype=dtype, name="up3")(y, x2, train)
-    y = Up(f1, dtype=dtype, name="up4")(y, x1, train)
+    x1 = DoubleConv(f1, dtype=dtype, conv=conv, norm=norm, name="inc")(x, train)
+    x2 = Down(f2, dtype=dtype, conv=conv, norm=norm, name="down1")(x1, train)
+    x3 = Down(f3, dtype=dtype, conv=conv, norm=norm, name="down2")(x2, train)
+    x4 = Down(f4, dtype=dtype, conv=conv, norm=norm, name="down3")(x3, train)
+    x5 = Down(f5 // 2, dtype=dtype, conv=conv, norm=norm, name="down4")(x4, train)
+    y = Up(f4 // 2, dtype=dtype, conv=conv, norm=norm, name="up1")(x5, x4, train)
+    y = Up(f3 // 2, dtype=dtype, conv=conv, norm=norm, name="up2")(y, x3, train)
+    y = Up(f2 // 2, dtype=dtype, conv=conv, norm=norm, name="up3")(y, x2, train)
+    y = Up(f1, dtype=dtype, conv=conv, norm=norm, name="up4")(y, x1, train)
     return OutConv(num_classes, dtype=dtype, name="outc")(y)
 
 
-def unet3(x: jnp.ndarray, filters, num_classes: int, dtype: Any, train: bool) -> jnp.ndarray:
+def unet3(x: jnp.ndarray, filters, num_classes: int, dtype: Any, train: bool, conv: ModuleDef = nn.Conv,
+          norm: ModuleDef = BatchNorm) -> jnp.ndarray:
     """The 2-downsampling UNet of FSG-Net's Quality module (upstream `filters_size_down[1:4]`).
 
     `filters` = (f1, f2, f3): inc f1, down3 f2, down4 f3//2, up3 f2//2, up4 f1, outc `num_classes`.
@@ -120,11 +136,11 @@ def unet3(x: jnp.ndarray, filters, num_classes: int, dtype: Any, train: bool) ->
     Default (8, 10, 12) -> 8-10-6 encoder, 6,153 parameters. Call inside a compact method (see `unet5`).
     """
     f1, f2, f3 = _check_filters(filters, 3)
-    x1 = DoubleConv(f1, dtype=dtype, name="inc")(x, train)
-    x3 = Down(f2, dtype=dtype, name="down3")(x1, train)
-    x4 = Down(f3 // 2, dtype=dtype, name="down4")(x3, train)
-    y = Up(f2 // 2, dtype=dtype, name="up3")(x4, x3, train)
-    y = Up(f1, dtype=dtype, name="up4")(y, x1, train)
+    x1 = DoubleConv(f1, dtype=dtype, conv=conv, norm=norm, name="inc")(x, train)
+    x3 = Down(f2, dtype=dtype, conv=conv, norm=norm, name="down3")(x1, train)
+    x4 = Down(f3 // 2, dtype=dtype, conv=conv, norm=norm, name="down4")(x3, train)
+    y = Up(f2 // 2, dtype=dtype, conv=conv, norm=norm, name="up3")(x4, x3, train)
+    y = Up(f1, dtype=dtype, conv=conv, norm=norm, name="up4")(y, x1, train)
     return OutConv(num_classes, dtype=dtype, name="outc")(y)
 
 

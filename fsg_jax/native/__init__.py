@@ -3,7 +3,7 @@
 Why: XLA:CPU's convolutions (Eigen) are slow when a layer has few channels (FSG-Net's UNets), and its
 kernel gradient is slow at every width. `conv3x3.cc` is a plain direct convolution with its accumulators
 in AVX2 registers. Measurements against XLA's and PyTorch's: `benchmarks/native_conv.py`,
-`benchmarks/results/native_conv.json`. `fsg_jax.models.native_conv` decides which convolutions run here.
+`benchmarks/results/native_conv.json`. `fsg_jax.models.cpu.native_conv` decides which convolutions run here.
 
 Building is explicit: ``python -m fsg_jax.native`` (run by `make venv`) compiles the library (g++ or $CXX,
 `FLAGS`) into a cache directory ($FSG_JAX_CACHE, else $XDG_CACHE_HOME/fsg_jax, else ~/.cache/fsg_jax),

@@ -1,6 +1,7 @@
-"""fsg_jax.models.batchnorm: train-mode BatchNorm equals torch's BatchNorm2d (output, gradients, running
-averages with the unbiased variance), eval mode equals Flax's module bit for bit, and a whole UNet trained
-one step in train mode matches the PyTorch UNet's gradients and running statistics."""
+"""fsg_jax.models.batchnorm and its CPU train-mode pass (fsg_jax.models.cpu.batchnorm): train-mode BatchNorm
+equals torch's BatchNorm2d (output, gradients, running averages with the unbiased variance), eval mode
+equals Flax's module bit for bit, and a whole UNet trained one step in train mode matches the PyTorch UNet's
+gradients and running statistics."""
 
 import flax.linen as nn
 import jax
@@ -8,8 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fsg_jax.models import batchnorm
+from fsg_jax import models
+from fsg_jax.models import cpu, torch_import
 from fsg_jax.models.batchnorm import BatchNorm, batch_norm_train
+from fsg_jax.models.cpu import batchnorm as cpu_batchnorm
 
 torch = pytest.importorskip("torch")
 from fsg_jax.testing import torch_reference as tr  # noqa: E402
@@ -38,8 +41,8 @@ def _torch_bn(x, g, scale, bias, momentum=0.1, eps=1e-5):
             bn.running_mean.numpy(), bn.running_var.numpy())
 
 
-def _ours(x, g, scale, bias):
-    module = BatchNorm(use_running_average=False)
+def _ours(x, g, scale, bias, norm=cpu.BatchNorm):
+    module = norm(use_running_average=False)
     variables = module.init(jax.random.PRNGKey(0), jnp.asarray(x))
 
     def run(x, params):
@@ -57,10 +60,22 @@ def _ours(x, g, scale, bias):
 @pytest.mark.parametrize("shape,diag", [((2, 6, 5, 3), False), ((4, 33, 31, 8), True), ((3, 4, 4, 40), False),
                                         ((3, 1, 1, 4), False)])
 def test_train_mode_equals_torch_batchnorm2d(shape, diag, monkeypatch):
-    monkeypatch.setattr(batchnorm, "DIAG_MIN_ELEMENTS", 1 if diag else 1 << 40)
+    monkeypatch.setattr(cpu_batchnorm, "DIAG_MIN_ELEMENTS", 1 if diag else 1 << 40)
     case = _case(shape, seed=sum(shape))
     want = _torch_bn(*case)
     got = _ours(*case)
+    names = ("y", "dx", "dscale", "dbias", "running mean", "running var (unbiased)")
+    for name, a, b in zip(names, got, want):
+        err = tr.relative_l2(a, b)
+        assert err < 1e-5, f"{name}: relative L2 error {err:.1e}"
+
+
+@pytest.mark.parametrize("shape", [(2, 6, 5, 3), (3, 1, 1, 4)])
+def test_plain_train_mode_equals_torch_batchnorm2d(shape):
+    """The plain module (every backend but the CPU's lowering, by `models.build`)."""
+    case = _case(shape, seed=sum(shape))
+    want = _torch_bn(*case)
+    got = _ours(*case, norm=BatchNorm)
     names = ("y", "dx", "dscale", "dbias", "running mean", "running var (unbiased)")
     for name, a, b in zip(names, got, want):
         err = tr.relative_l2(a, b)
@@ -71,7 +86,7 @@ def test_train_mode_equals_torch_batchnorm2d(shape, diag, monkeypatch):
 def test_large_mean_accuracy_against_float64_and_flax(diag, monkeypatch):
     """A 4 x 128 x 128 x 16 tensor whose mean is 4x its std. The centred sums: at least as close to float64
     as Flax's BatchNorm. The matmul-diagonal sums (E[x²] - E[x]², as Flax's variance): within 1e-5."""
-    monkeypatch.setattr(batchnorm, "DIAG_MIN_ELEMENTS", 1 if diag else 1 << 40)
+    monkeypatch.setattr(cpu_batchnorm, "DIAG_MIN_ELEMENTS", 1 if diag else 1 << 40)
     x, g, scale, bias = _case((4, 128, 128, 16), seed=5, offset=4.0)
     xd, gd = x.astype(np.float64), g.astype(np.float64)
     mean, var = xd.mean((0, 1, 2)), xd.var((0, 1, 2))
@@ -107,12 +122,13 @@ def test_variables_and_eval_mode_equal_flax_batchnorm():
     assert tr.relative_l2(np.asarray(y, np.float32), np.asarray(theirs.apply(v, x))) < 1e-2
 
 
-def test_bfloat16_train_mode_close_to_float32():
+@pytest.mark.parametrize("train_fn", [batch_norm_train, cpu_batchnorm.fast_batch_norm_train])
+def test_bfloat16_train_mode_close_to_float32(train_fn):
     x, g, scale, bias = _case((2, 9, 9, 5), seed=3)
     scale, bias = jnp.asarray(scale), jnp.asarray(bias)
 
     def value_and_dx(x, dtype):
-        y, vjp = jax.vjp(lambda x: batch_norm_train(x, scale, bias, dtype=dtype)[0], jnp.asarray(x, dtype))
+        y, vjp = jax.vjp(lambda x: train_fn(x, scale, bias, dtype=dtype)[0], jnp.asarray(x, dtype))
         return y, vjp(jnp.asarray(g, dtype))[0]
 
     y32, dx32 = value_and_dx(x, jnp.float32)
@@ -126,9 +142,6 @@ def test_unet_train_step_gradients_and_running_stats_equal_torch():
     """The Backbone UNet in train mode (internal size 35: 35, 17, 8, 4, 2 at the five levels; batch 4): the
     loss gradient of every parameter and the updated running mean / var equal PyTorch's train-mode forward +
     backward. (Flax's BatchNorm module gave running variances 0.3 % off here: the biased batch variance.)"""
-    from fsg_jax import models
-    from fsg_jax.models import torch_import
-
     filters, size = (1, 2, 4, 8, 16, 32, 2), 35
     tm = tr.randomize_(tr.TorchBackbone(filters, internal_size=size), seed=4).train()
     variables = torch_import.convert("backbone", tr.state_dict_numpy(tm), filters=filters[1:-1],

@@ -18,6 +18,7 @@ import pytest
 
 from fsg_jax.data.seeds import place_seed_points_batch
 from fsg_jax.models import asgnet as asgnet_mod
+from fsg_jax.models import cpu
 from fsg_jax.models.asgnet import ASGNet, allocate_prototypes, cluster_shot, seed_count
 from fsg_jax.models.fewshot_common import normalize_rgb
 from fsg_jax.models.pfenet import PFENet
@@ -513,8 +514,9 @@ def assert_trees_equal_np(a, b):
 
 
 def test_asgnet_per_image_trunk_passes_equal_the_batched_pass(episode, flax_variables, monkeypatch):
-    """Large eval images run the trunk one image at a time (a scan): the same logits and support code."""
-    model = ASGNet(**TINY, reduce_dim=RD)
+    """With the CPU's `map_images`, large eval images run the trunk one image at a time (a scan): the same
+    logits and support code."""
+    model = ASGNet(**TINY, reduce_dim=RD, map_images=cpu.map_images)
     v, args = flax_variables["asgnet"], args_of("asgnet", episode)
 
     def run():
@@ -522,9 +524,9 @@ def test_asgnet_per_image_trunk_passes_equal_the_batched_pass(episode, flax_vari
         code = model.apply(v, *args[1:], method=ASGNet.encode_support)
         return np.asarray(out), jax.tree_util.tree_map(np.asarray, code)
 
-    monkeypatch.setattr(asgnet_mod, "PER_IMAGE_MIN_PIXELS", 10**9)
+    monkeypatch.setattr(cpu, "PER_IMAGE_MIN_PIXELS", 10**9)
     batched, code_b = run()
-    monkeypatch.setattr(asgnet_mod, "PER_IMAGE_MIN_PIXELS", 1)
+    monkeypatch.setattr(cpu, "PER_IMAGE_MIN_PIXELS", 1)
     assert "scan" in str(jax.make_jaxpr(lambda *a: model.apply(v, *a))(*args))
     per_image, code_p = run()
     np.testing.assert_allclose(per_image, batched, rtol=1e-5, atol=1e-5)

@@ -82,7 +82,7 @@ def test_angle_width_parity_odd_size(name, n):
 def test_angle_parity_through_winograd_convolutions(monkeypatch):
     # Filters 64-128-256-512-1024 at 73 px: the 64+ channel 3x3 convs on the 73 and 36 px levels (output
     # side >= winograd.MIN_SIDE) run by Winograd F(4x4, 3x3); the whole head still equals PyTorch's.
-    from fsg_jax.models import winograd
+    from fsg_jax.models.cpu import winograd
 
     used = []
     real = winograd.conv3x3

@@ -1,5 +1,5 @@
 """Exact PyTorch-semantics resampling helpers (fsg_jax/models/layers.py) and the convolution dispatch
-(fsg_jax/models/conv_dispatch.py)."""
+(fsg_jax/models/cpu/conv_dispatch.py)."""
 
 import numpy as np
 import pytest
@@ -234,7 +234,7 @@ def test_rewritten_convolution_equals_xla_convolution_and_its_gradient(xs, ws, s
     import jax
     import jax.numpy as jnp
 
-    from fsg_jax.models import conv_dispatch
+    from fsg_jax.models.cpu import conv_dispatch
 
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.standard_normal(xs), jnp.float32)
@@ -276,7 +276,7 @@ def _dispatch_jaxpr(cin, k=3, size=8, cout=4, padding=((1, 1), (1, 0))):
     import jax
     import jax.numpy as jnp
 
-    from fsg_jax.models import conv_dispatch
+    from fsg_jax.models.cpu import conv_dispatch
 
     x, w = jnp.zeros((1, size, size, cin)), jnp.zeros((k, k, cin, cout))
     dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
@@ -285,7 +285,7 @@ def _dispatch_jaxpr(cin, k=3, size=8, cout=4, padding=((1, 1), (1, 0))):
 
 
 def test_conv_dispatch_rewrites_only_few_channel_and_smaller_than_kernel_inputs_and_only_on_the_cpu():
-    from fsg_jax.models import conv_dispatch
+    from fsg_jax.models.cpu import conv_dispatch
 
     def primitives(*args, **kwargs):
         # asymmetric padding: not the "same" convolutions of the native kernels (test_native_conv.py)

@@ -1,4 +1,4 @@
-"""The native 3x3 convolutions (`fsg_jax/native/conv3x3.cc` via `fsg_jax.models.native_conv`) against a
+"""The native 3x3 convolutions (`fsg_jax/native/conv3x3.cc` via `fsg_jax.models.cpu.native_conv`) against a
 float64 direct sum written out here, their gradients against the same sums, the dispatch rule, and the
 failure paths (no compiler, a missing or stale library: XLA's convolutions, one warning, nothing compiled or
 left in the cache)."""
@@ -17,7 +17,7 @@ jax = pytest.importorskip("jax")
 import jax.numpy as jnp  # noqa: E402
 
 from fsg_jax import native  # noqa: E402
-from fsg_jax.models import conv_dispatch, native_conv, winograd  # noqa: E402
+from fsg_jax.models.cpu import conv_dispatch, native_conv, winograd  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not native.available(), reason=f"native kernels unavailable: {native.status()}")
 
@@ -138,7 +138,7 @@ def test_without_a_compiler_everything_is_xla_with_one_warning_and_an_empty_cach
     code = textwrap.dedent("""
         import warnings, numpy as np, jax, jax.numpy as jnp
         from fsg_jax import native
-        from fsg_jax.models import native_conv
+        from fsg_jax.models.cpu import native_conv
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             ok = native.available(); native.available()
@@ -167,7 +167,7 @@ def test_a_missing_or_stale_library_is_xla_with_one_warning_and_nothing_is_compi
     code = textwrap.dedent("""
         import warnings, numpy as np, jax
         from fsg_jax import native
-        from fsg_jax.models import conv_dispatch
+        from fsg_jax.models.cpu import conv_dispatch
         x = np.ones((1, 16, 16, 8), np.float32); w = np.ones((3, 3, 8, 8), np.float32)
         f = lambda a, b: conv_dispatch.conv_general_dilated(a, b, (1, 1), ((1, 1), (1, 1)),
                                                             dimension_numbers=("NHWC", "HWIO", "NHWC"))

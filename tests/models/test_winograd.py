@@ -1,12 +1,12 @@
 """Winograd F(4x4, 3x3) convolutions: the transform identity, values against a float64 direct sum, the
-gradient, and which convolutions `conv_dispatch.conv_general_dilated` sends to it."""
+gradient, and which convolutions `models.cpu.conv_dispatch.conv_general_dilated` sends to it."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fsg_jax.models import conv_dispatch, winograd
+from fsg_jax.models.cpu import conv_dispatch, winograd
 
 
 def correlate_f64(x, w, padding, dilation):

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fsg_jax.models import native_conv
+from fsg_jax.models.cpu import native_conv
 
 TILE = 4  # output tile side m of F(m x m, 3 x 3)
 # Lavin & Gray's F(4, 3) matrices (points 0, 1, -1, 2, -2, infinity).

@@ -1,6 +1,6 @@
-"""The one place where programs differ by backend: CPU rewrites of convolutions (and of batching).
+"""CPU rewrites of convolutions.
 
-`conv_general_dilated` is the `nn.Conv(conv_general_dilated=...)` hook of every model. It is
+`conv_general_dilated` is the `nn.Conv(conv_general_dilated=...)` hook of `models.cpu.Conv`. It is
 `jax.lax.conv_general_dilated` on every platform; only where the program is lowered for the CPU
 (`jax.lax.platform_dependent`, whose other branches are not lowered at all) does a convolution that one of
 the rules below picks run as that rewrite, because XLA:CPU's own convolution is slower on it:
@@ -14,8 +14,7 @@ the rules below picks run as that rewrite, because XLA:CPU's own convolution is 
   * `im2col`: inputs smaller than the (dilated) kernel, as one matmul over the taps that read input.
 
 Winograd and native come first, except that an input smaller than the kernel whose native forward pass
-would not pay is the matmul. `per_image` is the CPU-only restructuring of a batched function into a loop
-over images. Where each rule pays: `benchmarks/conv3x3.py`, `benchmarks/native_conv.py` and their
+would not pay is the matmul. Where each rule pays: `benchmarks/conv3x3.py`, `benchmarks/native_conv.py` and their
 results in `benchmarks/results/`. On a GPU the program holds plain convolutions for cuDNN
 (`tests/test_export_cuda.py` checks it with `jax.export` for CUDA, which needs no GPU).
 """
@@ -28,7 +27,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from fsg_jax.models import native_conv, winograd
+from fsg_jax.models.cpu import native_conv, winograd
 
 MAX_FMA_CHANNELS = 4  # the unrolled form is slower than XLA:CPU's convolution from about 8 input channels
 MAX_FMA_TAPS = 9
@@ -152,9 +151,3 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     if rule is None:
         return plain(lhs, rhs)
     return jax.lax.platform_dependent(lhs, rhs, cpu=_cpu_conv(rule, strides, pads, dilation), default=plain)
-
-
-def per_image(fn: Callable, x: jnp.ndarray) -> jnp.ndarray:
-    """`fn(x)` for a batch-major array `x`; lowered for the CPU, as a loop over single images (XLA:CPU runs
-    some large-image programs faster one image at a time). `fn` must treat images independently."""
-    return jax.lax.platform_dependent(x, cpu=lambda a: jax.lax.map(lambda xi: fn(xi[None])[0], a), default=fn)
