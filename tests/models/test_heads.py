@@ -1,13 +1,17 @@
 """FSG-Net heads: parameter counts, PyTorch parity (random weights + BN statistics, eval mode, odd sizes),
-the FSGNet composition (jitted episode, cached support) against the PyTorch E2E wiring."""
+the FSGNet composition (jitted episode, cached support) against the PyTorch E2E wiring, and the CPU ops
+that `models.build` passes against the plain ones."""
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from fsg_jax import models
-from fsg_jax.models import torch_import
+from fsg_jax.models import cpu, torch_import
+from fsg_jax.models.batchnorm import BatchNorm
+from fsg_jax.models.cpu import winograd
 from fsg_jax.models.fsgnet import FSGNet
 
 torch = pytest.importorskip("torch")
@@ -82,8 +86,6 @@ def test_angle_width_parity_odd_size(name, n):
 def test_angle_parity_through_winograd_convolutions(monkeypatch):
     # Filters 64-128-256-512-1024 at 73 px: the 64+ channel 3x3 convs on the 73 and 36 px levels (output
     # side >= winograd.MIN_SIDE) run by Winograd F(4x4, 3x3); the whole head still equals PyTorch's.
-    from fsg_jax.models.cpu import winograd
-
     used = []
     real = winograd.conv3x3
     monkeypatch.setattr(winograd, "conv3x3", lambda x, w, *a: used.append(x.shape[1]) or real(x, w, *a))
@@ -196,3 +198,26 @@ def test_heads_of_a_subset_and_per_part_train_mode(episode):
     same = jax.tree.map(np.array_equal, stats["backbone"], variables["batch_stats"]["backbone"])
     moved = jax.tree.map(np.array_equal, stats["quality"], variables["batch_stats"]["quality"])
     assert all(jax.tree.leaves(same)) and not any(jax.tree.leaves(moved))
+
+
+def test_build_passes_the_cpu_ops_which_compute_what_the_plain_ones_do():
+    """`models.build` gives a module the `models.cpu` conv / norm (here: the multiply-add convolutions of the
+    1- and 2-channel levels and the custom-gradient BatchNorm); the same module with flax's `nn.Conv` and the
+    plain `BatchNorm` gives the same train-mode output, running statistics and gradients."""
+    built = models.build("backbone", filters=(2, 4, 4, 4, 4), internal_size=35)  # n >= 16 at the 2 px level
+    assert (built.conv, built.norm) == (cpu.Conv, cpu.BatchNorm)
+    plain = built.clone(conv=nn.Conv, norm=BatchNorm)
+    depth = jnp.asarray(_rng(3).normal(size=(4, 30, 30, 1)), jnp.float32)
+    variables = built.init(jax.random.PRNGKey(0), depth)
+
+    def loss(module):
+        def f(params):
+            out, new = module.apply({**variables, "params": params}, depth, train=True, mutable=["batch_stats"])
+            return (out * out).sum(), new["batch_stats"]
+        return jax.jit(jax.value_and_grad(f, has_aux=True))(variables["params"])
+
+    (l_cpu, stats_cpu), g_cpu = loss(built)
+    (l_plain, stats_plain), g_plain = loss(plain)
+    np.testing.assert_allclose(l_cpu, l_plain, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves((stats_cpu, g_cpu)), jax.tree.leaves((stats_plain, g_plain))):
+        assert tr.relative_l2(a, b) < 1e-4  # float32 rounding of two summation orders
