@@ -5,8 +5,8 @@ align-corners mode), and PyTorch's adaptive pooling uses overlapping bins. These
 interpolation / pooling matrices on the host (shapes are static) and apply them along the width, then the
 height axis. A matrix with few non-zeros per row (bilinear: 2) is applied as that many static gathers and a
 weighted sum (a dense matmul would multiply mostly zeros), with the transposed matrix's gathers as its
-gradient (`_axis_op`): the exact transpose, without the scatter-add that differentiating a gather gives.
-Wider matrices (adaptive pooling to few bins) stay dense matmuls. Both are exact to float32 rounding.
+gradient (`_axis_op`): the exact transpose, deterministic on every backend (differentiating a gather gives a
+scatter-add, whose float atomics on a GPU are not). Wider matrices (adaptive pooling to few bins) stay dense matmuls. Both are exact to float32 rounding.
 """
 
 from __future__ import annotations
