@@ -28,6 +28,7 @@ import jax
 import numpy as np
 from scipy.ndimage import maximum_filter
 
+from fsg_jax.data.decode import check_finite_maps
 from fsg_jax import models
 from fsg_jax.models import import_cli, torch_import
 from fsg_jax.models.baseline_maps import post_process
@@ -112,6 +113,7 @@ def decode(maps: dict, view: CentreCrop) -> dict | None:
     raw = {k: v[0, ..., 0] if v.ndim == 4 else v for k, v in raw.items()}
     if raw["pos"].shape != (view.size, view.size):  # GG-CNN gives other sizes than its input's off 300 px
         raw = {k: cv2.resize(v, (view.size, view.size), interpolation=cv2.INTER_LINEAR) for k, v in raw.items()}
+    check_finite_maps(raw, ("pos", "cos", "sin", "width"))
     q, angle, opening = post_process(raw["pos"], raw["cos"], raw["sin"], raw["width"])
     peak = best_peak(q)
     if peak is None:

@@ -41,10 +41,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 
 import numpy as np
 
 from fsg_jax.data.output_files import check_output_dir
+from fsg_jax.data.plausibility import depth_warnings
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 BASELINES = ("ggcnn", "ggcnn2", "grconvnet")  # = fsg_jax.baselines.BASELINES (not imported here: no JAX)
@@ -231,6 +233,8 @@ def read_queries(pairs) -> list[tuple]:
     for rp, dp in pairs:
         rgb = read_image(rp, "query RGB")
         depth = read_image(dp, "query depth", depth=True)
+        for line in depth_warnings(depth, f"{dp} (query depth)"):
+            print(line, file=sys.stderr)
         if rgb.shape[:2] != depth.shape:
             raise ValueError(f"{dp} (query depth) is {depth.shape[1]}x{depth.shape[0]} but {rp} (query RGB) is "
                              f"{rgb.shape[1]}x{rgb.shape[0]}")

@@ -132,6 +132,23 @@ def support_seeds(masks: np.ndarray, max_sp: int, uses_seeds: bool = True,
     return place_seed_points_batch(masks, grid, int(max_sp), avg_sp_area).astype(np.int32)
 
 
+class NonFiniteMaps(ValueError):
+    """A model's maps hold NaN: its weights (or inputs) are not finite, so no grasp means anything."""
+
+
+def check_finite_maps(maps: Mapping[str, np.ndarray], keys: Sequence[str]) -> None:
+    """NonFiniteMaps naming each of `keys` whose map holds NaN (-inf is a masked-out pixel, not an error)."""
+    bad = []
+    for k in keys:
+        m = np.asarray(maps[k])
+        n = int(np.isnan(m).sum())
+        if n:
+            bad.append(f"'{k}' ({n} of {m.size} pixels)")
+    if bad:
+        raise NonFiniteMaps(f"the model's {', '.join(bad)} map holds NaN: its weights or inputs are not finite "
+                            "(re-import the weights; `fsg-jax import-weights` refuses non-finite tensors)")
+
+
 def argmax_pixel(score: np.ndarray, valid: np.ndarray | None = None) -> tuple[int, int]:
     """(u, v) of the max of `score` (H, W) over finite, valid pixels (falls back to finite, then all)."""
     s = np.asarray(score, np.float64)
@@ -152,6 +169,7 @@ def decode_grasp(maps: Mapping[str, np.ndarray], geom: ViewGeometry, frame_depth
     """The grasp in frame coordinates from one image's model-view maps 'score', 'angle_rad', 'width_mm'
     (see the module doc for the rules): {'u', 'v' (view pixel), 'x', 'y' (frame pixel), 'theta' (rad),
     'width_mm', 'width_px', 'jaw_px', 'depth_m', 'score' (None if not finite), 'point_m' [x, y, z]}."""
+    check_finite_maps(maps, ("score", "angle_rad", "width_mm"))
     shape = np.shape(maps["score"])
     valid = np.ones(shape, bool) if view_depth_mm is None else np.asarray(view_depth_mm) > 0
     if valid_pixels is not None:
