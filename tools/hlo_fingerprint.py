@@ -57,8 +57,26 @@ def _renumber(text: str, pattern: str, prefix: str) -> str:
     return re.sub(pattern, lambda m: names.setdefault(m.group(0), f"{prefix}{len(names)}"), text)
 
 
+FRAME_TABLES = ("FileNames", "FunctionNames", "FileLocations", "StackFrames")
+
+
+def drop_frame_tables(text: str) -> str:
+    """Without the source-location tables XLA appends to a compiled module and their `stack_frame_id`s
+    (they change whenever a traced line moves, not the computation)."""
+    out, skipping = [], False
+    for line in text.splitlines():
+        if line.strip() in FRAME_TABLES:
+            skipping = True
+            continue
+        if skipping and (not line.strip() or re.match(r"^\s*\d+ ", line)):
+            continue
+        skipping = False
+        out.append(re.sub(r",? ?stack_frame_id=\d+", "", line))
+    return "\n".join(out)
+
+
 def canonical_hlo(text: str) -> str:
-    text = _drop_braced(text, "metadata")
+    text = drop_frame_tables(_drop_braced(text, "metadata"))
     text = re.sub(r"^HloModule [^,\s]+", "HloModule _", text, flags=re.M)
     return _renumber(text, r"%[\w.\-]+", "%n")
 
@@ -236,6 +254,13 @@ def dump(args) -> int:
 # ------------------------------------------------------------------------------------------ comparing
 
 
+def _read(folder: str, stem: str, kind: str) -> list[str]:
+    """A recorded program's lines (CPU ones without frame tables, also for dumps made before they were dropped)."""
+    with open(os.path.join(folder, f"{stem}.{kind}.txt")) as f:
+        text = f.read()
+    return (drop_frame_tables(text) if kind == "cpu" else text).splitlines()
+
+
 def compare(args) -> int:
     """Pairs the programs of each scenario by name (in order) and prints the differing lines of each pair."""
     def load(folder):
@@ -258,8 +283,7 @@ def compare(args) -> int:
                     rows.append((key, i, kind, "missing " + ("before" if i >= len(sa) else "after")))
                     total += 1
                     continue
-                ta = open(os.path.join(args.before, f"{sa[i]}.{kind}.txt")).read().splitlines()
-                tb = open(os.path.join(args.after, f"{sb[i]}.{kind}.txt")).read().splitlines()
+                ta, tb = (_read(folder, stem, kind) for folder, stem in ((args.before, sa[i]), (args.after, sb[i])))
                 diff = [ln for ln in difflib.unified_diff(ta, tb, lineterm="", n=0)
                         if ln[:1] in "+-" and not ln.startswith(("+++", "---"))]
                 total += len(diff)
