@@ -3,10 +3,9 @@
 XLA:CPU allocates every program's temporaries and outputs afresh on each call. With glibc's defaults, a
 block above the (dynamic, at most 32 MB) mmap threshold, or any large block requested from a thread whose
 arena is not the main one, is a fresh `mmap`; its pages are zeroed by the kernel and faulted in one by
-one on first write, and `munmap`-ed again when freed. On the 2-core VM of the benchmarks that costs about
-as much as the writes themselves: a 91 x 91 x 256 Winograd convolution (three 10-20 MB temporaries) runs
-in 41 ms with the defaults and in 19 ms with the settings below, which keep every block in the main
-arena's heap and never give it back, so later calls reuse pages that are already mapped.
+one on first write, and `munmap`-ed again when freed, which can cost as much as the writes themselves
+(docs/performance-history.md, "XLA options"). The settings below keep every block in the main arena's
+heap and never give it back, so later calls reuse pages that are already mapped.
 
 `apply()` sets, with `mallopt`:
 
