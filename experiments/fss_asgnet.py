@@ -28,13 +28,12 @@ def get_config(arg=None):
     c.data = dict(
         path="graspnet_offline", train_split="train", val_split="test_seen",
         image_size=721, crop_size=721, shots=5, max_sp=5,
-        # SPEC Table I: the four few-shot folds of GraspNet's seen classes
+        # the paper's Table I: the four few-shot folds of GraspNet's seen classes
         folds=[[0, 2, 5, 7, 8, 9, 11], [14, 17, 18, 20, 21, 22, 26], [27, 29, 30, 38, 41, 48, 51],
                [52, 58, 60, 61, 62, 63, 66]],
         fold=arg.fold, classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
         train_scenes=None, augment=True, depth_span_mm=400, workers=4, prefetch=2,
-        query_scale_rotate=True,  # ASGNet's scale / rotation of the query too (the supports always get it)
-        toy=False, toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
+        query_scale_rotate=True)  # ASGNet's query scale / rotation too (the supports always get it)
     c.model = dict(fss_name="asgnet", fss={}, backbone={}, angle={}, width={}, quality={})
     # ASGNet's recipe (every few-shot module gets it): SGD momentum 0.9, wd 1e-4, poly 0.9, base lr 0.005 with
     # x10 on every layer outside the ResNet trunk (which is frozen), 15 epochs at batch 8 (the steps follow from
@@ -42,11 +41,11 @@ def get_config(arg=None):
     c.optimizer = dict(name="sgd", lr=0.005, head_lr_mult=10.0, momentum=0.9, weight_decay=1e-4, schedule="poly",
                        power=0.9, decoupled=False, clip_norm=None)
     c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
-                  fss_fg_weight=None, quality_pos_weight=None)
+                  fss_fg_weight=None, quality_pos_weight=None, quality_loss="smooth_l1")
     c.train = dict(num_epochs=15, num_steps=0, batch_size=8, log_every=50, val_every=2000, val_steps=200,
-                   ckpt_every=2000, max_to_keep=2, trainable=None, freeze=[], freeze_trunk=True, data_parallel=True,
-                   best_metric="miou", fast_compile=False)
-    c.init = {}
+                   ckpt_every=2000, max_to_keep=2, data_parallel=True, best_metric="miou", fast_compile=False)
+    c.train.frozen = [r"^fss/layer[0-4][./]"]  # the ResNet trunk (regexes over variable names: fsg_jax/train/stages.py)
+    c.init = dict(allow_random=False)  # work dirs of the earlier stages: none
 
     if arg.quick:  # 97 px synthetic data, small networks, a few minutes on a CPU
         c.data.path = "synthetic_out"
@@ -64,7 +63,7 @@ def get_config(arg=None):
         c.loss.fss_fg_weight, c.loss.quality_pos_weight = 5.0, 20.0  # tiny targets (docs/fidelity.md)
         c.train.num_steps = 600  # the val IoU still rose after 300 steps
         c.train.log_every, c.train.val_every, c.train.val_steps, c.train.ckpt_every = 5, 50, 3, 50
-        c.train.freeze_trunk = False  # the quick few-shot trunk is random, not pretrained
+        c.train.frozen = []  # the quick few-shot trunk is random, not pretrained: it trains
         c.optimizer.lr, c.optimizer.head_lr_mult = 0.05, 1.0  # the trunk trains too: one lr for all
         c.train.num_epochs, c.train.batch_size = None, 4
         c.train.best_metric = "iou"  # pooled IoU: a quick fold holds 2 - 3 classes, a few episodes each

@@ -29,23 +29,23 @@ def get_config(arg=None):
     c.data = dict(
         path="graspnet_offline", train_split="train", val_split="test_seen",
         image_size=721, crop_size=721, shots=5, max_sp=5,
-        # SPEC Table I: the four few-shot folds of GraspNet's seen classes
+        # the paper's Table I: the four few-shot folds of GraspNet's seen classes
         folds=[[0, 2, 5, 7, 8, 9, 11], [14, 17, 18, 20, 21, 22, 26], [27, 29, 30, 38, 41, 48, 51],
                [52, 58, 60, 61, 62, 63, 66]],
         fold=0, classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
         train_scenes=None, augment=True, depth_span_mm=400, workers=4, prefetch=2,
-        toy=False, toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
+        query_scale_rotate=False)
     c.model = dict(fss_name="asgnet", fss={}, backbone={}, angle={}, width={}, quality={},
                    grconvnet={})  # upstream channel_size 32
     # GR-ConvNet's Adam lr 1e-3; weight decay 1e-5 (coupled L2) as the grasp stages
     c.optimizer = dict(name="adam", lr=1e-3, momentum=0.0, weight_decay=1e-5, schedule="constant", power=0.9,
-                       decoupled=False, clip_norm=None)
+                       decoupled=False, clip_norm=None, head_lr_mult=1.0)
     c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
-                  fss_fg_weight=None, quality_pos_weight=None)
-    c.train = dict(num_steps=200_000, batch_size=4, log_every=50, val_every=2000, val_steps=200, ckpt_every=2000,
-                   max_to_keep=2, trainable=None, freeze=[], freeze_trunk=True, data_parallel=True,
-                   best_metric="loss", fast_compile=False)
-    c.init = {}
+                  fss_fg_weight=None, quality_pos_weight=None, quality_loss="smooth_l1")
+    c.train = dict(num_epochs=None, num_steps=200_000, batch_size=4, log_every=50, val_every=2000, val_steps=200,
+                   ckpt_every=2000, max_to_keep=2, data_parallel=True, best_metric="loss", fast_compile=False)
+    c.train.frozen = []  # regexes over variable names (fsg_jax/train/stages.py)
+    c.init = dict(allow_random=False)  # work dirs of the earlier stages: none
 
     if arg.quick:  # 97 px synthetic data, small networks, a few minutes on a CPU
         c.data.path = "synthetic_out"
@@ -62,6 +62,5 @@ def get_config(arg=None):
         c.loss.fss_fg_weight, c.loss.quality_pos_weight = 5.0, 20.0  # tiny targets (docs/fidelity.md)
         c.train.num_steps = 150
         c.train.log_every, c.train.val_every, c.train.val_steps, c.train.ckpt_every = 5, 50, 3, 50
-        c.train.freeze_trunk = False  # the quick few-shot trunk is random, not pretrained
         c.model.grconvnet = dict(filters=8)
     return c

@@ -34,23 +34,23 @@ def get_config(arg=None):
     c.data = dict(
         path="graspnet_offline", train_split="train", val_split="test_seen",
         image_size=721, crop_size=721, shots=5, max_sp=5,
-        # SPEC Table I: the four few-shot folds of GraspNet's seen classes
+        # the paper's Table I: the four few-shot folds of GraspNet's seen classes
         folds=[[0, 2, 5, 7, 8, 9, 11], [14, 17, 18, 20, 21, 22, 26], [27, 29, 30, 38, 41, 48, 51],
                [52, 58, 60, 61, 62, 63, 66]],
         fold=3, classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
         train_scenes=None, augment=True, depth_span_mm=400, workers=4, prefetch=2,
-        toy=False, toy_shape=[48, 64], toy_frames={"train": 16, "test_seen": 8})
+        query_scale_rotate=False)
     c.model = dict(fss_name="asgnet", fss={}, backbone={}, angle={}, width={}, quality={})
     # upstream grasp stages: Adam lr 1e-4, weight decay 1e-5 (coupled L2, as torch.optim.Adam)
     c.optimizer = dict(name="adam", lr=1e-4, momentum=0.0, weight_decay=1e-5, schedule="constant", power=0.9,
-                       decoupled=False, clip_norm=None)
+                       decoupled=False, clip_norm=None, head_lr_mult=1.0)
     c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
                   fss_fg_weight=None, quality_pos_weight=None, quality_loss=arg.loss)
     # upstream generic.yaml: batch 4, `epochs: 250` (an upper bound; like upstream, best/ keeps the best val loss)
     c.train = dict(num_epochs=250, num_steps=0, batch_size=4, log_every=50, val_every=2000, val_steps=200,
-                   ckpt_every=2000, max_to_keep=2, trainable=None, freeze=[], freeze_trunk=True, data_parallel=True,
-                   best_metric="loss", fast_compile=False)
-    c.init = dict(backbone="runs/backbone", fss="runs/fss_fold3")  # work dirs of the earlier stages
+                   ckpt_every=2000, max_to_keep=2, data_parallel=True, best_metric="loss", fast_compile=False)
+    c.train.frozen = [r"^fss/", r"^backbone/"]  # regexes over variable names (fsg_jax/train/stages.py)
+    c.init = dict(allow_random=False, backbone="runs/backbone", fss="runs/fss_fold3")  # work dirs of the earlier stages
 
     if arg.quick:  # 97 px synthetic data, small networks, a few minutes on a CPU
         c.data.path = "synthetic_out"
@@ -67,7 +67,6 @@ def get_config(arg=None):
         c.loss.fss_fg_weight, c.loss.quality_pos_weight = 5.0, 20.0  # tiny targets (docs/fidelity.md)
         c.train.num_steps = 1000  # 150 left the quality maximum on border artefacts
         c.train.log_every, c.train.val_every, c.train.val_steps, c.train.ckpt_every = 5, 50, 3, 50
-        c.train.freeze_trunk = False  # the quick few-shot trunk is random, not pretrained
         c.train.num_epochs = None
         c.init.allow_random = True  # the quick modules are small and new: nothing upstream to import
         c.init.backbone, c.init.fss = "runs/backbone_quick", "runs/fss_fold3_quick"

@@ -19,3 +19,15 @@ def fixture_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("graspnet_fixture")
     info = write_fixture(str(root))
     return str(root), info
+
+
+@pytest.fixture
+def tiny_datasets(monkeypatch):
+    """`fsg-jax train` trains tests/train/tiny_experiment.py's configs on their in-memory toy dataset."""
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(__file__), "train", "tiny_experiment.py")
+    spec = importlib.util.spec_from_file_location("tiny_experiment_cli", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.serve_tiny_datasets(monkeypatch.setattr)

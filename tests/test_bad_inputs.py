@@ -309,9 +309,9 @@ def test_unreadable_newest_checkpoint_falls_back_with_one_warning(capsys, tmp_pa
     assert r["step"] == 3 and sorted(os.listdir(tmp_path / "ckpt")) == ["3", "6.broken"]
 
 
-def test_training_resumes_from_the_newest_readable_checkpoint(capsys, tmp_path):
+def test_training_resumes_from_the_newest_readable_checkpoint(capsys, tmp_path, tiny_datasets):
     """`fsg-jax train` on a work dir whose last checkpoint is truncated: one warning, resume from the one
-    before, the broken one set aside, the run finishes (the tiny config shares test_stages' compiled step)."""
+    before, the broken one set aside, the run finishes."""
     from fsg_jax.train import checkpoint as ckpt
 
     w = tmp_path / "w"

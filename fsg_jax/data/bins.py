@@ -16,6 +16,10 @@ NUM_ANGLE_BINS = 18
 NUM_WIDTH_BINS = 15
 MAX_WIDTH_MM = 150.0
 WIDTH_BIN_MM = MAX_WIDTH_MM / NUM_WIDTH_BINS
+# Upstream's label of the pixels with no grasp, when its angle / width CE counts every pixel
+# (`loss.background_bins`): angle bin 9 (the bin just below 0 rad), width bin 0.
+ANGLE_BACKGROUND_BIN = 9
+WIDTH_BACKGROUND_BIN = 0
 
 
 def angle_to_bin(theta: np.ndarray) -> np.ndarray:

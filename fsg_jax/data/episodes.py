@@ -4,9 +4,10 @@ An episode = a query frame + a target class present in it with >= `min_class_pix
 resolution, the dataset's class index) + `shots` (5) distinct support frames of that class, never the query
 frame (they may be other views of the query's scene, as upstream). Supports are RGB + binary mask.
 
-Class rules (SPEC §3.5) are config values, because the tiny fixture and synthetic datasets have their own
-ids: `EpisodeSpec.classes` (the target classes a stage may draw; None = every indexed class of the split)
-minus `exclude_classes`. `stage_classes` derives them from the Table I folds for each stage:
+Class rules (the paper's class splits) are config values, because the tiny fixture and synthetic datasets have
+their own ids: `EpisodeSpec.classes` (the target classes a stage may draw; None = every indexed class of the
+split) minus `exclude_classes`. `few_shot_classes`, `grasp_target_classes` and `any_class` derive them from
+the Table I folds:
 
   fss fold f    train: the folds' classes except fold f          val (test_seen): fold f
   quality, joint  train: every class except folds 0-2 (those the fold-3 FSS fine-tune trained on); with
@@ -46,32 +47,36 @@ TABLE_I_FOLDS: tuple[tuple[int, ...], ...] = (
     (27, 29, 30, 38, 41, 48, 51),
     (52, 58, 60, 61, 62, 63, 66),
 )
-CLASS_AGNOSTIC_STAGES = ("backbone", "angle", "width", "ggcnn", "grconvnet")  # the last two: Table II baselines
-
-
 QUALITY_CLASS_RULES = ("unused", "all")
 
+# Class rules: (folds, fold, quality_classes) -> {'train': (classes, exclude), 'val': (classes, exclude)}, classes
+# None = any class. Each training stage names its rule (`fsg_jax.train.stages`).
 
-def stage_classes(stage: str, folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int = 0,
-                  quality_classes: str = "unused") -> dict:
-    """{'train': (classes, exclude), 'val': (classes, exclude)} of a stage (None = any class; see module doc).
 
-    `quality_classes` (quality / joint): 'unused' = SPEC 3.5, every class but folds 0-2; 'all' = every class."""
+def few_shot_classes(folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int = 0,
+                     quality_classes: str = "unused") -> dict:
+    """The fss stage's: train on every fold's classes but fold `fold`, validate on fold `fold`."""
     folds = [list(map(int, f)) for f in folds]
+    if not 0 <= fold < len(folds):
+        raise ValueError(f"fold must be in 0..{len(folds) - 1}, got {fold}")
+    held = folds[fold]
     every = sorted({c for f in folds for c in f})
-    if stage == "fss":
-        if not 0 <= fold < len(folds):
-            raise ValueError(f"fold must be in 0..{len(folds) - 1}, got {fold}")
-        held = folds[fold]
-        return {"train": ([c for c in every if c not in held], held), "val": (held, [])}
-    if stage in ("quality", "joint"):  # joint trains the quality module too
-        if quality_classes not in QUALITY_CLASS_RULES:
-            raise ValueError(f"data.quality_classes must be one of {QUALITY_CLASS_RULES}, got {quality_classes!r}")
-        used = sorted({c for f in folds[:3] for c in f}) if quality_classes == "unused" else []
-        return {"train": (None, used), "val": (None, used)}
-    if stage in CLASS_AGNOSTIC_STAGES:
-        return {"train": (None, []), "val": (None, [])}
-    raise ValueError(f"unknown stage {stage!r}")
+    return {"train": ([c for c in every if c not in held], held), "val": (held, [])}
+
+
+def grasp_target_classes(folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int = 0,
+                         quality_classes: str = "unused") -> dict:
+    """The quality / joint stages' targets: 'unused' = every class but folds 0-2 (those the fold-3 few-shot
+    fine-tune trained on; the paper's rule); 'all' = every class."""
+    if quality_classes not in QUALITY_CLASS_RULES:
+        raise ValueError(f"data.quality_classes must be one of {QUALITY_CLASS_RULES}, got {quality_classes!r}")
+    used = sorted({int(c) for f in folds[:3] for c in f}) if quality_classes == "unused" else []
+    return {"train": (None, used), "val": (None, used)}
+
+
+def any_class(folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int = 0, quality_classes: str = "unused") -> dict:
+    """Class-agnostic stages (backbone / angle / width, the GG-CNN / GR-ConvNet baselines): any frame."""
+    return {"train": (None, []), "val": (None, [])}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Staged FSG-Net training (SPEC §5): losses, stages, trainable/frozen partition, orbax checkpoints, trainer.
+"""Staged FSG-Net training (the paper's five stages): losses, stages, trainable/frozen partition, orbax checkpoints, trainer.
 
 Layout: `losses` (pure JAX losses), `stages` (which sub-trees each stage trains / freezes, forward + loss),
 `partition` (freezing by structure), `checkpoint` (orbax items and work-dir layout), `trainer` (the jitted

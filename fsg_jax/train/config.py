@@ -7,33 +7,34 @@ manner): the paper setting first, then a short ``if arg.quick:`` block. Keys (al
   stage                          fss | backbone | angle | width | quality | joint | ggcnn | grconvnet
   seed                           data order, augmentation, init and dropout all derive from it
   data.path                      offline dataset folder (`fsg-jax convert --out`)
-  data.train_split / val_split   'train' / 'test_seen' (SPEC §3.5)
+  data.train_split / val_split   'train' / 'test_seen' (GraspNet's splits)
   data.image_size / crop_size    model input side / query crop side before the resize (None = min(H, W))
   data.shots, data.max_sp        5 supports, 5 ASGNet seeds per support
   data.folds, data.fold          few-shot folds (Table I by default) and the held-out fold of the fss stage
   data.classes / exclude_classes extra class rules on top of the stage's (None / [])
-  data.quality_classes           quality / joint targets: 'unused' (SPEC 3.5: every class but folds 0-2) | 'all'
+  data.quality_classes           quality / joint targets: 'unused' (every class but folds 0-2, the paper) | 'all'
   data.min_support_frames        None = `shots` distinct frames; smaller allows repeats on tiny datasets
   data.train_scenes              None = every scene of train_split; a list = only those scenes' frames (the
                                  demo trains the few-shot module and the Quality module on disjoint scenes)
   data.augment, depth_span_mm    training augmentation on/off, depth translation span
   data.query_scale_rotate        ASGNet's scale 0.8-1.25 / rotation +-10 deg of the training query (the paper
-                                 few-shot configs; the supports always get it; optional, default False)
+                                 few-shot configs; the supports always get it)
   data.workers, data.prefetch    loader threads and batches in flight
   model.fss_name                 asgnet | pfenet | scl | prototype_fss
   model.<module>                 overrides of `fsg_jax.models.build(module, **overrides)`
   optimizer.name/lr/weight_decay/momentum/schedule/power/decoupled, optimizer.clip_norm (global; None = none)
   optimizer.head_lr_mult         lr multiplier of every trainable leaf outside the few-shot trunk (ASGNet's
-                                 x10 on the new layers; optional, default 1)
+                                 x10 on the new layers; 1 elsewhere)
   loss.aux_weight, loss.angle_weights, loss.width_weights, loss.background_bins, loss.fss_fg_weight,
   loss.quality_pos_weight        (None = upstream's unweighted losses)
   loss.quality_loss              'smooth_l1' (the paper's) | 'ce' (the paper's alternative: sigmoid binary CE
-                                 against the soft target; optional, default 'smooth_l1')
+                                 against the soft target)
   train.num_steps, batch_size, log_every, val_every (0 = never), val_steps, ckpt_every, max_to_keep
   train.num_epochs               None = train.num_steps steps; N = N x the epoch's steps (its episodes // batch
-                                 size), upstream's unit, and num_steps is unused (optional, default None)
-  train.trainable                modules to train (default: the stage's), train.freeze (extra regexes)
-  train.freeze_trunk             the fss stage's frozen ResNet trunk (stage regex); False trains all of it
+                                 size), upstream's unit, and num_steps is unused
+  train.frozen                   regexes over leaf names 'module/path/to/leaf': the frozen variables (running
+                                 averages, no gradient, no optimizer state); every other leaf trains.
+                                 '^backbone/' freezes a module, '^fss/layer[0-4][./]' the few-shot trunk
   train.data_parallel            shard the batch over the local devices
   train.best_metric              validation metric of the best/ checkpoint (what `init` loads): 'miou' (max, the
                                  mean over the fold's classes of each class's IoU, upstream ASGNet / PFENet's
@@ -53,10 +54,14 @@ import difflib
 import importlib.util
 import math
 import os
+import re
 
 import ml_collections
 
-from fsg_jax.models import FEW_SHOT_NAMES
+from fsg_jax.models import FEW_SHOT_NAMES, module_class
+from fsg_jax.train.losses import QUALITY_LOSSES
+from fsg_jax.train.partition import frozen_modules
+from fsg_jax.train.stages import get_stage
 
 # The repository's experiments/ folder (configs are files of the source tree, not of the package).
 EXPERIMENTS_DIR = os.path.normpath(os.path.join(os.path.dirname(__file__), "..", "..", "experiments"))
@@ -110,9 +115,8 @@ def _parse_value(text: str, current):
 
 
 def _open_key(parts: list[str]) -> bool:
-    """Keys that may be added by an override: init.<module>, model.<module>.<field> and the `OPTIONAL` ones."""
-    return ((len(parts) == 2 and parts[0] == "init") or (len(parts) == 3 and parts[0] == "model")
-            or ".".join(parts) in OPTIONAL)
+    """Keys that may be added by an override: init.<module> and model.<module>.<field>."""
+    return (len(parts) == 2 and parts[0] == "init") or (len(parts) == 3 and parts[0] == "model")
 
 
 def _no_key(key: str, name: str, node) -> ValueError:
@@ -196,17 +200,13 @@ RULES: dict[str, tuple] = {
     "train.num_steps": ((_INT,), _at_least(0)), "train.batch_size": ((_INT,), _at_least(1)),
     "train.log_every": ((_INT,), _at_least(1)), "train.val_every": ((_INT,), _at_least(0)),
     "train.val_steps": ((_INT,), _at_least(1)), "train.ckpt_every": ((_INT,), _at_least(1)),
-    "train.max_to_keep": ((_INT,), _at_least(1)), "train.trainable": ((_LIST, _NONE),),
-    "train.freeze": ((_LIST,),), "train.freeze_trunk": ((_BOOL,),), "train.data_parallel": ((_BOOL,),),
-    "train.best_metric": ((_STR,),), "train.fast_compile": ((_BOOL,),),
-}
-# Keys added after most configs were written: absent = this default (`get_key`).
-OPTIONAL: dict[str, tuple] = {
-    "optimizer.head_lr_mult": (1.0, (_NUM,), (lambda v: v > 0, "> 0")),
-    "loss.quality_loss": ("smooth_l1", (_STR,), _one_of("smooth_l1", "ce")),
-    "train.num_epochs": (None, (_INT, _NONE), _at_least(1)),
-    "init.allow_random": (False, (_BOOL,)),
-    "data.query_scale_rotate": (False, (_BOOL,)),
+    "train.max_to_keep": ((_INT,), _at_least(1)), "train.frozen": ((_LIST,),),
+    "train.data_parallel": ((_BOOL,),), "train.best_metric": ((_STR,),), "train.fast_compile": ((_BOOL,),),
+    "optimizer.head_lr_mult": ((_NUM,), (lambda v: v > 0, "> 0")),
+    "loss.quality_loss": ((_STR,), _one_of(*QUALITY_LOSSES)),
+    "train.num_epochs": ((_INT, _NONE), _at_least(1)),
+    "init.allow_random": ((_BOOL,),),
+    "data.query_scale_rotate": ((_BOOL,),),
 }
 
 
@@ -217,16 +217,6 @@ def _get(config, key: str):
             raise ValueError(f"config.{key} is missing (every key: fsg_jax/train/config.py)")
         node = node[p]
     return node
-
-
-def get_key(config, key: str):
-    """config.<key>, or its `OPTIONAL` default when the config has no such key."""
-    try:
-        return _get(config, key)
-    except ValueError:
-        if key in OPTIONAL:
-            return OPTIONAL[key][0]
-        raise
 
 
 def _check(key: str, value, kinds, check) -> None:
@@ -241,17 +231,17 @@ def _check(key: str, value, kinds, check) -> None:
 def validate_config(config) -> None:
     """Every training key's type and range, the stage, the fold and the module sections, before anything
     is built; the first problem is a ValueError naming its key."""
-    from fsg_jax.models import module_class  # imports the model code (no JAX work)
-    from fsg_jax.train.stages import get_stage
-
     for key, (kinds, *check) in RULES.items():
         _check(key, _get(config, key), kinds, check)
-    for key, (_default, kinds, *check) in OPTIONAL.items():
-        _check(key, get_key(config, key), kinds, check)
-    if get_key(config, "train.num_epochs") is None and config.train.num_steps < 1:
+    if config.train.num_epochs is None and config.train.num_steps < 1:
         raise ValueError(f"config.train.num_steps must be >= 1, got {config.train.num_steps} (train.num_epochs "
                          "is None)")
-    get_stage(config.stage)
+    stage = get_stage(config.stage)
+    for pattern in config.train.frozen:
+        try:
+            re.compile(pattern)
+        except (re.error, TypeError) as err:
+            raise ValueError(f"config.train.frozen: {pattern!r} is not a regex ({err})") from None
     folds = config.data.folds
     if not all(_is(f, _LIST) and all(_is(c, _INT) for c in f) for f in folds):
         raise ValueError(f"config.data.folds must be a list of lists of class ids, got {folds!r}")
@@ -271,6 +261,11 @@ def validate_config(config) -> None:
     for name, path in config.init.items():
         if name != "allow_random" and not _is(path, _STR):
             raise ValueError(f"config.init.{name} must be a work dir (str), got {path!r}")
+        if name != "allow_random" and name not in stage.modules:
+            raise ValueError(f"config.init.{name}: stage {stage.name!r} has no module {name!r} ({stage.modules})")
+    missing = sorted(set(stage.modules) - set(config.model.keys()))
+    if missing:
+        raise ValueError(f"config.model has no section for module(s) {missing} of stage {stage.name!r}")
 
 
 # ---- pretrained modules -------------------------------------------------------------------------------
@@ -298,14 +293,11 @@ def missing_pretrained(config) -> list[tuple[str, str, str]]:
     Those are the frozen modules (the Backbone under Angle / Width, the few-shot module and the Backbone
     under Quality, ...) and the few-shot module wherever it is trained, whose trunk upstream starts from
     COCO / ImageNet weights. Modules upstream trains from scratch (the Backbone stage's) are not listed."""
-    from fsg_jax.train.stages import get_stage
-
     stage = get_stage(config.stage)
-    trainable = tuple(config.train.get("trainable") or stage.trainable)
-    need = [m for m in stage.modules if m not in trainable or m == "fss"]
+    frozen = frozen_modules(stage.modules, config.train.frozen)
     out = []
-    for m in need:
-        path = (config.init.get(m) if "init" in config else None) or ""
+    for m in (m for m in stage.modules if m in frozen or m == "fss"):
+        path = config.init[m] if m in config.init else ""
         if not path:
             why = "is not set"
         elif not os.path.exists(path):
@@ -320,7 +312,7 @@ def check_pretrained(config, workdir: str | None = None) -> None:
     """ValueError naming every `config.init.<module>` a stage lacks (`missing_pretrained`) and the command
     that makes it, unless ``config.init.allow_random`` or `workdir` already holds a checkpoint to resume.
     Runs before anything is compiled."""
-    if get_key(config, "init.allow_random"):
+    if config.init.allow_random:
         return
     ckpt_dir = os.path.join(workdir, "ckpt") if workdir else None
     if ckpt_dir and os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):

@@ -27,12 +27,13 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from fsg_jax.data.bins import NUM_ANGLE_BINS, NUM_WIDTH_BINS, angle_bin_centres, width_bin_centres_mm
+from fsg_jax.data.bins import (ANGLE_BACKGROUND_BIN, NUM_ANGLE_BINS, NUM_WIDTH_BINS, angle_bin_centres,
+                               width_bin_centres_mm)
 from fsg_jax.models.baseline_maps import WIDTH_SCALE_MM
 
 IGNORE_LABEL = 255
-# upstream train.py weights (angle: 1 everywhere but the background bin 9; width: its 16-class list)
-UPSTREAM_ANGLE_WEIGHTS = tuple(0.2 if b == 9 else 1.0 for b in range(18))
+# upstream train.py weights (angle: 1 everywhere but the background bin; width: its 16-class list)
+UPSTREAM_ANGLE_WEIGHTS = tuple(0.2 if b == ANGLE_BACKGROUND_BIN else 1.0 for b in range(NUM_ANGLE_BINS))
 UPSTREAM_WIDTH_WEIGHTS_16 = (0.1, 2, 2, 2, 2, 2, 2, 1.5, 1, 1, 1, 1, 0.8, 0.8, 0.8, 0.3)
 
 
@@ -40,8 +41,7 @@ def _nll(logits: jnp.ndarray, labels: jnp.ndarray) -> jnp.ndarray:
     logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
     safe = jnp.clip(labels, 0, logits.shape[-1] - 1).astype(jnp.int32)
     # the label's log-probability picked by a one-hot select, not take_along_axis: same values, and its
-    # gradient is a select where take_along_axis's is a scatter-add (slow on XLA:CPU; value and gradient of
-    # a (4, 97, 97, 18) CE: 3.0 -> 1.7 ms)
+    # gradient is a select where take_along_axis's is a scatter-add (slow on XLA:CPU; docs/performance-history.md)
     return -jnp.sum(jnp.where(jnp.arange(logits.shape[-1]) == safe[..., None], logp, 0.0), axis=-1)
 
 
@@ -101,7 +101,7 @@ def backbone_loss(logits: jnp.ndarray, grasp: jnp.ndarray) -> jnp.ndarray:
 def bins_loss(logits: jnp.ndarray, bins: jnp.ndarray, grasp: jnp.ndarray, weights=None,
               background_bin: int | None = None) -> jnp.ndarray:
     """Angle / width CE. Default: grasp pixels only. `background_bin=b`: upstream, every pixel counts and
-    background pixels are labelled bin b (angle 9, width 0) — pass upstream's weights with it."""
+    background pixels are labelled bin b (`bins.ANGLE_BACKGROUND_BIN` / `WIDTH_BACKGROUND_BIN`) — pass upstream's weights with it."""
     if background_bin is None:
         return weighted_cross_entropy(logits, bins.astype(jnp.int32), weights, mask=grasp > 0, ignore_label=None)
     labels = jnp.where(grasp > 0, bins.astype(jnp.int32), background_bin)

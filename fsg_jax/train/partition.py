@@ -1,8 +1,8 @@
 """Trainable / frozen partition of the variables (big_vision's freezing by structure).
 
-Variables have the one layout of `fsg_jax.models.variables`, ``{collection: {module: ...}}``. Each leaf is named ``module/path/to/leaf`` (the
-collection left out) and is frozen when its module is one of the stage's frozen modules or the name matches
-a freeze regex. `split` returns two trees of the same layout holding disjoint leaves; `merge` puts them
+Variables have the one layout of `fsg_jax.models.variables`, ``{collection: {module: ...}}``. Each leaf is
+named ``module/path/to/leaf`` (the collection left out) and is frozen when the name matches one of the
+experiment's ``train.frozen`` regexes (``^backbone/`` freezes a whole module). `split` returns two trees of the same layout holding disjoint leaves; `merge` puts them
 back together. Every leaf lands in exactly one of them (asserted).
 """
 
@@ -16,12 +16,22 @@ from flax import traverse_util
 from fsg_jax.models.variables import leaf_name, module_of
 
 
-def frozen_mask(variables: dict, frozen_modules: Iterable[str], patterns: Iterable[str] = ()) -> dict:
-    """{flat path: True if frozen} over every leaf of `variables`."""
-    frozen_modules = set(frozen_modules)
+def frozen_mask(variables: dict, patterns: Iterable[str]) -> dict:
+    """{flat path: True if frozen} over every leaf of `variables`; a regex that matches no leaf is an error."""
     regexes = [re.compile(p) for p in patterns]
-    flat = traverse_util.flatten_dict(variables)
-    return {p: module_of(p) in frozen_modules or any(r.search(leaf_name(p)) for r in regexes) for p in flat}
+    names = {p: leaf_name(p) for p in traverse_util.flatten_dict(variables)}
+    unused = [r.pattern for r in regexes if not any(r.search(n) for n in names.values())]
+    if unused:
+        raise ValueError(f"config.train.frozen: {unused} match(es) no variable of the stage's modules "
+                         f"({', '.join(sorted({module_of(p) for p in names}))})")
+    return {p: any(r.search(n) for r in regexes) for p, n in names.items()}
+
+
+def frozen_modules(modules: Iterable[str], patterns: Iterable[str]) -> list[str]:
+    """The modules a pattern freezes whole (one that matches the bare prefix ``module/``, e.g. ``^backbone/``),
+    read from the config alone (before any variable exists)."""
+    regexes = [re.compile(p) for p in patterns]
+    return [m for m in modules if any(r.search(f"{m}/") for r in regexes)]
 
 
 def trainable_modules(mask: dict) -> set[str]:

@@ -29,19 +29,25 @@ import os
 import re
 import sys
 import time
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from flax import traverse_util
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from tqdm import tqdm
 
+from fsg_jax.data.dataset import OfflineDataset
+from fsg_jax.data.episodes import BatchLoader, EpisodeSampler
 from fsg_jax.data.output_files import check_output_dir
+from fsg_jax.models import build
 from fsg_jax.models import variables as variables_layout
 from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import distributed, partition
-from fsg_jax.train.config import check_pretrained, get_key, validate_config
-from fsg_jax.train.stages import Stage, get_stage, mark_frozen_trunk, module_index, stage_loss
+from fsg_jax.train.config import check_pretrained, validate_config
+from fsg_jax.train.stages import (DEVICE_KEYS, FSS_TRUNK, Stage, get_stage, init_inputs, mark_frozen_trunk,
+                                  module_index, stage_loss)
 from fsg_jax.xla_options import FAST_COMPILE, RUN_FAST
 
 # ----------------------------------------------------------------------------------------------------
@@ -49,52 +55,21 @@ from fsg_jax.xla_options import FAST_COMPILE, RUN_FAST
 
 
 def build_models(config, stage: Stage) -> dict:
-    from fsg_jax.models import build
-
+    """{module: Linen module} of the stage, each built from its ``config.model`` section."""
     mc = config.model
-    out = {}
-    for name in stage.modules:
-        overrides = dict(mc.get(name) or {})
-        out[name] = build(mc.fss_name, **overrides) if name == "fss" else build(name, **overrides)
-    return out
-
-
-def dummy_inputs(name: str, size: int, shots: int, max_sp: int) -> tuple:
-    z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
-    if name == "fss":
-        return (z(1, size, size, 3), z(1, shots, size, size, 3), jnp.zeros((1, shots, size, size), jnp.int32),
-                jnp.zeros((1, shots, max_sp, 2), jnp.int32))
-    if name == "backbone":
-        return (z(1, size, size, 1),)
-    if name in ("angle", "width"):
-        return (z(1, size, size, 1), z(1, size, size, 2))
-    if name in ("ggcnn", "grconvnet"):  # models.baseline_maps.baseline_inputs: depth, or [depth, RGB]
-        return (z(1, size, size, 1 if name == "ggcnn" else 4),)
-    return (z(1, size, size, 2), z(1, size, size, 2))
-
-
-# Compiled functions shared by every `train` call of a process with the same settings (tests and
-# benchmarks run several short trainings; JAX compile time dominates them on a CPU).
-_CACHE: dict = {}
-
-
-def _cached(key, make):
-    if key not in _CACHE:
-        _CACHE[key] = make()
-    return _CACHE[key]
+    return {name: build(mc.fss_name if name == "fss" else name, **dict(mc[name])) for name in stage.modules}
 
 
 def init_variables(models: dict, config) -> dict:
     """Random variables of every module, from fold_in(PRNGKey(seed), module index), in the one layout
-    ``{collection: {module: ...}}`` (`fsg_jax.train.partition`)."""
+    ``{collection: {module: ...}}`` (`fsg_jax.models.variables`)."""
     key = jax.random.PRNGKey(config.seed)
     d = config.data
     out: dict = {}
     for name, model in models.items():
         k = jax.random.fold_in(key, module_index(name))
-        init = _cached(("init", repr(model)), lambda model=model: jax.jit(
-            lambda k, *x: model.init(k, *x, train=False), compiler_options=FAST_COMPILE))
-        v = init(k, *dummy_inputs(name, d.image_size, d.shots, d.max_sp))
+        init = jax.jit(lambda k, *x, model=model: model.init(k, *x, train=False), compiler_options=FAST_COMPILE)
+        v = init(k, *init_inputs(name, d.image_size, d.shots, d.max_sp))
         out = variables_layout.with_module(out, name, jax.tree.map(np.asarray, {c: dict(t) for c, t in v.items()}))
     return out
 
@@ -119,37 +94,31 @@ def is_trunk_only(loaded: dict, current: dict) -> bool:
 
 
 def head_mask(params: dict) -> dict:
-    """{module: tree of bools}: True on every leaf outside the few-shot trunk (`fss/layer0`..`layer4`)."""
-    trunk = [re.compile(p) for p in get_stage("fss").freeze_patterns]
+    """{module: tree of bools}: True on every leaf outside the few-shot trunk (`stages.FSS_TRUNK`)."""
+    trunk = re.compile(FSS_TRUNK)
     return {m: jax.tree_util.tree_map_with_path(
-        lambda path, _, m=m: not any(r.search("/".join([m, *(str(getattr(k, "key", k)) for k in path)]))
-                                     for r in trunk), t) for m, t in params.items()}
+        lambda path, _, m=m: not trunk.search("/".join([m, *(str(getattr(k, "key", k)) for k in path)])), t)
+        for m, t in params.items()}
 
 
 def make_optimizer(oc, total_steps: int) -> optax.GradientTransformation:
-    """Adam (grasp stages) or SGD + momentum (fss). Weight decay is PyTorch's coupled L2 by default
-    (`torch.optim.Adam(weight_decay=...)` / `SGD(weight_decay=...)` add wd * param to the gradient before
-    the moments), which is what upstream trained with; ``decoupled=True`` gives AdamW instead."""
+    """Adam (grasp stages) or SGD + momentum (fss), from a validated ``config.optimizer``. Weight decay is
+    PyTorch's coupled L2 by default (`torch.optim.Adam(weight_decay=...)` / `SGD(weight_decay=...)` add
+    wd * param to the gradient before the moments), which is what upstream trained with; ``decoupled=True``
+    gives AdamW instead."""
     lr = poly_schedule(oc.lr, total_steps, oc.power) if oc.schedule == "poly" else optax.constant_schedule(oc.lr)
-    if oc.name == "adam":
-        if oc.get("decoupled", False):
-            tx = optax.adamw(lr, weight_decay=oc.weight_decay)
-        else:
-            tx = optax.chain(optax.add_decayed_weights(oc.weight_decay), optax.scale_by_adam(),
-                             optax.scale_by_learning_rate(lr))
-    elif oc.name == "sgd":
+    if oc.name == "adam" and oc.decoupled:
+        tx = optax.adamw(lr, weight_decay=oc.weight_decay)
+    elif oc.name == "adam":
+        tx = optax.chain(optax.add_decayed_weights(oc.weight_decay), optax.scale_by_adam(),
+                         optax.scale_by_learning_rate(lr))
+    else:  # sgd
         tx = optax.chain(optax.add_decayed_weights(oc.weight_decay), optax.sgd(lr, momentum=oc.momentum or None))
-    else:
-        raise ValueError(f"config.optimizer.name must be 'adam' or 'sgd', got {oc.name!r}")
-    mult = float(oc.get("head_lr_mult", 1.0))
-    if mult != 1.0:  # ASGNet's x10 lr on the new layers: a final scale of their (linear in lr) updates
-        tx = optax.chain(tx, optax.masked(optax.scale(mult), head_mask))
-    clip = oc.get("clip_norm")
-    if clip is None:  # upstream: no clipping
+    if oc.head_lr_mult != 1.0:  # ASGNet's x10 lr on the new layers: a final scale of their (linear in lr) updates
+        tx = optax.chain(tx, optax.masked(optax.scale(float(oc.head_lr_mult)), head_mask))
+    if oc.clip_norm is None:  # upstream: no clipping
         return tx
-    if not clip > 0:
-        raise ValueError(f"config.optimizer.clip_norm must be > 0 or None, got {clip!r}")
-    return optax.chain(optax.clip_by_global_norm(float(clip)), tx)
+    return optax.chain(optax.clip_by_global_norm(float(oc.clip_norm)), tx)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -157,17 +126,14 @@ def make_optimizer(oc, total_steps: int) -> optax.GradientTransformation:
 
 
 def loss_config(config) -> dict:
+    """``config.loss`` as the loss functions' settings (hashable: tuples, floats)."""
     lc = config.loss
+    opt = lambda v: None if v is None else float(v)  # noqa: E731
     return {"aux_weight": float(lc.aux_weight), "background_bins": bool(lc.background_bins),
             "angle_weights": None if lc.angle_weights is None else tuple(lc.angle_weights),
             "width_weights": None if lc.width_weights is None else tuple(lc.width_weights),
-            "fss_fg_weight": None if lc.get("fss_fg_weight") is None else float(lc.fss_fg_weight),
-            "quality_pos_weight": None if lc.get("quality_pos_weight") is None else float(lc.quality_pos_weight),
-            "quality_loss": str(get_key(config, "loss.quality_loss"))}
-
-
-def params_of_new(tree):
-    return partition.params_of(tree)
+            "fss_fg_weight": opt(lc.fss_fg_weight), "quality_pos_weight": opt(lc.quality_pos_weight),
+            "quality_loss": str(lc.quality_loss)}
 
 
 def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, seed: int,
@@ -180,7 +146,7 @@ def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, s
 
         def loss_fn(params):
             variables = partition.merge(partition.with_params(state["vars"], params), frozen)
-            loss, metrics, stats = stage_loss(stage.name, models, variables, batch, rng, train_modules, lcfg)
+            loss, metrics, stats = stage_loss(stage, models, variables, batch, rng, train_modules, lcfg)
             return loss, (metrics, stats)
 
         params = partition.params_of(state["vars"])
@@ -190,13 +156,13 @@ def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, s
         # updated running averages of the trainable modules' trainable BN leaves
         new_vars = partition.with_batch_stats(new_vars, stats)
         gnorm = optax.global_norm(grads)
-        finite = jnp.isfinite(loss) & jnp.isfinite(gnorm) & jnp.isfinite(optax.global_norm(params_of_new(new_vars)))
+        finite = jnp.isfinite(loss) & jnp.isfinite(gnorm) & jnp.isfinite(optax.global_norm(partition.params_of(new_vars)))
         metrics = {**metrics, "loss": loss, "grad_norm": gnorm, "finite": finite}
         return {"vars": new_vars, "opt": opt, "step": state["step"] + 1}, metrics
 
     def eval_step(state_vars, frozen, batch):
         variables = partition.merge(state_vars, frozen)
-        loss, metrics, _ = stage_loss(stage.name, models, variables, batch, base, set(), lcfg)
+        loss, metrics, _ = stage_loss(stage, models, variables, batch, base, set(), lcfg)
         return {**metrics, "loss": loss}
 
     opts = FAST_COMPILE if fast_compile else RUN_FAST
@@ -211,43 +177,14 @@ def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, s
 HIGHER_IS_BETTER = ("iou", "miou", "acc")  # train.best_metric values maximised; any other (loss, ce, ...) minimised
 
 
-def make_sampler(ds, config, stage: Stage, split: str, train: bool):
-    from fsg_jax.data.episodes import CLASS_AGNOSTIC_STAGES, EpisodeSampler, EpisodeSpec, stage_classes
-
-    d = config.data
-    classes, exclude = stage_classes(stage.name, [tuple(f) for f in d.folds], d.fold,
-                                     d.get("quality_classes") or "unused")["train" if train else "val"]
-    if d.get("classes") is not None and train:
-        classes = tuple(d.classes)
-    exclude = tuple(exclude) + tuple(d.get("exclude_classes") or ())
-    agnostic = stage.name in CLASS_AGNOSTIC_STAGES
-    fss_name = config.model.fss_name
-    spec = EpisodeSpec(
-        split=split, batch_size=config.train.batch_size, image_size=d.image_size, crop_size=d.crop_size,
-        shots=d.shots, classes=None if classes is None else tuple(classes), exclude_classes=exclude,
-        class_agnostic=agnostic, with_supports=stage.needs_supports, seeds=fss_name == "asgnet", max_sp=d.max_sp,
-        augment=train and d.augment, depth_span_mm=d.depth_span_mm, seed=config.seed + (0 if train else 1),
-        min_support_frames=d.min_support_frames, continuous_grasp=stage.name in ("ggcnn", "grconvnet"),
-        scenes=tuple(d.train_scenes) if train and d.get("train_scenes") is not None else None,
-        query_scale_rotate=bool(get_key(config, "data.query_scale_rotate")))
-    return EpisodeSampler(ds, spec)
+def make_sampler(ds, config, stage: Stage, split: str, train: bool) -> EpisodeSampler:
+    return EpisodeSampler(ds, stage.episode_spec(config, split, train))
 
 
-def open_dataset(config):
-    if config.data.get("toy", False):
-        from fsg_jax.data.episodes import toy_dataset
-
-        return toy_dataset(seed=config.data.get("toy_seed", 0), shape=tuple(config.data.toy_shape),
-                           frames=dict(config.data.toy_frames))
-    from fsg_jax.data.dataset import OfflineDataset
-
-    if not config.data.path:
+def open_dataset(path: str) -> OfflineDataset:
+    if not path:
         raise ValueError("config.data.path is empty: point it at an offline dataset (fsg-jax convert --out ...)")
-    return OfflineDataset(config.data.path)
-
-
-DEVICE_KEYS = ("query_rgb", "query_depth_mm", "fss_label", "grasp", "angle", "width", "quality", "supports",
-               "support_masks", "seeds", "target_id")
+    return OfflineDataset(path)
 
 
 def device_batch(batch: dict, sharding=None) -> dict:
@@ -285,8 +222,6 @@ class MetricsWriter:
 
 
 def parameter_overview(variables: dict, mask: dict) -> str:
-    from flax import traverse_util
-
     rows = ["module      trainable      frozen   (parameters incl. batch stats)"]
     flat = traverse_util.flatten_dict(variables)
     for m in variables_layout.modules_of(variables):
@@ -326,93 +261,73 @@ def _summarise(acc: dict) -> dict:
     return out
 
 
-def train(config, workdir: str, stop_after: int | None = None, progress: bool = True) -> dict:
-    """Train `config.stage` in `workdir`; returns {'step', 'vars' (all modules), 'last_metrics', 'val'}.
-
-    `stop_after` ends the run after that many steps of *this* invocation (a simulated kill, for tests).
-    """
-    # ---- config and work dir ----
-    validate_config(config)  # every key's type and range, before anything is built
-    if not config.data.get("toy", False):  # the in-memory toy dataset is the tests'
-        check_pretrained(config, workdir)  # no frozen or pretrained-trunk module silently random
-    stage = get_stage(config.stage)
-    tc = config.train
+def open_workdir(config, workdir: str):
+    """Creates `workdir` and writes its config.json (process 0); returns (primary, log)."""
     check_output_dir(workdir, "--workdir")
     primary = distributed.is_primary()  # with several processes only process 0 writes the shared files
-    progress = progress and primary
     log = (lambda m: print(m, file=sys.stderr)) if primary else (lambda m: None)
     os.makedirs(workdir, exist_ok=True)
     if primary:
         with open(os.path.join(workdir, "config.json"), "w") as f:
             f.write(config.to_json_best_effort(indent=2, sort_keys=True))
+    return primary, log
 
-    # ---- data first: a wrong path or class rule fails before anything is compiled ----
-    ds = open_dataset(config)
-    sampler = make_sampler(ds, config, stage, config.data.train_split, train=True)
-    val_sampler = make_sampler(ds, config, stage, config.data.val_split, train=False) if tc.val_every else None
 
-    # ---- models, variables (resume > init paths > random) ----
-    models = build_models(config, stage)
-    variables = init_variables(models, config)
-    trainable = tuple(tc.trainable) if tc.get("trainable") else stage.trainable
-    frozen_modules = [m for m in stage.modules if m not in trainable]
-    unknown = sorted(set(trainable) - set(stage.modules))
-    if unknown:
-        raise ValueError(f"config.train.trainable {unknown} are not modules of stage {stage.name!r} ({stage.modules})")
-    patterns = (tuple(stage.freeze_patterns) if tc.get("freeze_trunk", True) else ()) + tuple(tc.freeze or ())
-    mask = partition.frozen_mask(variables, frozen_modules, patterns)
+def freeze(config, stage: Stage, variables: dict) -> tuple[dict, set]:
+    """({flat path: frozen} from ``config.train.frozen``, the modules with a trainable leaf)."""
+    mask = partition.frozen_mask(variables, config.train.frozen)
     train_modules = partition.trainable_modules(mask)
-    missing_train = sorted(set(trainable) - train_modules)
-    if missing_train:
-        raise ValueError(f"modules {missing_train} are declared trainable but every leaf is frozen")
-    assert train_modules | set(frozen_modules) == set(stage.modules), "partition does not cover the stage"
-    models = mark_frozen_trunk(models, mask)  # a frozen fss trunk normalises on running averages
+    if not train_modules:
+        raise ValueError(f"config.train.frozen {list(config.train.frozen)} freezes every module of stage "
+                         f"{stage.name!r} ({stage.modules})")
+    return mask, train_modules
 
-    total_steps = int(tc.num_steps)
-    epochs = get_key(config, "train.num_epochs")
-    if epochs is not None:  # upstream's unit: epochs of the training split's episodes
-        total_steps = int(epochs) * sampler.steps_per_epoch
-        log(f"{stage.name}: {epochs} epochs x {sampler.steps_per_epoch} steps ({len(sampler.queries)} episodes // "
-            f"batch {tc.batch_size}) = {total_steps} steps")
-    tx = make_optimizer(config.optimizer, total_steps)
-    meta_model = json.loads(config.model.to_json_best_effort())
-    best_key = tc.get("best_metric") or "loss"
-    sign = -1.0 if best_key in HIGHER_IS_BETTER else 1.0  # `best` holds sign * metric: lower is better
-    start_step, best = 0, math.inf
-    opt_leaves = None
-    if ckpt.has_checkpoint(os.path.join(workdir, "ckpt")):  # resume from the newest readable one
-        r = ckpt.restore(os.path.join(workdir, "ckpt"), set_aside_broken=True)
-        if r["meta"].get("stage") != stage.name:
-            raise ValueError(f"{workdir} holds a checkpoint of stage {r['meta'].get('stage')!r}, not {stage.name!r}: "
-                             "use another --workdir")
-        ckpt.check_same_tree(variables, r["params"], f"{workdir}/ckpt/{r['step']}")
-        variables = jax.tree.map(np.asarray, r["params"])
-        start_step, best, opt_leaves = r["step"], r["meta"].get("best", math.inf), r["opt_state"]
-        log(f"resumed {stage.name} from {workdir}/ckpt at step {start_step}")
-    else:
-        for name, path in (config.get("init") or {}).items():
-            if not path or name == "allow_random":
-                continue
-            if name not in models:
-                raise ValueError(f"config.init.{name}: stage {stage.name!r} has no module {name!r} ({stage.modules})")
-            loaded, meta = ckpt.load_module_variables(path, name)
-            current = variables_layout.module_variables(variables, name)
-            if name == "fss" and is_trunk_only(loaded, current):  # `import-weights --trunk-only`: ImageNet trunk
-                loaded = {c: {**current.get(c, {}), **loaded.get(c, {})} for c in current}
-                log(f"initialised the fss trunk (layer0..layer4) from {path}; its head starts random")
-            ckpt.check_same_tree(current, loaded, f"config.init.{name}={path}")
-            variables = variables_layout.with_module(variables, name, loaded)
-            log(f"initialised {name} from {path} (stage {meta.get('stage', '?')}, step {meta.get('step', '?')})")
-    log(parameter_overview(variables, mask))
 
-    train_vars, frozen = partition.split(variables, mask)
-    opt_state = tx.init(partition.params_of(train_vars))
-    if opt_leaves is not None:
-        opt_state = ckpt.rebuild_opt_state(opt_state, opt_leaves)
-    state = {"vars": train_vars, "opt": opt_state, "step": jnp.asarray(start_step, jnp.int32)}
+def count_steps(config, sampler, log) -> int:
+    """``train.num_steps``, or ``train.num_epochs`` x the epoch's steps (upstream's unit)."""
+    tc = config.train
+    if tc.num_epochs is None:
+        return int(tc.num_steps)
+    total = int(tc.num_epochs) * sampler.steps_per_epoch
+    log(f"{config.stage}: {tc.num_epochs} epochs x {sampler.steps_per_epoch} steps ({len(sampler.queries)} episodes "
+        f"// batch {tc.batch_size}) = {total} steps")
+    return total
 
-    # ---- devices ----
-    sharding = None
+
+def load_init(config, stage: Stage, variables: dict, log) -> dict:
+    """`variables` with each ``config.init.<module>`` loaded (a work dir, or an import-weights dir)."""
+    for name, path in config.init.items():
+        if not path or name == "allow_random":
+            continue
+        loaded, meta = ckpt.load_module_variables(path, name)
+        current = variables_layout.module_variables(variables, name)
+        if name == "fss" and is_trunk_only(loaded, current):  # `import-weights --trunk-only`: ImageNet trunk
+            loaded = {c: {**current.get(c, {}), **loaded.get(c, {})} for c in current}
+            log(f"initialised the fss trunk (layer0..layer4) from {path}; its head starts random")
+        ckpt.check_same_tree(current, loaded, f"config.init.{name}={path}")
+        variables = variables_layout.with_module(variables, name, loaded)
+        log(f"initialised {name} from {path} (stage {meta.get('stage', '?')}, step {meta.get('step', '?')})")
+    return variables
+
+
+def resume(workdir: str, stage: Stage, variables: dict, log) -> dict | None:
+    """{'vars', 'step', 'best', 'opt_leaves'} of the newest readable checkpoint in `workdir`, or None."""
+    if not ckpt.has_checkpoint(os.path.join(workdir, "ckpt")):
+        return None
+    r = ckpt.restore(os.path.join(workdir, "ckpt"), set_aside_broken=True)
+    if r["meta"].get("stage") != stage.name:
+        raise ValueError(f"{workdir} holds a checkpoint of stage {r['meta'].get('stage')!r}, not {stage.name!r}: "
+                         "use another --workdir")
+    ckpt.check_same_tree(variables, r["params"], f"{workdir}/ckpt/{r['step']}")
+    log(f"resumed {stage.name} from {workdir}/ckpt at step {r['step']}")
+    return {"vars": jax.tree.map(np.asarray, r["params"]), "step": r["step"], "best": r["meta"].get("best", math.inf),
+            "opt_leaves": r["opt_state"]}
+
+
+def place(tc, state: dict, frozen: dict, sampler, val_sampler):
+    """(sharding of a batch, state, frozen, sampler, val_sampler) on the devices: with ``train.data_parallel``
+    and several devices the batch is sharded over a 1-D mesh ('data') and the state replicated; with
+    several processes each loads only its rows of every batch."""
     devices = jax.devices()  # every process's (== jax.local_devices() with one process)
     if jax.process_count() > 1:
         if not tc.data_parallel:
@@ -421,45 +336,38 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
         sampler = distributed.ProcessRows(sampler, lo, hi)
         if val_sampler is not None:
             val_sampler = distributed.ProcessRows(val_sampler, lo, hi)
-    if tc.data_parallel and len(devices) > 1:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+    if not (tc.data_parallel and len(devices) > 1):
+        return None, *jax.device_put((state, frozen)), sampler, val_sampler
+    if tc.batch_size % len(devices):
+        raise ValueError(f"config.train.batch_size {tc.batch_size} is not divisible by {len(devices)} devices")
+    mesh = Mesh(np.array(devices), ("data",))
+    state, frozen = jax.device_put((state, frozen), NamedSharding(mesh, P()))
+    return NamedSharding(mesh, P("data")), state, frozen, sampler, val_sampler
 
-        if tc.batch_size % len(devices):
-            raise ValueError(f"config.train.batch_size {tc.batch_size} is not divisible by {len(devices)} devices")
-        mesh = Mesh(np.array(devices), ("data",))
-        sharding = NamedSharding(mesh, P("data"))
-        replicated = NamedSharding(mesh, P())
-        state, frozen = jax.device_put((state, frozen), replicated)
-    else:
-        state, frozen = jax.device_put((state, frozen))
 
-    # ---- data ----
-    from fsg_jax.data.episodes import BatchLoader
+def check_best_metric(best_key: str, stage: Stage, eval_step, state, frozen, val_sampler, sharding) -> None:
+    """A wrong ``train.best_metric`` fails before the loop, not at the first validation."""
+    shapes = jax.eval_shape(eval_step, state["vars"], frozen, device_batch(val_sampler.batch(0, 0), sharding))
+    names = sorted(_summarise({k: [np.zeros(shapes[k].shape)] for k in shapes}))
+    if best_key not in names:
+        raise ValueError(f"config.train.best_metric {best_key!r} is not a validation metric of stage "
+                         f"{stage.name!r} ({names})")
 
-    loader = BatchLoader(sampler, start_step, workers=config.data.workers, prefetch=config.data.prefetch)
-    step_key = ("steps", stage.name, config.model.to_json_best_effort(), config.optimizer.to_json_best_effort(),
-                total_steps, json.dumps(loss_config(config)), config.seed, tuple(sorted(train_modules)),
-                tuple(sorted(p for p, fz in mask.items() if fz)), repr(sharding), bool(tc.fast_compile))
-    train_step, eval_step = _cached(step_key, lambda: make_steps(stage, models, tx, train_modules,
-                                                                 loss_config(config), config.seed,
-                                                                 bool(tc.fast_compile)))
-    if val_sampler is not None:  # a wrong train.best_metric fails now, not at the first validation
-        shapes = jax.eval_shape(eval_step, state["vars"], frozen, device_batch(val_sampler.batch(0, 0), sharding))
-        names = sorted(_summarise({k: [np.zeros(shapes[k].shape)] for k in shapes}))
-        if best_key not in names:
-            raise ValueError(f"config.train.best_metric {best_key!r} is not a validation metric of stage "
-                             f"{stage.name!r} ({names})")
+
+def loop(config, workdir: str, stage: Stage, steps, state: dict, frozen: dict, loader, val_sampler, sharding,
+         span: tuple, best: float, primary: bool, progress: bool):
+    """The training loop: steps `span` = (start, total, stop_after), logging, validation, best/ and ckpt/
+    checkpoints, the NaN guard. Returns (state, step, last train metrics, last validation metrics)."""
+    tc, (train_step, eval_step), (start_step, total_steps, stop_after) = config.train, steps, span
+    sign = -1.0 if tc.best_metric in HIGHER_IS_BETTER else 1.0  # `best` holds sign * metric: lower is better
+    meta_model = json.loads(config.model.to_json_best_effort())
     writer = MetricsWriter(workdir, start_step) if primary else None
 
     def meta(step, extra=None):
         return {"step": int(step), "stage": stage.name, "model": meta_model, "best": best, **(extra or {})}
 
-    def save(step):
-        ckpt.save(mngr, step, partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen)), meta(step),
-                  jax.device_get(state["opt"]))
-
-    # ---- loop ----
-    from tqdm import tqdm
+    def all_vars():
+        return partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen))
 
     # opened last, so that no error before the loop leaves orbax threads running at interpreter exit
     mngr = ckpt.manager(os.path.join(workdir, "ckpt"), tc.max_to_keep)
@@ -483,21 +391,19 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
                     f"saved - the last good checkpoint in {workdir}/ckpt (step {mngr.latest_step()}) is kept")
             last = {k: float(v) for k, v in metrics.items() if k not in ("inter", "union", "finite", *CLASS_SUMS)}
             rate = (ran - 1) / max(1e-9, time.perf_counter() - t0)
-            if step % tc.log_every == 0 or step == total_steps:
-                if writer:
-                    writer.write(step, "train", {**last, "steps_per_s": rate})
+            if writer and (step % tc.log_every == 0 or step == total_steps):
+                writer.write(step, "train", {**last, "steps_per_s": rate})
             bar.set_postfix(loss=f"{last['loss']:.4f}", it_s=f"{rate:.2f}")
             bar.update(1)
             if val_sampler is not None and (step % tc.val_every == 0 or step == total_steps):
                 val = _validate(eval_step, state["vars"], frozen, val_sampler, tc.val_steps, sharding)
                 if writer:
                     writer.write(step, "val", val)
-                if sign * val[best_key] < best:
-                    best = sign * val[best_key]
-                    ckpt.save(best_mngr, step, partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen)),
-                              meta(step, {"val": val}))
+                if sign * val[tc.best_metric] < best:
+                    best = sign * val[tc.best_metric]
+                    ckpt.save(best_mngr, step, all_vars(), meta(step, {"val": val}))
             if step % tc.ckpt_every == 0 or step == total_steps:
-                save(step)
+                ckpt.save(mngr, step, all_vars(), meta(step), jax.device_get(state["opt"]))
             if stop_after is not None and ran >= stop_after:
                 break
     finally:
@@ -507,6 +413,57 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
             writer.close()
         mngr.close()
         best_mngr.close()
+    return state, step, last, val
+
+
+def train(config, workdir: str, stop_after: int | None = None, progress: bool = True, dataset=None) -> dict:
+    """Train `config.stage` in `workdir`; returns {'step', 'vars' (all modules), 'last_metrics', 'val', 'devices'}.
+
+    `dataset` (default: the offline dataset at ``config.data.path``) is any object with the dataset's
+    `example` / `frames` / `class_frames` (tests pass an in-memory one). `stop_after` ends the run after that
+    many steps of *this* invocation (a simulated kill, for tests).
+    """
+    # ---- config and work dir ----
+    validate_config(config)  # every key's type and range, before anything is built
+    check_pretrained(config, workdir)  # no frozen or pretrained-trunk module silently random
+    stage, tc = get_stage(config.stage), config.train
+    primary, log = open_workdir(config, workdir)
+
+    # ---- data first: a wrong path or class rule fails before anything is compiled ----
+    ds = open_dataset(config.data.path) if dataset is None else dataset
+    sampler = make_sampler(ds, config, stage, config.data.train_split, train=True)
+    val_sampler = make_sampler(ds, config, stage, config.data.val_split, train=False) if tc.val_every else None
+
+    # ---- models, trainable / frozen partition, optimizer, variables (resume > init paths > random) ----
+    models = build_models(config, stage)
+    variables = init_variables(models, config)
+    mask, train_modules = freeze(config, stage, variables)
+    models = mark_frozen_trunk(models, mask)  # a frozen fss trunk normalises on running averages
+    total_steps = count_steps(config, sampler, log)
+    tx = make_optimizer(config.optimizer, total_steps)
+    resumed = resume(workdir, stage, variables, log)
+    variables = resumed["vars"] if resumed else load_init(config, stage, variables, log)
+    log(parameter_overview(variables, mask))
+    train_vars, frozen = partition.split(variables, mask)
+    opt_state = tx.init(partition.params_of(train_vars))
+    if resumed:
+        opt_state = ckpt.rebuild_opt_state(opt_state, resumed["opt_leaves"])
+    start_step = resumed["step"] if resumed else 0
+    state = {"vars": train_vars, "opt": opt_state, "step": jnp.asarray(start_step, jnp.int32)}
+
+    # ---- devices, loader, jitted steps ----
+    sharding, state, frozen, sampler, val_sampler = place(tc, state, frozen, sampler, val_sampler)
+    loader = BatchLoader(sampler, start_step, workers=config.data.workers, prefetch=config.data.prefetch)
+    train_step, eval_step = make_steps(stage, models, tx, train_modules, loss_config(config), config.seed,
+                                       tc.fast_compile)
+    if val_sampler is not None:
+        check_best_metric(tc.best_metric, stage, eval_step, state, frozen, val_sampler, sharding)
+
+    # ---- loop ----
+    best = resumed["best"] if resumed else math.inf
+    state, step, last, val = loop(config, workdir, stage, (train_step, eval_step), state, frozen, loader,
+                                  val_sampler, sharding, (start_step, total_steps, stop_after), best,
+                                  primary, progress and primary)
     all_vars = partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen))
     return {"step": step, "vars": all_vars, "last_metrics": last, "val": val,
-            "devices": len(devices) if sharding is not None else 1}
+            "devices": len(jax.devices()) if sharding is not None else 1}

@@ -8,7 +8,7 @@ import pytest
 
 from fsg_jax.cli import main
 from fsg_jax.train import trainer
-from fsg_jax.train.config import experiment_path, load_config
+from fsg_jax.train.config import experiment_path, load_config, validate_config
 
 BACKBONE = experiment_path("backbone.py:quick")
 
@@ -78,6 +78,8 @@ def test_a_bad_type_is_named(train_cli, override, named):
     ("--config.loss.quality_loss=mse", "config.loss.quality_loss must be one of 'smooth_l1', 'ce', got 'mse'"),
     ("--config.train.num_epochs=0", "config.train.num_epochs must be >= 1, got 0"),
     ("--config.init.allow_random=1", "config.init.allow_random must be bool, got int 1"),
+    ("--config.train.frozen=['(']", "config.train.frozen: '(' is not a regex"),
+    ("--config.init.width=runs/w", "config.init.width: stage 'backbone' has no module 'width'"),
 ])
 def test_a_bad_range_is_named(train_cli, override, named):
     status, err = train_cli(BACKBONE, override)
@@ -105,21 +107,22 @@ def test_bad_files_and_arguments_are_named(train_cli, tmp_path):
 def test_good_overrides_keep_the_field_types():
     c = load_config(BACKBONE, ["--config.optimizer.lr=1", "--config.data.crop_size=64", "--config.data.path=123",
                                "--config.init.backbone=runs/b", "--config.model.backbone.filters=[2, 4, 8, 16, 32]",
-                               "--config.train.trainable=['backbone']", "--config.data.augment=False"])
+                               "--config.train.frozen=['^backbone/down']", "--config.data.augment=False"])
     assert c.optimizer.lr == 1.0 and isinstance(c.optimizer.lr, float)
     assert c.data.crop_size == 64 and c.data.path == "123" and c.init.backbone == "runs/b"
     assert list(c.model.backbone.filters) == [2, 4, 8, 16, 32] and c.model.backbone.internal_size == 64
-    assert list(c.train.trainable) == ["backbone"] and c.data.augment is False
+    assert list(c.train.frozen) == ["^backbone/down"] and c.data.augment is False
 
 
-def test_optional_keys_default_and_the_paper_fss_recipe():
-    """Keys added later (optional: absent = default) and fss_asgnet's paper recipe in upstream's units."""
-    from fsg_jax.train.config import get_key
-
+def test_every_key_is_in_the_file_and_the_paper_fss_recipe():
+    """Every key the trainer reads is written in the experiment file (no default elsewhere), and
+    fss_asgnet's paper recipe in upstream's units."""
     c = load_config(BACKBONE)
-    assert get_key(c, "train.num_epochs") is None and get_key(c, "optimizer.head_lr_mult") == 1.0
-    assert get_key(c, "loss.quality_loss") == "smooth_l1" and get_key(c, "init.allow_random") is False
-    assert "head_lr_mult" not in c.optimizer
+    assert c.train.num_epochs is None and c.optimizer.head_lr_mult == 1.0
+    assert c.loss.quality_loss == "smooth_l1" and c.init.allow_random is False and c.train.frozen == []
+    del c.optimizer["head_lr_mult"]
+    with pytest.raises(ValueError, match=r"config.optimizer.head_lr_mult is missing"):
+        validate_config(c)
     assert load_config(BACKBONE, ["--config.optimizer.head_lr_mult=2"]).optimizer.head_lr_mult == 2
     p = load_config(experiment_path("fss_asgnet.py"))
     assert (p.train.num_epochs, p.train.batch_size, p.train.best_metric) == (15, 8, "miou")
@@ -139,5 +142,6 @@ def test_every_experiment_validates():
             for arg in ("", ":quick"):
                 c = load_config(os.path.join(exp, name) + arg)
                 assert c.data.path == ("synthetic_out" if arg else "graspnet_offline")
+                assert not [k for k in c.data.keys() if k.startswith("toy")]  # test keys live in tests/
     table = load_config(experiment_path("table2.py:quick,runs=R"), check_stage=False)
     assert table.rows.fsgnet.workdirs == ["R/quality_quick", "R/angle_quick", "R/width_quick"]

@@ -15,9 +15,10 @@ import json, os, sys
 import jax, numpy as np
 from flax import traverse_util
 from fsg_jax.train.config import load_config
-from fsg_jax.train.trainer import train
-assert jax.local_device_count() == 2, jax.devices()
 tiny, root = sys.argv[1], sys.argv[2]
+sys.path.insert(0, os.path.dirname(tiny))
+from tiny_experiment import train  # the trainer on the tiny config's toy dataset
+assert jax.local_device_count() == 2, jax.devices()
 out = {}
 for dp in (False, True):
     # SGD: the update is linear in the gradient, so reduction-order noise stays at float32 rounding

@@ -25,15 +25,19 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 TINY = os.path.join(HERE, "tiny_experiment.py") + ":fss"
 STEPS, CKPT_EVERY = 200, 50
 OVERRIDES = [f"--config.train.num_steps={STEPS}", f"--config.train.ckpt_every={CKPT_EVERY}",
-             "--config.train.freeze_trunk=False", "--config.train.max_to_keep=2"]  # every fss leaf trains
+             "--config.train.frozen=[]", "--config.train.max_to_keep=2"]  # every fss leaf trains
 WAIT_S = 240  # wall-clock bound on every subprocess wait
 
 # fsg-jax train (argv), then optionally run_tables over the work dir `tables[0]` into `tables[1]` in the same
 # process (the in-memory toy dataset: `fsg-jax tables` reads a converted one)
 WORKER = r"""
-import json, sys
+import importlib.util, json, sys
 from fsg_jax.cli import main
-argv, tables = json.loads(sys.argv[1]), json.loads(sys.argv[2])
+argv, tables, tiny = json.loads(sys.argv[1]), json.loads(sys.argv[2]), sys.argv[3]
+spec = importlib.util.spec_from_file_location("tiny_experiment", tiny)
+module = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(module)
+module.serve_tiny_datasets()  # `fsg-jax train` of the tiny config trains on its toy dataset
 rc = main(argv)
 if rc or not tables:
     sys.exit(rc)
@@ -76,7 +80,7 @@ def _flags(port, i):
 
 
 def _start(argv, tables, devices=1, log=None):
-    cmd = [sys.executable, "-c", WORKER, json.dumps(argv), json.dumps(tables)]
+    cmd = [sys.executable, "-c", WORKER, json.dumps(argv), json.dumps(tables), TINY.rpartition(":")[0]]
     return subprocess.Popen(cmd, env=_env(devices), stdout=subprocess.PIPE, stderr=open(log, "w") if log else
                             subprocess.PIPE, text=True)
 

@@ -12,9 +12,14 @@ jax = pytest.importorskip("jax")
 
 from flax import traverse_util  # noqa: E402
 
+from tiny_experiment import tiny_dataset, train  # noqa: E402
+
+from fsg_jax.models.variables import module_variables  # noqa: E402
 from fsg_jax.train import checkpoint as ckpt  # noqa: E402
+from fsg_jax.train import partition  # noqa: E402
 from fsg_jax.train.config import load_config  # noqa: E402
-from fsg_jax.train.trainer import train  # noqa: E402
+from fsg_jax.train.stages import get_stage, mark_frozen_trunk  # noqa: E402
+from fsg_jax.train.trainer import build_models, init_variables, make_sampler  # noqa: E402
 
 TINY = os.path.join(os.path.dirname(__file__), "tiny_experiment.py")
 ORDER = ("backbone", "angle", "width", "fss", "quality", "joint", "ggcnn", "grconvnet")
@@ -26,8 +31,6 @@ def tiny(stage, *overrides):
 
 def own(variables, module):
     """One module's {'params', 'batch_stats'} out of the variables layout {collection: {module: ...}}."""
-    from fsg_jax.models.variables import module_variables
-
     return module_variables(variables, module)
 
 
@@ -77,9 +80,6 @@ def test_frozen_subtrees_bit_identical(runs):
     fss = ckpt.load_module_variables(w["fss"], "fss")[0]
     assert_trees_equal(own(out["quality"]["vars"], "fss"), fss)
     # the fss stage froze the trunk (layer0.*) of a randomly initialised module: still the init values
-    from fsg_jax.train.trainer import build_models, init_variables
-    from fsg_jax.train.stages import get_stage
-
     cfg = tiny("fss")
     init = init_variables(build_models(cfg, get_stage("fss")), cfg)
     trunk = {k: v for k, v in _flat(own(init, "fss")).items() if "layer0" in k}
@@ -153,7 +153,7 @@ def test_nan_stops_without_saving(tmp_path):
     assert not os.listdir(tmp_path / "nan" / "ckpt")
 
 
-def test_cli_train_and_plot(runs, tmp_path):
+def test_cli_train_and_plot(runs, tmp_path, tiny_datasets):
     from fsg_jax.cli import main
 
     w = str(tmp_path / "cli")
@@ -197,12 +197,10 @@ def test_baseline_workdirs_load_for_evaluation(runs):
     meta, the baseline's pos map restricted to the few-shot mask, angle / width decoded from its maps."""
     from fsg_jax.eval.checkpoints import load_modules
     from fsg_jax.eval.runners import make_runner
-    from fsg_jax.train.stages import get_stage
-    from fsg_jax.train.trainer import make_sampler, open_dataset
 
     w, out = runs
     cfg = tiny("fss")
-    batch = make_sampler(open_dataset(cfg), cfg, get_stage("fss"), "train", train=True).batch(0, 0)  # tiny: no augmentation
+    batch = make_sampler(tiny_dataset(cfg), cfg, get_stage("fss"), "train", train=True).batch(0, 0)  # tiny: no augmentation
     for name in ("ggcnn", "grconvnet"):
         models, variables, meta = load_modules([w["fss"], w[name]], ["fss", name])
         assert meta["stage"] == name and type(models[name]).__name__ == {"ggcnn": "GGCNN", "grconvnet": "GRConvNet"}[name]
@@ -222,14 +220,11 @@ TINY_ASGNET = ("--config.model.fss_name=asgnet", "--config.data.image_size=57", 
 def test_fss_trunk_batchnorm(tmp_path, freeze_trunk):
     # A frozen ASGNet trunk runs on its running averages inside the train step (mark_frozen_trunk) and
     # keeps its batch_stats bit-identical; a trainable trunk updates them with batch statistics.
-    from fsg_jax.train import partition
-    from fsg_jax.train.stages import STAGES, get_stage, mark_frozen_trunk
-    from fsg_jax.train.trainer import build_models, init_variables
-
-    cfg = tiny("fss", *TINY_ASGNET, f"--config.train.freeze_trunk={freeze_trunk}")
+    frozen = "['^fss/layer[0-4][./]']" if freeze_trunk else "[]"
+    cfg = tiny("fss", *TINY_ASGNET, f"--config.train.frozen={frozen}")
     models = build_models(cfg, get_stage("fss"))
     init = init_variables(models, cfg)
-    mask = partition.frozen_mask(init, [], STAGES["fss"].freeze_patterns if freeze_trunk else ())
+    mask = partition.frozen_mask(init, cfg.train.frozen)
     assert mark_frozen_trunk(models, mask)["fss"].frozen_trunk is freeze_trunk
     out = train(cfg, str(tmp_path / "w"), progress=False)
     before, after = _flat(init["batch_stats"]["fss"]), _flat(out["vars"]["batch_stats"]["fss"])
@@ -244,7 +239,7 @@ def test_fss_trunk_batchnorm(tmp_path, freeze_trunk):
 def test_best_checkpoint_follows_best_metric(tmp_path):
     # fss keeps its best val IoU (upstream ASGNet / PFENet model selection), other stages their lowest loss
     cfg = tiny("fss", "--config.train.val_every=1", "--config.train.val_steps=1",
-               "--config.data.toy_frames={'train': 4, 'test_seen': 12}", "--config.train.freeze_trunk=False",
+               "--config.toy.frames={'train': 4, 'test_seen': 12}", "--config.train.frozen=[]",
                "--config.train.num_steps=10", "--config.optimizer.lr=0.5")  # val loss rises while IoU peaks
     assert cfg.train.best_metric == "iou" and tiny("backbone").train.best_metric == "loss"
     train(cfg, str(tmp_path / "iou"), progress=False)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from fsg_jax.data import augment
-from fsg_jax.data.episodes import (TABLE_I_FOLDS, BatchLoader, EpisodeSampler, EpisodeSpec, stage_classes,
-                                   toy_dataset)
+from fsg_jax.data.episodes import (TABLE_I_FOLDS, BatchLoader, EpisodeSampler, EpisodeSpec, any_class,
+                                   few_shot_classes, grasp_target_classes, toy_dataset)
 from fsg_jax.data.heatmaps import grasp_maps
 
 
@@ -51,7 +51,7 @@ def test_fixed_shapes_and_supports(ds):
 def test_fss_train_never_draws_the_held_out_fold(fold):
     folds = ((0, 1), (2, 3), (4, 5), (6, 7))
     ds = toy_dataset(seed=1, classes=tuple(range(8)), frames={"train": 40}, per_frame=4)
-    classes, exclude = stage_classes("fss", folds, fold)["train"]
+    classes, exclude = few_shot_classes(folds, fold)["train"]
     sp = EpisodeSampler(ds, EpisodeSpec("train", 4, 17, classes=tuple(classes), exclude_classes=tuple(exclude),
                                         seeds=False))
     held = set(folds[fold])
@@ -61,26 +61,27 @@ def test_fss_train_never_draws_the_held_out_fold(fold):
 
 
 def test_stage_class_rules_table_i():
-    train, val = stage_classes("fss", TABLE_I_FOLDS, 1).values()
+    train, val = few_shot_classes(TABLE_I_FOLDS, 1).values()
     assert set(val[0]) == set(TABLE_I_FOLDS[1]) and not set(train[0]) & set(TABLE_I_FOLDS[1])
-    q_train = stage_classes("quality", TABLE_I_FOLDS)["train"]
+    q_train = grasp_target_classes(TABLE_I_FOLDS)["train"]
     assert q_train[0] is None and set(q_train[1]) == set(TABLE_I_FOLDS[0] + TABLE_I_FOLDS[1] + TABLE_I_FOLDS[2])
-    with pytest.raises(ValueError, match="unknown stage"):
-        stage_classes("nope")
+    assert any_class(TABLE_I_FOLDS, 1) == {"train": (None, []), "val": (None, [])}
+    with pytest.raises(ValueError, match="fold must be in 0..3"):
+        few_shot_classes(TABLE_I_FOLDS, 4)
 
 
 def test_quality_sampler_excludes_fss_training_classes():
     folds = ((0,), (1,), (2,), (3, 4))
     ds = toy_dataset(seed=2, classes=tuple(range(6)), frames={"train": 30}, per_frame=3)
-    classes, exclude = stage_classes("quality", folds)["train"]
+    classes, exclude = grasp_target_classes(folds)["train"]
     sp = EpisodeSampler(ds, EpisodeSpec("train", 2, 17, classes=classes, exclude_classes=tuple(exclude), seeds=False))
     assert set(sp.target_classes) <= {3, 4, 5}
-    classes, exclude = stage_classes("quality", folds, quality_classes="all")["train"]
+    classes, exclude = grasp_target_classes(folds, quality_classes="all")["train"]
     assert classes is None and exclude == []
     sp = EpisodeSampler(ds, EpisodeSpec("train", 2, 17, classes=classes, exclude_classes=tuple(exclude), seeds=False))
     assert set(sp.target_classes) == set(range(6))
     with pytest.raises(ValueError, match="data.quality_classes must be one of"):
-        stage_classes("quality", folds, quality_classes="seen")
+        grasp_target_classes(folds, quality_classes="seen")
 
 
 @pytest.mark.parametrize("agnostic", [False, True])
