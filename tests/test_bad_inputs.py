@@ -420,5 +420,5 @@ def test_every_command_has_a_case_here():
     from fsg_jax.cli import COMMANDS
 
     text = open(__file__).read()
-    assert [c for c in COMMANDS if c != "train-baseline" and f'"{c}"' not in text] == []
+    assert [c for c in COMMANDS if f'"{c}"' not in text] == []
 

@@ -28,6 +28,8 @@ import sys
 
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
+from flax import traverse_util
 
 from fsg_jax.models import variables as variables_layout
 
@@ -42,8 +44,6 @@ def prune_empty(tree):
 
 
 def manager(directory: str, max_to_keep: int | None, items=ITEMS):
-    import orbax.checkpoint as ocp
-
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False)
     return ocp.CheckpointManager(os.path.abspath(directory), options=options, item_names=items)
 
@@ -53,8 +53,6 @@ def opt_leaves(opt_state) -> dict:
 
 
 def save(mngr, step: int, variables: dict, meta: dict, opt_state=None) -> None:
-    import orbax.checkpoint as ocp
-
     args = {"params": ocp.args.StandardSave(prune_empty(variables)), "meta": ocp.args.JsonSave(meta)}
     if opt_state is not None:
         args["opt_state"] = ocp.args.StandardSave(opt_leaves(opt_state))
@@ -69,8 +67,6 @@ def opened(where, items=ITEMS):
     if not isinstance(where, (str, os.PathLike)):
         yield where
         return
-    import orbax.checkpoint as ocp
-
     options = ocp.CheckpointManagerOptions(create=False, enable_async_checkpointing=False)
     mngr = ocp.CheckpointManager(os.path.abspath(where), options=options, item_names=items)
     try:
@@ -80,8 +76,6 @@ def opened(where, items=ITEMS):
 
 
 def _restore_step(mngr, step: int, with_opt: bool) -> dict:
-    import orbax.checkpoint as ocp
-
     args = {"params": ocp.args.StandardRestore(), "meta": ocp.args.JsonRestore()}
     if with_opt:
         args["opt_state"] = ocp.args.StandardRestore()
@@ -224,8 +218,6 @@ def load_module_variables(path: str, module: str) -> tuple[dict, dict]:
             raise ValueError(f"{path}: its checkpoint holds modules {sorted(held)}, not {module!r} "
                              f"(stage {r['meta'].get('stage')!r})")
         return variables_layout.module_variables(r["params"], module), r["meta"]
-    import orbax.checkpoint as ocp
-
     try:
         with ocp.StandardCheckpointer() as checkpointer:
             tree = dict(checkpointer.restore(os.path.abspath(where)))
@@ -237,8 +229,6 @@ def load_module_variables(path: str, module: str) -> tuple[dict, dict]:
 
 def check_same_tree(expected: dict, got: dict, what: str) -> None:
     """Raise a clear error when `got` (restored) does not have `expected`'s paths and shapes."""
-    from flax import traverse_util
-
     fe = {"/".join(p): np.shape(v) for p, v in traverse_util.flatten_dict(prune_empty(expected)).items()}
     fg = {"/".join(p): np.shape(v) for p, v in traverse_util.flatten_dict(prune_empty(got)).items()}
     missing, extra = sorted(set(fe) - set(fg)), sorted(set(fg) - set(fe))

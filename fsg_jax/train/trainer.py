@@ -2,10 +2,12 @@
 
     fsg-jax train --config experiments/backbone.py:quick --workdir W [--config.key=value ...]
 
-`train(config, workdir)` is the whole process, in banner sections: data, models and variables (init order
-resume > config.init paths > random), partition (trainable / frozen, asserted to cover every leaf),
-optimizer (trainable leaves only), jitted train / eval steps, the loop with logging, validation,
-checkpoints and the NaN guard.
+`train(config, workdir)` is the whole process, reading only the config and the stage's record
+(`fsg_jax.train.stages`): the work dir (`open_workdir`), the episodes (`make_sampler`), the modules and
+their variables (`build_models`, `init_variables`; resume > config.init paths > random: `resume`,
+`load_init`), the trainable / frozen partition of ``train.frozen`` (`freeze`), the optimizer over the
+trainable leaves only (`make_optimizer`), the devices (`place`), the jitted train / eval steps
+(`make_steps`) and the loop with logging, validation, checkpoints and the NaN guard (`loop`).
 
 The jitted step is ``step(state, frozen, batch) -> (state, metrics)``: `state` = {'vars': trainable
 variables, 'opt': optimizer state, 'step'} is donated; `frozen` (frozen variables) is an ordinary,
