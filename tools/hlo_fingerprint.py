@@ -63,6 +63,23 @@ def canonical_hlo(text: str) -> str:
     return _renumber(text, r"%[\w.\-]+", "%n")
 
 
+SOURCE_SECTIONS = ("FileNames", "FunctionNames", "FileLocations", "StackFrames")
+
+
+def drop_source_info(text: str) -> list[str]:
+    """The lines of a canonical CPU HLO text without its source-location tables (file paths, function
+    names, line numbers: they differ between checkouts at different paths) and `stack_frame_id`s."""
+    out, skipping = [], False
+    for line in text.splitlines():
+        if line in SOURCE_SECTIONS:
+            skipping = True
+        elif skipping and not line.strip():
+            skipping = False
+        elif not skipping:
+            out.append(re.sub(r",? ?stack_frame_id=\d+", "", line))
+    return out
+
+
 def canonical_mlir(text: str) -> str:
     text = "\n".join(line for line in text.splitlines() if not line.startswith("#loc"))
     text = re.sub(r"\s*loc\((?:[^()]|\([^()]*\))*\)", "", text)
@@ -258,8 +275,8 @@ def compare(args) -> int:
                     rows.append((key, i, kind, "missing " + ("before" if i >= len(sa) else "after")))
                     total += 1
                     continue
-                ta = open(os.path.join(args.before, f"{sa[i]}.{kind}.txt")).read().splitlines()
-                tb = open(os.path.join(args.after, f"{sb[i]}.{kind}.txt")).read().splitlines()
+                ta = drop_source_info(open(os.path.join(args.before, f"{sa[i]}.{kind}.txt")).read())
+                tb = drop_source_info(open(os.path.join(args.after, f"{sb[i]}.{kind}.txt")).read())
                 diff = [ln for ln in difflib.unified_diff(ta, tb, lineterm="", n=0)
                         if ln[:1] in "+-" and not ln.startswith(("+++", "---"))]
                 total += len(diff)

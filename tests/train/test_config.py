@@ -52,6 +52,7 @@ def test_a_bad_key_is_named(train_cli, override, named):
     ("--config.data.folds=3", "--config.data.folds=3: expected list"),
     ("--config.init.backbone=7", "config.init.backbone must be a work dir (str), got 7"),
     ("--config.data.crop_size=big", "config.data.crop_size must be int or None, got str 'big'"),
+    ("--config.init.allow_random=1", "--config.init.allow_random=1: expected bool (like False), got int"),
 ])
 def test_a_bad_type_is_named(train_cli, override, named):
     status, err = train_cli(BACKBONE, override)
@@ -77,7 +78,6 @@ def test_a_bad_type_is_named(train_cli, override, named):
     ("--config.optimizer.head_lr_mult=0", "config.optimizer.head_lr_mult must be > 0, got 0"),
     ("--config.loss.quality_loss=mse", "config.loss.quality_loss must be one of 'smooth_l1', 'ce', got 'mse'"),
     ("--config.train.num_epochs=0", "config.train.num_epochs must be >= 1, got 0"),
-    ("--config.init.allow_random=1", "config.init.allow_random must be bool, got int 1"),
     ("--config.train.frozen=['(']", "config.train.frozen: '(' is not a regex"),
     ("--config.init.width=runs/w", "config.init.width: stage 'backbone' has no module 'width'"),
 ])

@@ -81,7 +81,7 @@ def test_the_backbone_stage_the_opt_out_existing_inits_and_a_resume_pass(train_c
     with pytest.raises(ReachedData):
         train_cli("angle.py", "--config.init.backbone=", workdir=resume)
     status, err = train_cli("angle.py", "--config.init.allow_random=maybe")
-    assert status == 2 and "config.init.allow_random must be bool" in err
+    assert status == 2 and "--config.init.allow_random=maybe: expected bool" in err
 
 
 @pytest.mark.parametrize("spec", ["fss_asgnet.py:quick", "fss_pfenet.py:quick", "fss_scl.py:quick", "angle.py:quick",

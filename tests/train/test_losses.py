@@ -166,7 +166,8 @@ def test_optimizer_clip_norm_bounds_the_update():
 
     def sgd(clip):
         return ml_collections.ConfigDict(dict(name="sgd", lr=0.1, momentum=0.0, weight_decay=0.0,
-                                              schedule="constant", power=0.9, clip_norm=clip))
+                                              schedule="constant", power=0.9, decoupled=False, head_lr_mult=1.0,
+                                              clip_norm=clip))
 
     params = {"a": jnp.zeros(3), "b": jnp.zeros(4)}
     grads = {"a": jnp.full(3, 30.0), "b": jnp.full(4, 40.0)}  # global norm sqrt(3 * 900 + 4 * 1600) = 95.4
@@ -176,5 +177,4 @@ def test_optimizer_clip_norm_bounds_the_update():
         updates, _ = tx.update(grads, tx.init(params), params)
         np.testing.assert_allclose(updates["a"], -0.1 * 30.0 * scale, rtol=1e-5)
         np.testing.assert_allclose(updates["b"], -0.1 * 40.0 * scale, rtol=1e-5)
-    with pytest.raises(ValueError, match="clip_norm"):
-        make_optimizer(sgd(0.0), 10)
+    # (a clip_norm <= 0 is rejected once, by validate_config: tests/train/test_config.py)
