@@ -64,12 +64,19 @@ def _losses(workdir):
     return [r["loss"] for r in rows if r["split"] == "train"]
 
 
+# The fraction by which the last two steps' mean loss is at least below the first two's. The class-agnostic
+# stages see the same 4 frames every step (one batch per epoch, no augmentation), so their drop is no batch
+# noise; GG-CNN on 17 px views reaches its predict-the-mean floor within a few steps, hence its 1 %.
+REAL_DROP = {"ggcnn": 0.01}
+
+
 @pytest.mark.parametrize("stage", ORDER)
 def test_loss_falls(runs, stage):
     w, _ = runs
     losses = _losses(w[stage])
     assert len(losses) == 6 and all(np.isfinite(losses))
-    assert np.mean(losses[-2:]) < np.mean(losses[:2]), losses
+    assert losses[-1] < losses[0], losses
+    assert np.mean(losses[-2:]) < (1 - REAL_DROP.get(stage, 0.03)) * np.mean(losses[:2]), losses
 
 
 def test_frozen_subtrees_bit_identical(runs):

@@ -41,7 +41,7 @@ def get_config(arg=None):
     c.data.augment = False
     c.data.workers = 0
     c.data.folds = [[0, 1], [2], [3], [4, 5]]
-    c.optimizer.lr = 0.1 if stage == "fss" else 1e-2
+    c.optimizer.lr = {"fss": 0.1, "grconvnet": 1e-3}.get(stage, 1e-2)  # grconvnet oscillates at 1e-2
     c.train.batch_size = 4
     c.train.num_steps = 6
     c.train.val_every = 0
