@@ -40,7 +40,7 @@ manner): the paper setting first, then a short ``if arg.quick:`` block. Keys (al
                                  mean over the fold's classes of each class's IoU, upstream ASGNet / PFENet's
                                  and the FSS literature's criterion) or 'iou' (pooled foreground IoU) for fss;
                                  'loss' (min) otherwise
-  train.fast_compile             XLA -O0 for the steps (compile 5x faster, run slower: tests / tiny runs)
+  train.fast_compile             XLA -O0 for the steps (compiles faster, runs slower: tests / tiny runs)
   init.<module>                  an earlier stage's work dir (or an import-weights dir) to load that module from
   init.allow_random              True lets a stage start a module that must come pretrained from random weights
                                  (`check_pretrained`; the :quick configs set it: their modules are small and new)
@@ -58,15 +58,13 @@ import re
 
 import ml_collections
 
-from fsg_jax.models import FEW_SHOT_NAMES, module_class
+from fsg_jax.models import FEW_SHOT_NAMES, MODULES, module_class
 from fsg_jax.train.losses import QUALITY_LOSSES
 from fsg_jax.train.partition import frozen_modules
 from fsg_jax.train.stages import get_stage
 
 # The repository's experiments/ folder (configs are files of the source tree, not of the package).
 EXPERIMENTS_DIR = os.path.normpath(os.path.join(os.path.dirname(__file__), "..", "..", "experiments"))
-
-MODULES = ("fss", "backbone", "angle", "width", "quality", "ggcnn", "grconvnet")
 
 
 def experiment_path(name: str) -> str:

@@ -49,14 +49,13 @@ import jax.numpy as jnp
 
 from fsg_jax.data.bins import ANGLE_BACKGROUND_BIN, WIDTH_BACKGROUND_BIN
 from fsg_jax.data.episodes import EpisodeSpec, any_class, few_shot_classes, grasp_target_classes
+from fsg_jax.models import BASELINE_MODULES, FSGNET_MODULES, MODULES
 from fsg_jax.models import variables as variables_layout
 from fsg_jax.models.baseline_maps import baseline_inputs, resize_grasp_maps
 from fsg_jax.models.fewshot_common import normalize_rgb
 from fsg_jax.models.fsgnet import HEAD_MODULES, FSGNet, normalize_depth
 from fsg_jax.train import losses
 
-MODULE_ORDER = ("fss", "backbone", "angle", "width", "quality")
-BASELINE_MODULES = ("ggcnn", "grconvnet")  # class-agnostic Table II baselines, each its own stage
 MAX_CLASSES = 256  # class ids of the per-class validation sums (GraspNet has 88 objects)
 FSS_TRUNK = r"^fss/layer[0-4][./]"  # the few-shot module's ResNet trunk (`layer0`-`layer4`)
 HOST_SEEDS = ("asgnet",)  # few-shot modules whose support seeds are placed on the host (`data.seeds`)
@@ -83,7 +82,7 @@ def init_inputs(module: str, size: int, shots: int, max_sp: int) -> tuple:
 
 def module_index(name: str) -> int:
     """A module's fixed index (its init and dropout rngs are folded in with it)."""
-    return (MODULE_ORDER + BASELINE_MODULES).index(name)
+    return MODULES.index(name)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -269,7 +268,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
     Stage("width", ("backbone", "width"), grasp_loss(("width",))),
     Stage("quality", ("fss", "backbone", "quality"), grasp_loss((), quality=True), grasp_target_classes,
           needs_supports=True),
-    Stage("joint", MODULE_ORDER, grasp_loss(("angle", "width"), quality=True, backbone=True), grasp_target_classes,
+    Stage("joint", FSGNET_MODULES, grasp_loss(("angle", "width"), quality=True, backbone=True), grasp_target_classes,
           needs_supports=True),
     # GR-ConvNet upstream trains with smooth L1, GG-CNN with MSE
     Stage("ggcnn", ("ggcnn",), baseline_loss("mse"), continuous_grasp=True),
