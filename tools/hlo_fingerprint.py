@@ -81,6 +81,8 @@ def canonical_hlo(text: str) -> str:
     return _renumber(text, r"%[\w.\-]+", "%n")
 
 
+
+
 def canonical_mlir(text: str) -> str:
     text = "\n".join(line for line in text.splitlines() if not line.startswith("#loc"))
     text = re.sub(r"\s*loc\((?:[^()]|\([^()]*\))*\)", "", text)
