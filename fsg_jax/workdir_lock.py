@@ -15,7 +15,7 @@ import time
 LOCK_NAME = ".lock"
 
 
-class WorkdirBusy(RuntimeError):
+class WorkdirBusy(OSError):
     """Another live process holds the work dir."""
 
 

@@ -15,6 +15,8 @@ from typing import Iterator
 
 import numpy as np
 
+from fsg_jax.workdir_lock import LOCK_NAME
+
 
 def _nearest_existing(path: str) -> str:
     probe = os.path.abspath(path)
@@ -65,7 +67,7 @@ def check_replaceable(path: str, what: str, markers: tuple[str, ...], force: boo
     if os.path.lexists(path) and not os.path.isdir(path):
         raise ValueError(f"{what} {path} is a file, not a folder; refusing to replace it")
     check_output_dir(path, what)
-    if not os.path.isdir(path) or all(_is_temporary(n) for n in os.listdir(path)):
+    if not os.path.isdir(path) or all(_is_temporary(n) or n == LOCK_NAME for n in os.listdir(path)):
         return
     if not any(os.path.lexists(os.path.join(path, m)) for m in markers):
         raise ValueError(f"{what} {path} holds files fsg-jax did not write (no {markers[0]}); refusing to write "

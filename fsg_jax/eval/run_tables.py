@@ -23,11 +23,13 @@ which equal a single-process run's.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
 import time
 
+from fsg_jax import workdir_lock
 from fsg_jax.data.output_files import check_replaceable
 from fsg_jax.train import distributed
 
@@ -218,7 +220,9 @@ def run(args) -> int:
     check_replaceable(args.out, "--out", TABLES_MARKERS, resumable=True)  # resumes only its own output
     config = load_table_config(args.config, getattr(args, "overrides", []))
     distributed.initialize_from_args(args)  # before any JAX computation
-    with distributed.exit_on_failure("tables"):
+    # one writer per --out (process 0 writes it; the others only compute their episodes)
+    lock = workdir_lock.hold(args.out, "fsg-jax tables") if distributed.is_primary() else contextlib.nullcontext()
+    with distributed.exit_on_failure("tables"), lock:
         r = run_tables(config, args.out, progress=not args.no_progress,
                        log=lambda m: print(m, file=sys.stderr, flush=True))
     if distributed.is_primary():

@@ -15,6 +15,7 @@ line; rerunning all of them resumes.
 from __future__ import annotations
 
 import argparse
+import sys
 
 from fsg_jax.train import distributed
 
@@ -25,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="experiment config file, optionally with :arg (e.g. :quick)")
     parser.add_argument("--workdir", required=True, help="work dir: checkpoints, metrics.jsonl, config.json")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--allow-config-changes", action="store_true",
+                        help="resume W/ckpt with changed config values (each recorded in W/config_history.jsonl; "
+                             "config.json keeps the original)")
     distributed.add_arguments(parser)
 
 
@@ -34,9 +38,18 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config, getattr(args, "overrides", []))
     distributed.initialize_from_args(args)  # before any JAX computation
     with distributed.exit_on_failure("train"):
+        from fsg_jax.train.run_guards import Stopped
         from fsg_jax.train.trainer import train
 
-        out = train(config, args.workdir, progress=not args.no_progress)
+        try:
+            out = train(config, args.workdir, progress=not args.no_progress, allow_changes=args.allow_config_changes)
+        except Stopped as stop:
+            print(f"fsg-jax train: {stop}", file=sys.stderr)
+            return stop.exit_status
+        except KeyboardInterrupt:  # before the loop: nothing trained since the last checkpoint
+            print(f"fsg-jax train: interrupted before the first step; {args.workdir} keeps its last checkpoint",
+                  file=sys.stderr)
+            return 130
     if not distributed.is_primary():
         return 0
     last = ", ".join(f"{k} {v:.4g}" for k, v in out["last_metrics"].items())

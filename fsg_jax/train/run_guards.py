@@ -54,6 +54,15 @@ def append_history(workdir: str, step: int, changes) -> str:
 # a signal ends the run at a checkpoint
 
 
+class Stopped(Exception):
+    """A run ended by a signal after saving its checkpoint; `exit_status` is the shell's (130 / 143)."""
+
+    def __init__(self, signum: int, step: int, saved: str):
+        self.exit_status = EXIT_STATUS.get(signum, 128 + int(signum))
+        super().__init__(f"stopped by {signal.Signals(signum).name} after step {step}: saved {saved}; run the "
+                         "same command to resume")
+
+
 class StopOnSignal:
     """While active, SIGINT / SIGTERM only set `signum`: the training loop finishes its step, saves and
     exits. A second signal restores the default handlers and is delivered again (an immediate stop)."""

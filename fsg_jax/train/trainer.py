@@ -25,6 +25,7 @@ writes the replicated arrays); only process 0 writes config.json, metrics.jsonl 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -42,11 +43,12 @@ from tqdm import tqdm
 
 from fsg_jax.data.dataset import OfflineDataset
 from fsg_jax.data.episodes import BatchLoader, EpisodeSampler
-from fsg_jax.data.output_files import check_output_dir
+from fsg_jax import workdir_lock
+from fsg_jax.data.output_files import check_replaceable
 from fsg_jax.models import build
 from fsg_jax.models import variables as variables_layout
 from fsg_jax.train import checkpoint as ckpt
-from fsg_jax.train import distributed, partition
+from fsg_jax.train import distributed, partition, run_guards
 from fsg_jax.train.config import check_pretrained, validate_config
 from fsg_jax.train.stages import (DEVICE_KEYS, FSS_TRUNK, Stage, get_stage, init_inputs, mark_frozen_trunk,
                                   module_index, stage_loss)
@@ -203,8 +205,9 @@ def device_batch(batch: dict, sharding=None) -> dict:
 
 
 class MetricsWriter:
-    """JSONL lines {'step', 'split', ...scalars} in W/metrics.jsonl (appends; a resumed run drops the lines
-    past its restored step first, so the file describes one uninterrupted run)."""
+    """JSONL lines {'step', 'split', ...scalars} in W/metrics.jsonl, the source of truth (appends; a resumed
+    run drops the lines past its restored step first, so the file describes one uninterrupted run), and the
+    same scalars as TensorBoard events in W/tensorboard (`tensorboard --logdir runs`)."""
 
     def __init__(self, workdir: str, resume_step: int):
         self.path = os.path.join(workdir, "metrics.jsonl")
@@ -213,14 +216,17 @@ class MetricsWriter:
             with open(self.path, "w") as f:
                 f.writelines(keep)
         self.f = open(self.path, "a")
+        self.tb = run_guards.TensorBoardScalars(workdir, purge_step=resume_step + 1 if resume_step else None)
 
     def write(self, step: int, split: str, metrics: dict) -> None:
         row = {"step": int(step), "split": split, **{k: float(v) for k, v in metrics.items()}}
         self.f.write(json.dumps(row) + "\n")
         self.f.flush()
+        self.tb.write(step, split, {k: v for k, v in row.items() if k not in ("step", "split")})
 
     def close(self):
         self.f.close()
+        self.tb.close()
 
 
 def parameter_overview(variables: dict, mask: dict) -> str:
@@ -263,14 +269,34 @@ def _summarise(acc: dict) -> dict:
     return out
 
 
-def open_workdir(config, workdir: str):
-    """Creates `workdir` and writes its config.json (process 0); returns (primary, log)."""
-    check_output_dir(workdir, "--workdir")
+WORKDIR_MARKERS = ("config.json", "ckpt", "best", "metrics.jsonl")  # what makes a folder a work dir of ours
+HOST_ONLY_KEYS = ("data.workers", "data.prefetch")  # how fast batches are made, not which: free to change
+
+
+def open_workdir(config, workdir: str, allow_changes: bool = False):
+    """Checks `workdir` (new, empty or a work dir of ours) and writes its config.json (process 0). A run
+    that resumes a checkpoint keeps the recorded config.json: changed values are refused, naming each key,
+    unless `allow_changes`, which appends them to W/config_history.jsonl. Returns (primary, log)."""
     primary = distributed.is_primary()  # with several processes only process 0 writes the shared files
     log = (lambda m: print(m, file=sys.stderr)) if primary else (lambda m: None)
     os.makedirs(workdir, exist_ok=True)
+    path, ckpt_dir = os.path.join(workdir, "config.json"), os.path.join(workdir, "ckpt")
+    if os.path.isfile(path) and ckpt.has_checkpoint(ckpt_dir):
+        with open(path) as f:
+            recorded = json.load(f)
+        changes = run_guards.config_changes(recorded, json.loads(config.to_json_best_effort()), HOST_ONLY_KEYS)
+        if changes and not allow_changes:
+            raise ValueError(f"{workdir} resumes a run made with other config values: "
+                             f"{run_guards.describe_changes(changes)}; give the recorded values, another "
+                             "--workdir, or --allow-config-changes (kept in the work dir's config_history.jsonl)")
+        if changes and primary:
+            step = max((int(n) for n in os.listdir(ckpt_dir) if n.isdigit()), default=0)
+            history = run_guards.append_history(workdir, step, changes)
+            log(f"resuming with changed config values ({run_guards.describe_changes(changes)}), recorded in "
+                f"{history}; config.json keeps the original")
+        return primary, log
     if primary:
-        with open(os.path.join(workdir, "config.json"), "w") as f:
+        with open(path, "w") as f:
             f.write(config.to_json_best_effort(indent=2, sort_keys=True))
     return primary, log
 
@@ -375,61 +401,76 @@ def loop(config, workdir: str, stage: Stage, steps, state: dict, frozen: dict, l
     mngr = ckpt.manager(os.path.join(workdir, "ckpt"), tc.max_to_keep)
     best_mngr = ckpt.manager(os.path.join(workdir, "best"), 1, items=("params", "meta"))
     bar = tqdm(total=total_steps, initial=start_step, disable=not progress, desc=stage.name, dynamic_ncols=True)
-    last, val = {}, {}
+    last, val, stopped = {}, {}, None
     step, ran, t0 = start_step, 0, time.perf_counter()
     try:
-        while step < total_steps:
-            batch = device_batch(next(loader), sharding)
-            state, metrics = train_step(state, frozen, batch)
-            metrics = jax.device_get(metrics)
-            step += 1
-            ran += 1
-            if ran == 1:  # the first step compiles; throughput counts from the second
-                t0 = time.perf_counter()
-            if not bool(metrics["finite"]):
-                raise FloatingPointError(
-                    f"non-finite loss / gradient / parameters at step {step} of stage {stage.name} (loss "
-                    f"{metrics['loss']}, grad norm {metrics['grad_norm']}); the state was not "
-                    f"saved - the last good checkpoint in {workdir}/ckpt (step {mngr.latest_step()}) is kept")
-            last = {k: float(v) for k, v in metrics.items() if k not in ("inter", "union", "finite", *CLASS_SUMS)}
-            rate = (ran - 1) / max(1e-9, time.perf_counter() - t0)
-            if writer and (step % tc.log_every == 0 or step == total_steps):
-                writer.write(step, "train", {**last, "steps_per_s": rate})
-            bar.set_postfix(loss=f"{last['loss']:.4f}", it_s=f"{rate:.2f}")
-            bar.update(1)
-            if val_sampler is not None and (step % tc.val_every == 0 or step == total_steps):
-                val = _validate(eval_step, state["vars"], frozen, val_sampler, tc.val_steps, sharding)
-                if writer:
-                    writer.write(step, "val", val)
-                if sign * val[tc.best_metric] < best:
-                    best = sign * val[tc.best_metric]
-                    ckpt.save(best_mngr, step, all_vars(), meta(step, {"val": val}))
-            if step % tc.ckpt_every == 0 or step == total_steps:
-                ckpt.save(mngr, step, all_vars(), meta(step), jax.device_get(state["opt"]))
-            if stop_after is not None and ran >= stop_after:
-                break
+        with run_guards.StopOnSignal() as stop:  # SIGINT / SIGTERM: finish the step, save, stop
+            while step < total_steps and stopped is None:
+                batch = device_batch(next(loader), sharding)
+                state, metrics = train_step(state, frozen, batch)
+                metrics = jax.device_get(metrics)
+                step += 1
+                ran += 1
+                if ran == 1:  # the first step compiles; throughput counts from the second
+                    t0 = time.perf_counter()
+                if not bool(metrics["finite"]):
+                    raise FloatingPointError(
+                        f"non-finite loss / gradient / parameters at step {step} of stage {stage.name} (loss "
+                        f"{metrics['loss']}, grad norm {metrics['grad_norm']}); the state was not "
+                        f"saved - the last good checkpoint in {workdir}/ckpt (step {mngr.latest_step()}) is kept")
+                last = {k: float(v) for k, v in metrics.items() if k not in ("inter", "union", "finite", *CLASS_SUMS)}
+                rate = (ran - 1) / max(1e-9, time.perf_counter() - t0)
+                if writer and (step % tc.log_every == 0 or step == total_steps):
+                    writer.write(step, "train", {**last, "steps_per_s": rate})
+                bar.set_postfix(loss=f"{last['loss']:.4f}", it_s=f"{rate:.2f}")
+                bar.update(1)
+                if val_sampler is not None and (step % tc.val_every == 0 or step == total_steps):
+                    val = _validate(eval_step, state["vars"], frozen, val_sampler, tc.val_steps, sharding)
+                    if writer:
+                        writer.write(step, "val", val)
+                    if sign * val[tc.best_metric] < best:
+                        best = sign * val[tc.best_metric]
+                        ckpt.save(best_mngr, step, all_vars(), meta(step, {"val": val}))
+                stopped = stop.signum  # read once: a signal from here on is seen after the next step
+                if step % tc.ckpt_every == 0 or step == total_steps or stopped is not None:
+                    ckpt.save(mngr, step, all_vars(), meta(step), jax.device_get(state["opt"]))
+                if stop_after is not None and ran >= stop_after:
+                    break
     finally:
         bar.close()
         loader.close()
         if writer:
             writer.close()
-        mngr.close()
+        mngr.close()  # waits for the last save
         best_mngr.close()
+    if stopped is not None:
+        raise run_guards.Stopped(stopped, step, os.path.join(workdir, "ckpt", str(step)))
     return state, step, last, val
 
 
-def train(config, workdir: str, stop_after: int | None = None, progress: bool = True, dataset=None) -> dict:
+def train(config, workdir: str, stop_after: int | None = None, progress: bool = True, dataset=None,
+          allow_changes: bool = False) -> dict:
     """Train `config.stage` in `workdir`; returns {'step', 'vars' (all modules), 'last_metrics', 'val', 'devices'}.
 
     `dataset` (default: the offline dataset at ``config.data.path``) is any object with the dataset's
     `example` / `frames` / `class_frames` (tests pass an in-memory one). `stop_after` ends the run after that
-    many steps of *this* invocation (a simulated kill, for tests).
+    many steps of *this* invocation (a simulated kill, for tests). `allow_changes`: resume a checkpoint with
+    changed config values (recorded in W/config_history.jsonl). The work dir is locked for the run (one
+    writer); SIGINT / SIGTERM save a checkpoint after the current step and raise `run_guards.Stopped`.
     """
-    # ---- config and work dir ----
     validate_config(config)  # every key's type and range, before anything is built
     check_pretrained(config, workdir)  # no frozen or pretrained-trunk module silently random
+    check_replaceable(workdir, "--workdir", WORKDIR_MARKERS, resumable=True)  # before the lock creates it
+    primary = distributed.is_primary()
+    lock = workdir_lock.hold(workdir, f"fsg-jax train, stage {config.stage}") if primary else contextlib.nullcontext()
+    with lock:
+        return _train(config, workdir, stop_after, progress, dataset, allow_changes)
+
+
+def _train(config, workdir: str, stop_after, progress: bool, dataset, allow_changes: bool) -> dict:
+    # ---- work dir ----
     stage, tc = get_stage(config.stage), config.train
-    primary, log = open_workdir(config, workdir)
+    primary, log = open_workdir(config, workdir, allow_changes)
 
     # ---- data first: a wrong path or class rule fails before anything is compiled ----
     ds = open_dataset(config.data.path) if dataset is None else dataset

@@ -137,6 +137,59 @@ def test_kill_and_resume_is_bit_identical(tmp_path, stage):
     assert _losses(str(tmp_path / "full")) == _losses(str(tmp_path / "killed"))
 
 
+def test_signal_lock_resume_config_and_tensorboard(tmp_path, monkeypatch):
+    """SIGTERM mid-run saves after the step and stops (exit status 143), the resumed run is bit-identical to
+    an uninterrupted one; a held work dir and a resume with changed values are refused; TensorBoard events
+    mirror metrics.jsonl."""
+    import signal
+
+    from test_run_guards import _events
+
+    from fsg_jax import workdir_lock
+    from fsg_jax.train import run_guards, trainer
+
+    cfg, wd = tiny("backbone"), str(tmp_path / "stopped")
+    full = train(cfg, str(tmp_path / "full"), progress=False)
+    real = trainer.make_steps
+
+    def make_steps(*args, **kwargs):
+        train_step, eval_step = real(*args, **kwargs)
+        calls = []
+
+        def step(*a):
+            calls.append(1)
+            if len(calls) == 2:
+                os.kill(os.getpid(), signal.SIGTERM)
+            return train_step(*a)
+        return step, eval_step
+
+    monkeypatch.setattr(trainer, "make_steps", make_steps)
+    with pytest.raises(run_guards.Stopped, match=r"stopped by SIGTERM after step 2: saved .*ckpt/2;") as stop:
+        train(cfg, wd, progress=False)
+    assert stop.value.exit_status == 143 and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    monkeypatch.undo()
+    with workdir_lock.hold(wd, "another run"):
+        with pytest.raises(workdir_lock.WorkdirBusy, match=f"{wd} is in use by pid {os.getpid()} "):
+            train(cfg, wd, progress=False)
+    changed = tiny("backbone", "--config.optimizer.lr=0.5", "--config.data.workers=1")  # workers: host-only
+    with pytest.raises(ValueError, match=r"other config values: optimizer.lr: 0.01 -> 0.5; give the recorded"):
+        train(changed, wd, progress=False)
+    resumed = train(cfg, wd, progress=False)
+    assert resumed["step"] == 6
+    assert_trees_equal(full["vars"], resumed["vars"])
+    assert _losses(wd) == _losses(str(tmp_path / "full"))
+    recorded = open(os.path.join(wd, "config.json")).read()
+    train(changed, wd, progress=False, allow_changes=True)  # allowed: appended to the history
+    assert open(os.path.join(wd, "config.json")).read() == recorded
+    history = [json.loads(x) for x in open(os.path.join(wd, "config_history.jsonl"))]
+    assert history == [{"resumed_at_step": 6, "time": history[0]["time"],
+                        "changes": {"optimizer.lr": {"was": 0.01, "now": 0.5}}}]
+    for w in (wd, str(tmp_path / "full")):
+        tb = sorted((s, v) for t, s, v in _events(os.path.join(w, "tensorboard")) if t == "train/loss")
+        assert [s for s, _ in tb] == list(range(1, 7))
+        assert [v for _, v in tb] == pytest.approx(_losses(w), rel=1e-6)
+
+
 def test_bad_configs_fail_clearly(runs, tmp_path):
     w, _ = runs
     with pytest.raises(ValueError, match="unknown stage 'nope'"):
