@@ -30,6 +30,11 @@ def _holder(path: str) -> str:
 @contextlib.contextmanager
 def hold(workdir: str, what: str):
     """Hold ``workdir``'s lock for the body; `WorkdirBusy` names the holder when another process has it."""
+    created = []  # the folders made for the lock, removed again if the run leaves nothing else in them
+    probe = os.path.abspath(workdir)
+    while not os.path.isdir(probe):
+        created.append(probe)
+        probe = os.path.dirname(probe)
     os.makedirs(workdir, exist_ok=True)
     path = os.path.join(workdir, LOCK_NAME)
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -44,5 +49,10 @@ def hold(workdir: str, what: str):
         os.write(fd, f"pid {os.getpid()} on {socket.gethostname()} ({what}, since {stamp})\n".encode())
         yield
     finally:
+        if created and os.listdir(workdir) == [LOCK_NAME]:  # a run that wrote nothing leaves no folder behind
+            os.remove(path)
+            for d in created:
+                with contextlib.suppress(OSError):
+                    os.rmdir(d)
         os.close(fd)  # closing the descriptor releases the lock; the file stays (its next holder rewrites it)
 

@@ -654,7 +654,7 @@ def test_inspect_names_a_truncated_shard(capsys, damaged):
 def test_train_names_a_truncated_shard_before_building_anything(capsys, damaged, tmp_path):
     ds, shard = damaged
     line = cli_error(capsys, "train", "--config", f"{TINY_EXPERIMENT}:backbone", "--workdir", str(tmp_path / "w"),
-                     "--no-progress", "--config.data.toy=False", f"--config.data.path={ds}",
+                     "--no-progress", f"--config.data.path={ds}",
                      "--config.data.train_split=test_similar", "--config.data.val_split=train")
     assert line.startswith(f"fsg-jax train: error: {shard} (split 'test_similar'): corrupt or truncated")
     assert not (tmp_path / "w" / "ckpt").exists()
