@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "import-weights": ("fsg_jax.models.import_cli", "convert an upstream PyTorch checkpoint (a state dict or a whole pickled nn.Module, read without running it) into an orbax checkpoint"),
     "synth": ("fsg_jax.data.synthetic", "write a synthetic GraspNet-format dataset (pybullet clutter, rendered RGB-D, grasp labels)"),
     "train": ("fsg_jax.train.cli", "train one stage of FSG-Net from an experiments/*.py config"),
-    "tables": ("fsg_jax.eval.run_tables", "evaluate every Table II row (or load its episodes) and write Table II + the few-shot table"),
+    "tables": ("fsg_jax.eval.cli", "evaluate every Table II row (or load its episodes) and write Table II + the few-shot table"),
     "predict": ("fsg_jax.predict_cli", "predict one semantic grasp per query image from 5 support image+mask pairs, or with --model grconvnet|ggcnn|ggcnn2 a released baseline's class-agnostic grasp (JSON; optional overlay)"),
     "plot": ("fsg_jax.train.plot", "draw a work dir's training curves (metrics.jsonl) to a PNG"),
     "sim-trials": ("fsg_jax.sim.trials", "simulated robot trials (paper §VI-C): grasp novel objects with a parallel-jaw gripper in pybullet"),

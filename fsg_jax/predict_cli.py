@@ -43,10 +43,15 @@ import json
 import os
 import sys
 
+import cv2
 import numpy as np
 
+from fsg_jax.data.decode import support_views
 from fsg_jax.data.output_files import check_output_dir
 from fsg_jax.data.plausibility import depth_warnings
+from fsg_jax.data.rects import rect_corners
+from fsg_jax.data.synth_render import KINECT_K, KINECT_SIZE
+from fsg_jax.eval.metrics import pred_rect
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 BASELINES = ("ggcnn", "ggcnn2", "grconvnet")  # = fsg_jax.baselines.BASELINES (not imported here: no JAX)
@@ -74,8 +79,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def read_image(path: str, what: str, depth: bool = False) -> np.ndarray:
-    import cv2
-
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path} ({what}) does not exist")
     img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
@@ -97,8 +100,6 @@ def read_image(path: str, what: str, depth: bool = False) -> np.ndarray:
 
 
 def read_mask(path: str) -> np.ndarray:
-    import cv2
-
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path} (support mask) does not exist")
     m = cv2.imread(path, cv2.IMREAD_UNCHANGED)
@@ -132,8 +133,6 @@ def support_pairs(folder: str) -> list[tuple[str, str]]:
 
 def load_supports(folder: str, size: int) -> tuple[np.ndarray, np.ndarray]:
     """(K, size, size, 3) uint8 and (K, size, size) uint8 model-view supports (`inference.support_views`)."""
-    from fsg_jax.data.decode import support_views
-
     rgbs, masks = [], []
     for img_path, mask_path in support_pairs(folder):
         rgb = read_image(img_path, "support image")
@@ -170,8 +169,6 @@ def query_pairs(rgb: str, depth: str) -> tuple[list[tuple[str, str]], bool]:
 
 
 def default_camk(shape) -> np.ndarray:
-    from fsg_jax.data.synth_render import KINECT_K, KINECT_SIZE
-
     h, w = shape[:2]
     k = np.array(KINECT_K, np.float64)
     k[0] *= w / KINECT_SIZE[0]
@@ -192,11 +189,6 @@ def grasp_pose(x, y, theta, z, k) -> dict:
 def draw_overlay(path: str, rgb: np.ndarray, g: dict | None, view=None) -> None:
     """The grasp rectangle (red, jaws thick) and centre (yellow) on the frame; `view` (a baseline's
     centred crop) as a thin grey square. `g` None: the frame (and the view) only."""
-    import cv2
-
-    from fsg_jax.data.rects import rect_corners
-    from fsg_jax.eval.metrics import pred_rect
-
     img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR).copy()
     if view is not None:
         cv2.rectangle(img, (view.left, view.top), (view.left + view.crop - 1, view.top + view.crop - 1),

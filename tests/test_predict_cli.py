@@ -151,7 +151,7 @@ def test_predict_cli_imports_no_jax():
     import subprocess
     import sys
 
-    code = "import sys, fsg_jax.predict_cli, fsg_jax.eval.run_tables, fsg_jax.train.cli; print('jax' in sys.modules)"
+    code = "import sys, fsg_jax.predict_cli, fsg_jax.eval.cli, fsg_jax.train.cli; print('jax' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 

@@ -1,4 +1,4 @@
-"""`fsg-jax tables --config experiments/table2.py[:quick] --out DIR`: every Table II row and FSS-table entry.
+"""Every Table II row and FSS-table entry of a tables config (`fsg-jax tables`, `fsg_jax.eval.cli`).
 
 For each Table II row of the config (``config.rows.<key> = {kind, workdirs}``) and each split of
 ``config.splits``, the row's modules are loaded from its work dirs (`checkpoints.load_modules`) and
@@ -23,27 +23,23 @@ which equal a single-process run's.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import sys
 import time
 
-from fsg_jax import workdir_lock
-from fsg_jax.data.output_files import check_replaceable
+from fsg_jax.data.dataset import OfflineDataset
+from fsg_jax.data.decode import FSS_KIND
+from fsg_jax.eval import evaluate as ev
+from fsg_jax.eval import runners
+from fsg_jax.eval.checkpoints import load_modules
+from fsg_jax.eval.evaluate import EvalSpec
+from fsg_jax.eval.pictures import draw_episodes
+from fsg_jax.eval.tables import write_tables
+from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import distributed
-
-ACCEPTS_CONFIG_OVERRIDES = True
-
+from fsg_jax.train.config import load_config
 
 TABLES_MARKERS = ("results.json", "episodes", "pictures")  # what run_tables writes into --out
-
-
-def add_arguments(parser) -> None:
-    parser.add_argument("--config", required=True, help="experiments/table2.py[:quick]")
-    parser.add_argument("--out", required=True, help="output folder (resumable: episodes already there are reused)")
-    parser.add_argument("--no-progress", action="store_true")
-    distributed.add_arguments(parser)
 
 
 def _exists(paths) -> list[str]:
@@ -96,8 +92,6 @@ def check_splits(config, ds) -> None:
 
 
 def _spec(config, split, meta, classes=None):
-    from fsg_jax.eval.evaluate import EvalSpec
-
     d = meta.get("data", {})
     e = config.eval
     return EvalSpec(split=split, episodes=int(e.episodes), image_size=int(e.get("image_size") or d.get("image_size", 65)),
@@ -108,13 +102,6 @@ def _spec(config, split, meta, classes=None):
 
 
 def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> dict:
-    from fsg_jax.data.dataset import OfflineDataset
-    from fsg_jax.eval import evaluate as ev
-    from fsg_jax.eval import runners
-    from fsg_jax.eval.checkpoints import load_modules
-    from fsg_jax.eval.tables import write_tables
-    from fsg_jax.data.decode import FSS_KIND
-
     check_table_config(config)
     ds = OfflineDataset(config.data_path) if ds is None else ds
     check_splits(config, ds)
@@ -152,8 +139,6 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
                 f"FSS mIoU {100 * s['fss']['miou']:5.1f}  (random object A_Sem {100 * s['random_object_A_Sem']:.1f})")
         log(f"[tables] {row}: {time.perf_counter() - t:.0f} s")
         if rc.kind == "fsgnet" and keep and primary:
-            from fsg_jax.eval.pictures import draw_episodes
-
             for split, sink in picture_sink.items():
                 draw_episodes(ds, sink, _spec(config, split, meta), os.path.join(out, "pictures"), split)
     if config.get("oracle", False) and results["table2"]:  # GT maps through the same path: an upper bound
@@ -166,8 +151,6 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
                 results["meta"][f"oracle_{m}_{split}_pct"] = round(100 * s["accuracy"][m]["accuracy"], 1)
             log(f"[tables] oracle (GT maps) {split}: " + ", ".join(
                 f"{m} {100 * s['accuracy'][m]['accuracy']:.1f}" for m in ("A_Sem", "A_SemGR", "A_AgnGR")))
-    from fsg_jax.train import checkpoint as ckpt
-
     for module, folds in (config.get("fss") or {}).items():
         entry = {"fold_miou": {}, "fold_fb_iou": {}, "n_episodes": {}, "fold_class_iou": {}}
         for fold, wd in folds.items():
@@ -209,22 +192,6 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
 
 def load_table_config(spec: str, overrides=()):
     """`experiments/table2.py[:arg]` -> its get_config(arg) with `--config.key=value` overrides (no stage)."""
-    from fsg_jax.train.config import load_config
-
     config = load_config(spec, overrides, what="tables config", check_stage=False)
     check_table_config(config)
     return config
-
-
-def run(args) -> int:
-    check_replaceable(args.out, "--out", TABLES_MARKERS, resumable=True)  # resumes only its own output
-    config = load_table_config(args.config, getattr(args, "overrides", []))
-    distributed.initialize_from_args(args)  # before any JAX computation
-    # one writer per --out (process 0 writes it; the others only compute their episodes)
-    lock = workdir_lock.hold(args.out, "fsg-jax tables") if distributed.is_primary() else contextlib.nullcontext()
-    with distributed.exit_on_failure("tables"), lock:
-        r = run_tables(config, args.out, progress=not args.no_progress,
-                       log=lambda m: print(m, file=sys.stderr, flush=True))
-    if distributed.is_primary():
-        print(r["paths"]["markdown"].read_text())
-    return 0
