@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import glob
 import io
+import json
 import os
 import secrets
 import shutil
@@ -74,6 +75,21 @@ def check_replaceable(path: str, what: str, markers: tuple[str, ...], force: boo
                          f"into it{'' if resumable else ', even with --force'} (name a new or empty folder)")
     if not (force or resumable):
         raise ValueError(f"{what} {path} exists (an earlier output); pass --force to replace it")
+
+
+def read_json_object(path: str, what: str) -> dict | None:
+    """The JSON object in `path` (None when there is no such file); a one-line ValueError naming the file and
+    `what` it is when it cannot be read or holds something else."""
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path) as f:
+            obj = json.load(f)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path} ({what}) cannot be read: {err}") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path} ({what}) holds a {type(obj).__name__}, not a JSON object")
+    return obj
 
 
 def check_output_file(path: str, what: str) -> None:

@@ -31,8 +31,8 @@ import json
 import os
 import sys
 
-from fsg_jax.data.output_files import (check_replaceable, make_dirs, remove_created, remove_path, replace_path,
-                                       temporary_sibling)
+from fsg_jax.data.output_files import (check_replaceable, make_dirs, read_json_object, remove_created, remove_path,
+                                       replace_path, temporary_sibling)
 from fsg_jax.models import torch_pickle
 
 META_FILE = "import_weights.json"
@@ -111,17 +111,8 @@ def _tuples(value):
 
 def read_meta(path: str) -> dict:
     """`META_FILE` of an import-weights folder (JSON lists back as tuples); {} when it has none."""
-    meta_path = os.path.join(path, META_FILE)
-    if not os.path.isfile(meta_path):
-        return {}
-    try:
-        with open(meta_path) as f:
-            meta = json.load(f)
-    except (OSError, ValueError) as err:
-        raise ValueError(f"{meta_path} (import-weights metadata) is not readable JSON: {err}") from None
-    if not isinstance(meta, dict):
-        raise ValueError(f"{meta_path} (import-weights metadata) is not a JSON object")
-    return _tuples(meta)
+    meta = read_json_object(os.path.join(path, META_FILE), "import-weights metadata")
+    return {} if meta is None else _tuples(meta)
 
 
 def load_variables(path: str) -> dict:

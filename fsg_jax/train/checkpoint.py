@@ -2,8 +2,11 @@
 
 Work-dir layout::
 
-    W/config.json          the resolved config
-    W/metrics.jsonl        one JSON object per logged step / validation
+    W/config.json          the resolved config of the run (a resume keeps it)
+    W/config_history.jsonl values changed on resume with --allow-config-changes
+    W/metrics.jsonl        one JSON object per logged step / validation (the source of truth)
+    W/tensorboard/         the same scalars as TensorBoard events
+    W/.lock                held by the run writing W (`fsg_jax.workdir_lock`)
     W/ckpt/<step>/{params,opt_state,meta}   the latest `max_to_keep` checkpoints (resume)
     W/best/<step>/{params,meta}             the best checkpoint on validation (what later stages load)
 
@@ -31,6 +34,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import traverse_util
 
+from fsg_jax.data.output_files import read_json_object
 from fsg_jax.models import variables as variables_layout
 
 ITEMS = ("params", "opt_state", "meta")
@@ -156,17 +160,7 @@ def rebuild_opt_state(template, leaves: dict):
 def read_workdir_config(workdir: str) -> dict | None:
     """The resolved config a work dir keeps in ``config.json`` (None when it has none); ValueError naming the
     file when it is not a JSON object."""
-    path = os.path.join(workdir, "config.json")
-    if not os.path.isfile(path):
-        return None
-    try:
-        with open(path) as f:
-            cfg = json.load(f)
-    except (OSError, ValueError) as err:
-        raise ValueError(f"{path} (the work dir's config) cannot be read: {err}") from None
-    if not isinstance(cfg, dict):
-        raise ValueError(f"{path} (the work dir's config) holds a {type(cfg).__name__}, not a JSON object")
-    return cfg
+    return read_json_object(os.path.join(workdir, "config.json"), "the work dir's config")
 
 
 def has_checkpoint(directory: str) -> bool:

@@ -282,8 +282,7 @@ def open_workdir(config, workdir: str, allow_changes: bool = False):
     os.makedirs(workdir, exist_ok=True)
     path, ckpt_dir = os.path.join(workdir, "config.json"), os.path.join(workdir, "ckpt")
     if os.path.isfile(path) and ckpt.has_checkpoint(ckpt_dir):
-        with open(path) as f:
-            recorded = json.load(f)
+        recorded = ckpt.read_workdir_config(workdir)
         changes = run_guards.config_changes(recorded, json.loads(config.to_json_best_effort()), HOST_ONLY_KEYS)
         if changes and not allow_changes:
             raise ValueError(f"{workdir} resumes a run made with other config values: "

@@ -113,7 +113,8 @@ def test_optimizer_state_holds_no_frozen_leaves(runs):
 
 def test_best_checkpoint_and_layout(runs):
     w, _ = runs
-    assert sorted(os.listdir(w["backbone"])) == ["best", "ckpt", "config.json", "metrics.jsonl"]
+    assert sorted(os.listdir(w["backbone"])) == [".lock", "best", "ckpt", "config.json", "metrics.jsonl",
+                                                "tensorboard"]
     assert sorted(os.listdir(os.path.join(w["backbone"], "ckpt"))) == ["3", "6"]
     assert len(os.listdir(os.path.join(w["backbone"], "best"))) == 1
     rows = [json.loads(line) for line in open(os.path.join(w["backbone"], "metrics.jsonl"))]
