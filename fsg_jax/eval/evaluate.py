@@ -1,4 +1,4 @@
-"""Evaluation of Table II rows over deterministic few-shot episodes of a split (SPEC §6).
+"""Evaluation of Table II rows over deterministic few-shot episodes of a split (paper §VI-B).
 
 Episodes. `EpisodeSampler` (the training sampler) with augmentation off and a fixed seed: episode ``i`` is
 item ``i mod Q`` of epoch ``i div Q`` (Q = eligible query frames), i.e. a query frame, a target class present

@@ -134,8 +134,10 @@ def example_inputs(name: str, module) -> tuple:
         return (z(1, 96, 96, cin),)
     if name in models.FEW_SHOT_NAMES or name == "fsgnet":  # query (fsgnet: + depth), supports, masks, seeds
         k = int(getattr(module, "shots", 1) or 1)
+        fss = getattr(module, "fss", module)  # FSGNet's few-shot module, or the module itself
+        sp = int(getattr(fss, "max_sp", 1) or 1)  # ASGNet's seed slots; the others ignore their seeds
         depth = (z(1, s, s, 1),) if name == "fsgnet" else ()
-        return (z(1, s, s, 3), *depth, z(1, k, s, s, 3), z(1, k, s, s), z(1, k, 5, 2, dtype=jnp.int32))
+        return (z(1, s, s, 3), *depth, z(1, k, s, s, 3), z(1, k, s, s), z(1, k, sp, 2, dtype=jnp.int32))
     raise ValueError(f"no example inputs for model {name!r}")
 
 
