@@ -167,6 +167,22 @@ def _rate(x) -> str:
     return "-" if x is None else (f"{x:.0f}" if x >= 100 else f"{x:#.3g}")
 
 
+def predictor_ab_section(name: str, d: dict) -> list[str]:
+    """predictor_ab*.json: the Predictor's calls/s on two trees, sides alternating in their own processes."""
+    a, b = d["A"], d["B"]
+    out = [f"### `{name}` (`benchmarks/predictor_ab.py`)", "",
+           f"A = {a['rev']}, B = {b['rev']}; {d['size']} px FSG-Net (ASGNet), batch 1, {d['calls']} calls x "
+           f"{d['rounds']} rounds per side, {d['cpus']} CPUs, load {d['load_end']:.1f} at the end.", "",
+           "| program | A calls/s (median, best) | B calls/s (median, best) | B / A | CPU ms per call A / B |",
+           "|---|---|---|---|---|"]
+    for r in d["rows"]:
+        ra, rb = r["A"], r["B"]
+        out.append(f"| {r['program']} | {ra['per_s_median']:.1f}, {ra['per_s_best']:.1f} | {rb['per_s_median']:.1f}, "
+                   f"{rb['per_s_best']:.1f} | {r['b_over_a_median']:.2f} | {ra['cpu_ms_median']:.1f} / "
+                   f"{rb['cpu_ms_median']:.1f} |")
+    return out + [""]
+
+
 def input_pipeline_section(name: str, d: dict) -> list[str]:
     """input_pipeline*.json: the host's items/s and CPU ms per item per stage and worker count, then the items/s
     a GPU consumes (the train step's FLOPs at a fraction of the H100 peaks) and the host's share of it."""
@@ -229,6 +245,8 @@ def render(results_dir: str) -> str:
             sections["Training steps"] += train_step_section(name, d)
         elif name.startswith("inference"):
             sections["Inference"] += inference_section(name, d)
+        elif name.startswith("predictor_ab"):
+            sections["Before / after"] += predictor_ab_section(name, d)
         elif name.startswith("input_pipeline"):
             sections["Input pipeline"] += input_pipeline_section(name, d)
         elif name in ("conv3x3.json", "native_conv.json"):
