@@ -283,6 +283,9 @@ def open_workdir(config, workdir: str, allow_changes: bool = False):
     path, ckpt_dir = os.path.join(workdir, "config.json"), os.path.join(workdir, "ckpt")
     if os.path.isfile(path) and ckpt.has_checkpoint(ckpt_dir):
         recorded = ckpt.read_workdir_config(workdir)
+        if recorded.get("stage") != config.stage:  # another stage's work dir: not a resume at all
+            raise ValueError(f"{workdir} holds a checkpoint of stage {recorded.get('stage')!r}, not "
+                             f"{config.stage!r}: use another --workdir")
         changes = run_guards.config_changes(recorded, json.loads(config.to_json_best_effort()), HOST_ONLY_KEYS)
         if changes and not allow_changes:
             raise ValueError(f"{workdir} resumes a run made with other config values: "

@@ -58,15 +58,20 @@ def test_config_changes_name_each_key_and_both_values(tmp_path):
 
 
 def test_signal_sets_a_flag_and_a_second_one_stops():
+    before = signal.getsignal(signal.SIGTERM)
     with run_guards.StopOnSignal() as stop:
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.signum == signal.SIGTERM and stop.exit_status == 143
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers are restored
-    with run_guards.StopOnSignal() as stop:
-        os.kill(os.getpid(), signal.SIGINT)
-        assert stop.exit_status == 130
-        with pytest.raises(KeyboardInterrupt):  # the second one goes through (Python's default SIGINT)
+    assert signal.getsignal(signal.SIGTERM) == before  # the handlers are restored
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)  # Python's own (a test runner may set another)
+    try:
+        with run_guards.StopOnSignal() as stop:
             os.kill(os.getpid(), signal.SIGINT)
+            assert stop.exit_status == 130
+            with pytest.raises(KeyboardInterrupt):  # the second one goes through (Python's default SIGINT)
+                os.kill(os.getpid(), signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def _events(folder: str) -> list:

@@ -165,9 +165,10 @@ def test_signal_lock_resume_config_and_tensorboard(tmp_path, monkeypatch):
         return step, eval_step
 
     monkeypatch.setattr(trainer, "make_steps", make_steps)
+    before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(run_guards.Stopped, match=r"stopped by SIGTERM after step 2: saved .*ckpt/2;") as stop:
         train(cfg, wd, progress=False)
-    assert stop.value.exit_status == 143 and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    assert stop.value.exit_status == 143 and signal.getsignal(signal.SIGTERM) == before
     monkeypatch.undo()
     with workdir_lock.hold(wd, "another run"):
         with pytest.raises(workdir_lock.WorkdirBusy, match=f"{wd} is in use by pid {os.getpid()} "):
