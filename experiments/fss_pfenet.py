@@ -35,7 +35,8 @@ def get_config(arg=None):
         folds=[[0, 2, 5, 7, 8, 9, 11], [14, 17, 18, 20, 21, 22, 26], [27, 29, 30, 38, 41, 48, 51],
                [52, 58, 60, 61, 62, 63, 66]],
         fold=arg.fold, classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
-        train_scenes=None, augment=True, depth_span_mm=400, workers=4, prefetch=2,
+        train_scenes=None, frame_list=None, val_frame_list=None,
+        train_views_per_scene=32, val_views_per_scene=None, augment=True, depth_span_mm=400, workers=4, prefetch=2,
         query_scale_rotate=True)  # ASGNet's query scale / rotation too (the supports always get it)
     c.model = dict(fss_name="pfenet", fss={}, backbone={}, angle={}, width={}, quality={})
     # ASGNet's recipe (every few-shot module gets it): SGD momentum 0.9, wd 1e-4, poly 0.9, base lr 0.005 with
@@ -52,6 +53,7 @@ def get_config(arg=None):
 
     if arg.quick:  # 97 px synthetic data, small networks, a few minutes on a CPU
         c.data.path = "synthetic_out"
+        c.data.train_views_per_scene = c.data.val_views_per_scene = None  # every view of the small scenes
         c.data.image_size, c.data.crop_size = 97, None
         c.data.folds = [[0, 1], [2, 3], [4, 5], [6, 7, 8]]  # `fsg-jax synth --classes 12` seen classes
         c.data.depth_span_mm, c.data.workers = 50, 2

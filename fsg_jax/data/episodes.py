@@ -36,7 +36,7 @@ from typing import Sequence
 
 import numpy as np
 
-from fsg_jax.data import augment
+from fsg_jax.data import augment, frame_lists
 from fsg_jax.data.heatmaps import continuous_grasp_maps, quality_target, sigma_for_size
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points
 
@@ -97,6 +97,8 @@ class EpisodeSpec:
     seed: int = 0
     min_support_frames: int | None = None  # None = shots (distinct); fewer allows repeats (tiny datasets)
     scenes: tuple[int, ...] | None = None  # only frames of these scene ids (queries and supports); None = all
+    frame_list: str | None = None  # an upstream-format list file: only its frames (`fsg_jax.data.frame_lists`)
+    views_per_scene: int | None = None  # without a list: a fixed subset of this many frames per scene
     continuous_grasp: bool = False  # items also hold 'angle_rad' / 'width_mm' (GG-CNN / GR-ConvNet targets)
     query_scale_rotate: bool = False  # ASGNet's query scale / rotation (few-shot training, `augment_query`)
 
@@ -112,11 +114,8 @@ class EpisodeSampler:
         self.ds, self.spec = ds, spec
         index = {int(c): sorted(map(int, v)) for c, v in ds.class_frames(spec.split).items()}
         frame_ids = range(_num_records(ds, spec.split))
-        if spec.scenes is not None:
-            keep = set(map(int, spec.scenes))
-            frame_ids = [i for i, (scene, _) in enumerate(ds.frames(spec.split)) if int(scene) in keep]
-            if not frame_ids:
-                raise ValueError(f"split {spec.split!r} has no frame of scenes {sorted(keep)} (data.train_scenes)")
+        if spec.frame_list is not None or spec.views_per_scene is not None or spec.scenes is not None:
+            frame_ids = self._frames_used(ds, spec)
             inside = set(frame_ids)
             index = {c: [f for f in v if f in inside] for c, v in index.items()}
         allowed = set(index) if spec.classes is None else set(map(int, spec.classes))
@@ -138,6 +137,27 @@ class EpisodeSampler:
                 f" of {sorted(index)} after the class rules, >= {need} other frames each) - fewer than one batch of "
                 f"{spec.batch_size}; check data.classes / data.exclude_classes / the dataset")
         self.steps_per_epoch = len(self.queries) // spec.batch_size
+        self.frames_used = len(frame_ids)
+
+    @staticmethod
+    def _frames_used(ds, spec: EpisodeSpec) -> list[int]:
+        """Record indices the episodes may use: the frame list's (else the per-scene subset, else all),
+        then only those of `spec.scenes`."""
+        frames = ds.frames(spec.split)
+        if spec.frame_list is not None:
+            camera = (getattr(ds, "metadata", None) or {}).get("params", {}).get("camera")
+            listed = frame_lists.read_frame_list(spec.frame_list, "frame list", camera)
+            ids = frame_lists.listed_indices(frames, listed, spec.frame_list, "frame list", spec.split)
+        elif spec.views_per_scene is not None:
+            ids = frame_lists.per_scene_subset(frames, spec.views_per_scene)
+        else:
+            ids = list(range(len(frames)))
+        if spec.scenes is not None:
+            keep = set(map(int, spec.scenes))
+            ids = [i for i in ids if int(frames[i][0]) in keep]
+            if not ids:
+                raise ValueError(f"split {spec.split!r} has no frame of scenes {sorted(keep)} (data.train_scenes)")
+        return ids
 
     @property
     def target_classes(self) -> list[int]:

@@ -16,6 +16,10 @@ manner): the paper setting first, then a short ``if arg.quick:`` block. Keys (al
   data.min_support_frames        None = `shots` distinct frames; smaller allows repeats on tiny datasets
   data.train_scenes              None = every scene of train_split; a list = only those scenes' frames (the
                                  demo trains the few-shot module and the Quality module on disjoint scenes)
+  data.frame_list / val_frame_list  an upstream-format list (`lists/train_split.txt`: 'scene_XXXX/<camera>/rgb/
+                                 NNNN.png ...' a line) of the training / validation frames; None = no list
+  data.train_views_per_scene / val_views_per_scene  without a list: a fixed subset of this many frames per
+                                 scene (the paper configs: upstream's list sizes), None = every frame
   data.augment, depth_span_mm    training augmentation on/off, depth translation span
   data.query_scale_rotate        ASGNet's scale 0.8-1.25 / rotation +-10 deg of the training query (the paper
                                  few-shot configs; the supports always get it)
@@ -184,6 +188,8 @@ RULES: dict[str, tuple] = {
     "data.classes": ((_LIST, _NONE),), "data.exclude_classes": ((_LIST,),),
     "data.quality_classes": ((_STR,), _one_of("unused", "all")),
     "data.min_support_frames": ((_INT, _NONE), _at_least(1)), "data.train_scenes": ((_LIST, _NONE),),
+    "data.frame_list": ((_STR, _NONE),), "data.val_frame_list": ((_STR, _NONE),),
+    "data.train_views_per_scene": ((_INT, _NONE), _at_least(1)), "data.val_views_per_scene": ((_INT, _NONE), _at_least(1)),
     "data.augment": ((_BOOL,),), "data.depth_span_mm": ((_NUM,), _at_least(0)),
     "data.workers": ((_INT,), _at_least(0)), "data.prefetch": ((_INT,), _at_least(0)),
     "model.fss_name": ((_STR,), _one_of(*FEW_SHOT_NAMES)),

@@ -258,6 +258,8 @@ class Stage:
             augment=train and d.augment, depth_span_mm=d.depth_span_mm, seed=config.seed + (0 if train else 1),
             min_support_frames=d.min_support_frames, continuous_grasp=self.continuous_grasp,
             scenes=tuple(d.train_scenes) if train and d.train_scenes is not None else None,
+            frame_list=d.frame_list if train else d.val_frame_list,
+            views_per_scene=d.train_views_per_scene if train else d.val_views_per_scene,
             query_scale_rotate=bool(d.query_scale_rotate))
 
 

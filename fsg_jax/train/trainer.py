@@ -271,6 +271,7 @@ def _summarise(acc: dict) -> dict:
 
 WORKDIR_MARKERS = ("config.json", "ckpt", "best", "metrics.jsonl")  # what makes a folder a work dir of ours
 HOST_ONLY_KEYS = ("data.workers", "data.prefetch")  # how fast batches are made, not which: free to change
+RECORDED_KEYS = ("data_summary",)  # what the trainer adds to config.json (not a config key)
 
 
 def open_workdir(config, workdir: str, allow_changes: bool = False):
@@ -286,7 +287,8 @@ def open_workdir(config, workdir: str, allow_changes: bool = False):
         if recorded.get("stage") != config.stage:  # another stage's work dir: not a resume at all
             raise ValueError(f"{workdir} holds a checkpoint of stage {recorded.get('stage')!r}, not "
                              f"{config.stage!r}: use another --workdir")
-        changes = run_guards.config_changes(recorded, json.loads(config.to_json_best_effort()), HOST_ONLY_KEYS)
+        changes = run_guards.config_changes(recorded, json.loads(config.to_json_best_effort()),
+                                            HOST_ONLY_KEYS + RECORDED_KEYS)
         if changes and not allow_changes:
             raise ValueError(f"{workdir} resumes a run made with other config values: "
                              f"{run_guards.describe_changes(changes)}; give the recorded values, another "
@@ -301,6 +303,22 @@ def open_workdir(config, workdir: str, allow_changes: bool = False):
         with open(path, "w") as f:
             f.write(config.to_json_best_effort(indent=2, sort_keys=True))
     return primary, log
+
+
+def record_data_summary(workdir: str, sampler, val_sampler, primary: bool, log) -> dict:
+    """{'train' / 'val': {'query_frames', 'frames', 'steps_per_epoch'}}: printed, and kept in config.json as
+    'data_summary' (what an epoch means for this run)."""
+    summary = {name: {"query_frames": len(s.queries), "frames": s.frames_used, "steps_per_epoch": s.steps_per_epoch}
+               for name, s in (("train", sampler), ("val", val_sampler)) if s is not None}
+    log("data: " + "; ".join(f"{k} {v['query_frames']} query frames of {v['frames']}, {v['steps_per_epoch']} steps "
+                             "per epoch" for k, v in summary.items()))
+    path = os.path.join(workdir, "config.json")
+    if primary:
+        recorded = ckpt.read_workdir_config(workdir) or {}
+        with open(path + ".tmp", "w") as f:
+            json.dump({**recorded, "data_summary": summary}, f, indent=2, sort_keys=True)
+        os.replace(path + ".tmp", path)
+    return summary
 
 
 def freeze(config, stage: Stage, variables: dict) -> tuple[dict, set]:
@@ -478,6 +496,7 @@ def _train(config, workdir: str, stop_after, progress: bool, dataset, allow_chan
     ds = open_dataset(config.data.path) if dataset is None else dataset
     sampler = make_sampler(ds, config, stage, config.data.train_split, train=True)
     val_sampler = make_sampler(ds, config, stage, config.data.val_split, train=False) if tc.val_every else None
+    record_data_summary(workdir, sampler, val_sampler, primary, log)
 
     # ---- models, trainable / frozen partition, optimizer, variables (resume > init paths > random) ----
     models = build_models(config, stage)
