@@ -126,7 +126,13 @@ def install_recorder(records: list, scenario: list):
                                       .mlir_module())
             except Exception as err:  # noqa: BLE001 (recorded: a program that cannot be exported)
                 cuda = f"export failed: {type(err).__name__}: {err}"
-            records.append({"scenario": scenario[0], "name": self._name.split(".")[-1], "cpu": cpu, "cuda": cuda})
+            try:  # XLA's estimate for the CUDA program (no GPU needed): flops and bytes accessed
+                ca = self._jitted.trace(*args, **kwargs).lower(lowering_platforms=("cuda",)).cost_analysis()
+                cost = {k: float(ca[k]) for k in ("flops", "bytes accessed") if k in ca}
+            except Exception as err:  # noqa: BLE001 (recorded: no estimate)
+                cost = {"error": f"{type(err).__name__}: {err}"}
+            records.append({"scenario": scenario[0], "name": self._name.split(".")[-1], "cpu": cpu, "cuda": cuda,
+                            "cuda_cost": cost})
 
         def __getattr__(self, name):
             return getattr(self._jitted, name)
@@ -246,7 +252,7 @@ def dump(args) -> int:
         for kind in ("cpu", "cuda"):
             with open(os.path.join(args.out, f"{stem}.{kind}.txt"), "w") as f:
                 f.write(r[kind])
-        index.append({"scenario": r["scenario"], "name": r["name"], "stem": stem})
+        index.append({"scenario": r["scenario"], "name": r["name"], "stem": stem, "cuda_cost": r.get("cuda_cost")})
     with open(os.path.join(args.out, "index.json"), "w") as f:
         json.dump(index, f, indent=1)
     print(f"{len(records)} programs -> {args.out}", file=sys.stderr)
@@ -271,8 +277,15 @@ def compare(args) -> int:
         out: dict = {}
         for e in index:
             out.setdefault((e["scenario"], e["name"]), []).append(e["stem"])
+            costs[(folder, e["stem"])] = e.get("cuda_cost") or {}
         return out
 
+    def cost_ratio(stem_a: str, stem_b: str) -> str:
+        ca, cb = costs[(args.before, stem_a)], costs[(args.after, stem_b)]
+        parts = [f"{k} x{cb[k] / ca[k]:.3f}" for k in ("flops", "bytes accessed") if ca.get(k) and k in cb]
+        return f"; XLA estimate after / before: {', '.join(parts)}" if parts else ""
+
+    costs: dict = {}
     a, b = load(args.before), load(args.after)
     total, rows = 0, []
     for key in sorted(set(a) | set(b)):
@@ -289,7 +302,8 @@ def compare(args) -> int:
                 diff = [ln for ln in difflib.unified_diff(ta, tb, lineterm="", n=0)
                         if ln[:1] in "+-" and not ln.startswith(("+++", "---"))]
                 total += len(diff)
-                rows.append((key, i, kind, f"{len(diff)} differing lines ({len(ta)} / {len(tb)} lines)"))
+                rows.append((key, i, kind, f"{len(diff)} differing lines ({len(ta)} / {len(tb)} lines)"
+                             + (cost_ratio(sa[i], sb[i]) if kind == "cuda" and diff else "")))
                 if diff and args.show:
                     print("\n".join(diff[: args.show]))
     for (scn, name), i, kind, what in rows:
