@@ -22,7 +22,7 @@ import ast
 import pathlib
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "fsg_jax"
-HELPERS = ("fsg_jax", "fsg_jax.malloc_tuning", "fsg_jax.xla_options", "fsg_jax.native", "fsg_jax.workdir_lock")
+HELPERS = ("fsg_jax", "fsg_jax.malloc_tuning", "fsg_jax.xla_options", "fsg_jax.native")
 LAYERS = {  # group (a module or a package) -> rank
     **{h: 0 for h in HELPERS},
     "fsg_jax.data": 1,

@@ -5,18 +5,19 @@ name), and npz files are byte-reproducible."""
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import glob
 import io
 import json
 import os
 import secrets
 import shutil
+import socket
+import time
 import zipfile
 from typing import Iterator
 
 import numpy as np
-
-from fsg_jax.workdir_lock import LOCK_NAME
 
 
 def _nearest_existing(path: str) -> str:
@@ -35,6 +36,9 @@ def check_output_dir(path: str, what: str) -> None:
         raise ValueError(f"{what} {path} {where}, not a folder")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise ValueError(f"{what} {path}: {probe} is not writable")
+
+
+LOCK_NAME = ".lock"  # `hold_lock`'s file in the folder it guards
 
 
 def _is_temporary(name: str) -> bool:
@@ -193,3 +197,38 @@ def savez_deterministic(path: str, arrays: dict[str, np.ndarray], compress: bool
             info.compress_type = method
             info.external_attr = 0o644 << 16
             zf.writestr(info, buf.getvalue(), compresslevel=6 if compress else None)
+
+
+# ------------------------------------------------------------------------------ one writer per folder
+
+
+class WorkdirBusy(OSError):
+    """Another live process holds the folder's lock."""
+
+
+@contextlib.contextmanager
+def hold_lock(folder: str, what: str):
+    """Hold an advisory `fcntl.flock` on ``<folder>/.lock`` for the body (one writer per work dir); a second
+    holder gets `WorkdirBusy` naming the first (pid, host, `what`, since when). The kernel drops the lock
+    when its holder dies (kill -9 included), so a dead process's lock is simply taken over. Folders made for
+    the lock are removed again when the body leaves nothing else in them."""
+    created = make_dirs(folder)
+    path = os.path.join(folder, LOCK_NAME)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = "an unknown process"
+            with contextlib.suppress(OSError), open(path) as f:
+                holder = f.read().strip() or holder
+            raise WorkdirBusy(f"{folder} is in use by {holder}; wait for it to finish or use another work dir") from None
+        os.ftruncate(fd, 0)
+        since = time.strftime("%Y-%m-%d %H:%M:%S")
+        os.write(fd, f"pid {os.getpid()} on {socket.gethostname()} ({what}, since {since})\n".encode())
+        yield
+    finally:
+        if created and os.listdir(folder) == [LOCK_NAME]:  # a run that wrote nothing leaves no folder behind
+            os.remove(path)
+            remove_created(created)
+        os.close(fd)  # closing the descriptor releases the lock

@@ -6,8 +6,7 @@ from __future__ import annotations
 import contextlib
 import sys
 
-from fsg_jax import workdir_lock
-from fsg_jax.data.output_files import check_replaceable
+from fsg_jax.data.output_files import check_replaceable, hold_lock
 from fsg_jax.train import distributed
 
 ACCEPTS_CONFIG_OVERRIDES = True
@@ -27,7 +26,7 @@ def run(args) -> int:
     config = load_table_config(args.config, getattr(args, "overrides", []))
     distributed.initialize_from_args(args)  # before any JAX computation
     # one writer per --out (process 0 writes it; the others only compute their episodes)
-    lock = workdir_lock.hold(args.out, "fsg-jax tables") if distributed.is_primary() else contextlib.nullcontext()
+    lock = hold_lock(args.out, "fsg-jax tables") if distributed.is_primary() else contextlib.nullcontext()
     with distributed.exit_on_failure("tables"), lock:
         r = run_tables(config, args.out, progress=not args.no_progress,
                        log=lambda m: print(m, file=sys.stderr, flush=True))

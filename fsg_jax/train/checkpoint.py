@@ -6,7 +6,7 @@ Work-dir layout::
     W/config_history.jsonl values changed on resume with --allow-config-changes
     W/metrics.jsonl        one JSON object per logged step / validation (the source of truth)
     W/tensorboard/         the same scalars as TensorBoard events
-    W/.lock                held by the run writing W (`fsg_jax.workdir_lock`)
+    W/.lock                held by the run writing W (`fsg_jax.data.output_files.hold_lock`)
     W/ckpt/<step>/{params,opt_state,meta}   the latest `max_to_keep` checkpoints (resume)
     W/best/<step>/{params,meta}             the best checkpoint on validation (what later stages load)
 

@@ -9,6 +9,8 @@ import os
 import signal
 import time
 
+from flax.traverse_util import flatten_dict
+
 # exit statuses of a run stopped by a signal (the shell's 128 + signal number)
 EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
@@ -16,21 +18,10 @@ EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
 # a resumed run is the same run
 
 
-def flat_items(tree: dict, prefix: str = "") -> dict:
-    """{'a.b': leaf} of a nested dict (lists and tuples are leaves)."""
-    out = {}
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            out.update(flat_items(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def config_changes(recorded: dict, current: dict, ignore: tuple[str, ...] = ()) -> list[tuple[str, object, object]]:
     """[(key, recorded value, current value)] of every key whose value differs (a missing key reads
     '<absent>'), keys under an `ignore` prefix left out; JSON round-trips `current` so tuples equal lists."""
-    a, b = flat_items(recorded), flat_items(json.loads(json.dumps(current)))
+    a, b = (flatten_dict(t, sep=".") for t in (recorded, json.loads(json.dumps(current))))
     absent = "<absent>"
     keys = sorted(k for k in set(a) | set(b) if not k.startswith(ignore))
     return [(k, a.get(k, absent), b.get(k, absent)) for k in keys if a.get(k, absent) != b.get(k, absent)]

@@ -43,8 +43,7 @@ from tqdm import tqdm
 
 from fsg_jax.data.dataset import OfflineDataset
 from fsg_jax.data.episodes import BatchLoader, EpisodeSampler
-from fsg_jax import workdir_lock
-from fsg_jax.data.output_files import check_replaceable
+from fsg_jax.data.output_files import atomic_path, check_replaceable, hold_lock
 from fsg_jax.models import build
 from fsg_jax.models import variables as variables_layout
 from fsg_jax.train import checkpoint as ckpt
@@ -219,10 +218,10 @@ class MetricsWriter:
         self.tb = run_guards.TensorBoardScalars(workdir, purge_step=resume_step + 1 if resume_step else None)
 
     def write(self, step: int, split: str, metrics: dict) -> None:
-        row = {"step": int(step), "split": split, **{k: float(v) for k, v in metrics.items()}}
-        self.f.write(json.dumps(row) + "\n")
+        scalars = {k: float(v) for k, v in metrics.items()}
+        self.f.write(json.dumps({"step": int(step), "split": split, **scalars}) + "\n")
         self.f.flush()
-        self.tb.write(step, split, {k: v for k, v in row.items() if k not in ("step", "split")})
+        self.tb.write(step, split, scalars)
 
     def close(self):
         self.f.close()
@@ -312,12 +311,10 @@ def record_data_summary(workdir: str, sampler, val_sampler, primary: bool, log) 
                for name, s in (("train", sampler), ("val", val_sampler)) if s is not None}
     log("data: " + "; ".join(f"{k} {v['query_frames']} query frames of {v['frames']}, {v['steps_per_epoch']} steps "
                              "per epoch" for k, v in summary.items()))
-    path = os.path.join(workdir, "config.json")
-    if primary:
-        recorded = ckpt.read_workdir_config(workdir) or {}
-        with open(path + ".tmp", "w") as f:
+    recorded = (ckpt.read_workdir_config(workdir) or {}) if primary else {}
+    if primary and recorded.get("data_summary") != summary:
+        with atomic_path(os.path.join(workdir, "config.json")) as tmp, open(tmp, "w") as f:
             json.dump({**recorded, "data_summary": summary}, f, indent=2, sort_keys=True)
-        os.replace(path + ".tmp", path)
     return summary
 
 
@@ -482,7 +479,7 @@ def train(config, workdir: str, stop_after: int | None = None, progress: bool = 
     check_pretrained(config, workdir)  # no frozen or pretrained-trunk module silently random
     check_replaceable(workdir, "--workdir", WORKDIR_MARKERS, resumable=True)  # before the lock creates it
     primary = distributed.is_primary()
-    lock = workdir_lock.hold(workdir, f"fsg-jax train, stage {config.stage}") if primary else contextlib.nullcontext()
+    lock = hold_lock(workdir, f"fsg-jax train, stage {config.stage}") if primary else contextlib.nullcontext()
     with lock:
         return _train(config, workdir, stop_after, progress, dataset, allow_changes)
 

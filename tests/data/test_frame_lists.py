@@ -67,7 +67,7 @@ def test_per_scene_subset_is_fixed_and_per_scene():
     a = frame_lists.per_scene_subset(frames, 7)
     assert a == frame_lists.per_scene_subset(frames, 7) and len(a) == 14
     alone = frame_lists.per_scene_subset([f for f in frames if f[0] == 9], 7)  # scene 9 drawn on its own
-    assert [frames[i] for i in a if frames[i][0] == 9] == [(9, v) for v in (frames[i + 40][1] for i in alone)]
+    assert [frames[i] for i in a if frames[i][0] == 9] == [(9, i) for i in alone]  # alone: index i is view i
     assert frame_lists.per_scene_subset(frames[:5], 7) == [0, 1, 2, 3, 4]  # fewer views than asked: all of them
 
 

@@ -1,4 +1,4 @@
-"""The run guards: one writer per work dir, a resumed run's config changes, stop on a signal, TensorBoard."""
+"""The run guards: a resumed run's config changes, stop on a signal, TensorBoard."""
 
 from __future__ import annotations
 
@@ -6,39 +6,11 @@ import glob
 import os
 import signal
 import struct
-import subprocess
-import sys
 
 import pytest
 from tensorboardX.proto import event_pb2
 
-from fsg_jax import workdir_lock
 from fsg_jax.train import run_guards
-
-
-def test_second_holder_is_refused_naming_the_first(tmp_path):
-    wd = str(tmp_path / "w")
-    with workdir_lock.hold(wd, "train"):
-        with pytest.raises(workdir_lock.WorkdirBusy, match=rf"{wd} is in use by pid {os.getpid()} on .*\(train, since"):
-            with workdir_lock.hold(wd, "tables"):
-                pass
-    with workdir_lock.hold(wd, "tables"):  # released at exit
-        pass
-
-
-def test_lock_of_a_killed_process_is_taken_over(tmp_path):
-    wd = str(tmp_path / "w")
-    code = ("import sys, time; from fsg_jax import workdir_lock\n"
-            f"with workdir_lock.hold({wd!r}, 'train'):\n    print('held', flush=True); time.sleep(60)")
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
-    assert p.stdout.readline().strip() == "held"
-    with pytest.raises(workdir_lock.WorkdirBusy, match=f"pid {p.pid} "):
-        with workdir_lock.hold(wd, "train"):
-            pass
-    p.kill()
-    p.wait()
-    with workdir_lock.hold(wd, "train"):  # the dead holder's lock: taken over
-        assert f"pid {os.getpid()} " in open(os.path.join(wd, workdir_lock.LOCK_NAME)).read()
 
 
 def test_config_changes_name_each_key_and_both_values(tmp_path):

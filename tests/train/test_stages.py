@@ -146,7 +146,7 @@ def test_signal_lock_resume_config_and_tensorboard(tmp_path, monkeypatch):
 
     from test_run_guards import _events
 
-    from fsg_jax import workdir_lock
+    from fsg_jax.data.output_files import WorkdirBusy, hold_lock
     from fsg_jax.train import run_guards, trainer
 
     cfg, wd = tiny("backbone"), str(tmp_path / "stopped")
@@ -170,8 +170,8 @@ def test_signal_lock_resume_config_and_tensorboard(tmp_path, monkeypatch):
         train(cfg, wd, progress=False)
     assert stop.value.exit_status == 143 and signal.getsignal(signal.SIGTERM) == before
     monkeypatch.undo()
-    with workdir_lock.hold(wd, "another run"):
-        with pytest.raises(workdir_lock.WorkdirBusy, match=f"{wd} is in use by pid {os.getpid()} "):
+    with hold_lock(wd, "another run"):
+        with pytest.raises(WorkdirBusy, match=f"{wd} is in use by pid {os.getpid()} "):
             train(cfg, wd, progress=False)
     changed = tiny("backbone", "--config.optimizer.lr=0.5", "--config.data.workers=1")  # workers: host-only
     with pytest.raises(ValueError, match=r"other config values: optimizer.lr: 0.01 -> 0.5; give the recorded"):
