@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO_DIR ?= demo_out
 
-.PHONY: demo test venv clean bench quick-data quick-train bench-train bench-input docs paper-smoke
+.PHONY: demo test venv clean bench quick-data quick-train bench-train bench-input docs paper-smoke gpu-wheels bench-gpu
 
 # pyproject.toml declares compatible ranges; constraints.txt holds the exact set the tests ran with.
 $(STAMP): pyproject.toml constraints.txt
@@ -63,13 +63,42 @@ bench-train: $(STAMP)
 	$(PY) benchmarks/train_step.py --torch-threads 1 --json benchmarks/results/train_step.json
 
 # Items/s and CPU ms per item of every stage's training batches at paper size (the paper configs, the trainer's
-# sampler and loader) for INPUT_WORKERS workers, on a small synthetic 1280 x 720 dataset written to
-# INPUT_BENCH_DIR on first use, next to the items/s a GPU consumes (the train steps' FLOPs, H100 peaks).
+# sampler and loader) for INPUT_WORKERS thread and process workers (median of INPUT_REPEATS runs), on a small
+# synthetic 1280 x 720 dataset written to INPUT_BENCH_DIR on first use, next to the items/s a GPU consumes (the
+# train steps' FLOPs, H100 peaks).
 INPUT_BENCH_DIR ?= /tmp/fsg_input_bench
 INPUT_WORKERS ?= 1,2
+INPUT_REPEATS ?= 3
 bench-input: $(STAMP)
 	$(PY) benchmarks/input_pipeline.py --make-data $(INPUT_BENCH_DIR) --workers $(INPUT_WORKERS) \
-	  --json benchmarks/results/input_pipeline.json
+	  --repeats $(INPUT_REPEATS) --json benchmarks/results/input_pipeline.json
+
+# The GPU benchmark (docs/performance.md, "The GPU benchmark"). `make gpu-wheels` (here, with the venv) writes
+# GPU_BUNDLE: wheels/ = the packages the GPU machine's Python 3.12 lacks, as cp312 manylinux wheels (promise has
+# no wheel on the registry: built here, pure Python), and data/ = the synthetic 1280 x 720 dataset
+# (benchmarks/input_pipeline.py's, made in GPU_DATA_SRC). `make bench-gpu` (on the GPU machine, no venv) runs
+# benchmarks/run_gpu.sh, which installs the missing wheels into /tmp and writes GPU_OUT/gpu.json.
+GPU_BUNDLE ?= gpu_bundle
+GPU_DATA_SRC ?= /tmp/fsg_gpu_bundle_src
+GPU_OUT ?= /tmp/fsg_gpu_out
+GPU_WHEELS := ml_collections==1.1.0 tensorflow-datasets==4.9.10 array_record==0.8.6 dm-tree==0.1.10 \
+  immutabledict==4.3.1 tensorflow-metadata==1.21.0 toml==0.10.2 wrapt==2.5.2 six==1.17.0 termcolor==3.4.0 \
+  simple-parsing==0.1.9 docstring_parser==0.18.0 absl-py==2.5.1 etils==1.15.0 PyYAML==6.0.5 psutil==7.2.2 \
+  protobuf==6.33.6
+gpu-wheels: $(STAMP)
+	mkdir -p $(GPU_BUNDLE)/wheels
+	$(PY) -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+	  --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
+	  -d $(GPU_BUNDLE)/wheels $(GPU_WHEELS)
+	$(PY) -m pip wheel -q --no-deps -w $(GPU_BUNDLE)/wheels promise==2.3
+	test -f $(GPU_BUNDLE)/data/graspnet_planar/1.0.0/dataset_info.json || ( \
+	  $(PY) -c "import sys; sys.path.insert(0, 'benchmarks'); import input_pipeline; \
+	    input_pipeline.make_data('$(GPU_DATA_SRC)', False)" && \
+	  rm -rf $(GPU_BUNDLE)/data && cp -r $(GPU_DATA_SRC)/dataset $(GPU_BUNDLE)/data )
+	du -sh $(GPU_BUNDLE)/wheels $(GPU_BUNDLE)/data
+
+bench-gpu:
+	bash benchmarks/run_gpu.sh $(GPU_OUT)
 
 clean:
 	rm -rf $(DEMO_DIR) .pytest_cache

@@ -136,8 +136,9 @@ def setup_jax(args, dtype: str, x: dict) -> tuple[dict, dict]:
                   "query": lambda: jax.block_until_ready(query_c(x["rgb"], x["depth"], code))}
 
 
-def setup_torch(args, dtype: str, x: dict, threads: int) -> tuple[dict, dict] | None:
-    """As `setup_jax` for the PyTorch modules at `threads` intra-op threads (set before every call)."""
+def setup_torch(args, dtype: str, x: dict, threads: int, device: str = "cpu") -> tuple[dict, dict] | None:
+    """As `setup_jax` for the PyTorch modules at `threads` intra-op threads (set before every call), on
+    `device` ('cpu' or 'cuda'; a CUDA call waits for its kernels)."""
     if args.fss not in ("prototype_fss", "asgnet"):
         return None
     try:
@@ -158,24 +159,31 @@ def setup_torch(args, dtype: str, x: dict, threads: int) -> tuple[dict, dict] | 
     m = tr.TorchFSGNet(fss, tr.TorchBackbone(internal_size=args.internal_size),
                        tr.TorchDepthLogitsHead((3, 32, 64, 128, 256, 512, 18)),
                        tr.TorchDepthLogitsHead((3, 16, 32, 64, 128, 256, args.width_classes)),
-                       tr.TorchQuality(internal_size=args.internal_size)).eval().to(tdtype)
-    t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(tdtype)  # noqa: E731
+                       tr.TorchQuality(internal_size=args.internal_size)).eval().to(device=device, dtype=tdtype)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=tdtype)  # noqa: E731
     rgb, depth = t(np.moveaxis(x["rgb"], -1, 1)), t(np.moveaxis(x["depth"], -1, 1))
     sup, masks = t(np.moveaxis(x["supports"], -1, 2)), t(x["masks"])
-    support_args = (sup, masks) + ((torch.from_numpy(x["seeds"]).long(),) if args.fss == "asgnet" else ())
+    seeds = (torch.from_numpy(x["seeds"]).long().to(device),) if args.fss == "asgnet" else ()
+    support_args = (sup, masks) + seeds
 
     def call(fn, *a):
         def run():
             torch.set_num_threads(threads)
             with torch.inference_mode():
-                return fn(*a)
+                out = fn(*a)
+            if device != "cpu":
+                torch.cuda.synchronize()
+            return out
         return run
 
     rss0 = max_rss_mb()
+    if device != "cpu":
+        torch.cuda.reset_peak_memory_stats()
     call(m, rgb, depth, *support_args)()
-    rss1 = max_rss_mb()
+    rss1 = max_rss_mb() if device == "cpu" else rss0 + torch.cuda.max_memory_allocated() / 2**20  # device peak
     proto = call(m.fss.encode_support, *support_args)()
-    meta = {"framework": f"torch/{threads}t", "threads": threads, "dtype": dtype, "compile_s": 0.0,
+    meta = {"framework": f"torch/{threads}t" if device == "cpu" else f"torch/{device}", "threads": threads,
+            "dtype": dtype, "compile_s": 0.0,
             "episode_mem_mb": rss1 - rss0, "cached_query_mem_mb": None}
     return meta, {"full": call(m, rgb, depth, *support_args), "query": call(m.predict_with_support, rgb, depth, proto)}
 

@@ -118,7 +118,8 @@ def main(argv=None) -> int:
             shutil.rmtree(workdir)  # a fresh 2-step run, not a resume
         overrides = [f"--config.data.path={data}", f"--config.data.folds={FOLDS}", "--config.data.min_support_frames=1",
                      "--config.data.workers=1", "--config.train.num_epochs=None", "--config.train.num_steps=2",
-                     "--config.train.val_every=2", "--config.train.val_steps=1", "--config.train.ckpt_every=2",
+                     "--config.train.val_every=2", "--config.train.val_every_epochs=None", "--config.train.val_steps=1",
+                     "--config.train.ckpt_every=2",
                      "--config.train.log_every=1", "--config.train.data_parallel=False"]
         overrides += [f"--config.init.{m}={os.path.join(out, path)}" for m, path in init.items()]
         if args.batch_size:

@@ -94,7 +94,7 @@ def setup_jax(stage_name: str, config, seed: int = 0):
     stage = get_stage(stage_name)
     models = trainer.build_models(config, stage)
     variables = trainer.init_variables(models, config)
-    mask = partition.frozen_mask(variables, stage.frozen, stage.freeze_patterns)
+    mask = partition.frozen_mask(variables, config.train.frozen)
     train_modules = {p[0] for p, fz in mask.items() if not fz}
     models = mark_frozen_trunk(models, mask)  # as the trainer: the frozen trunk on running averages
     tv, frozen = partition.split(variables, mask)
@@ -195,20 +195,29 @@ def torch_asgnet(mc, **kwargs):
                      feat_dropout=ours.feat_dropout_rate, **kwargs)
 
 
-def torch_rgb(rgb_255: np.ndarray, channel_axis: int):
+def torch_rgb(rgb_255: np.ndarray, channel_axis: int, device: str = "cpu"):
     """Our few-shot input (`fewshot_common.normalize_rgb`) as a PyTorch tensor, channels at `channel_axis`."""
     import torch
 
     from fsg_jax.models.fewshot_common import normalize_rgb
 
     x = np.asarray(normalize_rgb(rgb_255))
-    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, channel_axis)))
+    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, channel_axis))).to(device)
 
 
-def torch_fss_step(fss, config, batch: dict):
+def torch_autocast(device: str, dtype: str):
+    """PyTorch's mixed precision for `dtype` ('float32': none; 'bfloat16': autocast, float32 parameters),
+    the counterpart of ``train.compute_dtype``."""
+    import torch
+
+    return torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16, enabled=dtype == "bfloat16")
+
+
+def torch_fss_step(fss, config, batch: dict, device: str = "cpu", dtype: str = "float32"):
     """One PyTorch fss step on `batch` (a function returning the loss before the update), as our fss stage's
     step: `fss` (an `ASGNetRef(frozen_trunk=True)`) with its head in training mode and its trunk in eval
-    mode, CE + aux_weight x mean aux CE, the config's optimizer over the head parameters."""
+    mode, CE + aux_weight x mean aux CE, the config's optimizer over the head parameters; on `device`, in
+    `dtype` (`torch_autocast`)."""
     import torch
     import torch.nn.functional as F
 
@@ -216,22 +225,24 @@ def torch_fss_step(fss, config, batch: dict):
 
     if not fss.frozen_trunk:
         raise ValueError("the fss step trains the head only: pass an ASGNetRef(frozen_trunk=True)")
-    fss.train()  # the head trains; the frozen trunk stays in eval mode
+    fss.to(device).train()  # the head trains; the frozen trunk stays in eval mode
     params = fss.head_parameters()
     opt, opt_step = torch_optimizer(params, config.optimizer, SCHEDULE_STEPS)
     lc = loss_config(config)
-    weight = None if lc["fss_fg_weight"] is None else torch.tensor([1.0, lc["fss_fg_weight"]])
+    weight = None if lc["fss_fg_weight"] is None else torch.tensor([1.0, lc["fss_fg_weight"]], device=device)
 
-    query, supports = torch_rgb(batch["query_rgb"], 1), torch_rgb(batch["supports"], 2)
-    masks, seeds = torch.from_numpy(batch["support_masks"]), torch.from_numpy(batch["seeds"]).long()
-    label = torch.from_numpy(batch["fss_label"].astype(np.int64))
+    query, supports = torch_rgb(batch["query_rgb"], 1, device), torch_rgb(batch["supports"], 2, device)
+    masks = torch.from_numpy(batch["support_masks"]).to(device)
+    seeds = torch.from_numpy(batch["seeds"]).long().to(device)
+    label = torch.from_numpy(batch["fss_label"].astype(np.int64)).to(device)
 
-    def ce(logits):  # losses.weighted_cross_entropy
-        return F.cross_entropy(logits, label, weight=weight, ignore_index=255)
+    def ce(logits):  # losses.weighted_cross_entropy, in float32
+        return F.cross_entropy(logits.float(), label, weight=weight, ignore_index=255)
 
     def one_step():
         opt.zero_grad()
-        logits, aux = fss(query, supports, masks, seeds, return_aux=True)
+        with torch_autocast(device, dtype):
+            logits, aux = fss(query, supports, masks, seeds, return_aux=True)
         loss = ce(logits) + lc["aux_weight"] * sum(ce(a) for a in aux) / len(aux)
         loss.backward()
         opt_step()
@@ -240,9 +251,9 @@ def torch_fss_step(fss, config, batch: dict):
     return one_step
 
 
-def torch_grasp_step(stage: str, config, batch: dict):
+def torch_grasp_step(stage: str, config, batch: dict, device: str = "cpu", dtype: str = "float32"):
     """One PyTorch step of a grasp stage (a function returning the loss): the frozen modules in eval mode
-    under no_grad, the trained one in training mode."""
+    under no_grad, the trained one in training mode; on `device`, in `dtype` (`torch_autocast`)."""
     import torch
     import torch.nn.functional as F
 
@@ -259,8 +270,8 @@ def torch_grasp_step(stage: str, config, batch: dict):
     backbone = tr.TorchBackbone(unet("backbone", 1, 2), internal_size=internal)
     heads = {"angle": lambda: tr.TorchDepthLogitsHead(unet("angle", 3, 18)),
              "width": lambda: tr.TorchDepthLogitsHead(unet("width", 3, 15))}
-    depth = torch.from_numpy(batch["query_depth_mm"] / 256.0)[:, None]
-    grasp = torch.from_numpy(batch["grasp"].astype(np.int64))
+    depth = torch.from_numpy(batch["query_depth_mm"] / 256.0)[:, None].to(device)
+    grasp = torch.from_numpy(batch["grasp"].astype(np.int64)).to(device)
     if stage == "backbone":
         trainable, frozen = backbone, []
     elif stage in heads:
@@ -270,32 +281,34 @@ def torch_grasp_step(stage: str, config, batch: dict):
         trainable = tr.TorchQuality((4, *qf), internal_size=mc.quality.get("internal_size", 512) or size)
         frozen = [backbone]
     for m in frozen:
-        m.eval()
-    trainable.train()
+        m.to(device).eval()
+    trainable.to(device).train()
     opt, opt_step = torch_optimizer(list(trainable.parameters()), config.optimizer, SCHEDULE_STEPS)
-    target = torch.from_numpy(batch[stage].astype(np.int64)) if stage in heads else None
+    target = torch.from_numpy(batch[stage].astype(np.int64)).to(device) if stage in heads else None
     fss = None
     if stage == "quality":
-        fss = torch_asgnet(mc).eval()
-        rgb, supports = torch_rgb(batch["query_rgb"], 1), torch_rgb(batch["supports"], 2)
-        support_masks = torch.from_numpy(batch["support_masks"]).float()
-        seeds = torch.from_numpy(batch["seeds"]).long()
-    quality = torch.from_numpy(batch["quality"])
+        fss = torch_asgnet(mc).to(device).eval()
+        rgb, supports = torch_rgb(batch["query_rgb"], 1, device), torch_rgb(batch["supports"], 2, device)
+        support_masks = torch.from_numpy(batch["support_masks"]).float().to(device)
+        seeds = torch.from_numpy(batch["seeds"]).long().to(device)
+    quality = torch.from_numpy(batch["quality"]).to(device)
+
+    def forward_loss():  # the loss in float32 (as ours) whatever the autocast dtype
+        if stage == "backbone":
+            return F.cross_entropy(trainable(depth).float(), grasp)
+        with torch.no_grad():
+            back = backbone(depth)
+        if stage in heads:
+            logits = trainable(torch.cat([depth, back.to(depth.dtype)], 1)).float()
+            return F.cross_entropy(logits, torch.where(grasp > 0, target, -100), ignore_index=-100)
+        with torch.no_grad():
+            fss_logits = fss(rgb, supports, support_masks, seeds)
+        return F.smooth_l1_loss(trainable(back, fss_logits)[:, 0].float(), quality)
 
     def one_step():
         opt.zero_grad()
-        if stage == "backbone":
-            loss = F.cross_entropy(trainable(depth), grasp)
-        else:
-            with torch.no_grad():
-                back = backbone(depth)
-            if stage in heads:
-                logits = trainable(torch.cat([depth, back], 1))
-                loss = F.cross_entropy(logits, torch.where(grasp > 0, target, -100), ignore_index=-100)
-            else:
-                with torch.no_grad():
-                    fss_logits = fss(rgb, supports, support_masks, seeds)
-                loss = F.smooth_l1_loss(trainable(back, fss_logits)[:, 0], quality)
+        with torch_autocast(device, dtype):
+            loss = forward_loss()
         loss.backward()
         opt_step()
         return loss.item()

@@ -29,19 +29,21 @@ def get_config(arg=None):
         # the paper's Table I: the four few-shot folds of GraspNet's seen classes
         folds=[[0, 2, 5, 7, 8, 9, 11], [14, 17, 18, 20, 21, 22, 26], [27, 29, 30, 38, 41, 48, 51],
                [52, 58, 60, 61, 62, 63, 66]],
-        fold=0, classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
+        fold=0, classes=None, exclude_classes=[], quality_classes="paper", min_support_frames=None,
         train_scenes=None, frame_list=None, val_frame_list=None,
         train_views_per_scene=36, val_views_per_scene=50, augment=True, depth_span_mm=400, workers=4, prefetch=2,
-        query_scale_rotate=False)
+        worker_kind="thread", query_scale_rotate=False, val_view="crop")
     c.model = dict(fss_name="asgnet", fss={}, backbone={}, angle={}, width={}, quality={})
     # upstream grasp stages: Adam lr 1e-4, weight decay 1e-5 (coupled L2, as torch.optim.Adam)
     c.optimizer = dict(name="adam", lr=1e-4, momentum=0.0, weight_decay=1e-5, schedule="constant", power=0.9,
                        decoupled=False, clip_norm=None, head_lr_mult=1.0)
-    c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
+    c.loss = dict(aux_weight=1.0, angle_weights=None, width_bin_weights="paper", background_bins=False,
                   fss_fg_weight=None, quality_pos_weight=None, quality_loss="smooth_l1")
     # upstream generic.yaml: batch 4, `epochs: 250` (an upper bound; like upstream, best/ keeps the best val loss)
-    c.train = dict(num_epochs=250, num_steps=0, batch_size=4, log_every=50, val_every=2000, val_steps=200,
+    c.train = dict(num_epochs=250, num_steps=0, batch_size=4, log_every=50, val_every=0, val_every_epochs=1,
+                   val_steps=None,  # upstream: every epoch, the whole validation list
                    ckpt_every=2000, max_to_keep=2, data_parallel=True, best_metric="loss", fast_compile=False)
+    c.train.compute_dtype = "float32"  # "bfloat16" on a GPU: bf16 compute, float32 parameters (docs/performance.md)
     c.train.frozen = [r"^backbone/"]  # regexes over variable names (fsg_jax/train/stages.py)
     c.init = dict(allow_random=False, backbone="runs/backbone")  # work dirs of the earlier stages
 
@@ -61,6 +63,7 @@ def get_config(arg=None):
         c.loss.fss_fg_weight, c.loss.quality_pos_weight = 5.0, 20.0  # tiny targets (docs/fidelity.md)
         c.train.num_steps = 150
         c.train.log_every, c.train.val_every, c.train.val_steps, c.train.ckpt_every = 5, 50, 3, 50
+        c.train.val_every_epochs = None  # every 50 steps
         c.train.num_epochs = None
         c.init.allow_random = True  # the quick modules are small and new: nothing upstream to import
         c.init.backbone = "runs/backbone_quick"

@@ -34,20 +34,23 @@ def get_config(arg=None):
         # the paper's Table I: the four few-shot folds of GraspNet's seen classes
         folds=[[0, 2, 5, 7, 8, 9, 11], [14, 17, 18, 20, 21, 22, 26], [27, 29, 30, 38, 41, 48, 51],
                [52, 58, 60, 61, 62, 63, 66]],
-        fold=arg.fold, classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
+        fold=arg.fold, classes=None, exclude_classes=[], quality_classes="paper", min_support_frames=None,
         train_scenes=None, frame_list=None, val_frame_list=None,
         train_views_per_scene=32, val_views_per_scene=None, augment=True, depth_span_mm=400, workers=4, prefetch=2,
-        query_scale_rotate=True)  # ASGNet's query scale / rotation too (the supports always get it)
+        worker_kind="thread", query_scale_rotate=True,  # ASGNet's query scale / rotation too (the supports always get it)
+        val_view="letterbox")  # ASGNet's validation: whole frames letterboxed to crop_size (label 255 around)
     c.model = dict(fss_name="pfenet", fss={}, backbone={}, angle={}, width={}, quality={})
     # ASGNet's recipe (every few-shot module gets it): SGD momentum 0.9, wd 1e-4, poly 0.9, base lr 0.005 with
     # x10 on every layer outside the ResNet trunk (which is frozen), 15 epochs at batch 8 (the steps follow from
     # the epoch's episode count, printed at the start); best/ = the best class mIoU over the fold's classes
     c.optimizer = dict(name="sgd", lr=0.005, head_lr_mult=10.0, momentum=0.9, weight_decay=1e-4, schedule="poly",
                        power=0.9, decoupled=False, clip_norm=None)
-    c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
+    c.loss = dict(aux_weight=1.0, angle_weights=None, width_bin_weights="paper", background_bins=False,
                   fss_fg_weight=None, quality_pos_weight=None, quality_loss="smooth_l1")
-    c.train = dict(num_epochs=15, num_steps=0, batch_size=8, log_every=50, val_every=2000, val_steps=200,
+    c.train = dict(num_epochs=15, num_steps=0, batch_size=8, log_every=50, val_every=0, val_every_epochs=1,
+                   val_steps=250,  # ASGNet: every epoch, 2,000 episodes (250 batches of 8)
                    ckpt_every=2000, max_to_keep=2, data_parallel=True, best_metric="miou", fast_compile=False)
+    c.train.compute_dtype = "float32"  # "bfloat16" on a GPU: bf16 compute, float32 parameters (docs/performance.md)
     c.train.frozen = [r"^fss/layer[0-4][./]"]  # the ResNet trunk (regexes over variable names: fsg_jax/train/stages.py)
     c.init = dict(allow_random=False)  # work dirs of the earlier stages: none
 
@@ -68,6 +71,7 @@ def get_config(arg=None):
         c.loss.fss_fg_weight, c.loss.quality_pos_weight = 5.0, 20.0  # tiny targets (docs/fidelity.md)
         c.train.num_steps = 600  # the val IoU still rose after 300 steps
         c.train.log_every, c.train.val_every, c.train.val_steps, c.train.ckpt_every = 5, 50, 3, 50
+        c.train.val_every_epochs, c.data.val_view = None, "crop"  # every 50 steps, 3 batches of crops
         c.train.frozen = []  # the quick few-shot trunk is random, not pretrained: it trains
         c.optimizer.lr, c.optimizer.head_lr_mult = 0.05, 1.0  # the trunk trains too: one lr for all
         c.train.num_epochs, c.train.batch_size = None, 4

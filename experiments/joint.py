@@ -29,18 +29,20 @@ def get_config(arg=None):
         # the paper's Table I: the four few-shot folds of GraspNet's seen classes
         folds=[[0, 2, 5, 7, 8, 9, 11], [14, 17, 18, 20, 21, 22, 26], [27, 29, 30, 38, 41, 48, 51],
                [52, 58, 60, 61, 62, 63, 66]],
-        fold=3, classes=None, exclude_classes=[], quality_classes="unused", min_support_frames=None,
+        fold=3, classes=None, exclude_classes=[], quality_classes="paper", min_support_frames=None,
         train_scenes=None, frame_list=None, val_frame_list=None,
         train_views_per_scene=36, val_views_per_scene=50, augment=True, depth_span_mm=400, workers=4, prefetch=2,
-        query_scale_rotate=False)
+        worker_kind="thread", query_scale_rotate=False, val_view="crop")
     c.model = dict(fss_name="asgnet", fss={}, backbone={}, angle={}, width={}, quality={})
     # the grasp stages' Adam at a tenth of their lr: a fine-tune of trained modules
     c.optimizer = dict(name="adam", lr=1e-5, momentum=0.0, weight_decay=1e-5, schedule="constant", power=0.9,
                        decoupled=False, clip_norm=None, head_lr_mult=1.0)
-    c.loss = dict(aux_weight=1.0, angle_weights=None, width_weights=None, background_bins=False,
+    c.loss = dict(aux_weight=1.0, angle_weights=None, width_bin_weights="paper", background_bins=False,
                   fss_fg_weight=None, quality_pos_weight=None, quality_loss="smooth_l1")
-    c.train = dict(num_epochs=None, num_steps=200_000, batch_size=4, log_every=50, val_every=2000, val_steps=200,
+    c.train = dict(num_epochs=None, num_steps=200_000, batch_size=4, log_every=50, val_every=2000,
+                   val_every_epochs=None, val_steps=200,
                    ckpt_every=2000, max_to_keep=2, data_parallel=True, best_metric="loss", fast_compile=False)
+    c.train.compute_dtype = "float32"  # "bfloat16" on a GPU: bf16 compute, float32 parameters (docs/performance.md)
     c.train.frozen = [r"^fss/"]  # regexes over variable names (fsg_jax/train/stages.py)
     c.init = dict(allow_random=False, fss="runs/fss_fold3", backbone="runs/backbone", angle="runs/angle",
                   width="runs/width", quality="runs/quality")  # work dirs of the earlier stages

@@ -34,6 +34,9 @@ def get_config(arg=None):
     # fss_shots: the few-shot table's protocol for every module (SCL trains 1-shot, is tested 5-shot)
     c.eval = dict(episodes=1000, fss_episodes=1000, fss_shots=5, seed=1234, batch_size=4, image_size=None,
                   crop_size=None, min_support_frames=None)
+    # episodes whose target has no GT rect in the view: 'fail' (count as misses of A_Sem / A_Loc / A_SemGR, as
+    # before) or 'exclude' (leave those denominators); every row reports how many there were
+    c.eval.unscorable = "fail"
     c.rows = dict(
         ggcnn_fss=dict(kind="ggcnn_fss", workdirs=[w("fss_fold3"), w("ggcnn")]),
         grconvnet_fss=dict(kind="grconvnet_fss", workdirs=[w("fss_fold3"), w("grconvnet")]),

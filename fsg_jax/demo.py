@@ -56,7 +56,7 @@ TEST_SEEN_SCENES = [100, 101, 102, 103, 104, 105]
 TEST_SIMILAR_SCENES, TEST_NOVEL_SCENES = list(range(130, 138)), list(range(160, 168))
 DEMO_SCENES = TRAIN_SCENES + TEST_SEEN_SCENES + TEST_SIMILAR_SCENES + TEST_NOVEL_SCENES
 DEMO_EPISODES = 384  # per split and row: 95 % Wilson intervals of about +-5 points
-FSS_VAL_STEPS = 12  # 48 validation episodes over the held-out fold's classes (quick default: 3 = 12)
+FSS_VAL_STEPS = None  # one pass of the demo's validation fold: 24 episodes
 DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 180))
 # Demo conversion setting (the paper default stays 0.1 rad): with 16 grasp points per synthetic model a wider
 # approach cone keeps grasps on every object (docs/fidelity.md)

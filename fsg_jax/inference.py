@@ -4,7 +4,8 @@ Programs. `maps_fn(kind, modules)` is the one traced function of a kind, (variab
 maps, with raw inputs (RGB 0..255, depth in mm; `normalize_rgb` / `normalize_depth` run inside):
 
 * ``fsgnet``: 'score' = 'quality' = the Quality map Q; 'angle_rad' / 'width_mm' = centres of the Angle /
-  Width heads' argmax bins; 'graspable' = softmax(backbone)[1]; 'fss_fg' = the few-shot foreground
+  Width heads' argmax bins ('width_px' instead for a Width head in px, upstream's released layout:
+  `Width.unit`, `fsg_jax.data.bins`); 'graspable' = softmax(backbone)[1]; 'fss_fg' = the few-shot foreground
   probability, 'fss_mask' = its argmax == target.
 * ``backbone_fss``: the same without Quality; 'score' = 'graspable' restricted to the few-shot mask.
 * ``ggcnn_fss`` / ``grconvnet_fss``: the class-agnostic GG-CNN / GR-ConvNet maps (inputs and resize:
@@ -38,9 +39,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from fsg_jax import models as models_lib
-from fsg_jax.data.bins import angle_bin_centres, width_bin_centres_mm
+from fsg_jax.data.bins import angle_bin_centres, width_bin_centres
 from fsg_jax.data.decode import (MODULES_OF_KIND, SEED_AVG_SP_AREA, ViewGeometry, decode_grasp, query_view,
-                               support_seeds, support_views, upstream_border_px)
+                               support_seeds, support_views, upstream_border_px, width_map_key)
 from fsg_jax.models.baseline_maps import baseline_inputs, post_process, resize_grasp_maps
 from fsg_jax.models.fewshot_common import normalize_rgb
 from fsg_jax.models.fsgnet import FSGNet, normalize_depth
@@ -67,13 +68,14 @@ def mask_score(xp, q, fss_logits):
     return xp.where(has, xp.where(mask, q, -xp.inf), q * fg), fg, mask
 
 
-def head_maps(kind: str, o: Mapping[str, jnp.ndarray]) -> dict:
-    """Maps of an FSG-Net kind ('fsgnet', 'backbone_fss') from `FSGNet` outputs (see the module doc)."""
+def head_maps(kind: str, o: Mapping[str, jnp.ndarray], width_unit: str = "mm") -> dict:
+    """Maps of an FSG-Net kind ('fsgnet', 'backbone_fss') from `FSGNet` outputs (see the module doc), the
+    width map in the Width head's `width_unit`."""
     fss = o["fss"].astype(jnp.float32)
     graspable = softmax(jnp, o["backbone"].astype(jnp.float32))[..., 1]
+    width = width_bin_centres(o["width"].shape[-1], width_unit, xp=jnp)[jnp.argmax(o["width"], -1)]
     out = {"angle_rad": angle_bin_centres(o["angle"].shape[-1], xp=jnp)[jnp.argmax(o["angle"], -1)],
-           "width_mm": width_bin_centres_mm(o["width"].shape[-1], xp=jnp)[jnp.argmax(o["width"], -1)],
-           "graspable": graspable}
+           width_map_key(width_unit): width, "graspable": graspable}
     if kind == "fsgnet":
         q = o["quality"][..., 0].astype(jnp.float32)
         return {**out, "quality": q, "score": q, "fss_fg": softmax(jnp, fss)[..., 1],
@@ -95,7 +97,7 @@ def maps_fn(kind: str, modules: Mapping[str, Any]) -> Callable:
             net = FSGNet(**{m: modules[m] for m in MODULES_OF_KIND[kind]})
             depth = normalize_depth(batch["query_depth_mm"].astype(jnp.float32))[..., None]
             rgb, supports, masks, seeds = fss_inputs(batch)
-            return head_maps(kind, net.apply(vs, rgb, depth, supports, masks, seeds, train=False))
+            return head_maps(kind, net.apply(vs, rgb, depth, supports, masks, seeds, train=False), net.width.unit)
         fss = modules["fss"].apply(module_variables(vs, "fss"), *fss_inputs(batch), train=False).astype(jnp.float32)
         if kind == "fss":
             fg = softmax(jnp, fss)[..., 1]
@@ -248,7 +250,8 @@ class Predictor:
     query_rgb (n,H,W,3) 0..255, query_depth_mm (n,H,W), camera_k (3,3) or (n,3,3) of the images given,
     valid_pixels (n,H,W) bool or None. Outputs are numpy, n rows: 'maps' of the kind, (n,H,W) each, and
     'grasp' {'u', 'v', 'x', 'y', 'theta', 'width_mm', 'width_px', 'jaw_px', 'depth_m', 'score'} (n,) and
-    'point_m' (n,3) (`decode_grasp` per image; x, y = u, v, as the images are the view). `border_px`:
+    'point_m' (n,3) (`decode_grasp` per image; x, y = u, v, as the images are the view; widths converted
+    from the Width head's unit, `Width.unit`, with the camera's fx and the grasp's depth). `border_px`:
     the excluded border of the argmax (None: upstream's rule scaled to the image, `upstream_border_px`).
 
     Frames: `grasp(rgb, depth_mm, support_rgb, support_masks, camk)` takes a whole frame, cuts the model
@@ -326,7 +329,7 @@ class Predictor:
         code = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape[1:]), code)
         out = self.model.apply(variables, normalize_rgb(rgb), normalize_depth(depth_mm)[..., None], code,
                                train=False, method=self.model.predict_with_support)
-        return head_maps(self.kind, out)
+        return head_maps(self.kind, out, self.model.width.unit)
 
     # ---- host API ----
     def seeds_for(self, support_masks) -> np.ndarray:

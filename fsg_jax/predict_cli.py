@@ -19,8 +19,10 @@ Inputs
   is whatever the folder holds (the models were trained with 5).
 - ``--checkpoint W``: one or more work dirs holding, together, the modules fss, backbone, angle, width and
   quality (a `fsg-jax tables` export, ``DEMO/runs/fsgnet``, or the Quality + Angle + Width stage dirs;
-  later dirs override earlier ones). The model view (square centred crop, resized) is read from their
-  config.json (``data.image_size`` / ``crop_size``).
+  later dirs override earlier ones; an `fsg-jax import-weights` dir of one module, e.g. upstream's released
+  Width head, counts as that module's dir). The model view (square centred crop, resized) is read from their
+  config.json (``data.image_size`` / ``crop_size``). Widths are decoded in the Width head's unit (mm for
+  ours, px for upstream's released 16-bin heads, as recorded by import-weights).
 - ``--camk K.npy``: 3x3 intrinsics of the given image; default: Azure Kinect's scaled to the image size
   (what the synthetic data uses; reported in the output as ``camk_source``).
 
@@ -46,6 +48,7 @@ import sys
 import cv2
 import numpy as np
 
+from fsg_jax.data.bins import opening_px_mm
 from fsg_jax.data.decode import support_views
 from fsg_jax.data.output_files import check_output_dir
 from fsg_jax.data.plausibility import depth_warnings
@@ -242,7 +245,7 @@ def grasp_record(g: dict, depth: np.ndarray, k: np.ndarray) -> dict:
         z_mm = float(np.median(depth[depth > 0]))
     z = z_mm / 1000.0
     return {"x": g["x"], "y": g["y"], "theta_rad": g["theta"], "theta_deg": float(np.rad2deg(g["theta"])),
-            "width_px": g["width_px"], "width_mm": g["width_px"] * z / float(k[0, 0]) * 1000.0,
+            "width_px": g["width_px"], "width_mm": opening_px_mm(g["width_px"], "px", float(k[0, 0]), z)[1],
             "jaw_px": g["jaw_px"], "score": g["score"], "depth_m": z}
 
 

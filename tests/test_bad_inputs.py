@@ -674,7 +674,7 @@ def get_config(arg=None):
     c.data_path = {data!r}
     c.splits = ["train", "test_similar"]
     c.eval = dict(episodes=2, fss_episodes=2, fss_shots=5, seed=1, batch_size=2, image_size=None,
-                  crop_size=None, min_support_frames=None)
+                  crop_size=None, min_support_frames=None, unscorable="fail")
     c.rows = dict(fsgnet=dict(kind="fsgnet", workdirs=[{workdir!r}]))
     c.fss = dict(asgnet={{"0": {workdir!r}}})
     c.fss_split = "train"
@@ -703,6 +703,7 @@ def test_tables_checks_every_split_before_evaluating_any(capsys, damaged, tmp_pa
     ("--config.eval.episodes=0", "config.eval.episodes must be an integer >= 1, got 0"),
     ("--config.eval.fss_episodes=-1", "config.eval.fss_episodes must be an integer >= 1, got -1"),
     ("--config.eval.batch_size=0", "config.eval.batch_size must be an integer >= 1, got 0"),
+    ("--config.eval.unscorable=drop", "config.eval.unscorable must be one of 'fail', 'exclude', got 'drop'"),
     ("--config.splits=['train','test_novel']", "split 'test_novel' is not in "),
 ])
 def test_tables_config_ranges_are_one_line(capsys, converted, tmp_path, override, message):

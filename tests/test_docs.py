@@ -9,7 +9,7 @@ import pathlib
 import re
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-CITE = re.compile(r"`((?:fsg_jax|experiments|benchmarks|tools)/[\w/]+\.py)(?:::([\w.]+))?`")
+CITE = re.compile(r"`((?:fsg_jax|experiments|benchmarks|tools)/[\w/]+\.py|Makefile)(?:::([\w.-]+))?`")
 
 
 def defined_names(path: pathlib.Path) -> set[str]:
@@ -30,6 +30,10 @@ def defined_names(path: pathlib.Path) -> set[str]:
 
     walk(ast.parse(path.read_text()), "")
     return names
+
+
+def make_targets(path: pathlib.Path) -> set[str]:
+    return set(re.findall(r"^([\w.-]+):", path.read_text(), flags=re.M))
 
 
 def config_keys(path: pathlib.Path) -> set[str]:
@@ -67,7 +71,8 @@ def test_fidelity_cites_our_code_by_names_that_exist():
         if not name:
             continue
         if path not in cache:
-            cache[path] = config_keys(file) if path.startswith("experiments/") else defined_names(file)
+            cache[path] = (make_targets(file) if path == "Makefile" else config_keys(file)
+                           if path.startswith("experiments/") else defined_names(file))
         if name not in cache[path]:
             missing.append(f"{path}::{name}")
     assert not missing, "docs/fidelity.md cites names that do not exist:\n" + "\n".join(missing)
@@ -75,4 +80,4 @@ def test_fidelity_cites_our_code_by_names_that_exist():
 
 def test_fidelity_cites_no_line_numbers_of_ours():
     text = (ROOT / "docs" / "fidelity.md").read_text()
-    assert not re.findall(r"(?:fsg_jax|experiments|benchmarks)/[\w/]+\.py:\d", text)
+    assert not re.findall(r"(?:(?:fsg_jax|experiments|benchmarks)/[\w/]+\.py|Makefile):\d", text)

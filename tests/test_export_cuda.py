@@ -193,6 +193,24 @@ def test_train_step_for_cuda_has_only_xla_convolutions(stage, overrides):
         assert custom_call_targets(cpu) & set(OURS)
 
 
+def _convolution_results(text: str) -> list[str]:
+    """The result type of every `stablehlo.convolution` of `text` (e.g. 'tensor<4x16x16x4xbf16>')."""
+    return [line.rsplit("->", 1)[-1].split(" loc(")[0].strip() for line in text.splitlines()
+            if re.search(r"\bstablehlo\.convolution\b", line)]
+
+
+def test_bfloat16_train_step_for_cuda_is_plain_xla_in_bfloat16():
+    """`train.compute_dtype=bfloat16`: the Angle step exported for CUDA has the float32 step's convolutions,
+    every one (forward and both gradients) in bfloat16, and no custom call (measured the same for the tiny
+    ASGNet fss step: 77 convolutions)."""
+    f32 = jax.export.export(_train_step_and_shapes("angle")[0], platforms=("cuda",))
+    step, args = _train_step_and_shapes("angle", "--config.train.compute_dtype=bfloat16")
+    cuda = jax.export.export(step, platforms=("cuda",))(*args).mlir_module()
+    assert not custom_call_targets(cuda), custom_call_targets(cuda)
+    results = _convolution_results(cuda)
+    assert len(results) == convolutions(f32(*args).mlir_module()) and all(r.endswith("xbf16>") for r in results)
+
+
 # ------------------------------------------------------------------------------------- the Predictor
 def test_predictor_programs_for_cuda_have_only_xla_convolutions():
     """The Predictor's episode, support-encoding and cached-query programs (a tiny FSG-Net with ASGNet)

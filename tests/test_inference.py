@@ -44,6 +44,17 @@ def test_decode_grasp_on_hand_made_maps():
     assert decode_grasp(maps, geom, frame, K, None, 1)["depth_m"] == 0.6
 
 
+def test_decode_grasp_converts_a_px_width_map_with_the_view_scale():
+    """A 'width_px' map (upstream's released heads) is in view pixels: x scale 2 in frame pixels, then mm with
+    the frame's depth and fx; a maps dict must hold exactly one width map."""
+    maps = {"score": np.ones((12, 12), np.float32), "angle_rad": np.zeros((12, 12)),
+            "width_px": np.full((12, 12), 35.0, np.float32)}
+    g = decode_grasp(maps, ViewGeometry(top=0, left=0, crop=24, size=12), np.full((30, 30), 700.0), K)
+    assert g["width_px"] == pytest.approx(70.0) and g["width_mm"] == pytest.approx(70.0 * 0.7 / 600 * 1000)
+    with pytest.raises(ValueError, match="one width map"):
+        decode_grasp({**maps, "width_mm": maps["width_px"]}, ViewGeometry(0, 0, 12, 12), np.ones((12, 12)), K)
+
+
 def test_decode_grasp_without_valid_depth_falls_back_to_all_pixels():
     score = np.zeros((4, 4), np.float32)
     score[1, 2] = 1.0

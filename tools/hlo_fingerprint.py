@@ -176,7 +176,8 @@ def run_stage(name: str, spec: str, overrides: list, data: str, folds: list, wor
 
     base = load_config(experiment_path(spec), list(overrides), check_stage=False)
     extra = [f"--config.data.path={data}", f"--config.data.folds={folds}", "--config.train.num_steps=1",
-             "--config.train.val_every=1", "--config.train.val_steps=1", "--config.train.ckpt_every=1",
+             "--config.train.val_every=1", "--config.train.val_every_epochs=None", "--config.train.val_steps=1",
+             "--config.train.ckpt_every=1",
              "--config.data.workers=0", "--config.data.min_support_frames=1"]
     for module in [k for k in (base.get("init") or {}).keys() if k != "allow_random"]:
         extra.append(f"--config.init.{module}=")

@@ -43,22 +43,27 @@ def encode_png(image: np.ndarray, what: str = "image") -> bytes:
     return buf.tobytes()
 
 
-def decode_png(data: bytes, what: str = "image") -> np.ndarray:
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+def decode_png(data: bytes, what: str = "image", rgb: bool = False) -> np.ndarray:
+    """The image of PNG bytes as stored (colour as RGB); `rgb` = an 8-bit RGB image (what `encode_png` writes
+    for the rgb field), decoded straight to RGB order without a second pass."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB if rgb else cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ValueError(f"corrupt PNG bytes ({what})")
-    if img.ndim == 3:
+    if img.ndim == 3 and not rgb:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     return img
 
 
-def decode_example(example: dict) -> dict:
-    """A record from `tfds.data_source` with its PNG fields decoded to arrays (other fields unchanged)."""
+def decode_example(example: dict, fields: tuple[str, ...] | None = None) -> dict:
+    """A record from `tfds.data_source` with its PNG fields decoded to arrays (other fields unchanged);
+    `fields` (names of `PNG_FIELDS`) decodes only those and drops the other PNG fields (None = every one)."""
     out = dict(example)
     for name in PNG_FIELDS:
         key = f"{name}_png"
         if key in out:
-            out[name] = decode_png(out.pop(key), key)
+            data = out.pop(key)
+            if fields is None or name in fields:
+                out[name] = decode_png(data, key, rgb=name == "rgb")
     return out
 
 
@@ -253,12 +258,16 @@ class OfflineDataset:
     def __init__(self, out: str):
         import tensorflow_datasets as tfds
 
-        self.path = dataset_dir(out)
+        self.out, self.path = out, dataset_dir(out)
         self.builder = tfds.builder_from_directory(self.path)
         meta_path = os.path.join(self.path, "metadata.json")
         with open(meta_path) as f:
             self.metadata = json.load(f)
         self._sources: dict[str, Any] = {}
+
+    def __reduce__(self):
+        """Pickled as its folder (a loader's worker processes open their own readers)."""
+        return OfflineDataset, (self.out,)
 
     @property
     def splits(self) -> list[str]:
@@ -293,10 +302,11 @@ class OfflineDataset:
     def __len__(self) -> int:
         return sum(len(self.raw(s)) for s in self.splits)
 
-    def example(self, split: str, index: int) -> dict:
+    def example(self, split: str, index: int, fields: tuple[str, ...] | None = None) -> dict:
+        """Record `index` of `split`, decoded; `fields` = only those PNG fields (`decode_example`)."""
         source = self.raw(split)
         try:
-            return decode_example(source[index])
+            return decode_example(source[index], fields)
         except ValueError as err:
             if str(err).startswith("corrupt PNG"):
                 raise ValueError(f"{source.where(index)}: {err}; convert the dataset again") from None

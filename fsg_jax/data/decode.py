@@ -16,9 +16,11 @@ Conventions
   ``peak_local_max(min_distance=20)`` excludes 20 px of its 721 px view: `upstream_border_px`); with no
   such pixel, over the finite ones, then over all. Its frame pixel is x = left + (u + 0.5) s - 0.5
   (s = crop / size); its depth is the frame's there, else the view's, else the median of the frame's valid
-  depth, else 1 m. Camera: z = depth / 1000, point = ((x - cx) z / fx, (y - cy) z / fy, z), width_px =
-  width_m fx / z, jaw_px = 0.02 m fx / z (GraspNet's finger, `jaw_px_at_depth`).
-- Angle / width maps are the centres of the argmax bins (`fsg_jax.data.bins`).
+  depth, else 1 m. Camera: z = depth / 1000, point = ((x - cx) z / fx, (y - cy) z / fy, z), jaw_px =
+  0.02 m fx / z (GraspNet's finger, `jaw_px_at_depth`).
+- Angle / width maps are the centres of the argmax bins (`fsg_jax.data.bins`). The width map is in its head's
+  unit, named by its key (`width_map_key`): 'width_mm' (our heads, the baselines), or 'width_px' (upstream's
+  released heads: model-view pixels); `bins.opening_px_mm` gives the grasp's opening in frame px and mm.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from fsg_jax.data.augment import augment_query, augment_support, view_window
+from fsg_jax.data.bins import WIDTH_UNITS, opening_px_mm
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
 
 KINDS = ("fsgnet", "backbone_fss", "ggcnn_fss", "grconvnet_fss")
@@ -132,6 +135,19 @@ def support_seeds(masks: np.ndarray, max_sp: int, uses_seeds: bool = True,
     return place_seed_points_batch(masks, grid, int(max_sp), avg_sp_area).astype(np.int32)
 
 
+def width_map_key(unit: str) -> str:
+    """The maps' key of a width map in `unit`: 'width_mm' / 'width_px'."""
+    return f"width_{unit}"
+
+
+def width_unit_of(maps: Mapping[str, np.ndarray]) -> str:
+    """The unit of the width map `maps` holds (exactly one of 'width_mm', 'width_px')."""
+    held = [u for u in WIDTH_UNITS if width_map_key(u) in maps]
+    if len(held) != 1:
+        raise ValueError(f"maps must hold one width map of {[width_map_key(u) for u in WIDTH_UNITS]}, got {sorted(maps)}")
+    return held[0]
+
+
 class NonFiniteMaps(ValueError):
     """A model's maps hold NaN: its weights (or inputs) are not finite, so no grasp means anything."""
 
@@ -166,10 +182,12 @@ def argmax_pixel(score: np.ndarray, valid: np.ndarray | None = None) -> tuple[in
 def decode_grasp(maps: Mapping[str, np.ndarray], geom: ViewGeometry, frame_depth_mm: np.ndarray,
                  camk: np.ndarray, view_depth_mm: np.ndarray | None = None, border_px: int = 0,
                  valid_pixels: np.ndarray | None = None) -> dict:
-    """The grasp in frame coordinates from one image's model-view maps 'score', 'angle_rad', 'width_mm'
-    (see the module doc for the rules): {'u', 'v' (view pixel), 'x', 'y' (frame pixel), 'theta' (rad),
-    'width_mm', 'width_px', 'jaw_px', 'depth_m', 'score' (None if not finite), 'point_m' [x, y, z]}."""
-    check_finite_maps(maps, ("score", "angle_rad", "width_mm"))
+    """The grasp in frame coordinates from one image's model-view maps 'score', 'angle_rad' and 'width_mm' or
+    'width_px' (see the module doc for the rules): {'u', 'v' (view pixel), 'x', 'y' (frame pixel), 'theta'
+    (rad), 'width_mm', 'width_px' (frame px), 'jaw_px', 'depth_m', 'score' (None if not finite), 'point_m'
+    [x, y, z]}."""
+    unit = width_unit_of(maps)
+    check_finite_maps(maps, ("score", "angle_rad", width_map_key(unit)))
     shape = np.shape(maps["score"])
     valid = np.ones(shape, bool) if view_depth_mm is None else np.asarray(view_depth_mm) > 0
     if valid_pixels is not None:
@@ -191,8 +209,8 @@ def decode_grasp(maps: Mapping[str, np.ndarray], geom: ViewGeometry, frame_depth
     z = z_mm / 1000.0
     fx, fy, cx, cy = float(camk[0, 0]), float(camk[1, 1]), float(camk[0, 2]), float(camk[1, 2])
     theta = float(maps["angle_rad"][v, u])
-    width_mm = float(maps["width_mm"][v, u])
+    width_px, width_mm = opening_px_mm(maps[width_map_key(unit)][v, u], unit, fx, z, geom.scale)
     return {"u": int(u), "v": int(v), "x": float(x), "y": float(y), "theta": theta, "width_mm": width_mm,
-            "width_px": width_mm / 1000.0 * fx / z, "jaw_px": float(jaw_px_at_depth(z, fx)), "depth_m": z,
+            "width_px": width_px, "jaw_px": float(jaw_px_at_depth(z, fx)), "depth_m": z,
             "score": float(maps["score"][v, u]) if np.isfinite(maps["score"][v, u]) else None,
             "point_m": [(x - cx) * z / fx, (y - cy) * z / fy, z]}

@@ -10,8 +10,9 @@ split) minus `exclude_classes`. `few_shot_classes`, `grasp_target_classes` and `
 the Table I folds:
 
   fss fold f    train: the folds' classes except fold f          val (test_seen): fold f
-  quality, joint  train: every class except folds 0-2 (those the fold-3 FSS fine-tune trained on); with
-                  ``data.quality_classes='all'`` every class (the demo: its folds hold every train class)
+  quality, joint  train: every class except folds 0-2 (those the fold-3 FSS fine-tune trained on;
+                  ``data.quality_classes='paper'``); 'upstream': the classes upstream's lists select
+                  (`UPSTREAM_QUALITY_CLASSES`); 'all': every class (the demo: its folds hold every train class)
   backbone / angle / width: class-agnostic (any frame; targets are all grasp patches)
 
 Determinism and resumption. The epoch's query order is a permutation drawn from (seed, epoch); item i of
@@ -20,11 +21,7 @@ the epoch draws its target, supports and augmentation from its own generator see
 step rebuilds exactly the batches an uninterrupted run would have seen, with no iterator state to save.
 Epochs drop the last partial batch, so every batch has the same shape.
 
-Workers. `BatchLoader` decodes and augments the items of upcoming batches on a thread pool (PNG decoding,
-OpenCV and scipy release the GIL) and keeps `prefetch` batches in flight. We do not use grain: with batches
-that are pure functions of (seed, epoch, step) the loader needs no sampler state, checkpointing or
-sharding machinery, and threads avoid pickling frames between processes; the result is independent of the
-number of workers (tested).
+The batches' loader (threads or worker processes) is `fsg_jax.data.loader`.
 """
 
 from __future__ import annotations
@@ -47,14 +44,19 @@ TABLE_I_FOLDS: tuple[tuple[int, ...], ...] = (
     (27, 29, 30, 38, 41, 48, 51),
     (52, 58, 60, 61, 62, 63, 66),
 )
-QUALITY_CLASS_RULES = ("unused", "all")
+QUALITY_CLASS_RULES = ("paper", "upstream", "all")
+# Upstream's Quality stage keeps the frames' label values listed in lists/train_cls.npy / val_cls.npy; a label
+# value is object id + 1, the lists were written as object ids (docs/fidelity.md). train_cls.npy's 23 values
+# select these 7 objects of GraspNet's training scenes; val_cls.npy's 11 values, as object ids:
+UPSTREAM_QUALITY_CLASSES = (0, 5, 18, 34, 38, 56, 62)
+UPSTREAM_QUALITY_VAL_CLASSES = (2, 14, 27, 35, 43, 51, 57, 63, 69, 75, 81)
 
 # Class rules: (folds, fold, quality_classes) -> {'train': (classes, exclude), 'val': (classes, exclude)}, classes
 # None = any class. Each training stage names its rule (`fsg_jax.train.stages`).
 
 
 def few_shot_classes(folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int = 0,
-                     quality_classes: str = "unused") -> dict:
+                     quality_classes: str = "paper") -> dict:
     """The fss stage's: train on every fold's classes but fold `fold`, validate on fold `fold`."""
     folds = [list(map(int, f)) for f in folds]
     if not 0 <= fold < len(folds):
@@ -65,16 +67,19 @@ def few_shot_classes(folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int =
 
 
 def grasp_target_classes(folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int = 0,
-                         quality_classes: str = "unused") -> dict:
-    """The quality / joint stages' targets: 'unused' = every class but folds 0-2 (those the fold-3 few-shot
-    fine-tune trained on; the paper's rule); 'all' = every class."""
+                         quality_classes: str = "paper") -> dict:
+    """The quality / joint stages' targets: 'paper' = every class but folds 0-2 (those the fold-3 few-shot
+    fine-tune trained on; the paper's rule); 'upstream' = `UPSTREAM_QUALITY_CLASSES` (validation:
+    `UPSTREAM_QUALITY_VAL_CLASSES`); 'all' = every class."""
     if quality_classes not in QUALITY_CLASS_RULES:
         raise ValueError(f"data.quality_classes must be one of {QUALITY_CLASS_RULES}, got {quality_classes!r}")
-    used = sorted({int(c) for f in folds[:3] for c in f}) if quality_classes == "unused" else []
+    if quality_classes == "upstream":
+        return {"train": (UPSTREAM_QUALITY_CLASSES, []), "val": (UPSTREAM_QUALITY_VAL_CLASSES, [])}
+    used = sorted({int(c) for f in folds[:3] for c in f}) if quality_classes == "paper" else []
     return {"train": (None, used), "val": (None, used)}
 
 
-def any_class(folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int = 0, quality_classes: str = "unused") -> dict:
+def any_class(folds: Sequence[Sequence[int]] = TABLE_I_FOLDS, fold: int = 0, quality_classes: str = "paper") -> dict:
     """Class-agnostic stages (backbone / angle / width, the GG-CNN / GR-ConvNet baselines): any frame."""
     return {"train": (None, []), "val": (None, [])}
 
@@ -101,6 +106,12 @@ class EpisodeSpec:
     views_per_scene: int | None = None  # without a list: a fixed subset of this many frames per scene
     continuous_grasp: bool = False  # items also hold 'angle_rad' / 'width_mm' (GG-CNN / GR-ConvNet targets)
     query_scale_rotate: bool = False  # ASGNet's query scale / rotation (few-shot training, `augment_query`)
+    view: str = "crop"  # the deterministic view (augment False) of query and supports: `augment.VIEWS`
+
+
+# The decoded fields an item uses: the query's images and maps; a support's RGB and label (its mask) only.
+QUERY_FIELDS = ("rgb", "depth", "label", "owner", "angle", "width")
+SUPPORT_FIELDS = ("rgb", "label")
 
 
 def _num_records(ds, split: str) -> int:
@@ -112,6 +123,8 @@ class EpisodeSampler:
 
     def __init__(self, ds, spec: EpisodeSpec):
         self.ds, self.spec = ds, spec
+        if spec.view not in augment.VIEWS:
+            raise ValueError(f"EpisodeSpec.view must be one of {augment.VIEWS}, got {spec.view!r}")
         index = {int(c): sorted(map(int, v)) for c, v in ds.class_frames(spec.split).items()}
         frame_ids = range(_num_records(ds, spec.split))
         if spec.frame_list is not None or spec.views_per_scene is not None or spec.scenes is not None:
@@ -175,32 +188,33 @@ class EpisodeSampler:
 
     def make_item(self, frame: int, classes: Sequence[int], rng: np.random.Generator) -> dict:
         spec = self.spec
-        ex = self.ds.example(spec.split, frame)
+        ex = self.ds.example(spec.split, frame, QUERY_FIELDS)
         target = int(classes[rng.integers(len(classes))]) if classes else -1
         aug_rng = rng if spec.augment else None
         label = ex["label"]
-        fss_label = (label == target + 1).astype(np.uint8) if target >= 0 else np.zeros_like(label)
+        fss_label = (label == target + 1).view(np.uint8) if target >= 0 else np.zeros_like(label)
         sample = {"rgb": ex["rgb"], "depth": ex["depth"], "owner": ex["owner"], "angle": ex["angle"],
                   "width": ex["width"], "fss_label": fss_label}
         if spec.continuous_grasp:
             sample.update(continuous_grasp_maps(ex))
         crop = spec.crop_size or min(label.shape)
         q = augment.augment_query(sample, fss_label > 0 if target >= 0 else None, crop, spec.image_size, aug_rng,
-                                  spec.depth_span_mm, spec.query_scale_rotate)
-        out = {
-            "query_rgb": q["rgb"].astype(np.uint8),
-            "query_depth_mm": q["depth"].astype(np.float32),
-            "fss_label": q["fss_label"].astype(np.uint8),
-            "grasp": (q["owner"] > 0).astype(np.uint8),
-            "angle": q["angle"].astype(np.uint8),
-            "width": q["width"].astype(np.uint8),
+                                  spec.depth_span_mm, spec.query_scale_rotate, spec.view)
+        out = {  # astype(copy=False): the augmented maps already have these types
+            "query_rgb": q["rgb"].astype(np.uint8, copy=False),
+            "query_depth_mm": q["depth"].astype(np.float32, copy=False),
+            "fss_label": q["fss_label"].astype(np.uint8, copy=False),
+            "grasp": (q["owner"] > 0).view(np.uint8),
+            "angle": q["angle"].astype(np.uint8, copy=False),
+            "width": q["width"].astype(np.uint8, copy=False),
             "quality": quality_target(q["owner"], target, sigma_for_size(spec.image_size)) if target >= 0
             else np.zeros(q["owner"].shape, np.float32),
             "target_id": np.int32(target),
             "frame": np.int32(frame),
         }
         if spec.continuous_grasp:
-            out["angle_rad"], out["width_mm"] = q["angle_rad"].astype(np.float32), q["width_mm"].astype(np.float32)
+            out["angle_rad"] = q["angle_rad"].astype(np.float32, copy=False)
+            out["width_mm"] = q["width_mm"].astype(np.float32, copy=False)
         if spec.with_supports and not spec.class_agnostic:
             out.update(self.supports(frame, target, rng))
         return out
@@ -212,9 +226,10 @@ class EpisodeSampler:
         picks = rng.choice(len(others), spec.shots, replace=replace)
         rgbs, masks = [], []
         for p in picks:
-            ex = self.ds.example(spec.split, others[int(p)])
-            rgb, mask = augment.augment_support(ex["rgb"], (ex["label"] == target + 1).astype(np.uint8),
-                                                spec.image_size, rng if spec.augment else None)
+            ex = self.ds.example(spec.split, others[int(p)], SUPPORT_FIELDS)
+            side = (spec.crop_size or min(ex["label"].shape)) if spec.view == "letterbox" else None
+            rgb, mask = augment.augment_support(ex["rgb"], (ex["label"] == target + 1).view(np.uint8),
+                                                spec.image_size, rng if spec.augment else None, letterbox_side=side)
             rgbs.append(rgb)
             masks.append(mask)
         masks = np.stack(masks)
@@ -226,51 +241,38 @@ class EpisodeSampler:
         return {"supports": np.stack(rgbs), "support_masks": masks, "seeds": seeds.astype(np.int32),
                 "support_frames": np.array([others[int(p)] for p in picks], np.int32)}
 
-    def batch(self, epoch: int, step: int, pool: concurrent.futures.Executor | None = None) -> dict:
-        """Batch `step` of `epoch`: every item key stacked on a leading batch axis."""
+    def batch_items(self, epoch: int, step: int, pool: concurrent.futures.Executor | None = None,
+                    rows: tuple[int, int] | None = None) -> list[dict]:
+        """The items of batch `step` of `epoch` (only its rows [lo, hi) with `rows`), made on `pool` if given."""
         if not 0 <= step < self.steps_per_epoch:
             raise ValueError(f"step {step} outside 0..{self.steps_per_epoch - 1} of an epoch")
         order = self.order(epoch)
-        idx = range(step * self.spec.batch_size, (step + 1) * self.spec.batch_size)
-        items = list(pool.map(lambda i: self.item(epoch, i, order), idx)) if pool else [self.item(epoch, i, order) for i in idx]
-        return {k: np.stack([it[k] for it in items]) for k in items[0]}
+        lo, hi = rows if rows is not None else (0, self.spec.batch_size)
+        idx = range(step * self.spec.batch_size + lo, step * self.spec.batch_size + hi)
+        make = lambda i: self.item(epoch, i, order)  # noqa: E731
+        return list(pool.map(make, idx)) if pool else [make(i) for i in idx]
+
+    def batch(self, epoch: int, step: int, pool: concurrent.futures.Executor | None = None) -> dict:
+        """Batch `step` of `epoch`: every item key stacked on a leading batch axis."""
+        return stack_items(self.batch_items(epoch, step, pool))
 
     def position(self, global_step: int) -> tuple[int, int]:
         """(epoch, step within the epoch) of a global step."""
         return divmod(int(global_step), self.steps_per_epoch)
 
 
-class BatchLoader:
-    """Batches for global steps start, start+1, ... with `workers` threads and `prefetch` batches in flight."""
+def stack_layout(items: list[dict]) -> list[tuple[str, np.dtype, tuple[int, ...]]]:
+    """(key, dtype, shape) of each array of the stacked batch of `items`, in item key order."""
+    return [(k, np.result_type(*[it[k] for it in items]), (len(items),) + np.shape(items[0][k])) for k in items[0]]
 
-    def __init__(self, sampler: EpisodeSampler, start_step: int = 0, workers: int = 2, prefetch: int = 2):
-        self.sampler, self.next_step = sampler, int(start_step)
-        self.pool = concurrent.futures.ThreadPoolExecutor(max(1, workers)) if workers > 0 else None
-        self.prefetch = max(1, prefetch)
-        self.outer = concurrent.futures.ThreadPoolExecutor(1) if workers > 0 else None
-        self.pending: collections.deque = collections.deque()
 
-    def _submit(self):
-        e, s = self.sampler.position(self.next_step)
-        self.next_step += 1
-        if self.outer is None:
-            self.pending.append(self.sampler.batch(e, s))
-        else:
-            self.pending.append(self.outer.submit(self.sampler.batch, e, s, self.pool))
-
-    def __iter__(self):
-        return self
-
-    def __next__(self) -> dict:
-        while len(self.pending) < self.prefetch:
-            self._submit()
-        head = self.pending.popleft()
-        return head if isinstance(head, dict) else head.result()
-
-    def close(self):
-        for ex in (self.outer, self.pool):
-            if ex is not None:
-                ex.shutdown(wait=False, cancel_futures=True)
+def stack_items(items: list[dict], out: dict | None = None) -> dict:
+    """Every item key stacked on a leading batch axis (into the arrays of `out`, laid out by `stack_layout`)."""
+    if out is None:
+        return {k: np.stack([it[k] for it in items]) for k in items[0]}
+    for k in items[0]:
+        np.stack([it[k] for it in items], out=out[k])
+    return out
 
 
 class InMemoryDataset:
@@ -291,7 +293,8 @@ class InMemoryDataset:
     def splits(self) -> list[str]:
         return list(self._splits)
 
-    def example(self, split: str, index: int) -> dict:
+    def example(self, split: str, index: int, fields: tuple[str, ...] | None = None) -> dict:
+        """The held example (`fields` is accepted for the `OfflineDataset` interface; every field is held)."""
         return self._splits[split][index]
 
     def frames(self, split: str) -> list[tuple[int, int]]:

@@ -133,9 +133,36 @@ def quality_target(owner: np.ndarray, target_id: int, sigma_px: float, other_val
     `target_id` is the 0-based object id (the owner map stores id + 1).
     """
     owner = np.asarray(owner)
-    raw = np.where(owner == target_id + 1, 1.0, np.where(owner > 0, other_value, 0.0)).astype(np.float32)
+    one, other, zero = np.float32(1.0), np.float32(other_value), np.float32(0.0)  # float32 throughout
+    raw = np.where(owner == target_id + 1, one, np.where(owner > 0, other, zero))
     if sigma_px <= 0:
         return raw
     # upstream: cv2.GaussianBlur(kernel 55, sigma 18) -> radius 27 = 1.5 sigma
     truncate = ((UPSTREAM_KERNEL_PX - 1) / 2) / UPSTREAM_SIGMA_PX
-    return scipy.ndimage.gaussian_filter(raw, sigma_px, mode="reflect", truncate=truncate).astype(np.float32)
+    return sparse_gaussian_filter(raw, sigma_px, truncate)
+
+
+def sparse_gaussian_filter(image: np.ndarray, sigma_px: float, truncate: float) -> np.ndarray:
+    """`scipy.ndimage.gaussian_filter(image, sigma_px, mode='reflect', truncate=truncate)` of a float32 (H, W)
+    image, bit for bit, filtering only where the result can be non-zero: the first pass (along axis 0) over the
+    columns that hold a non-zero value, within the kernel's reach of the non-zero rows; the second pass (along
+    axis 1) over the rows the first made non-zero, within its reach of the non-zero columns. An all-zero line
+    filters to zeros; a band that ends inside the image reflects only zeros there, as the whole line reads."""
+    out = np.zeros_like(image, np.float32)
+    cols = np.flatnonzero(image.any(axis=0))
+    if cols.size == 0:
+        return out
+    reach = int(float(truncate) * float(sigma_px) + 0.5) + 1  # scipy's kernel radius, and one more
+    rows = np.flatnonzero(image.any(axis=1))
+    r0, r1 = max(0, rows[0] - reach), min(image.shape[0], rows[-1] + 1 + reach)
+    c0, c1 = max(0, cols[0] - reach), min(image.shape[1], cols[-1] + 1 + reach)
+    out[r0:r1, cols] = scipy.ndimage.gaussian_filter1d(image[r0:r1, cols], sigma_px, axis=0, mode="reflect",
+                                                       truncate=truncate)
+    rows = r0 + np.flatnonzero(out[r0:r1, cols].any(axis=1))
+    out[rows, c0:c1] = scipy.ndimage.gaussian_filter1d(out[rows, c0:c1], sigma_px, axis=1, mode="reflect",
+                                                       truncate=truncate)
+    return out
+    out[:, cols] = scipy.ndimage.gaussian_filter1d(image[:, cols], sigma_px, axis=0, mode="reflect", truncate=truncate)
+    rows = np.flatnonzero(out.any(axis=1))
+    out[rows] = scipy.ndimage.gaussian_filter1d(out[rows], sigma_px, axis=1, mode="reflect", truncate=truncate)
+    return out

@@ -19,15 +19,42 @@ from fsg_jax.models import variables as variables_layout
 from fsg_jax.train import checkpoint as ckpt
 
 
+def imported_module(path: str) -> tuple[str, dict, dict] | None:
+    """(FSG-Net module, its ``config.model`` entries, variables) of an `fsg-jax import-weights` dir (None when
+    `path` is none): its meta's model name and build overrides, e.g. a released Width head's
+    ``{'width': {'num_classes': 16, 'unit': 'px', ...}}``, so its unit travels as a work dir's does."""
+    imported = import_cli.read_meta(path)
+    if not imported:
+        return None
+    model = dict(imported.get("model") or {})
+    name = model.pop("name", None)
+    if imported.get("trunk_only") or name not in models_lib.HEAD_MODULES + models_lib.FEW_SHOT_NAMES:
+        what = "a trunk-only import" if imported.get("trunk_only") else f"--name {name!r}"
+        raise ValueError(f"{path}: an import-weights dir of {what}, not one of FSG-Net's modules "
+                         f"({', '.join(models_lib.HEAD_MODULES)} or a few-shot model)")
+    section = {"fss_name": name, "fss": model} if name in models_lib.FEW_SHOT_NAMES else {name: model}
+    module = "fss" if name in models_lib.FEW_SHOT_NAMES else name
+    return module, section, import_cli.load_variables(path)
+
+
 def load_modules(paths: Sequence[str], needed: Sequence[str] | None = None) -> tuple[dict, dict, dict]:
-    """(models, variables, meta) from stage work dirs (trainer layout, best/ then ckpt/) or an exported
-    FSG-Net dir; later paths override earlier ones module by module. Models are rebuilt from each
-    checkpoint's meta['model'] (the stage config's model section)."""
+    """(models, variables, meta) from stage work dirs (trainer layout, best/ then ckpt/), an exported
+    FSG-Net dir or `fsg-jax import-weights` dirs of single modules (`imported_module`); later paths override
+    earlier ones module by module. Models are rebuilt from each checkpoint's meta['model'] (the stage
+    config's model section, or the import's model name and overrides)."""
     models, variables, meta = {}, {}, {}
     for path in paths:
         kind, mngr = ckpt.find_module_checkpoint(path)
         if kind != "workdir":
-            raise FileNotFoundError(f"{path} is not a work dir with a best/ or ckpt/ checkpoint")
+            found = imported_module(path)
+            if found is None:
+                raise FileNotFoundError(f"{path} is not a work dir with a best/ or ckpt/ checkpoint, nor an "
+                                        f"import-weights dir (with {import_cli.META_FILE})")
+            module, section, module_vars = found
+            models[module] = models_lib.build_module(section, module)
+            variables = variables_layout.with_module(variables, module, module_vars)
+            meta.setdefault("model", {}).update(section)
+            continue
         r = ckpt.restore_workdir(path, mngr)
         mc = r["meta"].get("model") or {}
         for name in variables_layout.modules_of(r["params"]):

@@ -14,8 +14,9 @@ modules come from work dirs (`fsg_jax.eval.checkpoints`). The grasp is `fsg_jax.
 of the maps, the decoder `fsg-jax predict` and the simulated trials use: the argmax of the 'score' map over
 pixels with depth > 0 outside a border of the view (upstream's peak picking excludes 20 px of its 721 px
 view; scaled, at least 1 px), mapped back to the frame (x = left + (u + 0.5) s - 0.5, s = crop /
-image_size), with the frame's depth there (the model view's if 0), width in pixels = width_m fx / z and
-jaw = 0.02 m fx / z, all with the frame's camK.
+image_size), with the frame's depth there (the model view's if 0), the opening in frame pixels and mm from
+the width map in its head's unit (`bins.opening_px_mm`: width_m fx / z for our mm heads, upstream's px heads'
+view pixels times s) and jaw = 0.02 m fx / z, all with the frame's camK.
 
 Scoring. The
 rect (`pred_rect`, in the crop window's pixels: x - left, y - top, at the frame's resolution, as upstream
@@ -23,7 +24,10 @@ scores its 721 px view) is scored with `grasp_outcomes` against the frame's GT r
 converter with the training friction / approach thresholds) mapped into the same coordinates
 (`ViewGeometry.rects_to_view(resize=False)`; rects whose centre lies outside the view are dropped: the
 model never saw them). Few-shot IoU is accumulated at model
-resolution against the episode's target label (255 = padding, ignored).
+resolution against the episode's target label (255 = padding, ignored). An episode whose target keeps no
+GT rect in the view is unscorable (`fsg_jax.eval.metrics`): ``EvalSpec.unscorable`` = 'fail' counts it as
+a failure of A_Sem / A_Loc / A_SemGR, 'exclude' leaves it out of their denominators; the summary counts
+them either way.
 
 Random-object reference: for each episode, the chance that a uniformly random visible object of the query
 frame is the target (1 / #objects); its mean is the A_Sem a "pick a random object" policy would reach with
@@ -65,6 +69,7 @@ class EvalSpec:
     classes: tuple[int, ...] | None = None  # target classes (None = every indexed class of the split)
     min_support_frames: int | None = None
     border_px: int | None = None  # argmax excludes this many view pixels at each edge; None = upstream's rule
+    unscorable: str = "fail"  # episodes without a GT rect of the target in the view: 'fail' | 'exclude'
 
     @property
     def border(self) -> int:
@@ -196,6 +201,7 @@ def evaluate(ds, runner: Runner, spec: EvalSpec, out_dir: str | None = None, row
     path = _records_path(out_dir, row, spec.split) if out_dir else None
     sync(f"evaluate {row} {spec.split}: start")  # every process sees the same files
     done = _load_all(path) if path else {}
+    done = {i: r for i, r in done.items() if "scorable" in r}  # records of an older version (no A_Loc): redone
     todo = [i for i in range(spec.episodes) if i not in done or i in keep_maps]
     batches = [todo[s:s + spec.batch_size] for s in range(0, len(todo), spec.batch_size)]
     owner = [0 if any(i in keep_maps for i in b) else k % count for k, b in enumerate(batches)]
@@ -236,7 +242,7 @@ def evaluate(ds, runner: Runner, spec: EvalSpec, out_dir: str | None = None, row
         sync(f"evaluate {row} {spec.split}: read")
     if path and index == 0:
         _merge_parts(path)
-    return summarize([done[i] for i in sorted(done) if i < spec.episodes], row, spec.split)
+    return summarize([done[i] for i in sorted(done) if i < spec.episodes], row, spec.split, spec.unscorable)
 
 
 def episode_record(i: int, item: dict, maps: dict, ex: dict, spec: EvalSpec) -> dict:
@@ -255,13 +261,14 @@ def episode_record(i: int, item: dict, maps: dict, ex: dict, spec: EvalSpec) -> 
     return rec
 
 
-def summarize(records: Sequence[dict], row: str, split: str) -> dict:
-    table = AccuracyTable()
+def summarize(records: Sequence[dict], row: str, split: str, unscorable: str = "fail") -> dict:
+    table = AccuracyTable(unscorable=unscorable)
     table.add_many(row, split, records)
     seg = seg_from_records(records)
     ciou = seg.class_iou()
     return {
         "row": row, "split": split, "n": len(records), "records": list(records),
+        "unscorable": sum(not r["scorable"] for r in records),
         "accuracy": table.results().get(row, {}).get(split, {}),
         "fss": {"class_iou": {str(c): v for c, v in ciou.items()},
                 "miou": float(np.nanmean(list(ciou.values()))) if ciou else math.nan,

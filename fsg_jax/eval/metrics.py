@@ -1,4 +1,4 @@
-"""The paper's metrics, exactly: rectangle IoU, A_Sem / A_SemGR / A_AgnGR, Wilson intervals, few-shot IoU.
+"""The paper's metrics, exactly: rectangle IoU, A_Sem (and A_Loc) / A_SemGR / A_AgnGR, Wilson intervals, few-shot IoU.
 
 Rectangle IoU (paper §VI-B, the metric of GG-CNN's ``GraspRectangle.iou``)
 ---------------------------------------------------------------------------
@@ -29,14 +29,23 @@ but ``iou`` reads the corner ``points`` directly and never the centre, so GT rec
 centre ``(cy, cx)``. Truncation would only enter if a GT rectangle loaded from a file were converted back
 into a ``Grasp`` (``as_grasp``) before the IoU, which neither GG-CNN's nor our metric does.
 
-The three accuracies (paper §VI-B)
------------------------------------
+The accuracies (paper §VI-B)
+----------------------------
 For one episode (a query frame, a target object id and one predicted grasp) with the frame's GT rects:
 
 * ``sem_gr`` (A_SemGR): max IoU over the GT rects **of the target** ``> 0.25``;
 * ``sem`` (A_Sem): the same with the threshold lowered to 0, i.e. IoU ``> 0`` (target located; the 30 deg
-  angle condition still holds, since a failed angle test gives IoU 0);
+  angle condition still holds, since a failed angle test gives IoU 0). The paper's literal reading: it
+  relaxes "the first condition" (the IoU threshold) only;
+* ``loc`` (A_Loc): IoU ``> 0`` with a GT rect of the target **without** the angle test — the location-only
+  reading of the paper's purpose ("to evaluate the ability of the network to correctly locate the right
+  target, without taking into account the grasp success"); ``sem`` implies ``loc``;
 * ``agn_gr`` (A_AgnGR): max IoU over the GT rects of **any** object ``> 0.25``.
+
+An episode is ``scorable`` when the target has at least one GT rect in the scored set (the view's); an
+unscorable one fails A_Sem, A_Loc and A_SemGR whatever the prediction. `AccuracyTable` counts them per
+row and, with ``unscorable='exclude'``, leaves them out of those three denominators (A_AgnGR keeps every
+episode: any object's rect scores it).
 
 Thresholds are strict (``>``) as GG-CNN's ``calculate_iou_match``. The paper writes ``|dtheta| < 30 deg``;
 GG-CNN lets exactly 30 deg pass and we follow GG-CNN (a measure-zero difference). An episode without a
@@ -70,8 +79,11 @@ from fsg_jax.data.rect_spans import is_degenerate, mask_overlap, pixel_counts, r
 
 ANGLE_THRESHOLD = np.pi / 6  # 30 deg, GG-CNN's default
 GRASP_IOU_THRESHOLD = 0.25  # GG-CNN's hard-coded threshold, strict
-METRICS = ("A_Sem", "A_SemGR", "A_AgnGR")
-_OUTCOME_KEY = {"A_Sem": "sem", "A_SemGR": "sem_gr", "A_AgnGR": "agn_gr"}
+METRICS = ("A_Sem", "A_Loc", "A_SemGR", "A_AgnGR")
+_OUTCOME_KEY = {"A_Sem": "sem", "A_Loc": "loc", "A_SemGR": "sem_gr", "A_AgnGR": "agn_gr"}
+SEMANTIC_METRICS = ("A_Sem", "A_Loc", "A_SemGR")  # need a GT rect of the target (module docstring)
+UNSCORABLE_RULES = ("fail", "exclude")  # an unscorable episode fails the semantic metrics / leaves them
+NO_ANGLE_TEST = np.pi / 2  # angle_difference is at most pi/2: every angle passes (A_Loc)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -249,7 +261,8 @@ def grasp_outcomes(
     *,
     pred_grasp=None,
 ) -> dict:
-    """One episode's outcomes: ``{'sem', 'sem_gr', 'agn_gr'}`` booleans plus the two max IoUs.
+    """One episode's outcomes: ``{'sem', 'loc', 'sem_gr', 'agn_gr', 'scorable'}`` booleans plus the two max
+    IoUs (module docstring).
 
     ``pred``: the predicted rect row (see :func:`pred_rect`), or None when no grasp was predicted (fails
     all three). Alternatively pass ``pred=None, pred_grasp=(x, y, theta, opening_px, jaw_px)`` to score
@@ -272,8 +285,16 @@ def grasp_outcomes(
     is_target = np.rint(gt_rects[:, 6]).astype(np.int64) == int(target_id)
     max_target = float(ious[is_target].max(initial=0.0))
     max_any = float(ious.max(initial=0.0))
+    located = max_target > 0.0
+    if not located and is_target.any() and (pred is not None or pred_grasp is not None):  # the angle test off
+        mine = gt_rects[is_target]
+        loc = predicted_grasp_iou(pred_grasp, mine, NO_ANGLE_TEST) if pred_grasp is not None else grasp_iou(
+            pred, mine, NO_ANGLE_TEST)
+        located = bool(loc.max() > 0.0)
     return {
         "sem": max_target > 0.0,
+        "loc": located,
+        "scorable": bool(is_target.any()),
         "sem_gr": max_target > iou_threshold,
         "agn_gr": max_any > iou_threshold,
         "max_iou_target": max_target,
@@ -307,15 +328,29 @@ def accuracy_cell(correct: int, n: int) -> dict:
 class AccuracyTable:
     """Counts of correct episodes per (model, split, metric); ``add`` one episode's outcomes at a time.
 
-    ``results()`` gives the nested dict ``{model: {split: {metric: accuracy_cell}}}`` that
-    :mod:`fsg_jax.eval.tables` writes.
+    ``unscorable``: 'fail' (an episode whose target has no GT rect in the view fails A_Sem / A_Loc /
+    A_SemGR, the default) or 'exclude' (it leaves those three denominators; A_AgnGR keeps it). Either way
+    the row counts them. ``results()`` gives the nested dict ``{model: {split: {metric: accuracy_cell,
+    'episodes': n, 'unscorable': k, 'unscorable_rule': rule}}}`` that :mod:`fsg_jax.eval.tables` writes.
     """
 
     counts: dict = dataclasses.field(default_factory=dict)
+    unscorable: str = "fail"
+    episodes: dict = dataclasses.field(default_factory=dict)  # {(model, split): [episodes, unscorable]}
+
+    def __post_init__(self):
+        if self.unscorable not in UNSCORABLE_RULES:
+            raise ValueError(f"AccuracyTable: unscorable must be one of {UNSCORABLE_RULES}, got {self.unscorable!r}")
 
     def add(self, model: str, split: str, outcomes: Mapping[str, bool]) -> None:
         cell = self.counts.setdefault(model, {}).setdefault(split, {m: [0, 0] for m in METRICS})
+        seen = self.episodes.setdefault((model, split), [0, 0])
+        scorable = bool(outcomes["scorable"])
+        seen[0] += 1
+        seen[1] += not scorable
         for metric in METRICS:
+            if not scorable and self.unscorable == "exclude" and metric in SEMANTIC_METRICS:
+                continue
             cell[metric][0] += bool(outcomes[_OUTCOME_KEY[metric]])
             cell[metric][1] += 1
 
@@ -328,10 +363,14 @@ class AccuracyTable:
         return accuracy_cell(correct, n)
 
     def results(self) -> dict:
-        return {
-            model: {split: {metric: self.cell(model, split, metric) for metric in METRICS} for split in splits}
-            for model, splits in self.counts.items()
-        }
+        out: dict = {}
+        for model, splits in self.counts.items():
+            for split in splits:
+                n, k = self.episodes[(model, split)]
+                out.setdefault(model, {})[split] = {
+                    **{metric: self.cell(model, split, metric) for metric in METRICS},
+                    "episodes": n, "unscorable": k, "unscorable_rule": self.unscorable}
+        return out
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -9,7 +9,10 @@ the fold's held-out classes (``data.folds[fold]`` of that work dir's config.json
 ``config.eval.fss_shots`` support shots (None = the work dir's training shots).
 A row or fold whose work dir does not exist is skipped with a note and printed as "—"; when no row or fold
 is left, or none could be computed, the command fails (nothing is written). Every split that will be read
-is checked (`OfflineDataset.check`) before any evaluation starts.
+is checked (`OfflineDataset.check`) before any evaluation starts. ``config.eval.unscorable`` = 'fail' (the
+default) counts an episode whose target has no GT rect in the view as a failure of A_Sem / A_Loc /
+A_SemGR, 'exclude' leaves it out of their denominators (`fsg_jax.eval.metrics.AccuracyTable`); every row
+reports how many there were.
 
 Outputs (DIR): ``results.json`` (the `fsg_jax.eval.tables` input + per-row summaries), the files of
 `write_tables` (tables.md, table2.csv, fss_miou.csv, tables.json, table2.png) and, with
@@ -33,6 +36,7 @@ from fsg_jax.eval import evaluate as ev
 from fsg_jax.eval import runners
 from fsg_jax.eval.checkpoints import load_modules
 from fsg_jax.eval.evaluate import EvalSpec
+from fsg_jax.eval.metrics import METRICS, UNSCORABLE_RULES
 from fsg_jax.eval.pictures import draw_episodes
 from fsg_jax.eval.tables import write_tables
 from fsg_jax.train import checkpoint as ckpt
@@ -55,6 +59,9 @@ def check_table_config(config) -> None:
     for key, (value, low) in counts.items():
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"config.{key} must be an integer >= {low}, got {value!r}")
+    if config.eval.get("unscorable") not in UNSCORABLE_RULES:
+        raise ValueError(f"config.eval.unscorable must be one of {', '.join(map(repr, UNSCORABLE_RULES))}, got "
+                         f"{config.eval.get('unscorable')!r}")
 
 
 def _planned(config) -> tuple[list[str], list[str], list[str]]:
@@ -98,7 +105,7 @@ def _spec(config, split, meta, classes=None):
                     crop_size=e.get("crop_size") or d.get("crop_size"), shots=int(d.get("shots", 5)),
                     max_sp=int(d.get("max_sp", 5)), seed=int(e.seed), batch_size=int(e.batch_size),
                     asgnet_seeds=meta.get("model", {}).get("fss_name", "asgnet") == "asgnet",
-                    classes=classes, min_support_frames=e.get("min_support_frames"))
+                    classes=classes, min_support_frames=e.get("min_support_frames"), unscorable=str(e.unscorable))
 
 
 def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> dict:
@@ -111,7 +118,9 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
     split_over = {"share": (distributed.process_index(), distributed.process_count()), "sync": distributed.sync}
     ep_dir = os.path.join(out, "episodes")
     results = {"meta": {"dataset": config.data_path, "episodes_per_split": int(config.eval.episodes),
-                        "seed": int(config.eval.seed)}, "table2": {}, "fss": {}}
+                        "fss_split": config.fss_split, "fss_episodes": int(config.eval.get("fss_episodes") or 0),
+                        "seed": int(config.eval.seed), "unscorable": str(config.eval.unscorable)},
+               "table2": {}, "fss": {}}
     summaries = {}
     summaries_meta: dict = {}
     picture_sink: dict = {}
@@ -134,9 +143,10 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
             summaries.setdefault(row, {})[split] = {k: v for k, v in s.items() if k != "records"}
             results["meta"][f"random_object_A_Sem_{split}_pct"] = round(100 * s["random_object_A_Sem"], 1)
             acc = s["accuracy"]
-            log(f"[tables] {row:14s} {split:12s} n={s['n']:4d}  A_Sem {100 * acc['A_Sem']['accuracy']:5.1f}  "
-                f"A_SemGR {100 * acc['A_SemGR']['accuracy']:5.1f}  A_AgnGR {100 * acc['A_AgnGR']['accuracy']:5.1f}  "
-                f"FSS mIoU {100 * s['fss']['miou']:5.1f}  (random object A_Sem {100 * s['random_object_A_Sem']:.1f})")
+            log(f"[tables] {row:14s} {split:12s} n={s['n']:4d}  "
+                + "  ".join(f"{m} {100 * acc[m]['accuracy']:5.1f}" for m in METRICS)
+                + f"  unscorable {s['unscorable']} ({config.eval.unscorable})  FSS mIoU {100 * s['fss']['miou']:5.1f}"
+                f"  (random object A_Sem {100 * s['random_object_A_Sem']:.1f})")
         log(f"[tables] {row}: {time.perf_counter() - t:.0f} s")
         if rc.kind == "fsgnet" and keep and primary:
             for split, sink in picture_sink.items():
@@ -147,12 +157,13 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
             spec = _spec(config, split, summaries_meta.get(split, any_meta))
             s = ev.evaluate(ds, runners.oracle_runner, spec, out_dir=ep_dir, row="oracle", progress=progress,
                             **split_over)
-            for m in ("A_Sem", "A_SemGR", "A_AgnGR"):
+            for m in METRICS:
                 results["meta"][f"oracle_{m}_{split}_pct"] = round(100 * s["accuracy"][m]["accuracy"], 1)
             log(f"[tables] oracle (GT maps) {split}: " + ", ".join(
-                f"{m} {100 * s['accuracy'][m]['accuracy']:.1f}" for m in ("A_Sem", "A_SemGR", "A_AgnGR")))
+                f"{m} {100 * s['accuracy'][m]['accuracy']:.1f}" for m in METRICS) + f", unscorable {s['unscorable']}")
     for module, folds in (config.get("fss") or {}).items():
-        entry = {"fold_miou": {}, "fold_fb_iou": {}, "n_episodes": {}, "fold_class_iou": {}}
+        entry = {"fold_miou": {}, "fold_fb_iou": {}, "n_episodes": {}, "fold_class_iou": {}, "fold_val_miou": {},
+                 "fold_val_view": {}, "fold_val_episodes": {}}
         for fold, wd in folds.items():
             if _exists([wd]):
                 log(f"[tables] fss {module} fold {fold}: skipped, {wd} missing")
@@ -174,7 +185,12 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
             entry["fold_miou"][str(fold)] = s["fss"]["miou"]
             entry["fold_fb_iou"][str(fold)] = s["fss"]["fb_iou"]
             entry["n_episodes"][str(fold)] = s["n"]
+            entry["shots"] = int(shots)
             entry["fold_class_iou"][str(fold)] = s["fss"]["class_iou"]
+            # the best/ checkpoint's own validation (ASGNet's protocol in the paper configs), as its work dir ran it
+            entry["fold_val_miou"][str(fold)] = (meta.get("val") or {}).get("miou")
+            entry["fold_val_view"][str(fold)] = (wcfg.get("data") or {}).get("val_view", "crop")
+            entry["fold_val_episodes"][str(fold)] = ((wcfg.get("data_summary") or {}).get("val") or {}).get("episodes")
             log(f"[tables] fss {module} fold {fold}: mIoU {100 * s['fss']['miou']:.1f} over classes {classes} "
                 f"({s['n']} episodes)")
         if entry["fold_miou"]:

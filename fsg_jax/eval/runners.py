@@ -17,7 +17,8 @@ from fsg_jax.inference import Predictor, plain_program
 
 # A runner gets the stacked episode items (query_rgb, query_depth_mm, supports, support_masks, seeds, and the
 # sampler's targets fss_label / grasp / angle / width / quality, which only oracle runners may use) and returns
-Runner = Callable[[dict], dict]  # maps: 'score', 'angle_rad', 'width_mm' (+ 'fss_fg', 'fss_mask', 'quality')
+Runner = Callable[[dict], dict]  # maps: 'score', 'angle_rad', 'width_mm' or 'width_px' (the Width head's unit)
+# (+ 'fss_fg', 'fss_mask', 'quality')
 
 
 def make_runner(kind: str, models: Mapping[str, Any], variables: Mapping[str, Any]) -> Runner:

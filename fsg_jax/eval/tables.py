@@ -6,13 +6,16 @@ Input is a plain dict (JSON-able), produced by the evaluation runs (or written b
 results = {
   "meta": {"dataset": "synthetic", ...},                       # optional, printed under the tables
   "table2": {                                                  # model key -> split -> metric -> cell
-    "fsgnet": {"test_similar": {"A_Sem": {"correct": 51, "n": 100}, "A_SemGR": {...}, "A_AgnGR": {...}},
+    "fsgnet": {"test_similar": {"A_Sem": {"correct": 51, "n": 100}, "A_Loc": {...}, "A_SemGR": {...},
+                                "A_AgnGR": {...}, "episodes": 100, "unscorable": 3, "unscorable_rule": "fail"},
                "test_novel": {...}},
     "ggcnn_fss": {...}, "grconvnet_fss": {...}, "backbone_fss": {...},
   },
   "fss": {                                                     # module key -> per-fold mean IoU in [0, 1]
     "asgnet": {"fold_miou": {"0": 0.41, "1": 0.38, "2": 0.44, "3": 0.35}, "n_episodes": {"0": 1000, ...},
-               "fold_fb_iou": {...}},                          # optional; fss_module_result() builds an entry
+               "fold_fb_iou": {...},                           # optional; fss_module_result() builds an entry
+               "fold_val_miou": {"0": 0.45, ...}, "fold_val_view": {"0": "letterbox", ...},  # optional: the
+               "fold_val_episodes": {"0": 2000, ...}, "shots": 5},  # best/ checkpoint's own validation
     "pfenet": {...}, "scl_pfenet": {...},
   },
 }
@@ -20,7 +23,11 @@ results = {
 
 A Table II cell needs ``correct`` and ``n`` (``AccuracyTable.results()`` gives exactly this, plus the
 derived fields, which are recomputed here). Rows or cells that are absent are printed as "—"; the paper's
-numbers are always printed beside ours, in their own, labelled columns.
+numbers are always printed beside ours, in their own, labelled columns. A_Sem is the paper's literal
+reading (IoU > 0 with a GT rect of the target, the 30 deg angle test kept); A_Loc, the location-only
+reading (no angle test), has no paper column: the paper prints one A_Sem. ``unscorable`` counts a row's
+episodes whose target has no GT rect in the view (`fsg_jax.eval.metrics`), ``unscorable_rule`` says
+whether they failed ('fail') or left the semantic denominators ('exclude').
 
 Outputs of :func:`write_tables`: ``tables.md`` (both tables), ``table2.csv``, ``fss_miou.csv``,
 ``tables.json`` (the input plus every derived number and the paper's), ``table2.png`` (bar chart).
@@ -44,7 +51,17 @@ TABLE2_MODELS = (
     ("fsgnet", "FSG-Net"),
 )
 SPLITS = (("test_similar", "Similar"), ("test_novel", "Novel"))
-METRIC_LABELS = {"A_Sem": "A_Sem", "A_SemGR": "A_SemGR", "A_AgnGR": "A_AgnGR"}
+METRIC_LABELS = {"A_Sem": "A_Sem", "A_Loc": "A_Loc", "A_SemGR": "A_SemGR", "A_AgnGR": "A_AgnGR"}
+# The caption of Table II: which A_Sem is which, and what "unscorable" means.
+TABLE2_READINGS = (
+    "A_Sem = IoU > 0 with a GT rect of the target **with** the 30° angle test — the paper's literal reading "
+    "(it relaxes only \"the first condition\", IoU > 0.25 → 0); A_Loc = IoU > 0 with a GT rect of the target "
+    "**without** the angle test — the location-only reading of what the paper says A_Sem is for (\"to correctly "
+    "locate the right target, without taking into account the grasp success\"); the paper prints one A_Sem, so "
+    "A_Loc has no paper column. Unscorable = episodes whose target has no GT rect in the view: they ")
+UNSCORABLE_TEXT = {"fail": "count as failures of A_Sem, A_Loc and A_SemGR (eval.unscorable = 'fail')",
+                   "exclude": "are left out of the A_Sem, A_Loc and A_SemGR denominators (eval.unscorable = "
+                              "'exclude'); A_AgnGR keeps them"}
 
 # Barcellona et al., "FSG-Net: a Deep Learning model for Semantic Robot Grasping through Few-Shot
 # Learning", ICRA 2023, Table II (GraspNet-1Billion, Kinect; accuracy in %).
@@ -63,6 +80,8 @@ PAPER_TABLE2 = {
         "fsgnet": {"A_Sem": 49.44, "A_SemGR": 40.95, "A_AgnGR": 94.42},
     },
 }
+
+PAPER_METRICS = ("A_Sem", "A_SemGR", "A_AgnGR")  # the paper's Table II columns (no A_Loc)
 
 # The few-shot comparison (paper §V-A, "Few-Shot Module fine-tuning"): the paper prints no table, only that
 # ASGNet "achieved the best results with an IoU of 0.459 on Graspnet" (a mean over the four folds of
@@ -89,8 +108,11 @@ def table2_records(results: Mapping) -> list[dict]:
         for model, label in TABLE2_MODELS:
             for metric in METRICS:
                 cell = ours.get(model, {}).get(split, {}).get(metric)
+                entry = ours.get(model, {}).get(split, {})
                 rec = {"model": model, "label": label, "split": split, "metric": metric,
-                       "paper_pct": PAPER_TABLE2[split][model][metric]}
+                       "paper_pct": PAPER_TABLE2[split][model].get(metric),  # None: A_Loc (not in the paper)
+                       "episodes": entry.get("episodes"), "unscorable": entry.get("unscorable"),
+                       "unscorable_rule": entry.get("unscorable_rule")}
                 if cell is not None and int(cell["n"]) > 0:
                     c = accuracy_cell(int(cell["correct"]), int(cell["n"]))
                     rec.update(correct=c["correct"], n=c["n"], accuracy_pct=100 * c["accuracy"],
@@ -118,6 +140,7 @@ def fss_records(results: Mapping) -> list[dict]:
         fold = {f: _fold_value(entry.get("fold_miou", {}), f) for f in FOLDS}
         n_ep = {f: _fold_value(entry.get("n_episodes", {}), f) for f in FOLDS}
         fb = [_fold_value(entry.get("fold_fb_iou", {}), f) for f in FOLDS]
+        val = [_fold_value(entry.get("fold_val_miou", {}), f) for f in FOLDS]
         present = [v for v in fold.values() if v is not None]
         records.append({
             "module": module, "label": label,
@@ -126,6 +149,8 @@ def fss_records(results: Mapping) -> list[dict]:
             # The mean is printed only over all four folds, the protocol's number.
             "mean_pct": 100 * sum(present) / len(FOLDS) if len(present) == len(FOLDS) else None,
             "fb_iou_mean_pct": 100 * sum(fb) / len(FOLDS) if all(v is not None for v in fb) else None,
+            "val_mean_pct": 100 * sum(val) / len(FOLDS) if all(v is not None for v in val) else None,
+            "val_protocol": _val_protocol(entry),
             "paper_mean_pct": PAPER_FSS_MIOU[module],
         })
     return records
@@ -139,6 +164,15 @@ def fss_module_result(folds: Mapping[int, SegmentationIoU], fold_classes: Mappin
         "n_episodes": {int(f): seg.n_episodes for f, seg in folds.items()},
         "fold_class_iou": {int(f): seg.class_iou() for f, seg in folds.items()},
     }
+
+
+def _val_protocol(entry: Mapping) -> str | None:
+    """'letterbox, 2000 episodes' (the folds' training validations, as recorded), None when not recorded."""
+    views, eps = entry.get("fold_val_view") or {}, entry.get("fold_val_episodes") or {}
+    if not views:
+        return None
+    kinds = sorted({f"{views[f]}, {eps.get(f) or '?'} episodes" for f in views})
+    return "; ".join(kinds)
 
 
 def _fold_value(d: Mapping, fold: int):
@@ -164,14 +198,18 @@ def _ours_cell(rec):
 
 def table2_markdown(results: Mapping) -> str:
     records = table2_records(results)
+    rules = sorted({r["unscorable_rule"] for r in records if r["unscorable_rule"] is not None}) or ["fail"]
     lines = ["## Table II — few-shot semantic grasping accuracy (%)", "",
              "Ours: accuracy with its 95 % Wilson interval over n episodes. "
-             f"Paper: {PAPER_TABLE2_SOURCE}, for reference only.", ""]
+             f"Paper: {PAPER_TABLE2_SOURCE}, for reference only.", "",
+             TABLE2_READINGS + "; ".join(UNSCORABLE_TEXT[r] for r in rules) + ".", ""]
     for split, split_label in SPLITS:
         lines += [f"### {split_label} ({split})", ""]
         head = ["Model", "n"]
         for metric in METRICS:
-            head += [f"{METRIC_LABELS[metric]} ours", f"{METRIC_LABELS[metric]} paper"]
+            head += [f"{METRIC_LABELS[metric]} ours"] + ([f"{METRIC_LABELS[metric]} paper"] if metric in PAPER_METRICS
+                                                         else [])
+        head.append("unscorable")
         lines += ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
         for model, label in TABLE2_MODELS:
             recs = {r["metric"]: r for r in records if r["split"] == split and r["model"] == model}
@@ -179,7 +217,10 @@ def table2_markdown(results: Mapping) -> str:
             n_text = _DASH if not ns else "/".join(str(n) for n in sorted(ns))
             row = [label, n_text]
             for metric in METRICS:
-                row += [_ours_cell(recs[metric]), f"{recs[metric]['paper_pct']:.2f}"]
+                paper = recs[metric]["paper_pct"]
+                row += [_ours_cell(recs[metric])] + ([] if paper is None else [f"{paper:.2f}"])
+            k, n = recs[METRICS[0]]["unscorable"], recs[METRICS[0]]["episodes"]
+            row.append(_DASH if k is None else f"{k} / {n}")
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -187,11 +228,23 @@ def table2_markdown(results: Mapping) -> str:
 
 def fss_markdown(results: Mapping) -> str:
     records = fss_records(results)
-    head = ["Module"] + [f"fold {f}" for f in FOLDS] + ["mean ours", "mean paper", "FB-IoU ours", "episodes / fold"]
+    meta = results.get("meta", {})
+    head = (["Module"] + [f"fold {f}" for f in FOLDS]
+            + ["mean ours", "mean paper", "FB-IoU ours", "episodes / fold", "val mean (training)", "val protocol"])
+    shots = sorted({int(e["shots"]) for e in results.get("fss", {}).values() if e.get("shots") is not None})
+    shots_text = "/".join(map(str, shots)) or "the work dirs' training"
     lines = ["## Few-shot modules — mean IoU (%) per fold (novel classes of each fold, PASCAL-5i protocol)", "",
              "Class IoU = foreground intersection / union summed over the class's episodes; a fold's mIoU is "
              "the mean over its classes; FB-IoU (extra) = mean of background and foreground IoU, averaged over "
              "the folds.", "",
+             f"Protocol. Ours (fold columns): each fold's best/ checkpoint evaluated on "
+             f"{meta.get('fss_split', 'test_seen')}, the episodes per fold given, "
+             f"{shots_text} shots, the deterministic crop view (the "
+             "crop_size square holding the target). Val mean (training): the mean over the four folds of the "
+             "class mIoU the best/ checkpoint reached in its own training validation, in the view and episode "
+             "count of 'val protocol' — in the paper configs ASGNet's (whole frames letterboxed to 721, "
+             "2,000 episodes, every epoch, the best epoch kept; the validation split is the test split), the "
+             "protocol of the paper's 0.459.", "",
              f"Paper: {PAPER_FSS_SOURCE}; it reports only ASGNet's IoU (0.459), "
              "so the other paper cells are n/r (not reported).", "",
              "| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
@@ -200,7 +253,8 @@ def fss_markdown(results: Mapping) -> str:
         eps_text = _DASH if all(e is None for e in eps) else "/".join(_DASH if e is None else str(e) for e in eps)
         paper = "n/r" if r["paper_mean_pct"] is None else f"{r['paper_mean_pct']:.1f}"
         row = ([r["label"]] + [_fmt(r[f"fold{f}_pct"]) for f in FOLDS]
-               + [_fmt(r["mean_pct"]), paper, _fmt(r["fb_iou_mean_pct"]), eps_text])
+               + [_fmt(r["mean_pct"]), paper, _fmt(r["fb_iou_mean_pct"]), eps_text, _fmt(r["val_mean_pct"]),
+                  r["val_protocol"] or _DASH])
         lines.append("| " + " | ".join(row) + " |")
     lines.append("")
     return "\n".join(lines)
@@ -219,9 +273,9 @@ def tables_markdown(results: Mapping) -> str:
 # --------------------------------------------------------------------------------------------------------
 
 TABLE2_CSV_FIELDS = ("split", "model", "label", "metric", "correct", "n", "accuracy_pct", "ci_low_pct",
-                     "ci_high_pct", "paper_pct")
+                     "ci_high_pct", "paper_pct", "episodes", "unscorable", "unscorable_rule")
 FSS_CSV_FIELDS = (("module", "label") + tuple(f"fold{f}_pct" for f in FOLDS) + ("mean_pct", "paper_mean_pct")
-                  + ("fb_iou_mean_pct",) + tuple(f"fold{f}_episodes" for f in FOLDS))
+                  + ("fb_iou_mean_pct",) + tuple(f"fold{f}_episodes" for f in FOLDS) + ("val_mean_pct", "val_protocol"))
 
 
 def _write_csv(path: Path, fields, records):
@@ -282,7 +336,8 @@ def plot_table2(results: Mapping, path: Path) -> Path:
             for x, v in zip(xs, ours):
                 if math.isnan(v):  # not run (yet): say so rather than draw a zero
                     ax.text(x, 1, "n/a", rotation=90, ha="center", va="bottom", fontsize=6, color=colors[i])
-            ax.bar([x + width for x in xs], [r["paper_pct"] for r in recs], width, color=colors[i], alpha=0.35,
+            paper = [math.nan if r["paper_pct"] is None else r["paper_pct"] for r in recs]  # no paper A_Loc
+            ax.bar([x + width for x in xs], paper, width, color=colors[i], alpha=0.35,
                    hatch="//", edgecolor=colors[i], label=f"{label} (paper)")
         ax.set_xticks(range(len(METRICS)))
         ax.set_xticklabels([METRIC_LABELS[m] for m in METRICS])

@@ -10,7 +10,7 @@ passes each module that has such a field the ops of `fsg_jax.models.cpu` (``conv
 |---------------|-----------------------------------------|-------------------------------------------------|--------|
 | backbone      | fsgnet.Backbone                         | depth (B,H,W,1)                                 | (B,H,W,2) logits |
 | angle         | fsgnet.Angle                            | depth (B,H,W,1), backbone logits (B,H,W,2)      | (B,H,W,18) logits |
-| width         | fsgnet.Width (15 bins; 16 upstream)     | depth, backbone logits                          | (B,H,W,15) logits |
+| width         | fsgnet.Width (15 mm bins; 16 px upstream) | depth, backbone logits                        | (B,H,W,15) logits |
 | quality       | fsgnet.Quality                          | backbone logits, few-shot logits (B,H,W,2)      | (B,H,W,1) |
 | asgnet        | asgnet.ASGNet                           | query, supports, support_masks, seeds           | (B,H,W,2) logits |
 | pfenet / scl  | pfenet.PFENet / scl.SCLPFENet           | same                                            | same |

@@ -132,10 +132,13 @@ class Width(_DepthLogitsHead):
     UNet 16-32-64-128-128 (upstream active filters_size [16, 32, 64, 128, 256]). `num_classes` = 15 bins of
     10 mm by default; the released upstream head has 16 (1,081,184 parameters; 15 bins give 1,081,167).
     Upstream's commented-out 32..512 variant is ``filters=(32, 64, 128, 256, 512)`` (4,318,896 at 16).
+    `unit` is what the bins measure (`fsg_jax.data.bins.WIDTH_UNITS`): 'mm' (ours, paper §IV-C) or 'px'
+    (upstream's released heads, 10 px bins; `fsg-jax import-weights` sets it); the decoders read it.
     """
 
     filters: tuple[int, ...] = (16, 32, 64, 128, 256)
     num_classes: int = 15
+    unit: str = "mm"
 
 
 class Quality(nn.Module):

@@ -3,7 +3,7 @@
 Examples (the released FSG-Net files and the baselines):
 
     fsg-jax import-weights --name backbone --pth epoch_54_val_error_0.12_statedict.pt --out ckpt/backbone
-    fsg-jax import-weights --name width --pth width_head.pt --out ckpt/width     # 16 bins, read from the file
+    fsg-jax import-weights --name width --pth width_head.pt --out ckpt/width     # 16 bins of 10 px: unit='px'
     fsg-jax import-weights --name grconvnet --pth epoch_30_iou_0.97 --out ckpt/grconvnet  # a pickled nn.Module
     fsg-jax import-weights --name ggcnn --pth ggcnn_epoch_23_cornell_statedict.pt --out ckpt/ggcnn
     fsg-jax import-weights --name asgnet --pth asgnet_fold0_resnet50_5shot.pth --out ckpt/asgnet
@@ -19,7 +19,10 @@ output channels, dropout) are read from them (`torch_import.infer_overrides`); `
 The written folder holds the orbax tree ``{'params', 'batch_stats'}`` (empty sub-trees dropped: orbax
 cannot store them) and `META_FILE`, which records the model name and every build override used (read from the
 weights or given), so a later reader builds the same model without looking at the weights
-(`read_meta`); it is also what marks the folder as ours, the only kind ``--force`` replaces.
+(`read_meta`); it is also what marks the folder as ours, the only kind ``--force`` replaces. A released
+16-class Width head is recorded with ``unit='px'`` (upstream's bins: 10 px of image opening, >= 150 px in bin
+15), which the `Predictor`, `fsg-jax tables` and `fsg-jax predict` decode in (`eval.checkpoints.load_modules`
+takes such a folder as that module's).
 `load_variables(DIR)` restores the tree with both collections present. JAX is imported only inside `run`.
 """
 

@@ -24,6 +24,7 @@ import numpy as np
 from flax.traverse_util import flatten_dict, unflatten_dict
 
 from fsg_jax import models
+from fsg_jax.data.bins import UPSTREAM_WIDTH_BINS
 from fsg_jax.models import resnet
 from fsg_jax.models.conv_transpose import ConvTranspose2d
 from fsg_jax.models.torch_pickle import normalise_keys, to_numpy
@@ -266,6 +267,13 @@ def _unet(levels: tuple[str, ...], in_channels: bool = True):
     return infer
 
 
+def _width(sd, modules):
+    """The Width head's UNet, and the unit of its bins: a 16-class head is upstream's released layout, whose
+    bins are 10 px of image opening (>= 150 px in bin 15), so it decodes in 'px' (`fsg_jax.data.bins`)."""
+    out = _unet(_DOWN4)(sd, modules)
+    return {**out, "unit": "px"} if out["num_classes"] == UPSTREAM_WIDTH_BINS else out
+
+
 def _grconvnet(sd, modules):
     out = {"in_channels": _dim(sd, "conv1.weight", 1), "filters": _dim(sd, "conv1.weight", 0),
            "num_classes": _dim(sd, "pos_output.weight", 0)}
@@ -295,7 +303,7 @@ def _ggcnn2(sd, modules):
 
 _DOWN4 = ("down1", "down2", "down3", "down4")
 _INFER = {"grconvnet": _grconvnet, "ggcnn": _ggcnn, "ggcnn2": _ggcnn2,
-          "backbone": _unet(_DOWN4), "angle": _unet(_DOWN4), "width": _unet(_DOWN4),
+          "backbone": _unet(_DOWN4), "angle": _unet(_DOWN4), "width": _width,
           "quality": _unet(("down3", "down4"), in_channels=False),
           "asgnet": _few_shot("down_conv.0.weight"), "pfenet": _few_shot("down_query.0.weight"),
           "scl": _few_shot("down_query.0.weight"), "prototype_fss": lambda sd, m: {"filters": _dim(sd, "layer0.0.weight", 0)},
@@ -304,7 +312,7 @@ _INFER = {"grconvnet": _grconvnet, "ggcnn": _ggcnn, "ggcnn2": _ggcnn2,
 
 def infer_overrides(name: str, state_dict: Mapping[str, Any], modules=None, trunk_only: bool = False) -> dict:
     """The build overrides of registry model `name` that its weights determine (channel sizes, input and
-    output channels, decoder kind; dropout and dilations from a pickled module's attributes); with
+    output channels, decoder kind, a released Width head's unit; dropout and dilations from a pickled module's attributes); with
     `trunk_only`, the ResNet trunk's. {} without a rule or when a key it reads is absent (`convert` names it)."""
     rule = _trunk if trunk_only else _INFER.get(name)
     try:

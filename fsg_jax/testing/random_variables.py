@@ -2,13 +2,17 @@
 
 `jax.eval_shape(module.init, ...)` gives the tree's shapes for free; this fills it with numpy draws:
 kernels ~ N(0, 1/fan_in), biases ~ N(0, 0.1²), BatchNorm scale ~ U(0.5, 1.5), running mean ~ N(0, 0.2²),
-running var ~ U(0.5, 1.5) (so eval-mode BatchNorm is not the identity).
+running var ~ U(0.5, 1.5) (so eval-mode BatchNorm is not the identity). `as_state_dict` writes such a tree in
+upstream's PyTorch key layout (hand-built "released" files for the import tests).
 """
 
 from __future__ import annotations
 
 import jax
 import numpy as np
+from flax.traverse_util import flatten_dict
+
+from fsg_jax.models.torch_import import torch_key
 
 
 def random_like(template: dict, seed: int = 0) -> dict:
@@ -28,3 +32,16 @@ def random_like(template: dict, seed: int = 0) -> dict:
         return (rng.normal(size=shape) * 0.1).astype(np.float32)
 
     return jax.tree_util.tree_map_with_path(fill, template)
+
+
+def as_state_dict(variables: dict, prefix: str = "") -> dict:
+    """A variables tree in upstream's PyTorch layout: {`prefix` + key: numpy array}, kernels HWIO -> OIHW
+    ((I, O) -> (O, I)), the inverse of `torch_import.convert_state_dict`'s default transforms (modules with
+    transposed convolutions need their own rule)."""
+    out = {}
+    for (collection, *path), leaf in flatten_dict(variables).items():
+        value = np.asarray(leaf)
+        if collection == "params" and path[-1] == "kernel" and value.ndim in (2, 4):
+            value = value.T if value.ndim == 2 else np.transpose(value, (3, 2, 0, 1))
+        out[prefix + torch_key(collection, tuple(path))] = value
+    return out

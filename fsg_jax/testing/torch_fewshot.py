@@ -138,8 +138,8 @@ def cluster(feat, mask, seeds, n_iter):
     if num_sp <= 1:
         return [gap(feat[None], mask[None, None])[0, :, 0, 0]]
     c, h, w = feat.shape
-    rows = torch.arange(h, dtype=feat.dtype)[:, None].expand(h, w)
-    cols = torch.arange(w, dtype=feat.dtype)[None, :].expand(h, w)
+    rows = torch.arange(h, dtype=feat.dtype, device=feat.device)[:, None].expand(h, w)
+    cols = torch.arange(w, dtype=feat.dtype, device=feat.device)[None, :].expand(h, w)
     full = torch.cat([feat, rows[None], cols[None]], 0)
     roi = full[:, mask == 1]  # (C + 2, N)
     seeds = seeds[:num_sp]

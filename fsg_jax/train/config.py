@@ -12,7 +12,8 @@ manner): the paper setting first, then a short ``if arg.quick:`` block. Keys (al
   data.shots, data.max_sp        5 supports, 5 ASGNet seeds per support
   data.folds, data.fold          few-shot folds (Table I by default) and the held-out fold of the fss stage
   data.classes / exclude_classes extra class rules on top of the stage's (None / [])
-  data.quality_classes           quality / joint targets: 'unused' (every class but folds 0-2, the paper) | 'all'
+  data.quality_classes           quality / joint targets: 'paper' (every class but folds 0-2) | 'upstream' (the 7
+                                 classes upstream's train_cls.npy selects, `episodes.UPSTREAM_QUALITY_CLASSES`) | 'all'
   data.min_support_frames        None = `shots` distinct frames; smaller allows repeats on tiny datasets
   data.train_scenes              None = every scene of train_split; a list = only those scenes' frames (the
                                  demo trains the few-shot module and the Quality module on disjoint scenes)
@@ -21,19 +22,33 @@ manner): the paper setting first, then a short ``if arg.quick:`` block. Keys (al
   data.train_views_per_scene / val_views_per_scene  without a list: a fixed subset of this many frames per
                                  scene (the paper configs: upstream's list sizes), None = every frame
   data.augment, depth_span_mm    training augmentation on/off, depth translation span
+  data.val_view                  the validation view: 'crop' (the target-holding crop_size square) |
+                                 'letterbox' (ASGNet's: the whole frame letterboxed to crop_size, label 255 in
+                                 the padding; the paper few-shot configs)
   data.query_scale_rotate        ASGNet's scale 0.8-1.25 / rotation +-10 deg of the training query (the paper
                                  few-shot configs; the supports always get it)
-  data.workers, data.prefetch    loader threads and batches in flight
+  data.workers, data.prefetch    loader workers and batches in flight
+  data.worker_kind               'thread' (one process, `workers` threads per batch) | 'process' (`workers`
+                                 spawned processes, each making whole batches; docs/performance.md)
   model.fss_name                 asgnet | pfenet | scl | prototype_fss
   model.<module>                 overrides of `fsg_jax.models.build(module, **overrides)`
   optimizer.name/lr/weight_decay/momentum/schedule/power/decoupled, optimizer.clip_norm (global; None = none)
   optimizer.head_lr_mult         lr multiplier of every trainable leaf outside the few-shot trunk (ASGNet's
                                  x10 on the new layers; 1 elsewhere)
-  loss.aux_weight, loss.angle_weights, loss.width_weights, loss.background_bins, loss.fss_fg_weight,
+  loss.aux_weight, loss.angle_weights, loss.background_bins, loss.fss_fg_weight,
   loss.quality_pos_weight        (None = upstream's unweighted losses)
+  loss.width_bin_weights         width CE class weights: 'paper' (unweighted) | 'upstream' (upstream's 16-weight
+                                 vector, `losses.UPSTREAM_WIDTH_WEIGHTS_16`, its first model.width.num_classes) |
+                                 a list of num_classes weights
   loss.quality_loss              'smooth_l1' (the paper's) | 'ce' (the paper's alternative: sigmoid binary CE
                                  against the soft target)
-  train.num_steps, batch_size, log_every, val_every (0 = never), val_steps, ckpt_every, max_to_keep
+  train.num_steps, batch_size, log_every, ckpt_every, max_to_keep
+  train.val_every                validate every N steps (0 = never), and after the last step
+  train.val_every_epochs         None = train.val_every steps; N = every N x the epoch's steps (upstream's and
+                                 ASGNet's unit: 1 in the paper configs), and val_every is unused
+  train.val_steps                validation batches of train.batch_size episodes, the validation sampler's
+                                 epochs 0, 1, ... in turn (ASGNet repeats its loader up to its 2,000 episodes);
+                                 None = one whole pass (the whole validation list)
   train.num_epochs               None = train.num_steps steps; N = N x the epoch's steps (its episodes // batch
                                  size), upstream's unit, and num_steps is unused
   train.frozen                   regexes over leaf names 'module/path/to/leaf': the frozen variables (running
@@ -45,6 +60,9 @@ manner): the paper setting first, then a short ``if arg.quick:`` block. Keys (al
                                  and the FSS literature's criterion) or 'iou' (pooled foreground IoU) for fss;
                                  'loss' (min) otherwise
   train.fast_compile             XLA -O0 for the steps (compiles faster, runs slower: tests / tiny runs)
+  train.compute_dtype            'float32' | 'bfloat16': the dtype the modules compute in (their `dtype` field);
+                                 parameters, optimizer state, BatchNorm statistics and the loss stay float32.
+                                 'bfloat16' is for GPUs / TPUs (docs/performance.md); a CPU gains nothing
   init.<module>                  an earlier stage's work dir (or an import-weights dir) to load that module from
   init.allow_random              True lets a stage start a module that must come pretrained from random weights
                                  (`check_pretrained`; the :quick configs set it: their modules are small and new)
@@ -62,8 +80,11 @@ import re
 
 import ml_collections
 
+from fsg_jax.data.augment import VIEWS
+from fsg_jax.data.episodes import QUALITY_CLASS_RULES
+from fsg_jax.data.loader import WORKER_KINDS
 from fsg_jax.models import FEW_SHOT_NAMES, MODULES, module_class
-from fsg_jax.train.losses import QUALITY_LOSSES
+from fsg_jax.train.losses import QUALITY_LOSSES, WIDTH_BIN_WEIGHTS, bin_class_weights
 from fsg_jax.train.partition import frozen_modules
 from fsg_jax.train.stages import get_stage
 
@@ -186,12 +207,13 @@ RULES: dict[str, tuple] = {
     "data.shots": ((_INT,), _at_least(1)), "data.max_sp": ((_INT,), _at_least(1)),
     "data.folds": ((_LIST,),), "data.fold": ((_INT,),),
     "data.classes": ((_LIST, _NONE),), "data.exclude_classes": ((_LIST,),),
-    "data.quality_classes": ((_STR,), _one_of("unused", "all")),
+    "data.quality_classes": ((_STR,), _one_of(*QUALITY_CLASS_RULES)),
     "data.min_support_frames": ((_INT, _NONE), _at_least(1)), "data.train_scenes": ((_LIST, _NONE),),
     "data.frame_list": ((_STR, _NONE),), "data.val_frame_list": ((_STR, _NONE),),
     "data.train_views_per_scene": ((_INT, _NONE), _at_least(1)), "data.val_views_per_scene": ((_INT, _NONE), _at_least(1)),
     "data.augment": ((_BOOL,),), "data.depth_span_mm": ((_NUM,), _at_least(0)),
     "data.workers": ((_INT,), _at_least(0)), "data.prefetch": ((_INT,), _at_least(0)),
+    "data.worker_kind": ((_STR,), _one_of(*WORKER_KINDS)),
     "model.fss_name": ((_STR,), _one_of(*FEW_SHOT_NAMES)),
     "optimizer.name": ((_STR,), _one_of("adam", "sgd")), "optimizer.lr": ((_NUM,), _at_least(0)),
     "optimizer.weight_decay": ((_NUM,), _at_least(0)), "optimizer.momentum": ((_NUM,), _at_least(0)),
@@ -199,18 +221,23 @@ RULES: dict[str, tuple] = {
     "optimizer.decoupled": ((_BOOL,),),
     "optimizer.clip_norm": ((_NUM, _NONE), (lambda v: v is None or v > 0, "> 0 or None")),
     "loss.aux_weight": ((_NUM,), _at_least(0)), "loss.angle_weights": ((_LIST, _NONE),),
-    "loss.width_weights": ((_LIST, _NONE),), "loss.background_bins": ((_BOOL,),),
+    "loss.width_bin_weights": ((_STR, _LIST), (lambda v: not isinstance(v, str) or v in WIDTH_BIN_WEIGHTS,
+                                               "one of " + ", ".join(map(repr, WIDTH_BIN_WEIGHTS)) + " or a list")),
+    "loss.background_bins": ((_BOOL,),),
     "loss.fss_fg_weight": ((_NUM, _NONE), _at_least(0)), "loss.quality_pos_weight": ((_NUM, _NONE), _at_least(0)),
     "train.num_steps": ((_INT,), _at_least(0)), "train.batch_size": ((_INT,), _at_least(1)),
-    "train.log_every": ((_INT,), _at_least(1)), "train.val_every": ((_INT,), _at_least(0)),
-    "train.val_steps": ((_INT,), _at_least(1)), "train.ckpt_every": ((_INT,), _at_least(1)),
+    "train.log_every": ((_INT,), _at_least(1)),
+    "train.val_every": ((_INT,), _at_least(0)), "train.val_every_epochs": ((_INT, _NONE), _at_least(1)),
+    "train.val_steps": ((_INT, _NONE), _at_least(1)), "train.ckpt_every": ((_INT,), _at_least(1)),
     "train.max_to_keep": ((_INT,), _at_least(1)), "train.frozen": ((_LIST,),),
     "train.data_parallel": ((_BOOL,),), "train.best_metric": ((_STR,),), "train.fast_compile": ((_BOOL,),),
+    "train.compute_dtype": ((_STR,), _one_of("float32", "bfloat16")),
     "optimizer.head_lr_mult": ((_NUM,), (lambda v: v > 0, "> 0")),
     "loss.quality_loss": ((_STR,), _one_of(*QUALITY_LOSSES)),
     "train.num_epochs": ((_INT, _NONE), _at_least(1)),
     "init.allow_random": ((_BOOL,),),
     "data.query_scale_rotate": ((_BOOL,),),
+    "data.val_view": ((_STR,), _one_of(*VIEWS)),
 }
 
 
@@ -262,6 +289,8 @@ def validate_config(config) -> None:
         extra = sorted(set(config.model[name].keys()) - fields)
         if extra:
             raise ValueError(f"config.model.{name}: {cls.__name__} has no field(s) {extra}")
+        if "dtype" in config.model[name]:  # one home: the trainer builds every module with train.compute_dtype
+            raise ValueError(f"config.model.{name}.dtype: set config.train.compute_dtype instead")
     for name, path in config.init.items():
         if name != "allow_random" and not _is(path, _STR):
             raise ValueError(f"config.init.{name} must be a work dir (str), got {path!r}")
@@ -270,6 +299,22 @@ def validate_config(config) -> None:
     missing = sorted(set(stage.modules) - set(config.model.keys()))
     if missing:
         raise ValueError(f"config.model has no section for module(s) {missing} of stage {stage.name!r}")
+    if "width" in stage.modules:
+        _check_width_head(dict(config.model.width), config.loss.width_bin_weights, stage.name)
+
+
+def _check_width_head(overrides: dict, weights, stage: str) -> None:
+    """A trained Width head is in mm (the targets are 10 mm bins; 'px' is upstream's released layout, for
+    evaluation) and `loss.width_bin_weights` fits its bins."""
+    head = {**{f.name: f.default for f in dataclasses.fields(module_class("width"))}, **overrides}
+    if head["unit"] != "mm":
+        raise ValueError(f"config.model.width.unit must be 'mm' to train stage {stage!r} (the targets are 10 mm "
+                         f"bins), got {head['unit']!r}")
+    try:
+        bin_class_weights(weights, head["num_classes"], WIDTH_BIN_WEIGHTS)
+    except ValueError as err:
+        raise ValueError(f"config.loss.width_bin_weights: {err} (model.width.num_classes = "
+                         f"{head['num_classes']})") from None
 
 
 # ---- pretrained modules -------------------------------------------------------------------------------

@@ -36,6 +36,8 @@ import time
 
 import numpy as np
 
+from fsg_jax.data.episodes import stack_items
+
 HEARTBEAT_TIMEOUT_S = 30  # a process silent for this long counts as dead (jax's default is 100 s)
 INIT_TIMEOUT_S = 120  # how long every process waits for the others to join (jax's default is 300 s)
 HELLO = b"fsg-jax-join 1"  # a peer's greeting starts with this (name, protocol version), then "N I"
@@ -280,16 +282,11 @@ class ProcessRows:
     def position(self, global_step: int) -> tuple[int, int]:
         return self.sampler.position(global_step)
 
+    def batch_items(self, epoch: int, step: int, pool=None) -> list[dict]:
+        return self.sampler.batch_items(epoch, step, pool, (self.lo, self.hi))
+
     def batch(self, epoch: int, step: int, pool=None) -> dict:
-        s = self.sampler
-        if not 0 <= step < s.steps_per_epoch:
-            raise ValueError(f"step {step} outside 0..{s.steps_per_epoch - 1} of an epoch")
-        order = s.order(epoch)
-        first = step * s.spec.batch_size
-        idx = range(first + self.lo, first + self.hi)
-        make = lambda i: s.item(epoch, i, order)  # noqa: E731
-        items = list(pool.map(make, idx)) if pool else [make(i) for i in idx]
-        return {k: np.stack([it[k] for it in items]) for k in items[0]}
+        return stack_items(self.batch_items(epoch, step, pool))
 
 
 def global_batch(local: dict, sharding) -> dict:

@@ -4,7 +4,9 @@
   of the auxiliary classifiers' CE (ASGNet / PFENet recipe); SCL adds the same for its two support passes
   against the support mask (`scl_support_loss`);
 * backbone: unweighted 2-class CE on the "any grasp patch" target (owner > 0), mean over pixels;
-* angle / width: CE, unweighted unless `loss.angle_weights` / `width_weights` are set; weights get
+* angle / width: CE, unweighted unless `loss.angle_weights` / `loss.width_bin_weights` set class weights
+  (`bin_class_weights`; 'upstream' = upstream's 16 width weights, `UPSTREAM_WIDTH_WEIGHTS_16`, which weight
+  real bins too: 1-6 x 2, 7 x 1.5, 12-14 x 0.8, 15 x 0.3, and background bin 0 x 0.1); weights get
   PyTorch's normalisation, sum_i w[y_i] nll_i / sum_i w[y_i]
   (`F.cross_entropy(weight=w)`), on grasp pixels only by default. Upstream computes it over every pixel,
   background labelled as angle bin 9 / width bin 0 and down-weighted by w[9] = 0.2 / w[0] = 0.1: that mixes
@@ -35,6 +37,26 @@ IGNORE_LABEL = 255
 # upstream train.py weights (angle: 1 everywhere but the background bin; width: its 16-class list)
 UPSTREAM_ANGLE_WEIGHTS = tuple(0.2 if b == ANGLE_BACKGROUND_BIN else 1.0 for b in range(NUM_ANGLE_BINS))
 UPSTREAM_WIDTH_WEIGHTS_16 = (0.1, 2, 2, 2, 2, 2, 2, 1.5, 1, 1, 1, 1, 0.8, 0.8, 0.8, 0.3)
+# loss.width_bin_weights by name: the paper's unweighted CE, or upstream's vector over the same 10-unit bins from
+# 0 (a 15-bin mm head takes its first 15: upstream's bin 15 holds >= 150 px, past our last bin's start)
+WIDTH_BIN_WEIGHTS = {"paper": None, "upstream": UPSTREAM_WIDTH_WEIGHTS_16}
+
+
+def bin_class_weights(value, num_bins: int, named: dict | None = None) -> tuple[float, ...] | None:
+    """The class weights of a `num_bins` bins CE from a config value: None (unweighted), a name of `named`
+    (its vector's first `num_bins` weights) or a list of `num_bins` weights."""
+    if isinstance(value, str):
+        if value not in (named or {}):
+            raise ValueError(f"class weights {value!r}: expected one of {tuple(named or ())} or a list")
+        value = named[value]
+        if value is not None and len(value) < num_bins:
+            raise ValueError(f"class weights: {len(value)} weights for {num_bins} bins")
+        value = None if value is None else value[:num_bins]
+    if value is None:
+        return None
+    if len(value) != num_bins:
+        raise ValueError(f"class weights: {len(value)} weights for {num_bins} bins")
+    return tuple(float(w) for w in value)
 
 
 def _nll(logits: jnp.ndarray, labels: jnp.ndarray) -> jnp.ndarray:

@@ -198,7 +198,9 @@ def backbone_stage_loss(run: Runner, batch: dict, lc: dict) -> tuple[jnp.ndarray
     return loss, {"acc": jnp.mean((jnp.argmax(back, -1) == (batch["grasp"] > 0)).astype(jnp.float32))}
 
 
-BIN_HEADS = {"angle": (ANGLE_BACKGROUND_BIN, "angle_weights"), "width": (WIDTH_BACKGROUND_BIN, "width_weights")}
+# head -> (upstream's background bin, its loss.* class-weight key, the weight vectors that key names)
+BIN_HEADS = {"angle": (ANGLE_BACKGROUND_BIN, "angle_weights", {}),
+             "width": (WIDTH_BACKGROUND_BIN, "width_bin_weights", losses.WIDTH_BIN_WEIGHTS)}
 
 
 def grasp_loss(bin_heads: tuple[str, ...], quality: bool = False, backbone: bool = False) -> Callable:
@@ -208,9 +210,10 @@ def grasp_loss(bin_heads: tuple[str, ...], quality: bool = False, backbone: bool
         grasp, m = batch["grasp"], {}
         total = jnp.float32(0.0)
         for head in bin_heads:
-            bg_bin, w_key = BIN_HEADS[head]
+            bg_bin, w_key, named = BIN_HEADS[head]
             logits = maps[head]
-            ce = losses.bins_loss(logits, batch[head], grasp, lc[w_key], bg_bin if lc["background_bins"] else None)
+            weights = losses.bin_class_weights(lc[w_key], logits.shape[-1], named)
+            ce = losses.bins_loss(logits, batch[head], grasp, weights, bg_bin if lc["background_bins"] else None)
             on = grasp > 0
             hit = (jnp.argmax(logits, -1) == batch[head]) & on
             m[f"{head}_ce"] = ce
@@ -260,7 +263,7 @@ class Stage:
             scenes=tuple(d.train_scenes) if train and d.train_scenes is not None else None,
             frame_list=d.frame_list if train else d.val_frame_list,
             views_per_scene=d.train_views_per_scene if train else d.val_views_per_scene,
-            query_scale_rotate=bool(d.query_scale_rotate))
+            query_scale_rotate=bool(d.query_scale_rotate), view="crop" if train else d.val_view)
 
 
 STAGES: dict[str, Stage] = {s.name: s for s in (

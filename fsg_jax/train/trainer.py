@@ -42,7 +42,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
 from fsg_jax.data.dataset import OfflineDataset
-from fsg_jax.data.episodes import BatchLoader, EpisodeSampler
+from fsg_jax.data.episodes import EpisodeSampler
+from fsg_jax.data.loader import BatchLoader
 from fsg_jax.data.output_files import atomic_path, check_replaceable, hold_lock
 from fsg_jax.models import build
 from fsg_jax.models import variables as variables_layout
@@ -58,9 +59,11 @@ from fsg_jax.xla_options import FAST_COMPILE, RUN_FAST
 
 
 def build_models(config, stage: Stage) -> dict:
-    """{module: Linen module} of the stage, each built from its ``config.model`` section."""
-    mc = config.model
-    return {name: build(mc.fss_name if name == "fss" else name, **dict(mc[name])) for name in stage.modules}
+    """{module: Linen module} of the stage, each built from its ``config.model`` section, computing in
+    ``config.train.compute_dtype`` (the modules' `dtype`; their parameters and statistics stay float32)."""
+    mc, dtype = config.model, config.train.compute_dtype
+    return {name: build(mc.fss_name if name == "fss" else name, **dict(mc[name]), dtype=dtype)
+            for name in stage.modules}
 
 
 def init_variables(models: dict, config) -> dict:
@@ -134,7 +137,8 @@ def loss_config(config) -> dict:
     opt = lambda v: None if v is None else float(v)  # noqa: E731
     return {"aux_weight": float(lc.aux_weight), "background_bins": bool(lc.background_bins),
             "angle_weights": None if lc.angle_weights is None else tuple(lc.angle_weights),
-            "width_weights": None if lc.width_weights is None else tuple(lc.width_weights),
+            "width_bin_weights": lc.width_bin_weights if isinstance(lc.width_bin_weights, str)
+            else tuple(lc.width_bin_weights),
             "fss_fg_weight": opt(lc.fss_fg_weight), "quality_pos_weight": opt(lc.quality_pos_weight),
             "quality_loss": str(lc.quality_loss)}
 
@@ -158,8 +162,8 @@ def make_steps(stage: Stage, models: dict, tx, train_modules: set, lcfg: dict, s
         new_vars = partition.with_params(state["vars"], optax.apply_updates(params, updates))
         # updated running averages of the trainable modules' trainable BN leaves
         new_vars = partition.with_batch_stats(new_vars, stats)
-        gnorm = optax.global_norm(grads)
-        finite = jnp.isfinite(loss) & jnp.isfinite(gnorm) & jnp.isfinite(optax.global_norm(partition.params_of(new_vars)))
+        gnorm = optax.tree.norm(grads)
+        finite = jnp.isfinite(loss) & jnp.isfinite(gnorm) & jnp.isfinite(optax.tree.norm(partition.params_of(new_vars)))
         metrics = {**metrics, "loss": loss, "grad_norm": gnorm, "finite": finite}
         return {"vars": new_vars, "opt": opt, "step": state["step"] + 1}, metrics
 
@@ -243,9 +247,12 @@ def parameter_overview(variables: dict, mask: dict) -> str:
 
 
 def _validate(eval_step, state_vars, frozen, sampler, steps: int, sharding) -> dict:
+    """Metrics of the first `steps` validation batches: epoch 0 of `sampler`, then its epochs 1, 2, ... where
+    `steps` exceeds one pass (ASGNet's loader repeats until its 2,000 episodes)."""
     acc: dict = {}
-    for s in range(min(steps, sampler.steps_per_epoch)):
-        m = jax.device_get(eval_step(state_vars, frozen, device_batch(sampler.batch(0, s), sharding)))
+    n = sampler.steps_per_epoch
+    for b in range(steps):
+        m = jax.device_get(eval_step(state_vars, frozen, device_batch(sampler.batch(b // n, b % n), sharding)))
         for k, v in m.items():
             acc.setdefault(k, []).append(np.asarray(v, np.float64) if k in CLASS_SUMS else float(v))
     return _summarise(acc)
@@ -269,7 +276,7 @@ def _summarise(acc: dict) -> dict:
 
 
 WORKDIR_MARKERS = ("config.json", "ckpt", "best", "metrics.jsonl")  # what makes a folder a work dir of ours
-HOST_ONLY_KEYS = ("data.workers", "data.prefetch")  # how fast batches are made, not which: free to change
+HOST_ONLY_KEYS = ("data.workers", "data.prefetch", "data.worker_kind")  # how fast batches are made, not which: free to change
 RECORDED_KEYS = ("data_summary",)  # what the trainer adds to config.json (not a config key)
 
 
@@ -304,13 +311,32 @@ def open_workdir(config, workdir: str, allow_changes: bool = False):
     return primary, log
 
 
-def record_data_summary(workdir: str, sampler, val_sampler, primary: bool, log) -> dict:
-    """{'train' / 'val': {'query_frames', 'frames', 'steps_per_epoch'}}: printed, and kept in config.json as
-    'data_summary' (what an epoch means for this run)."""
+def validation_plan(tc, sampler, val_sampler) -> dict | None:
+    """{'every_steps', 'batches', 'episodes'} of the validation, None without one: every
+    ``train.val_every_epochs`` x the training epoch's steps (else every ``train.val_every`` steps) and after
+    the last step, on ``train.val_steps`` batches from the validation epoch 0 on (None = one pass; more than
+    one pass goes on into epochs 1, 2, ...), so every validation sees the same episodes."""
+    if val_sampler is None:
+        return None
+    every = (sampler.steps_per_epoch * int(tc.val_every_epochs) if tc.val_every_epochs is not None
+             else int(tc.val_every))
+    n = val_sampler.steps_per_epoch
+    batches = n if tc.val_steps is None else int(tc.val_steps)
+    return {"every_steps": every, "batches": batches, "episodes": batches * int(tc.batch_size)}
+
+
+def record_data_summary(workdir: str, sampler, val_sampler, primary: bool, log, val_plan: dict | None = None) -> dict:
+    """{'train' / 'val': {'query_frames', 'frames', 'steps_per_epoch'}}, the validation's also with its
+    `validation_plan` ('every_steps', 'episodes'): printed, and kept in config.json as 'data_summary' (what an
+    epoch and a validation mean for this run)."""
     summary = {name: {"query_frames": len(s.queries), "frames": s.frames_used, "steps_per_epoch": s.steps_per_epoch}
                for name, s in (("train", sampler), ("val", val_sampler)) if s is not None}
+    if val_plan is not None:
+        summary["val"].update(every_steps=val_plan["every_steps"], episodes=val_plan["episodes"])
     log("data: " + "; ".join(f"{k} {v['query_frames']} query frames of {v['frames']}, {v['steps_per_epoch']} steps "
-                             "per epoch" for k, v in summary.items()))
+                             "per epoch" for k, v in summary.items())
+        + ("" if val_plan is None else f"; validation every {val_plan['every_steps']} steps on "
+           f"{val_plan['episodes']} episodes"))
     recorded = (ckpt.read_workdir_config(workdir) or {}) if primary else {}
     if primary and recorded.get("data_summary") != summary:
         with atomic_path(os.path.join(workdir, "config.json")) as tmp, open(tmp, "w") as f:
@@ -400,9 +426,10 @@ def check_best_metric(best_key: str, stage: Stage, eval_step, state, frozen, val
 
 
 def loop(config, workdir: str, stage: Stage, steps, state: dict, frozen: dict, loader, val_sampler, sharding,
-         span: tuple, best: float, primary: bool, progress: bool):
-    """The training loop: steps `span` = (start, total, stop_after), logging, validation, best/ and ckpt/
-    checkpoints, the NaN guard. Returns (state, step, last train metrics, last validation metrics)."""
+         span: tuple, best: float, primary: bool, progress: bool, val_plan: dict | None = None):
+    """The training loop: steps `span` = (start, total, stop_after), logging, validation (`validation_plan`),
+    best/ and ckpt/ checkpoints, the NaN guard. Returns (state, step, last train metrics, last validation
+    metrics)."""
     tc, (train_step, eval_step), (start_step, total_steps, stop_after) = config.train, steps, span
     sign = -1.0 if tc.best_metric in HIGHER_IS_BETTER else 1.0  # `best` holds sign * metric: lower is better
     meta_model = json.loads(config.model.to_json_best_effort())
@@ -441,8 +468,8 @@ def loop(config, workdir: str, stage: Stage, steps, state: dict, frozen: dict, l
                     writer.write(step, "train", {**last, "steps_per_s": rate})
                 bar.set_postfix(loss=f"{last['loss']:.4f}", it_s=f"{rate:.2f}")
                 bar.update(1)
-                if val_sampler is not None and (step % tc.val_every == 0 or step == total_steps):
-                    val = _validate(eval_step, state["vars"], frozen, val_sampler, tc.val_steps, sharding)
+                if val_sampler is not None and (step % val_plan["every_steps"] == 0 or step == total_steps):
+                    val = _validate(eval_step, state["vars"], frozen, val_sampler, val_plan["batches"], sharding)
                     if writer:
                         writer.write(step, "val", val)
                     if sign * val[tc.best_metric] < best:
@@ -492,8 +519,10 @@ def _train(config, workdir: str, stop_after, progress: bool, dataset, allow_chan
     # ---- data first: a wrong path or class rule fails before anything is compiled ----
     ds = open_dataset(config.data.path) if dataset is None else dataset
     sampler = make_sampler(ds, config, stage, config.data.train_split, train=True)
-    val_sampler = make_sampler(ds, config, stage, config.data.val_split, train=False) if tc.val_every else None
-    record_data_summary(workdir, sampler, val_sampler, primary, log)
+    validates = bool(tc.val_every) or tc.val_every_epochs is not None
+    val_sampler = make_sampler(ds, config, stage, config.data.val_split, train=False) if validates else None
+    val_plan = validation_plan(tc, sampler, val_sampler)
+    record_data_summary(workdir, sampler, val_sampler, primary, log, val_plan)
 
     # ---- models, trainable / frozen partition, optimizer, variables (resume > init paths > random) ----
     models = build_models(config, stage)
@@ -514,7 +543,8 @@ def _train(config, workdir: str, stop_after, progress: bool, dataset, allow_chan
 
     # ---- devices, loader, jitted steps ----
     sharding, state, frozen, sampler, val_sampler = place(tc, state, frozen, sampler, val_sampler)
-    loader = BatchLoader(sampler, start_step, workers=config.data.workers, prefetch=config.data.prefetch)
+    loader = BatchLoader(sampler, start_step, workers=config.data.workers, prefetch=config.data.prefetch,
+                         kind=config.data.worker_kind)
     train_step, eval_step = make_steps(stage, models, tx, train_modules, loss_config(config), config.seed,
                                        tc.fast_compile)
     if val_sampler is not None:
@@ -524,7 +554,7 @@ def _train(config, workdir: str, stop_after, progress: bool, dataset, allow_chan
     best = resumed["best"] if resumed else math.inf
     state, step, last, val = loop(config, workdir, stage, (train_step, eval_step), state, frozen, loader,
                                   val_sampler, sharding, (start_step, total_steps, stop_after), best,
-                                  primary, progress and primary)
+                                  primary, progress and primary, val_plan)
     all_vars = partition.merge(jax.device_get(state["vars"]), jax.device_get(frozen))
     return {"step": step, "vars": all_vars, "last_metrics": last, "val": val,
             "devices": len(jax.devices()) if sharding is not None else 1}

@@ -34,3 +34,15 @@ def test_bin_centres_agree_on_host_and_device():
     np.testing.assert_array_equal(np.asarray(bins.width_bin_centres_mm(16, 10.0, xp=jnp)),
                                   np.arange(16, dtype=np.float32) * 10 + 5)
     np.testing.assert_allclose(bins.bin_to_width_m(np.arange(15)) * 1000.0, bins.width_bin_centres_mm())
+
+
+def test_width_units_centres_and_opening():
+    """Upstream's released heads: 16 bins of 10 px (>= 150 px in bin 15), centre 10 b + 5 px; the opening of a
+    px width at depth z is px z / fx in metres (and a view resized by s has s frame px per view px)."""
+    np.testing.assert_array_equal(bins.width_bin_centres(16, "px"), np.arange(16) * 10.0 + 5.0)
+    np.testing.assert_array_equal(bins.width_bin_centres(15, "mm"), bins.width_bin_centres_mm())
+    assert bins.opening_px_mm(75.0, "px", 500.0, 0.8) == pytest.approx((75.0, 120.0))  # 75 px x 0.8 m / 500 px
+    assert bins.opening_px_mm(75.0, "px", 500.0, 0.8, view_scale=2.0) == pytest.approx((150.0, 240.0))
+    assert bins.opening_px_mm(75.0, "mm", 500.0, 0.8, view_scale=2.0) == pytest.approx((46.875, 75.0))
+    with pytest.raises(ValueError, match="width unit must be one of"):
+        bins.width_bin_centres(16, "inch")

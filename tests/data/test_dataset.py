@@ -185,7 +185,7 @@ def test_check_every_record_and_a_count_mismatch(converted, tmp_path, monkeypatc
     with pytest.raises(ValueError, match=r"holds 2 records, dataset_info.json says 3"):
         dataset.check_shard(path, 3, "train")
     # a record the reader returns but that does not decode: named with its record index
-    monkeypatch.setattr(dataset, "decode_png", lambda data, what: (_ for _ in ()).throw(ValueError(
+    monkeypatch.setattr(dataset, "decode_png", lambda data, what, **kw: (_ for _ in ()).throw(ValueError(
         f"corrupt PNG bytes ({what})")))
     with pytest.raises(ValueError) as err:
         OfflineDataset(out).check("test_similar", every_record=True)

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from fsg_jax.data import augment
-from fsg_jax.data.episodes import (TABLE_I_FOLDS, BatchLoader, EpisodeSampler, EpisodeSpec, any_class,
-                                   few_shot_classes, grasp_target_classes, toy_dataset)
+from fsg_jax.data.episodes import (TABLE_I_FOLDS, EpisodeSampler, EpisodeSpec, any_class, few_shot_classes,
+                                   grasp_target_classes, toy_dataset)
 from fsg_jax.data.heatmaps import grasp_maps
+from fsg_jax.data.loader import BatchLoader
 
 
 @pytest.fixture(scope="module")
@@ -82,6 +83,30 @@ def test_quality_sampler_excludes_fss_training_classes():
     assert set(sp.target_classes) == set(range(6))
     with pytest.raises(ValueError, match="data.quality_classes must be one of"):
         grasp_target_classes(folds, quality_classes="seen")
+
+
+# upstream's lists/train_cls.npy and val_cls.npy, as it compares them: with label values (object id + 1)
+UPSTREAM_TRAIN_CLS = (1, 6, 13, 19, 25, 32, 35, 39, 43, 46, 50, 54, 57, 60, 63, 66, 69, 72, 75, 78, 81, 84, 87)
+UPSTREAM_VAL_CLS = (3, 15, 28, 36, 44, 52, 58, 64, 70, 76, 82)
+
+
+def test_upstream_quality_classes_through_the_stage_record():
+    """'upstream' = the label values 1, 6, 19, 35, 39, 57, 63 of train_cls.npy (objects 0, 5, 18, 34, 38, 56,
+    62); the quality stage's episodes draw targets among exactly those."""
+    from fsg_jax.train.config import load_config
+    from fsg_jax.train.stages import get_stage
+
+    classes, exclude = grasp_target_classes(TABLE_I_FOLDS, 0, "upstream")["train"]
+    assert tuple(c + 1 for c in classes) == (1, 6, 19, 35, 39, 57, 63) and exclude == []
+    assert set(c + 1 for c in classes) <= set(UPSTREAM_TRAIN_CLS)
+    val, _ = grasp_target_classes(TABLE_I_FOLDS, 0, "upstream")["val"]
+    assert tuple(c + 1 for c in val) == UPSTREAM_VAL_CLS
+    assert grasp_target_classes(TABLE_I_FOLDS)["train"] == (None, sorted(c for f in TABLE_I_FOLDS[:3] for c in f))
+    config = load_config("experiments/quality.py:quick", ["--config.data.quality_classes=upstream"])
+    spec = get_stage("quality").episode_spec(config, "train", train=True)
+    toy = toy_dataset(seed=1, classes=(0, 1, 5, 7, 18, 33, 34, 62, 63), frames={"train": 30}, per_frame=4)
+    sp = EpisodeSampler(toy, EpisodeSpec(**{**spec.__dict__, "image_size": 17, "seeds": False}))
+    assert set(sp.target_classes) == {0, 5, 18, 34, 62}  # the upstream classes the toy frames hold
 
 
 @pytest.mark.parametrize("agnostic", [False, True])
@@ -235,3 +260,67 @@ def test_real_offline_dataset_episode(fixture_root, tmp_path):
     assert b["supports"].shape == (1, 5, 33, 33, 3)
     assert b["target_id"][0] in (3, 7)
     assert b["query_depth_mm"].max() > 0
+
+
+def _edgy_frame(rng: np.random.Generator, shape: tuple[int, int]) -> dict:
+    """A query-like sample with sharp edges everywhere (where a misplaced warp coordinate would show): RGB
+    noise with saturated stripes, uint16 depth, grasp maps (bins and radians), the few-shot label and the
+    target mask 'keep'."""
+    h, w = shape
+    rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    rgb[::7] = 255
+    owner = np.zeros(shape, np.uint8)
+    owner[h // 4:h // 2, w // 5:w // 2] = 3
+    owner[h // 2:3 * h // 4, w // 2:4 * w // 5] = 5
+    return {"rgb": rgb, "depth": rng.integers(0, 1500, shape).astype(np.uint16), "owner": owner,
+            "angle": np.where(owner > 0, rng.integers(0, 18, shape), 0).astype(np.uint8),
+            "width": np.where(owner > 0, rng.integers(0, 15, shape), 0).astype(np.uint8),
+            "angle_rad": np.where(owner > 0, rng.uniform(-1.5, 1.5, shape), 0).astype(np.float32),
+            "fss_label": (owner == 3).view(np.uint8).copy(), "keep": (owner == 3).view(np.uint8).copy()}
+
+
+def test_windowed_warp_is_the_whole_warps_window():
+    """`scale_rotate_image` over a region (the warp's translation shifted) gives exactly the whole warp's
+    pixels there, linear and nearest, over random scales, angles and regions."""
+    rng = np.random.default_rng(0)
+    frame = _edgy_frame(rng, (90, 160))
+    for _ in range(60):
+        scale, angle = float(rng.uniform(0.8, 1.25)), float(rng.uniform(-10, 10))
+        geometry = augment.scale_rotate_geometry((90, 160), scale, angle)
+        nh, nw = geometry[:2]
+        r0, c0 = int(rng.integers(0, nh - 1)), int(rng.integers(0, nw - 1))
+        r1, c1 = int(rng.integers(r0 + 1, nh + 1)), int(rng.integers(c0 + 1, nw + 1))
+        for k in ("rgb", "depth", "owner"):
+            whole = augment.scale_rotate_image(frame[k], k, geometry, angle)
+            part = augment.scale_rotate_image(frame[k], k, geometry, angle, (r0, r1, c0, c1))
+            np.testing.assert_array_equal(part, whole[r0:r1, c0:c1])
+
+
+def _whole_frame_crop(sample, keep, crop, rng, scale_angle, blur, flip_axes):
+    """The training crop made on whole frames, step by step (what `augment.augmented_crop` shortcuts)."""
+    s = augment.scale_rotate_sample(sample, *scale_angle) if scale_angle is not None else dict(sample)
+    if blur:
+        s["rgb"] = augment.blur_rgb(s["rgb"])
+    for axis in flip_axes:
+        s = augment.flip_sample(s, axis)
+    s = augment.pad_to(s, crop, crop)
+    top, left = augment.crop_window(s["rgb"].shape, s[keep] > 0 if keep else None, (crop, crop), rng)
+    return augment.crop_sample(s, top, left, (crop, crop))
+
+
+@pytest.mark.parametrize("keep", ["keep", None])
+def test_augmented_crop_is_the_whole_frame_chains_crop(keep):
+    """The window-only training crop equals the crop of the whole-frame chain (scale / rotate, blur, flips,
+    pad, the 85 % window), bit for bit, map by map, over random draws (scaled up and down, turned or not)."""
+    rng = np.random.default_rng(1)
+    frame = _edgy_frame(rng, (90, 160))
+    for i in range(24):
+        scale_angle = None if i % 6 == 5 else (float(rng.uniform(0.8, 1.25)), float(rng.uniform(-10, 10)) * (i % 2))
+        blur, flip_axes = bool(rng.random() < 0.5), tuple(a for a in (1, 0) if rng.random() < 0.5)
+        seed = int(rng.integers(1 << 30))
+        got = augment.augmented_crop(frame, keep, 90, np.random.default_rng(seed), scale_angle, blur, flip_axes)
+        want = _whole_frame_crop(frame, keep, 90, np.random.default_rng(seed), scale_angle, blur, flip_axes)
+        assert sorted(got) == sorted(want)
+        for k in want:
+            assert got[k].dtype == want[k].dtype, k
+            np.testing.assert_array_equal(got[k], want[k], err_msg=f"{k}, draw {i}")

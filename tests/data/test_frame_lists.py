@@ -1,13 +1,17 @@
 """Frame lists in upstream's format and the per-scene subset: the sampler draws exactly the listed frames, an
-upstream-sized list gives upstream's 913 steps per epoch, bad lists are one line naming the list and line."""
+upstream-sized list gives upstream's 913 steps per epoch, bad lists are one line naming the list and line; the
+paper configs validate once per epoch (the trainer's `validation_plan` and `record_data_summary`)."""
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
 
 from fsg_jax.data import frame_lists
 from fsg_jax.data.episodes import EpisodeSampler, EpisodeSpec
+from fsg_jax.train import trainer
 from fsg_jax.train.config import experiment_path, load_config
 from fsg_jax.train.stages import get_stage
 
@@ -86,3 +90,63 @@ def test_bad_lists_name_the_list_and_line(tmp_path, line, needle):
     assert str(path) in str(err.value) and "\n" not in str(err.value)
     with pytest.raises(FileNotFoundError, match=r"missing.txt \(frame list\) does not exist"):
         EpisodeSampler(Frames([3], 4), spec(frame_list=str(tmp_path / "missing.txt")))
+
+
+class SceneFrames(Frames):
+    """Frames of two splits (train: scenes 0-99, test_seen: 100-129, 256 views each); every frame shows
+    `classes[split]` (a class index only)."""
+
+    def __init__(self, classes):
+        self._by_split = {"train": [(s, v) for s in range(100) for v in range(256)],
+                          "test_seen": [(s, v) for s in range(100, 130) for v in range(256)]}
+        self._classes = classes
+        self.metadata = {"params": {"camera": "kinect"}}
+
+    def frames(self, split):
+        return list(self._by_split[split])
+
+    def class_frames(self, split):
+        return {c: list(range(len(self._by_split[split]))) for c in self._classes.get(split, ())}
+
+
+def _summary(config, ds, tmp_path):
+    stage = get_stage(config.stage)
+    sampler = trainer.make_sampler(ds, config, stage, config.data.train_split, True)
+    val = trainer.make_sampler(ds, config, stage, config.data.val_split, False)
+    plan = trainer.validation_plan(config.train, sampler, val)
+    out = trainer.record_data_summary(str(tmp_path), sampler, val, True, lambda m: None, plan)
+    assert json.loads((tmp_path / "config.json").read_text())["data_summary"] == out
+    return out, plan
+
+
+def test_the_paper_configs_validate_once_per_epoch(tmp_path):
+    """The backbone paper config with upstream-sized lists (3,655 training frames, 1,506 validation frames):
+    validation every 913 steps (one epoch) on the whole validation list (376 batches of 4 = 1,504 episodes,
+    the last partial batch dropped). The ASGNet paper config: every epoch (32 views x 100 scenes / 8 = 400
+    steps), 2,000 letterboxed episodes of the held-out fold; its :quick variant keeps 50 steps and 3 crops."""
+    rng = np.random.default_rng(1)
+    counts = np.full(100, 36)
+    counts[rng.choice(100, 55, replace=False)] += 1
+    train_list = [(s, int(a)) for s in range(100) for a in sorted(rng.choice(256, counts[s], replace=False))]
+    val_counts = np.full(30, 50)
+    val_counts[:6] += 1  # 1,506 = 30 x 50 + 6
+    val_list = [(100 + s, int(a)) for s in range(30) for a in sorted(rng.choice(256, val_counts[s], replace=False))]
+    config = load_config(experiment_path("backbone.py"))
+    config.data.frame_list = write_list(tmp_path / "train_split.txt", train_list)
+    config.data.val_frame_list = write_list(tmp_path / "validation_split.txt", val_list)
+    summary, plan = _summary(config, SceneFrames({}), tmp_path)
+    assert summary["train"]["steps_per_epoch"] == 913 and summary["val"]["query_frames"] == 1506
+    assert summary["val"]["every_steps"] == 913 and (plan["batches"], summary["val"]["episodes"]) == (376, 1504)
+
+    fss = load_config(experiment_path("fss_asgnet.py"))  # fold 3 held out: trains on folds 0-2
+    ds = SceneFrames({"train": [0], "test_seen": [52]})
+    summary, plan = _summary(fss, ds, tmp_path)
+    assert summary["train"]["steps_per_epoch"] == 400 and summary["val"]["every_steps"] == 400
+    assert summary["val"]["episodes"] == 2000 and plan["batches"] == 250
+    assert get_stage("fss").episode_spec(fss, "test_seen", False).view == "letterbox"
+    assert get_stage("fss").episode_spec(fss, "train", True).view == "crop"
+    quick = load_config(experiment_path("fss_asgnet.py:quick"))
+    quick.data.path, quick.data.folds = fss.data.path, fss.data.folds
+    _, plan = _summary(quick, ds, tmp_path)
+    assert plan["every_steps"] == 50 and plan["episodes"] == 12
+    assert get_stage("fss").episode_spec(quick, "test_seen", False).view == "crop"

@@ -67,3 +67,18 @@ def test_quality_target_values_and_blur():
     assert blurred[12, 12] < 1.0 and blurred[12, 12] > blurred[27, 27] > blurred[0, 0] >= 0
     np.testing.assert_allclose(blurred.sum(), raw.sum(), rtol=1e-4)  # reflect borders keep the mass here
     assert heatmaps.sigma_for_size(721) == 18.0 and heatmaps.sigma_for_size(360) == pytest.approx(18 * 360 / 721)
+
+
+def test_sparse_gaussian_filter_is_scipys_bit_for_bit():
+    import scipy.ndimage
+
+    rng = np.random.default_rng(0)
+    for i in range(40):  # small frames, and large ones whose filtered bands end inside the frame
+        h, w = rng.integers(3, 90, 2) if i % 2 else rng.integers(90, 240, 2)
+        img = np.zeros((h, w), np.float32)
+        for _ in range(rng.integers(0, 4)):  # a few patches, as a quality target's raw map (0 / 0.25 / 1)
+            r, c = rng.integers(0, h), rng.integers(0, w)
+            img[r:r + rng.integers(1, 20), c:c + rng.integers(1, 20)] = rng.choice([0.25, 1.0])
+        sigma, truncate = float(rng.uniform(0.5, 12)), float(rng.uniform(1, 4))
+        want = scipy.ndimage.gaussian_filter(img, sigma, mode="reflect", truncate=truncate)
+        np.testing.assert_array_equal(heatmaps.sparse_gaussian_filter(img, sigma, truncate), want)

@@ -87,6 +87,25 @@ def test_forty_degree_error(ds):
     s = ev.evaluate(ds, StubRunner(*TARGET_C, np.deg2rad(40.0), 30.0), SPEC, progress=False)
     assert accuracies(s) == {"A_Sem": 0.0, "A_SemGR": 0.0, "A_AgnGR": 0.0}
     assert s["records"][0]["max_iou_target"] == 0.0
+    # right place, 40 deg off: the location-only reading hits where the literal one misses
+    assert s["accuracy"]["A_Loc"]["accuracy"] == 1.0 and s["unscorable"] == 0
+
+
+def test_unscorable_episodes_are_counted_and_excluded_on_request():
+    """Frame 1 keeps only the other object's rect: its episode (target 1) is unscorable. A perfect grasp then
+    scores 2 / 3 on the semantic metrics with 'fail', 2 / 2 with 'exclude'; A_AgnGR is 2 / 3 either way (the
+    other object's rect is not where the grasp is)."""
+    frames = [frame(i) for i in range(3)]
+    frames[1]["rects"] = frames[1]["rects"][1:]
+    data = InMemoryDataset({"test_similar": frames}, min_class_pixels=100)
+    for rule, n_sem in (("fail", 3), ("exclude", 2)):
+        spec = ev.EvalSpec(**{**SPEC.__dict__, "unscorable": rule})
+        s = ev.evaluate(data, StubRunner(*TARGET_C, 0.0, 30.0), spec, progress=False)
+        assert s["unscorable"] == 1 and s["accuracy"]["unscorable"] == 1 and s["accuracy"]["episodes"] == 3
+        for metric in ("A_Sem", "A_Loc", "A_SemGR"):
+            assert (s["accuracy"][metric]["correct"], s["accuracy"][metric]["n"]) == (2, n_sem)
+        assert (s["accuracy"]["A_AgnGR"]["correct"], s["accuracy"]["A_AgnGR"]["n"]) == (2, 3)
+        assert [r["scorable"] for r in s["records"]] == [r["frame"] != 1 for r in s["records"]]
 
 
 def test_shifted_grasp_locates_but_misses(ds):

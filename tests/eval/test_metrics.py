@@ -266,6 +266,53 @@ def test_outcomes_forty_degree_error():
     assert not out["sem"] and not out["sem_gr"] and not out["agn_gr"]
 
 
+def test_a_loc_drops_the_angle_test_a_sem_keeps_it():
+    """Right place, wrong angle: the prediction is the first target rect turned by 60 deg about its centre.
+
+    Hand count: both rects are 60 x 20 about (100, 100); turned by 60 deg they still share the centre pixel,
+    so IoU without the angle test is > 0 (A_Loc hit), while 60 deg > 30 deg from both target rects (at 0 and
+    2.9 deg) makes every IoU with the test 0 (A_Sem miss, A_SemGR miss). The distractor at (300, 100) is far.
+    """
+    pred = M.pred_rect(100, 100, np.deg2rad(60), 60, 20)
+    out = M.grasp_outcomes(pred, _frame(), target_id=5)
+    assert out["loc"] and not out["sem"] and not out["sem_gr"] and not out["agn_gr"] and out["scorable"]
+    assert M.grasp_iou(pred, _frame()[:1], M.NO_ANGLE_TEST)[0] > 0 and out["max_iou_target"] == 0.0
+    same = M.grasp_outcomes(None, _frame(), 5, pred_grasp=(100, 100, np.deg2rad(60), 60, 20))
+    assert same["loc"] and not same["sem"]
+    # right angle, right place: both readings hit; right angle on the distractor: neither (wrong object)
+    assert M.grasp_outcomes(M.pred_rect(100, 100, 0.0, 60, 20), _frame(), 5)["loc"]
+    assert not M.grasp_outcomes(M.pred_rect(300, 100, np.pi / 2, 60, 20), _frame(), 5)["loc"]
+
+
+def test_an_episode_without_a_target_rect_is_unscorable():
+    """Target 7 has no rect in the frame: scorable False, and it fails every semantic metric whatever the
+    prediction (here a perfect grasp of object 5, which still scores A_AgnGR)."""
+    out = M.grasp_outcomes(M.pred_rect(100, 100, 0.0, 60, 20), _frame(), target_id=7)
+    assert not out["scorable"] and not (out["sem"] or out["loc"] or out["sem_gr"]) and out["agn_gr"]
+    assert M.grasp_outcomes(None, _frame(), 5)["scorable"] and not M.grasp_outcomes(None, np.zeros((0, 7)), 5)["scorable"]
+
+
+def test_unscorable_fail_or_exclude_denominators():
+    """5 episodes: 2 hits, 1 scorable miss, 2 unscorable (one of them an A_AgnGR hit).
+
+    'fail': A_Sem = A_Loc = A_SemGR = 2 / 5, A_AgnGR = 3 / 5. 'exclude': the semantic metrics 2 / 3, A_AgnGR
+    still 3 / 5. Both count 2 unscorable of 5 episodes."""
+    hit = {"sem": True, "loc": True, "sem_gr": True, "agn_gr": True, "scorable": True}
+    miss = {"sem": False, "loc": False, "sem_gr": False, "agn_gr": False, "scorable": True}
+    gone = {"sem": False, "loc": False, "sem_gr": False, "agn_gr": False, "scorable": False}
+    outcomes = [hit, miss, {**gone, "agn_gr": True}, hit, gone]
+    for rule, sem_n in (("fail", 5), ("exclude", 3)):
+        table = M.AccuracyTable(unscorable=rule)
+        table.add_many("fsgnet", "test_novel", outcomes)
+        cell = table.results()["fsgnet"]["test_novel"]
+        for metric in ("A_Sem", "A_Loc", "A_SemGR"):
+            assert (cell[metric]["correct"], cell[metric]["n"]) == (2, sem_n)
+        assert (cell["A_AgnGR"]["correct"], cell["A_AgnGR"]["n"]) == (3, 5)
+        assert (cell["episodes"], cell["unscorable"], cell["unscorable_rule"]) == (5, 2, rule)
+    with pytest.raises(ValueError, match="unscorable must be one of"):
+        M.AccuracyTable(unscorable="drop")
+
+
 def test_outcomes_located_but_poor_grasp():
     # On the target, right angle, but a tiny rectangle: 0 < IoU <= 0.25 -> A_Sem only.
     out = M.grasp_outcomes(M.pred_rect(100, 100, 0.0, 12, 6), _frame(), target_id=5)
@@ -310,16 +357,17 @@ def test_wilson_interval_values():
 def test_accuracy_table_counts():
     table = M.AccuracyTable()
     outcomes = [
-        {"sem": True, "sem_gr": True, "agn_gr": True},
-        {"sem": True, "sem_gr": False, "agn_gr": True},
-        {"sem": False, "sem_gr": False, "agn_gr": True},
-        {"sem": False, "sem_gr": False, "agn_gr": False},
+        {"sem": True, "loc": True, "sem_gr": True, "agn_gr": True, "scorable": True},
+        {"sem": True, "loc": True, "sem_gr": False, "agn_gr": True, "scorable": True},
+        {"sem": False, "loc": True, "sem_gr": False, "agn_gr": True, "scorable": True},
+        {"sem": False, "loc": False, "sem_gr": False, "agn_gr": False, "scorable": True},
     ]
     table.add_many("fsgnet", "test_novel", outcomes)
     table.add("fsgnet", "test_similar", outcomes[0])
     res = table.results()
     cell = res["fsgnet"]["test_novel"]
     assert (cell["A_Sem"]["correct"], cell["A_SemGR"]["correct"], cell["A_AgnGR"]["correct"]) == (2, 1, 3)
+    assert cell["A_Loc"]["correct"] == 3 and cell["unscorable"] == 0
     assert cell["A_Sem"]["n"] == 4 and cell["A_AgnGR"]["accuracy"] == 0.75
     assert cell["A_SemGR"]["ci_low"] == pytest.approx(M.wilson_interval(1, 4)[0])
     assert res["fsgnet"]["test_similar"]["A_Sem"]["n"] == 1

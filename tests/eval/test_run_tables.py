@@ -64,7 +64,7 @@ def test_run_tables_plumbing(tmp_path):
     c.data_path = "unused"
     c.splits = ["test_similar", "test_novel"]
     c.eval = dict(episodes=3, fss_episodes=2, seed=3, batch_size=2, image_size=None, crop_size=None,
-                  min_support_frames=1)
+                  min_support_frames=1, unscorable="fail")
     c.rows = dict(fsgnet=dict(kind="fsgnet", workdirs=[workdir]),
                   backbone_fss=dict(kind="backbone_fss", workdirs=[workdir]),
                   ggcnn_fss=dict(kind="ggcnn_fss", workdirs=[str(tmp_path / "missing")]))
@@ -156,7 +156,7 @@ def test_tables_config_and_split_checks_come_before_any_evaluation(tmp_path):
     def config(**changes):
         c = ml_collections.ConfigDict(type_safe=False)
         c.data_path, c.splits, c.fss_split, c.pictures, c.fss = "unused", ["test_similar"], "test_seen", 0, {}
-        c.eval = dict(episodes=3, fss_episodes=2, seed=3, batch_size=2)
+        c.eval = dict(episodes=3, fss_episodes=2, seed=3, batch_size=2, unscorable="fail")
         c.rows = dict(fsgnet=dict(kind="fsgnet", workdirs=[str(tmp_path / "wd")]))
         for key, value in changes.items():
             section, _, leaf = key.rpartition("__")
@@ -166,6 +166,7 @@ def test_tables_config_and_split_checks_come_before_any_evaluation(tmp_path):
     cases = [(config(eval__episodes=0), r"^config.eval.episodes must be an integer >= 1, got 0$"),
              (config(eval__batch_size=True), r"^config.eval.batch_size must be an integer >= 1, got True$"),
              (config(pictures=-1), r"^config.pictures must be an integer >= 0, got -1$"),
+             (config(eval__unscorable="skip"), r"^config.eval.unscorable must be one of 'fail', 'exclude', got 'skip'$"),
              (config(splits=["test_similar", "test_novel"]), r"^split 'test_novel' is not in the dataset"),
              (config(rows={}), r"^no row to compute: every work dir of config.rows and config.fss is missing "
                                r"\(none configured\)"),

@@ -24,11 +24,14 @@ def _fss_from_masks():
 
 def _results():
     acc = AccuracyTable()
-    hit = {"sem": True, "sem_gr": True, "agn_gr": True}
-    miss = {"sem": False, "sem_gr": False, "agn_gr": False}
-    located = {"sem": True, "sem_gr": False, "agn_gr": True}
-    # FSG-Net, similar: 10 episodes, 6 hits, 2 located-only, 2 misses -> 80 / 60 / 80 %.
-    acc.add_many("fsgnet", "test_similar", [hit] * 6 + [located] * 2 + [miss] * 2)
+    hit = {"sem": True, "loc": True, "sem_gr": True, "agn_gr": True, "scorable": True}
+    miss = {"sem": False, "loc": False, "sem_gr": False, "agn_gr": False, "scorable": True}
+    located = {"sem": True, "loc": True, "sem_gr": False, "agn_gr": True, "scorable": True}
+    turned = {**miss, "loc": True}  # right place, angle off by more than 30 deg
+    unscorable = {**miss, "scorable": False}
+    # FSG-Net, similar: 10 episodes, 6 hits, 2 located-only, 1 turned, 1 unscorable -> A_Sem 80, A_Loc 90,
+    # A_SemGR 60, A_AgnGR 80 %.
+    acc.add_many("fsgnet", "test_similar", [hit] * 6 + [located] * 2 + [turned, unscorable])
     # GG-CNN + FSS, novel: 4 episodes, all misses.
     acc.add_many("ggcnn_fss", "test_novel", [miss] * 4)
     return {
@@ -54,12 +57,16 @@ def test_paper_numbers_are_the_papers():
 def test_markdown_text():
     md = T.tables_markdown(_results())
     lo, hi = wilson_interval(6, 10)
-    expected_row = (f"| FSG-Net | 10 | 80.0 [{100 * wilson_interval(8, 10)[0]:.1f}, {100 * wilson_interval(8, 10)[1]:.1f}]"
-                    f" | 51.54 | 60.0 [{100 * lo:.1f}, {100 * hi:.1f}] | 43.51 | 80.0 [")
-    assert expected_row in md
-    assert "| GGCNN + FSS | — | — | 41.83 | — | 30.24 | — | 89.19 |" in md  # not run on similar
+    w8, w9 = wilson_interval(8, 10), wilson_interval(9, 10)
+    expected_row = (f"| FSG-Net | 10 | 80.0 [{100 * w8[0]:.1f}, {100 * w8[1]:.1f}] | 51.54 | "
+                    f"90.0 [{100 * w9[0]:.1f}, {100 * w9[1]:.1f}] | 60.0 [{100 * lo:.1f}, {100 * hi:.1f}] | 43.51 | 80.0 [")
+    assert expected_row in md and md.split(expected_row)[1].split("\n")[0].endswith("| 93.88 | 1 / 10 |")
+    assert ("| Model | n | A_Sem ours | A_Sem paper | A_Loc ours | A_SemGR ours | A_SemGR paper | A_AgnGR ours | "
+            "A_AgnGR paper | unscorable |") in md
+    assert "| GGCNN + FSS | — | — | 41.83 | — | — | 30.24 | — | 89.19 | — |" in md  # not run on similar
+    assert "the paper's literal reading" in md and "count as failures of A_Sem, A_Loc and A_SemGR" in md
     assert "| GGCNN + FSS | 4 | 0.0 [0.0, 49.0] | 43.32 |" in md
-    assert "| FSG-Net Backbone + FSS | — | — | 30.42 | — | 18.77 | — | 67.95 |" in md
+    assert "| FSG-Net Backbone + FSS | — | — | 30.42 | — | — | 18.77 | — | 67.95 | — |" in md
     assert "| ASGNet | 50.0 | 40.0 | 45.0 | 35.0 | 42.5 | 45.9 | — | 100/100/100/100 |" in md
     assert "| PFENet | 30.0 | — | — | — | — | n/r | — | 100/—/—/— |" in md
     assert "| SCL-PFENet | 66.7 | 50.0 | 50.0 | 100.0 | 66.7 | n/r | 60.4 | 1/1/1/1 |" in md
@@ -74,7 +81,7 @@ def test_csv_rows(tmp_path):
     paths = T.write_tables(_results(), tmp_path, plot=False)
     assert "png" not in paths and not (tmp_path / "table2.png").exists()
     rows = list(csv.DictReader(open(paths["table2_csv"])))
-    assert len(rows) == 2 * 4 * 3
+    assert len(rows) == 2 * 4 * 4
     r = next(r for r in rows if r["model"] == "fsgnet" and r["split"] == "test_similar" and r["metric"] == "A_SemGR")
     assert (r["correct"], r["n"], float(r["accuracy_pct"]), float(r["paper_pct"])) == ("6", "10", 60.0, 43.51)
     assert float(r["ci_low_pct"]) == pytest.approx(100 * wilson_interval(6, 10)[0], abs=1e-4)
@@ -122,3 +129,30 @@ def test_main_rewrites_from_a_stored_json(tmp_path, capsys):
     assert T.main([str(first["json"]), str(tmp_path / "b"), "--no-plot"]) == 0
     assert (tmp_path / "b" / "tables.md").read_text() == first["markdown"].read_text()
     assert "| FSG-Net | 10 |" in capsys.readouterr().out
+
+
+def test_excluded_unscorable_episodes_leave_the_semantic_denominators():
+    acc = AccuracyTable(unscorable="exclude")
+    acc.add_many("fsgnet", "test_novel", [{"sem": True, "loc": True, "sem_gr": True, "agn_gr": True, "scorable": True},
+                                          {"sem": False, "loc": False, "sem_gr": False, "agn_gr": True,
+                                           "scorable": False}])
+    md = T.table2_markdown({"table2": acc.results()})
+    assert "| FSG-Net | 1/2 | 100.0 [" in md and md.rstrip().endswith("| 1 / 2 |")  # A_AgnGR keeps both
+    assert "are left out of the A_Sem, A_Loc and A_SemGR denominators" in md
+    rec = next(r for r in T.table2_records({"table2": acc.results()})
+               if r["model"] == "fsgnet" and r["split"] == "test_novel" and r["metric"] == "A_AgnGR")
+    assert (rec["correct"], rec["n"], rec["unscorable"], rec["unscorable_rule"]) == (2, 2, 1, "exclude")
+
+
+def test_fss_table_states_its_protocol_and_the_training_validation():
+    """The best/ checkpoints' own validation (ASGNet's letterboxed 2,000 episodes) beside our evaluation."""
+    res = {"meta": {"fss_split": "test_seen"},
+           "fss": {"asgnet": {"fold_miou": {0: 0.5, 1: 0.4, 2: 0.45, 3: 0.35}, "n_episodes": {f: 100 for f in range(4)},
+                              "fold_val_miou": {0: 0.5, 1: 0.42, 2: 0.46, 3: 0.34}, "shots": 5,
+                              "fold_val_view": {f: "letterbox" for f in range(4)},
+                              "fold_val_episodes": {f: 2000 for f in range(4)}}}}
+    md = T.fss_markdown(res)
+    assert "| ASGNet | 50.0 | 40.0 | 45.0 | 35.0 | 42.5 | 45.9 | — | 100/100/100/100 | 43.0 | letterbox, 2000 episodes |" in md
+    assert "evaluated on test_seen, the episodes per fold given, 5 shots, the deterministic crop view" in md
+    assert "whole frames letterboxed to 721, 2,000 episodes, every epoch" in md
+    assert "| PFENet | — | — | — | — | — | n/r | — | — | — | — |" in md  # nothing recorded: dashes

@@ -65,6 +65,9 @@ def test_a_bad_type_is_named(train_cli, override, named):
     ("--config.train.num_steps=0", "config.train.num_steps must be >= 1, got 0"),
     ("--config.train.batch_size=-4", "config.train.batch_size must be >= 1, got -4"),
     ("--config.train.val_every=-1", "config.train.val_every must be >= 0, got -1"),
+    ("--config.train.val_every_epochs=0", "config.train.val_every_epochs must be >= 1, got 0"),
+    ("--config.train.val_steps=0", "config.train.val_steps must be >= 1, got 0"),
+    ("--config.data.val_view=whole", "config.data.val_view must be one of 'crop', 'letterbox', got 'whole'"),
     ("--config.data.shots=0", "config.data.shots must be >= 1, got 0"),
     ("--config.data.fold=4", "config.data.fold must be in 0..3, got 4"),
     ("--config.optimizer.lr=-1e-3", "config.optimizer.lr must be >= 0, got -0.001"),
@@ -73,7 +76,7 @@ def test_a_bad_type_is_named(train_cli, override, named):
     ("--config.optimizer.name=adamw", "config.optimizer.name must be one of 'adam', 'sgd', got 'adamw'"),
     ("--config.model.fss_name=psp", "config.model.fss_name must be one of 'asgnet', 'pfenet', 'scl', "
                                     "'prototype_fss', got 'psp'"),
-    ("--config.data.quality_classes=some", "config.data.quality_classes must be one of 'unused', 'all'"),
+    ("--config.data.quality_classes=some", "config.data.quality_classes must be one of 'paper', 'upstream', 'all'"),
     ("--config.stage=nope", "unknown stage 'nope'"),
     ("--config.optimizer.head_lr_mult=0", "config.optimizer.head_lr_mult must be > 0, got 0"),
     ("--config.loss.quality_loss=mse", "config.loss.quality_loss must be one of 'smooth_l1', 'ce', got 'mse'"),
@@ -145,3 +148,17 @@ def test_every_experiment_validates():
                 assert not [k for k in c.data.keys() if k.startswith("toy")]  # test keys live in tests/
     table = load_config(experiment_path("table2.py:quick,runs=R"), check_stage=False)
     assert table.rows.fsgnet.workdirs == ["R/quality_quick", "R/angle_quick", "R/width_quick"]
+
+
+@pytest.mark.parametrize("overrides, named", [
+    (["--config.loss.width_bin_weights=upweighted"],
+     "config.loss.width_bin_weights must be one of 'paper', 'upstream' or a list, got 'upweighted'"),
+    (["--config.model.width.unit=px"], "config.model.width.unit must be 'mm' to train stage 'width'"),
+    (["--config.model.width.num_classes=17", "--config.loss.width_bin_weights=upstream"],
+     "config.loss.width_bin_weights: class weights: 16 weights for 17 bins (model.width.num_classes = 17)"),
+])
+def test_width_head_rules_are_named(overrides, named):
+    validate_config(load_config(experiment_path("width.py:quick"), ["--config.loss.width_bin_weights=upstream"]))
+    with pytest.raises(ValueError) as err:
+        validate_config(load_config(experiment_path("width.py:quick"), overrides))
+    assert named in str(err.value)

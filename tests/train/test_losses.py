@@ -178,3 +178,48 @@ def test_optimizer_clip_norm_bounds_the_update():
         np.testing.assert_allclose(updates["a"], -0.1 * 30.0 * scale, rtol=1e-5)
         np.testing.assert_allclose(updates["b"], -0.1 * 40.0 * scale, rtol=1e-5)
     # (a clip_norm <= 0 is rejected once, by validate_config: tests/train/test_config.py)
+
+
+UPSTREAM_WIDTH = (0.1, 2, 2, 2, 2, 2, 2, 1.5, 1, 1, 1, 1, 0.8, 0.8, 0.8, 0.3)  # upstream's WIDTH_HEAD weights, as read
+
+
+class _StubHeads:
+    """A stage Runner whose heads return fixed logits (the stage record's loss without a network)."""
+
+    def __init__(self, width_logits):
+        self.width_logits = width_logits
+
+    def heads(self, depth, fss_logits=None):
+        return {"width": self.width_logits}
+
+
+def test_width_bin_weights_upstream_vector_and_hand_computed_loss():
+    from fsg_jax.train.stages import get_stage
+
+    named = losses.WIDTH_BIN_WEIGHTS
+    assert losses.bin_class_weights("upstream", 16, named) == UPSTREAM_WIDTH
+    assert losses.bin_class_weights("upstream", 15, named) == UPSTREAM_WIDTH[:15]  # our 15 mm bins
+    assert losses.bin_class_weights("paper", 15, named) is None
+    with pytest.raises(ValueError, match="16 weights for 17 bins"):
+        losses.bin_class_weights("upstream", 17, named)
+    # three grasp pixels of bins 0, 1, 7 and one background pixel; the label's probability is 0.5 / 0.25 / 0.1
+    p = np.array([0.5, 0.25, 0.1, 0.3])
+    labels = np.array([[[0, 1, 7, 3]]])
+    logits = np.full((1, 1, 4, 15), 0.0)
+    for i, (b, pi) in enumerate(zip(labels[0, 0], p)):  # the other 14 classes share 1 - p equally
+        logits[0, 0, i] = np.log((1 - pi) / 14)
+        logits[0, 0, i, b] = np.log(pi)
+    grasp = np.array([[[1, 1, 1, 0]]])
+    nll = -np.log(p[:3])
+    paper = nll.mean()
+    upstream = (0.1 * nll[0] + 2 * nll[1] + 1.5 * nll[2]) / (0.1 + 2 + 1.5)
+    assert upstream > paper * 1.05  # the weights move it: bin 0 counts 20x less than bin 1
+    batch = {"width": labels, "grasp": grasp, "query_depth_mm": np.zeros((1, 1, 4), np.float32)}
+    loss = get_stage("width").loss
+    # upstream's loss as it ran: the background pixel counts too, as bin 0 (its probability there: 0.7 / 14)
+    upstream_bg = (0.1 * nll[0] + 2 * nll[1] + 1.5 * nll[2] - 0.1 * np.log(0.7 / 14)) / (0.1 + 2 + 1.5 + 0.1)
+    for choice, background, want in (("paper", False, paper), ("upstream", False, upstream),
+                                     ("upstream", True, upstream_bg)):
+        lc = {"width_bin_weights": choice, "background_bins": background}
+        got, _ = loss(_StubHeads(logits.astype(np.float32)), batch, lc)
+        assert np.isclose(float(got), want, rtol=1e-5), (choice, background)

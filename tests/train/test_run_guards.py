@@ -6,11 +6,13 @@ import glob
 import os
 import signal
 import struct
+import types
 
+import numpy as np
 import pytest
 from tensorboardX.proto import event_pb2
 
-from fsg_jax.train import run_guards
+from fsg_jax.train import run_guards, trainer
 
 
 def test_config_changes_name_each_key_and_both_values(tmp_path):
@@ -67,3 +69,25 @@ def test_tensorboard_scalars_are_readable_event_files(tmp_path):
     events = sorted(_events(str(tmp_path / "tensorboard")))
     assert [(t, s) for t, s, _ in events] == [("train/loss", 1), ("train/lr", 1), ("val/loss", 2)]
     assert [v for _, _, v in events] == pytest.approx([2.5, 0.001, 1.25], rel=1e-7)  # float32 in the event
+
+
+def test_validation_goes_on_into_later_epochs_past_one_pass():
+    """ASGNet repeats its validation loader until its 2,000 episodes: val_steps beyond one pass of the
+    validation sampler take its epochs 1, 2, ... in turn; None is exactly one pass."""
+    class Sampler:
+        steps_per_epoch = 2
+        calls = []
+
+        def batch(self, epoch, step):
+            self.calls.append((epoch, step))
+            return {"query_rgb": np.full((1,), 10 * epoch + step, np.float32)}
+
+    sampler = Sampler()
+    out = trainer._validate(lambda v, f, b: {"loss": b["query_rgb"][0]}, None, None, sampler, 5, None)
+    assert sampler.calls == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0)]
+    assert out["loss"] == np.mean([0, 1, 10, 11, 20])
+    tc = types.SimpleNamespace(val_every_epochs=1, val_every=0, val_steps=None, batch_size=4)
+    train = types.SimpleNamespace(steps_per_epoch=7)
+    assert trainer.validation_plan(tc, train, sampler) == {"every_steps": 7, "batches": 2, "episodes": 8}
+    tc.val_steps = 5
+    assert trainer.validation_plan(tc, train, sampler)["episodes"] == 20

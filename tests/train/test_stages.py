@@ -45,16 +45,22 @@ def assert_trees_equal(a, b):
         assert fa[k].dtype == fb[k].dtype and np.array_equal(fa[k], fb[k]), k
 
 
+INITS = {"angle": ["backbone"], "width": ["backbone"], "quality": ["backbone", "fss"]}  # earlier stages loaded
+
+
+def init_overrides(stage, workdirs):
+    return [f"--config.init.{m}={workdirs[m]}" for m in INITS.get(stage, [])]
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("stages")
     w = {s: str(root / s) for s in ORDER}
-    inits = {"angle": ["backbone"], "width": ["backbone"], "quality": ["backbone", "fss"]}
     out = {}
     for s in ORDER:
-        overrides = [f"--config.init.{m}={w[m]}" for m in inits.get(s, [])]
-        if s == "backbone":
-            overrides += ["--config.train.val_every=3"]
+        overrides = init_overrides(s, w)
+        if s == "backbone":  # one step per epoch (4 frames, batch 4): every 3 epochs = every 3 steps
+            overrides += ["--config.train.val_every=0", "--config.train.val_every_epochs=3"]
         out[s] = train(tiny(s, *overrides), w[s], progress=False)
     return w, out
 
@@ -119,6 +125,9 @@ def test_best_checkpoint_and_layout(runs):
     assert len(os.listdir(os.path.join(w["backbone"], "best"))) == 1
     rows = [json.loads(line) for line in open(os.path.join(w["backbone"], "metrics.jsonl"))]
     assert [r["step"] for r in rows if r["split"] == "val"] == [3, 6]
+    summary = json.load(open(os.path.join(w["backbone"], "config.json")))["data_summary"]
+    assert summary["train"]["steps_per_epoch"] == 1 and summary["val"]["every_steps"] == 3
+    assert summary["val"]["episodes"] == 12  # val_steps 3 over a one-batch pass: its epochs 0, 1, 2
 
 
 @pytest.mark.parametrize("stage", ["backbone", "grconvnet"])  # grconvnet: BatchNorm running stats resume too
@@ -322,3 +331,41 @@ def test_best_checkpoint_follows_best_metric(tmp_path):
     with pytest.raises(ValueError, match="best_metric 'nope' is not a validation metric"):
         train(cfg, str(tmp_path / "bad"), progress=False)
 
+
+
+def test_fss_validates_letterboxed_episodes_every_epoch(tmp_path):
+    """The paper few-shot protocol end to end at toy size: the letterbox view, every 2 epochs of 2 steps."""
+    cfg = tiny("fss", "--config.data.val_view=letterbox", "--config.train.val_every=0",
+               "--config.train.val_every_epochs=2", "--config.toy.frames={'train': 8, 'test_seen': 8}")
+    train(cfg, str(tmp_path / "w"), progress=False)
+    rows = [json.loads(line) for line in open(tmp_path / "w" / "metrics.jsonl")]
+    assert [r["step"] for r in rows if r["split"] == "val"] == [4, 6]  # epochs 2 and the last step
+    summary = json.load(open(tmp_path / "w" / "config.json"))["data_summary"]
+    assert summary["train"]["steps_per_epoch"] == 2 and summary["val"]["every_steps"] == 4
+
+
+# |loss_bf16 - loss_f32| / |loss_f32| at each of the first 3 steps: bfloat16 rounds each op's result to 8
+# mantissa bits (relative 2^-9); measured at most 1.6e-2 over the tiny stages, growing with the updates
+BF16_REL_LOSS = 0.05
+# a stage per kind of step (within the CI budget): the Backbone trained alone, the few-shot fine-tune, Quality on
+# the frozen few-shot module and Backbone, GR-ConvNet (transposed convolutions, residual blocks); Angle / Width /
+# Joint train the same UNets with the bins CE on a frozen Backbone, GG-CNN the same layer kinds without BatchNorm
+BF16_STAGES = ("backbone", "fss", "quality", "grconvnet")
+
+
+@pytest.mark.parametrize("stage", BF16_STAGES)
+def test_bfloat16_steps_track_float32_and_state_stays_float32(runs, tmp_path, stage):
+    """`train.compute_dtype=bfloat16`: 3 trainer steps from the same variables and batches as the float32 run
+    of `runs`; parameters, optimizer state, BatchNorm statistics and the loss stay float32."""
+    w, f32_out = runs
+    config = tiny(stage, *init_overrides(stage, w), "--config.train.compute_dtype=bfloat16")
+    out = train(config, tmp_path / stage, progress=False, stop_after=3)
+    f32, bf16 = np.array(_losses(w[stage])[:3]), np.array(_losses(tmp_path / stage))
+    rel = np.abs(bf16 - f32) / np.abs(f32)
+    assert len(bf16) == 3 and np.all(rel < BF16_REL_LOSS), (f32, bf16, rel)
+    assert np.any(bf16 != f32)  # bfloat16 compute is in effect
+    r = ckpt.restore(str(tmp_path / stage / "ckpt"))  # the step's state as the trainer saved it at step 3
+    floats = {k: np.asarray(v).dtype for k, v in {**_flat(out["vars"]), **r["opt_state"]}.items()
+              if np.issubdtype(np.asarray(v).dtype, np.floating)}
+    assert set(floats.values()) == {np.dtype(np.float32)}, floats
+    assert _flat(out["vars"]).keys() == _flat(f32_out[stage]["vars"]).keys()  # BatchNorm statistics included
