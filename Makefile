@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO_DIR ?= demo_out
 
-.PHONY: demo test venv clean bench quick-data quick-train bench-train bench-input docs paper-smoke gpu-wheels bench-gpu
+.PHONY: demo test venv clean bench quick-data quick-train bench-train bench-input docs paper-smoke gpu-wheels bench-gpu bench-bf16
 
 # pyproject.toml declares compatible ranges; constraints.txt holds the exact set the tests ran with.
 $(STAMP): pyproject.toml constraints.txt
@@ -99,6 +99,11 @@ gpu-wheels: $(STAMP)
 
 bench-gpu:
 	bash benchmarks/run_gpu.sh $(GPU_OUT)
+
+# bfloat16 against float32: the loss of every stage's first steps on both (docs/performance.md, ~5 min)
+bench-bf16: $(STAMP)
+	$(PY) benchmarks/bf16_tracks.py --json benchmarks/results/bf16_tracks.json
+	$(PY) benchmarks/performance_doc.py
 
 clean:
 	rm -rf $(DEMO_DIR) .pytest_cache

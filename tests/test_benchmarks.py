@@ -125,3 +125,21 @@ def test_run_gpu_installs_only_the_wheels_whose_distribution_is_missing(tmp_path
     out = subprocess.run([sys.executable, "-", str(tmp_path)], input=snippet, capture_output=True, text=True,
                          check=True).stdout.split()
     assert [pathlib.Path(w).name for w in out] == ["no_such_dist_fsg-1.0-py3-none-any.whl"]  # pytest is here
+
+
+def test_bf16_tracks_relative_differences_inits_and_section(tmp_path):
+    bf16 = load("bf16_tracks")
+    row = bf16.summarise("angle", [2.0, 4.0, 1.0], [2.02, 3.0, 1.0])  # |bf16 - f32| / |f32| per step
+    assert row["rel_diff"] == pytest.approx([0.01, 0.25, 0.0])
+    assert (row["first_rel_diff"], row["max_rel_diff"], row["last_rel_diff"]) == pytest.approx((0.01, 0.25, 0.0))
+    data = str(tmp_path / "data")
+    c = bf16.stage_config("quality", data, "bfloat16", 3, {"backbone": "/w/b", "fss_asgnet": "/w/f"})
+    assert (c.init.backbone, c.init.fss, c.train.compute_dtype, c.train.num_steps, c.train.log_every) == \
+        ("/w/b", "/w/f", "bfloat16", 3, 1)
+    with pytest.raises(SystemExit, match="quality starts from fss_asgnet"):  # an earlier stage not run
+        bf16.stage_config("quality", data, "float32", 3, {"backbone": "/w/b"})
+    (tmp_path / "bf16_tracks.json").write_text(json.dumps(
+        {"steps": 3, "machine": {"device": "cpu:0", "jax": "0.10.2"}, "stages": [row]}))
+    text = load("performance_doc").render(str(tmp_path))
+    assert "## Mixed precision" in text
+    assert "| angle | 3 | 2 / 2.02 | 1 / 1 | 1.00 % | 25.00 % (step 2) | 0.00 % |" in text
