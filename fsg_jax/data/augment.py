@@ -284,18 +284,19 @@ def draw_scale_rotate(rng: np.random.Generator, scale_range=(0.8, 1.25), rotate_
 def augment_query(sample: dict, target_mask: np.ndarray | None, crop: int, size: int,
                   rng: np.random.Generator | None, depth_span_mm: int = 400, scale_rotate: bool = False,
                   view: str = "crop") -> dict:
-    """Query views: `sample` holds rgb (H,W,3), depth (H,W) mm and maps; rng None = deterministic eval view,
-    the `view` of `VIEWS` ('letterbox': the whole frame letterboxed to `crop`, then resized to `size`).
+    """Query views: `sample` holds rgb (H,W,3), depth (H,W) mm (optional) and maps; rng None = deterministic
+    eval view, the `view` of `VIEWS` ('letterbox': the whole frame letterboxed to `crop`, then resized to `size`).
 
     `target_mask` (H, W) bool (the target's pixels, or None) drives the 85 % crop rule; it is carried as
     'keep' so it follows the flips. `scale_rotate` (training only) first applies ASGNet's scale / rotation
     (`draw_scale_rotate`), as upstream's few-shot training does to its query.
     """
+    has_depth = "depth" in sample  # the few-shot stage's items carry RGB and the target mask only
     if rng is None and view == "letterbox":
-        s = dict(sample, depth=sample["depth"].astype(np.float32))
+        s = dict(sample, depth=sample["depth"].astype(np.float32)) if has_depth else dict(sample)
         return resize_sample(letterbox_sample(s, crop), size)
     s = dict(sample)
-    if s["depth"].dtype != np.uint16:  # decoded uint16 depth stays so through the nearest warps (half the bytes)
+    if has_depth and s["depth"].dtype != np.uint16:  # decoded uint16 depth stays so through the nearest warps
         s["depth"] = s["depth"].astype(np.float32)
     if rng is None:
         top, left, crop = view_window(s["rgb"].shape, target_mask, crop)
@@ -309,10 +310,11 @@ def augment_query(sample: dict, target_mask: np.ndarray | None, crop: int, size:
             s["keep"] = (np.asarray(target_mask) != 0).view(np.uint8)
         s = augmented_crop(s, "keep" if target_mask is not None else None, crop, rng, scale_angle, blur, flip_axes)
         s.pop("keep", None)
-        if shift_mm is not None:  # pointwise, and 0 (missing, padding) stays 0: the same on the crop as on the frame
+        if shift_mm is not None and has_depth:  # pointwise, and 0 (missing, padding) stays 0: crop or frame alike
             s["depth"] = translate_depth(s["depth"], shift_mm)
     s = resize_sample(s, size)
-    s["depth"] = s["depth"].astype(np.float32, copy=False)
+    if has_depth:
+        s["depth"] = s["depth"].astype(np.float32, copy=False)
     return s
 
 

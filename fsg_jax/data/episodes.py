@@ -107,11 +107,13 @@ class EpisodeSpec:
     continuous_grasp: bool = False  # items also hold 'angle_rad' / 'width_mm' (GG-CNN / GR-ConvNet targets)
     query_scale_rotate: bool = False  # ASGNet's query scale / rotation (few-shot training, `augment_query`)
     view: str = "crop"  # the deterministic view (augment False) of query and supports: `augment.VIEWS`
+    grasp_maps: bool = True  # the query's depth and grasp maps; False: its RGB and target mask only (few-shot)
 
 
-# The decoded fields an item uses: the query's images and maps; a support's RGB and label (its mask) only.
+# The decoded fields an item uses: the query's images and maps (RGB and label without `grasp_maps`); a
+# support's RGB and label (its mask) only.
 QUERY_FIELDS = ("rgb", "depth", "label", "owner", "angle", "width")
-SUPPORT_FIELDS = ("rgb", "label")
+SUPPORT_FIELDS = MASK_QUERY_FIELDS = ("rgb", "label")
 
 
 def _num_records(ds, split: str) -> int:
@@ -125,6 +127,8 @@ class EpisodeSampler:
         self.ds, self.spec = ds, spec
         if spec.view not in augment.VIEWS:
             raise ValueError(f"EpisodeSpec.view must be one of {augment.VIEWS}, got {spec.view!r}")
+        if spec.continuous_grasp and not spec.grasp_maps:
+            raise ValueError("EpisodeSpec.continuous_grasp needs grasp_maps: its targets are grasp maps")
         index = {int(c): sorted(map(int, v)) for c, v in ds.class_frames(spec.split).items()}
         frame_ids = range(_num_records(ds, spec.split))
         if spec.frame_list is not None or spec.views_per_scene is not None or spec.scenes is not None:
@@ -188,13 +192,14 @@ class EpisodeSampler:
 
     def make_item(self, frame: int, classes: Sequence[int], rng: np.random.Generator) -> dict:
         spec = self.spec
-        ex = self.ds.example(spec.split, frame, QUERY_FIELDS)
+        ex = self.ds.example(spec.split, frame, QUERY_FIELDS if spec.grasp_maps else MASK_QUERY_FIELDS)
         target = int(classes[rng.integers(len(classes))]) if classes else -1
         aug_rng = rng if spec.augment else None
         label = ex["label"]
         fss_label = (label == target + 1).view(np.uint8) if target >= 0 else np.zeros_like(label)
-        sample = {"rgb": ex["rgb"], "depth": ex["depth"], "owner": ex["owner"], "angle": ex["angle"],
-                  "width": ex["width"], "fss_label": fss_label}
+        sample = {"rgb": ex["rgb"], "fss_label": fss_label}
+        if spec.grasp_maps:
+            sample.update(depth=ex["depth"], owner=ex["owner"], angle=ex["angle"], width=ex["width"])
         if spec.continuous_grasp:
             sample.update(continuous_grasp_maps(ex))
         crop = spec.crop_size or min(label.shape)
@@ -202,16 +207,18 @@ class EpisodeSampler:
                                   spec.depth_span_mm, spec.query_scale_rotate, spec.view)
         out = {  # astype(copy=False): the augmented maps already have these types
             "query_rgb": q["rgb"].astype(np.uint8, copy=False),
-            "query_depth_mm": q["depth"].astype(np.float32, copy=False),
             "fss_label": q["fss_label"].astype(np.uint8, copy=False),
-            "grasp": (q["owner"] > 0).view(np.uint8),
-            "angle": q["angle"].astype(np.uint8, copy=False),
-            "width": q["width"].astype(np.uint8, copy=False),
-            "quality": quality_target(q["owner"], target, sigma_for_size(spec.image_size)) if target >= 0
-            else np.zeros(q["owner"].shape, np.float32),
-            "target_id": np.int32(target),
-            "frame": np.int32(frame),
         }
+        if spec.grasp_maps:
+            out.update({
+                "query_depth_mm": q["depth"].astype(np.float32, copy=False),
+                "grasp": (q["owner"] > 0).view(np.uint8),
+                "angle": q["angle"].astype(np.uint8, copy=False),
+                "width": q["width"].astype(np.uint8, copy=False),
+                "quality": quality_target(q["owner"], target, sigma_for_size(spec.image_size)) if target >= 0
+                else np.zeros(q["owner"].shape, np.float32),
+            })
+        out.update(target_id=np.int32(target), frame=np.int32(frame))
         if spec.continuous_grasp:
             out["angle_rad"] = q["angle_rad"].astype(np.float32, copy=False)
             out["width_mm"] = q["width_mm"].astype(np.float32, copy=False)

@@ -242,6 +242,7 @@ class Stage:
     classes: Callable = any_class  # class rule (folds, fold, quality_classes) -> {'train'/'val': (classes, exclude)}
     needs_supports: bool = False  # episodes carry supports (and seeds) for the few-shot module
     continuous_grasp: bool = False  # episodes carry 'angle_rad' / 'width_mm' (GG-CNN's map targets)
+    grasp_maps: bool = True  # episodes carry the query's depth and grasp maps (the few-shot loss reads neither)
 
     @property
     def class_agnostic(self) -> bool:
@@ -263,11 +264,12 @@ class Stage:
             scenes=tuple(d.train_scenes) if train and d.train_scenes is not None else None,
             frame_list=d.frame_list if train else d.val_frame_list,
             views_per_scene=d.train_views_per_scene if train else d.val_views_per_scene,
-            query_scale_rotate=bool(d.query_scale_rotate), view="crop" if train else d.val_view)
+            query_scale_rotate=bool(d.query_scale_rotate), view="crop" if train else d.val_view,
+            grasp_maps=self.grasp_maps)
 
 
 STAGES: dict[str, Stage] = {s.name: s for s in (
-    Stage("fss", ("fss",), few_shot_loss, few_shot_classes, needs_supports=True),
+    Stage("fss", ("fss",), few_shot_loss, few_shot_classes, needs_supports=True, grasp_maps=False),
     Stage("backbone", ("backbone",), backbone_stage_loss),
     Stage("angle", ("backbone", "angle"), grasp_loss(("angle",))),
     Stage("width", ("backbone", "width"), grasp_loss(("width",))),

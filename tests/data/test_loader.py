@@ -2,6 +2,7 @@
 before the change), items of an `OfflineDataset` decode only what they use, and process workers give the
 batches threads and the sampler give, for 1 and 2 workers, and leave no process or file behind."""
 
+import dataclasses
 import glob
 import hashlib
 import multiprocessing
@@ -80,6 +81,29 @@ def test_items_decode_only_the_fields_they_use(offline):
     a, b = EpisodeSampler(offline, OFFLINE_SPEC), EpisodeSampler(held, OFFLINE_SPEC)
     for step in range(a.steps_per_epoch):
         assert digest(a.batch(1, step)) == digest(b.batch(1, step))
+
+
+MASK_KEYS = {"query_rgb", "fss_label", "supports", "support_masks", "support_frames", "seeds", "target_id", "frame"}
+
+
+def test_mask_only_items_are_the_full_items_without_depth_and_grasp_maps(ds, offline):
+    """`grasp_maps=False` (the few-shot stage): the same bytes for every key it keeps, from a query decoded to
+    RGB and label only (the random draws do not depend on which maps an item carries), in training, crop and
+    letterbox views, over the toy and an offline dataset."""
+    letterbox = (33, dict(augment=False, view="letterbox", crop_size=40, shots=5, seed=6))
+    for size, kw in (SPECS["fss"], SPECS["eval"], letterbox):
+        full = EpisodeSampler(ds, EpisodeSpec("train", 4, size, **kw))
+        part = EpisodeSampler(ds, EpisodeSpec("train", 4, size, grasp_maps=False, **kw))
+        for e, s in ((0, 0), (1, 1)):
+            a, b = full.batch(e, s), part.batch(e, s)
+            assert set(b) == MASK_KEYS and set(a) - set(b) == {"query_depth_mm", "grasp", "angle", "width", "quality"}
+            assert digest(b) == digest({k: a[k] for k in b})
+    spec = dataclasses.replace(OFFLINE_SPEC, grasp_maps=False)
+    a, b = EpisodeSampler(offline, OFFLINE_SPEC).batch(0, 0), EpisodeSampler(offline, spec).batch(0, 0)
+    assert digest(b) == digest({k: a[k] for k in b})
+    with pytest.raises(ValueError, match="continuous_grasp needs grasp_maps"):
+        EpisodeSampler(ds, EpisodeSpec("train", 4, 33, class_agnostic=True, with_supports=False,
+                                       continuous_grasp=True, grasp_maps=False))
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32, np.bool_])
