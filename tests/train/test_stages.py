@@ -2,6 +2,7 @@
 (module-scoped: compiled once), frozen trees stay put, optimizer state holds only trainable leaves,
 kill-and-resume is bit-identical, bad configs fail clearly, baseline work dirs load for evaluation."""
 
+import dataclasses
 import json
 import os
 
@@ -14,12 +15,13 @@ from flax import traverse_util  # noqa: E402
 
 from tiny_experiment import tiny_dataset, train  # noqa: E402
 
+from fsg_jax.data.episodes import EpisodeSampler  # noqa: E402
 from fsg_jax.models.variables import module_variables  # noqa: E402
 from fsg_jax.train import checkpoint as ckpt  # noqa: E402
 from fsg_jax.train import partition  # noqa: E402
 from fsg_jax.train.config import load_config  # noqa: E402
 from fsg_jax.train.stages import get_stage, mark_frozen_trunk  # noqa: E402
-from fsg_jax.train.trainer import build_models, init_variables, make_sampler  # noqa: E402
+from fsg_jax.train.trainer import build_models, init_variables  # noqa: E402
 
 TINY = os.path.join(os.path.dirname(__file__), "tiny_experiment.py")
 ORDER = ("backbone", "angle", "width", "fss", "quality", "joint", "ggcnn", "grconvnet")
@@ -271,7 +273,8 @@ def test_baseline_workdirs_load_for_evaluation(runs):
 
     w, out = runs
     cfg = tiny("fss")
-    batch = make_sampler(tiny_dataset(cfg), cfg, get_stage("fss"), "train", train=True).batch(0, 0)  # tiny: no augmentation
+    spec = dataclasses.replace(get_stage("fss").episode_spec(cfg, "train", True), grasp_maps=True)  # with depth
+    batch = EpisodeSampler(tiny_dataset(cfg), spec).batch(0, 0)  # tiny: no augmentation
     for name in ("ggcnn", "grconvnet"):
         models, variables, meta = load_modules([w["fss"], w[name]], ["fss", name])
         assert meta["stage"] == name and type(models[name]).__name__ == {"ggcnn": "GGCNN", "grconvnet": "GRConvNet"}[name]
