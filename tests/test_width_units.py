@@ -21,6 +21,7 @@ from fsg_jax.eval.checkpoints import load_modules, load_predictor
 from fsg_jax.inference import Predictor, plain_program
 from fsg_jax.models import import_cli, torch_import
 from fsg_jax.models.variables import module_variables, with_module
+from fsg_jax.testing.frames import two_object_frame
 from fsg_jax.testing.random_variables import as_state_dict, random_like
 
 S, FX, Z_MM, BIN = 64, 500.0, 800, 7  # frame = model view (scale 1); every pixel 0.8 m away
@@ -33,18 +34,7 @@ K = np.array([[FX, 0, S / 2], [0, FX, S / 2], [0, 0, 1]])
 
 
 def frame(i: int) -> dict:
-    label = np.zeros((S, S), np.uint8)
-    label[10:31, 5:36] = 2  # object 1 (label = id + 1)
-    label[34:55, 29:60] = 3  # object 2
-    rgb = np.full((S, S, 3), 90, np.uint8)
-    rgb[label == 2] = (200, 40, 40)
-    rgb[label == 3] = (40, 200, 40)
-    rects = np.array([[20, 20, 35, 20, 20, 0.1, 1], [44, 44, 59, 44, 20, 0.1, 2]], np.float32)
-    z = np.zeros((S, S), np.uint8)
-    return {"rgb": rgb, "depth": np.full((S, S), Z_MM, np.uint16), "label": label, "owner": z, "angle": z,
-            "width": z, "rects": rects, "object_ids": np.array([1, 2], np.int32),
-            "object_pixels": np.array([(label == 2).sum(), (label == 3).sum()], np.int32), "camK": K,
-            "scene_id": 130, "ann_id": i}
+    return two_object_frame(i, S, FX, Z_MM)
 
 
 @pytest.fixture(scope="module")

@@ -11,27 +11,15 @@ import pytest
 from fsg_jax.data.episodes import InMemoryDataset
 from fsg_jax.eval import evaluate as ev
 from fsg_jax.data.decode import argmax_pixel
+from fsg_jax.testing.frames import CENTRES, two_object_frame
 
 S = 64  # frame and model view are both 64 x 64: the view geometry is the identity
 FX = 500.0  # with depth 500 mm: 1 mm of width = 1 px, jaw = 0.02 m * 500 / 0.5 m = 20 px
-TARGET_C = (20, 20)  # GT grasp centre of the target (class 1), opening 30 px horizontal
-OTHER_C = (44, 44)  # GT grasp centre of the other object (class 2)
+TARGET_C, OTHER_C = CENTRES  # GT grasp centres of the target (class 1, opening 30 px horizontal) and class 2
 
 
 def frame(i: int) -> dict:
-    label = np.zeros((S, S), np.uint8)
-    label[10:31, 5:36] = 2  # class 1 (label = id + 1)
-    label[34:55, 29:60] = 3  # class 2
-    rgb = np.full((S, S, 3), 90, np.uint8)
-    rgb[label == 2] = (200, 40, 40)
-    rgb[label == 3] = (40, 200, 40)
-    rects = np.array([[TARGET_C[0], TARGET_C[1], TARGET_C[0] + 15, TARGET_C[1], 20, 0.1, 1],
-                      [OTHER_C[0], OTHER_C[1], OTHER_C[0] + 15, OTHER_C[1], 20, 0.1, 2]], np.float32)
-    z = np.zeros((S, S), np.uint8)
-    return {"rgb": rgb, "depth": np.full((S, S), 500, np.uint16), "label": label, "owner": z, "angle": z,
-            "width": z, "rects": rects, "object_ids": np.array([1, 2], np.int32),
-            "object_pixels": np.array([(label == 2).sum(), (label == 3).sum()], np.int32),
-            "camK": np.array([[FX, 0, S / 2], [0, FX, S / 2], [0, 0, 1]]), "scene_id": 130, "ann_id": i}
+    return two_object_frame(i, S, FX, 500)
 
 
 @pytest.fixture(scope="module")
