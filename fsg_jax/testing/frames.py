@@ -11,7 +11,7 @@ CENTRES = ((20, 20), (44, 44))
 
 def two_object_frame(i: int, size: int = 64, fx: float = 500.0, depth_mm: int = 500) -> dict:
     """Frame `i` (ann id) of scene 130: objects 1 (red) and 2 (green) on a grey `size` x `size` table, every
-    pixel `depth_mm` away, camera focal length `fx` with the principal point at the centre; no grasp maps."""
+    pixel `depth_mm` away, camera focal length `fx` with the principal point at the centre; empty grasp maps."""
     label = np.zeros((size, size), np.uint8)
     label[10:31, 5:36] = 2  # object 1 (label = id + 1)
     label[34:55, 29:60] = 3  # object 2
