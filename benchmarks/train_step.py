@@ -87,7 +87,6 @@ def setup_jax(stage_name: str, config, seed: int = 0):
     import jax
     import jax.numpy as jnp
 
-    from fsg_jax.models import variables as variables_layout
     from fsg_jax.train import partition, trainer
     from fsg_jax.train.stages import get_stage, mark_frozen_trunk
 

@@ -130,7 +130,6 @@ def predictor():
                  backbone={"filters": (2, 4, 8, 16, 32)}, angle={"filters": (2, 4, 8, 16, 32)},
                  width={"filters": (2, 4, 8, 16, 32)})
     model = models.build("fsgnet", **small)
-    s = SIZE
     # Compiling model.init takes minutes on a small CPU; eval_shape + numpy draws is instant.
     template, _ = torch_import.template("fsgnet", model)
     variables = random_like(template, seed=0)

@@ -6,7 +6,6 @@ evaluation, `fsg-jax import-weights` + `load_predictor` and `fsg-jax predict`.""
 from __future__ import annotations
 
 import json
-import os
 
 import cv2
 import numpy as np

@@ -162,7 +162,3 @@ def sparse_gaussian_filter(image: np.ndarray, sigma_px: float, truncate: float) 
     out[rows, c0:c1] = scipy.ndimage.gaussian_filter1d(out[rows, c0:c1], sigma_px, axis=1, mode="reflect",
                                                        truncate=truncate)
     return out
-    out[:, cols] = scipy.ndimage.gaussian_filter1d(image[:, cols], sigma_px, axis=0, mode="reflect", truncate=truncate)
-    rows = np.flatnonzero(out.any(axis=1))
-    out[rows] = scipy.ndimage.gaussian_filter1d(out[rows], sigma_px, axis=1, mode="reflect", truncate=truncate)
-    return out

@@ -426,7 +426,7 @@ def check_best_metric(best_key: str, stage: Stage, eval_step, state, frozen, val
 
 
 def loop(config, workdir: str, stage: Stage, steps, state: dict, frozen: dict, loader, val_sampler, sharding,
-         span: tuple, best: float, primary: bool, progress: bool, val_plan: dict | None = None):
+         span: tuple, best: float, primary: bool, progress: bool, val_plan: dict | None):
     """The training loop: steps `span` = (start, total, stop_after), logging, validation (`validation_plan`),
     best/ and ckpt/ checkpoints, the NaN guard. Returns (state, step, last train metrics, last validation
     metrics)."""
