@@ -131,8 +131,8 @@ def main() -> int:
     speed_io = by[("baseline", "read from disk")]["seconds"] / by[("ours", "read from disk")]["seconds"]
     speed_c = by[("baseline", "in memory")]["seconds"] / by[("ours", "in memory")]["seconds"]
     print()
-    print(f"| route | labels | s / frame | peak MiB |")
-    print(f"|---|---|---:|---:|")
+    print("| route | labels | s / frame | peak MiB |")
+    print("|---|---|---:|---:|")
     for r in rows:
         print(f"| {r['route']} | {r['labels']} | {r['seconds']:.3f} | {r['peak_mib']:.0f} |")
     print(f"\nspeed-up: {speed_io:.1f}x with label I/O, {speed_c:.1f}x compute only; "

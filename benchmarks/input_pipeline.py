@@ -51,10 +51,9 @@ import jax  # noqa: E402
 
 import fsg_jax  # noqa: E402
 from fsg_jax.data.loader import WORKER_KINDS, BatchLoader  # noqa: E402
-from fsg_jax.models import variables as variables_layout  # noqa: E402
 from fsg_jax.train import partition, trainer  # noqa: E402
 from fsg_jax.train.config import experiment_path, load_config  # noqa: E402
-from fsg_jax.train.stages import DEVICE_KEYS, get_stage, init_inputs, mark_frozen_trunk  # noqa: E402
+from fsg_jax.train.stages import DEVICE_KEYS, get_stage, mark_frozen_trunk  # noqa: E402
 
 # every stage's paper config: experiments/<name>.py
 STAGES = ("fss_asgnet", "backbone", "angle", "width", "quality", "joint", "ggcnn", "grconvnet")
@@ -214,12 +213,7 @@ def step_flops(config, batch: dict) -> float:
     are the trainer's."""
     stage = get_stage(config.stage)
     models = trainer.build_models(config, stage)
-    d = config.data
-    variables: dict = {}  # the trainer's layout {collection: {module: ...}}
-    for name, model in models.items():
-        v = jax.eval_shape(lambda k, *x, model=model: model.init(k, *x, train=False), jax.random.PRNGKey(0),
-                           *init_inputs(name, d.image_size, d.shots, d.max_sp))
-        variables = variables_layout.with_module(variables, name, {c: dict(t) for c, t in v.items()})
+    variables = trainer.init_variables(models, config, abstract=True)  # shapes only
     mask, train_modules = trainer.freeze(config, stage, variables)
     models = mark_frozen_trunk(models, mask)
     train_vars, frozen = partition.split(variables, mask)

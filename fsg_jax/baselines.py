@@ -34,7 +34,7 @@ from fsg_jax.models import import_cli, torch_import
 from fsg_jax.models.baseline_maps import post_process
 from fsg_jax.models.ggcnn import normalize_depth_ggcnn
 
-BASELINES = ("ggcnn", "ggcnn2", "grconvnet")
+BASELINES = models.GRASP_NETWORKS
 VIEW_SIZE = {"ggcnn": 300, "ggcnn2": 300, "grconvnet": 224}  # upstream's network input (crop side, px)
 WIDTH_SCALE_PX = 150.0  # the width map is opening_px / 150 (`post_process` scales by WIDTH_SCALE_MM, the same 150)
 PEAK_MIN_DISTANCE = 20

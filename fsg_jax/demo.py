@@ -43,6 +43,7 @@ from fsg_jax.data.synth_library import class_groups
 from fsg_jax.eval.checkpoints import export_modules
 from fsg_jax.eval.run_tables import load_table_config, run_tables
 from fsg_jax.eval.tables import table2_markdown
+from fsg_jax.models import BASELINE_MODULES, FSGNET_MODULES
 from fsg_jax.sim import report, trials as sim_trials
 from fsg_jax.train.config import experiment_path, load_config
 from fsg_jax.train.trainer import train
@@ -62,7 +63,7 @@ DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 1
 # approach cone keeps grasps on every object (docs/fidelity.md)
 DEMO_MAX_APPROACH_ANGLE = 0.5
 STAGES = ("backbone", "angle", "width", "fss_fold3", "quality")
-BASELINES = ("ggcnn", "grconvnet")
+BASELINES = BASELINE_MODULES  # the Table II baselines the demo trains
 DEMO_SIM_TRIALS = 25  # x the library's 4 novel classes = 100 attempts per model, as the paper's 10 x 10
 # few-shot module -> its work dirs' prefix (+ fold), as experiments/table2.py names them; config fss_<module>.py
 FSS_MODULES = {"asgnet": "fss_fold", "pfenet": "fss_pfenet_fold", "scl": "fss_scl_fold"}
@@ -293,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     r = run_tables(cfg, tables_dir, progress=progress, log=lambda m: print(m, flush=True))
     fsg = os.path.join(runs, "fsgnet")
     if all(os.path.isdir(p) for p in cfg.rows.fsgnet.workdirs) and not os.path.isdir(os.path.join(fsg, "best")):
-        export_modules(fsg, list(cfg.rows.fsgnet.workdirs), ["fss", "backbone", "angle", "width", "quality"])
+        export_modules(fsg, list(cfg.rows.fsgnet.workdirs), list(FSGNET_MODULES))
     print(f"evaluation done ({time.perf_counter() - t:.0f} s)\n")
     sim = None
     if not args.skip_sim:

@@ -55,9 +55,10 @@ from fsg_jax.data.plausibility import depth_warnings
 from fsg_jax.data.rects import rect_corners
 from fsg_jax.data.synth_render import KINECT_K, KINECT_SIZE
 from fsg_jax.eval.metrics import pred_rect
+from fsg_jax.models import GRASP_NETWORKS
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-BASELINES = ("ggcnn", "ggcnn2", "grconvnet")  # = fsg_jax.baselines.BASELINES (not imported here: no JAX)
+BASELINES = GRASP_NETWORKS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

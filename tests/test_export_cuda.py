@@ -148,23 +148,16 @@ TINY_ASGNET = ["--config.model.fss_name=asgnet", "--config.data.image_size=57",
 
 
 def _train_step_and_shapes(stage_name: str, *overrides):
-    from fsg_jax.models import variables as variables_layout
     from fsg_jax.train import partition, trainer
     from fsg_jax.train.config import load_config
-    from fsg_jax.train.stages import get_stage, init_inputs, mark_frozen_trunk
+    from fsg_jax.train.stages import get_stage, mark_frozen_trunk
 
     config = load_config(f"{TINY_EXPERIMENT}:{stage_name}", list(overrides))
     stage = get_stage(stage_name)
     built = trainer.build_models(config, stage)
     d = config.data
-    variables: dict = {}
-    for name, model in built.items():
-        v = jax.eval_shape(lambda k, m=model, n=name: m.init(k, *init_inputs(n, d.image_size, d.shots, d.max_sp),
-                                                                  train=False),
-                           jax.random.PRNGKey(0))
-        variables = variables_layout.with_module(variables, name, {c: dict(t) for c, t in v.items()})
-    mask = partition.frozen_mask(variables, config.train.frozen)
-    train_modules = {p[0] for p, fz in mask.items() if not fz}
+    variables = trainer.init_variables(built, config, abstract=True)
+    mask, train_modules = trainer.freeze(config, stage, variables)
     built = mark_frozen_trunk(built, mask)
     tv, frozen = partition.split(variables, mask)
     tx = trainer.make_optimizer(config.optimizer, 100)

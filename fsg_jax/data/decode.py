@@ -1,6 +1,5 @@
-"""The host side of the one path from a frame to a grasp: the model view, the model kinds (whose device
-programs are `fsg_jax.inference`'s) and one host decoder (`decode_grasp`: border, validity, fallbacks, camera
-geometry) that `fsg-jax predict`, `fsg-jax sim-trials`, the Table II evaluation and the Python API share.
+"""The host side of the one path from a frame to a grasp: the model view and one host decoder (`decode_grasp`:
+border, validity, fallbacks, camera geometry) that `fsg-jax predict`, `fsg-jax sim-trials`, the Table II evaluation and the Python API share.
 
 numpy only, no JAX at import (the simulator and `--help` load it); `fsg_jax.inference.Predictor` is the
 public face that runs the programs and calls it.
@@ -9,8 +8,6 @@ Conventions
 - Images are (H, W) with row v and column u; the model view is the square window (top, left, crop) of the
   frame (`ViewGeometry`; centred, or around a target mask in the evaluation), resized to the model's side.
   RGB is raw 0..255, depth raw millimetres (0 = missing).
-- Model kinds (`KINDS`) and the modules each needs (`MODULES_OF_KIND`); `FSS_KIND` is the few-shot module
-  alone (the FSS table: no grasp heads).
 - The grasp is the argmax of the kind's 'score' map over finite pixels with depth > 0 (and the caller's
   `valid_pixels`) at least `border_px` from every edge of the view (upstream's
   ``peak_local_max(min_distance=20)`` excludes 20 px of its 721 px view: `upstream_border_px`); with no
@@ -33,12 +30,6 @@ import numpy as np
 from fsg_jax.data.augment import augment_query, augment_support, view_window
 from fsg_jax.data.bins import WIDTH_UNITS, opening_px_mm
 from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
-
-KINDS = ("fsgnet", "backbone_fss", "ggcnn_fss", "grconvnet_fss")
-FSS_KIND = "fss"
-MODULES_OF_KIND = {"fsgnet": ("fss", "backbone", "angle", "width", "quality"),
-                   "backbone_fss": ("fss", "backbone", "angle", "width"),
-                   "ggcnn_fss": ("fss", "ggcnn"), "grconvnet_fss": ("fss", "grconvnet"), FSS_KIND: ("fss",)}
 
 UPSTREAM_PEAK_MIN_DISTANCE = 20  # px of upstream's 721-px view: peak_local_max(min_distance=20) excludes that border
 UPSTREAM_VIEW = 721

@@ -12,9 +12,8 @@ import os
 from typing import Callable, Sequence
 
 from fsg_jax import models as models_lib
-from fsg_jax.data.decode import MODULES_OF_KIND
 from fsg_jax.inference import Predictor, plain_program
-from fsg_jax.models import import_cli
+from fsg_jax.models import MODULES_OF_KIND, import_cli
 from fsg_jax.models import variables as variables_layout
 from fsg_jax.train import checkpoint as ckpt
 

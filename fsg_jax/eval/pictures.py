@@ -14,6 +14,7 @@ from typing import Mapping
 import numpy as np
 
 from fsg_jax.data.rects import rect_corners
+from fsg_jax.eval.evaluate import episode_record
 from fsg_jax.eval.metrics import pred_rect
 
 
@@ -99,8 +100,6 @@ def draw_episode(path: str, example: Mapping, item: Mapping, maps: Mapping, reco
 
 def draw_episodes(ds, sink: Mapping[int, Mapping], spec, out_dir: str, split: str, records: Mapping | None = None) -> list[str]:
     """Pictures of the episodes kept by `evaluate(..., keep_maps=..., maps_sink=sink)`."""
-    from fsg_jax.eval.evaluate import episode_record
-
     paths = []
     for i, entry in sorted(sink.items()):
         item, maps = entry["item"], entry["maps"]

@@ -31,7 +31,6 @@ import os
 import time
 
 from fsg_jax.data.dataset import OfflineDataset
-from fsg_jax.data.decode import FSS_KIND
 from fsg_jax.eval import evaluate as ev
 from fsg_jax.eval import runners
 from fsg_jax.eval.checkpoints import load_modules
@@ -39,6 +38,7 @@ from fsg_jax.eval.evaluate import EvalSpec
 from fsg_jax.eval.metrics import METRICS, UNSCORABLE_RULES
 from fsg_jax.eval.pictures import draw_episodes
 from fsg_jax.eval.tables import write_tables
+from fsg_jax.models import FSS_KIND
 from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import distributed
 from fsg_jax.train.config import load_config

@@ -58,8 +58,16 @@ FSGNET_MODULES = ("fss", "backbone", "angle", "width", "quality")
 HEAD_MODULES = FSGNET_MODULES[1:]  # FSG-Net's grasp heads, wired by `FSGNet.heads`
 BASELINE_MODULES = ("ggcnn", "grconvnet")
 MODULES = FSGNET_MODULES + BASELINE_MODULES
+GRASP_NETWORKS = ("ggcnn", "ggcnn2", "grconvnet")  # the standalone planar-grasp networks (`fsg_jax.baselines`)
+# The model kinds of the evaluation, `predict` and the simulator, and the modules each runs
+# (`fsg_jax.inference.maps_fn`); FSS_KIND is the few-shot module alone (the FSS table: no grasp heads).
+FSS_KIND = "fss"
+MODULES_OF_KIND = {"fsgnet": FSGNET_MODULES, "backbone_fss": FSGNET_MODULES[:-1], "ggcnn_fss": ("fss", "ggcnn"),
+                   "grconvnet_fss": ("fss", "grconvnet"), FSS_KIND: ("fss",)}
+KINDS = tuple(k for k in MODULES_OF_KIND if k != FSS_KIND)  # the kinds that return a grasp
 # {field: op} that `build` passes to every module with that field
 DEFAULT_OPS = "fsg_jax.models.cpu:OPS"
+EXAMPLE_SIZE = 65  # parameter shapes do not depend on the image size; 65 satisfies ASGNet's (H - 1) % 8 == 0
 
 
 def resolve_dtype(dtype: Any):
@@ -72,6 +80,29 @@ def resolve_dtype(dtype: Any):
         except KeyError:
             raise ValueError(f"dtype must be 'float32', 'bfloat16' or 'float16', got {dtype!r}") from None
     return dtype
+
+
+def example_inputs(name: str, module, size: int = EXAMPLE_SIZE, shots: int | None = None,
+                   max_sp: int | None = None) -> tuple:
+    """Zero inputs (batch 1, `size` square) of ``module.init`` for registry model or module slot `name`
+    (the table above; only their shapes matter). `shots` / `max_sp` default to the module's, or 1."""
+    import jax.numpy as jnp
+
+    z = lambda *shape, dtype=jnp.float32: jnp.zeros(shape, dtype)  # noqa: E731
+    s, cin = size, getattr(module, "in_channels", None)
+    if name in ("backbone", "resnet50_v2", *BASELINE_MODULES, "ggcnn2"):  # depth, [depth, RGB] or RGB
+        return (z(1, s, s, cin or 3),)
+    if name in ("angle", "width"):  # depth, backbone logits
+        return (z(1, s, s, 1), z(1, s, s, cin - 1))
+    if name == "quality":  # backbone logits, few-shot logits
+        return (z(1, s, s, 2), z(1, s, s, 2))
+    if name in ("fss", "fsgnet", *FEW_SHOT_NAMES):  # query (fsgnet: + depth), supports, masks, seeds
+        k = shots or getattr(module, "shots", None) or 1
+        sp = max_sp or getattr(getattr(module, "fss", module), "max_sp", None) or 1  # ASGNet's seed slots
+        depth = (z(1, s, s, 1),) if name == "fsgnet" else ()
+        return (z(1, s, s, 3), *depth, z(1, k, s, s, 3), z(1, k, s, s, dtype=jnp.int32),
+                z(1, k, sp, 2, dtype=jnp.int32))
+    raise ValueError(f"no example inputs for model {name!r}")
 
 
 def _load(target: str, what: str):

@@ -219,8 +219,3 @@ class ASGNet(nn.Module):
         feat = self._features(jnp.concatenate([query, supports.reshape(b * k, h, w, 3)], 0), train)
         code = self._prototypes(feat[b:], support_masks, seeds, train)
         return self._decode_features(feat[:b], (h, w), code, train, return_aux)
-
-
-def torch_overrides() -> dict:
-    """No leaf of ASGNet needs a non-default transform: `convert_state_dict(template, sd)` suffices."""
-    return {}

@@ -172,9 +172,6 @@ class Quality(nn.Module):
         return resize_bilinear(q, out_size, align_corners=False)
 
 
-HEAD_MODULES = ("backbone", "angle", "width", "quality")
-
-
 def _trains(train, name: str) -> bool:
     return bool(train) if isinstance(train, bool) else name in train
 

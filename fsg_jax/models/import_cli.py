@@ -36,6 +36,7 @@ import sys
 
 from fsg_jax.data.output_files import (check_replaceable, make_dirs, read_json_object, remove_created, remove_path,
                                        replace_path, temporary_sibling)
+from fsg_jax import models
 from fsg_jax.models import torch_pickle
 
 META_FILE = "import_weights.json"
@@ -150,7 +151,6 @@ def closest_layouts(state_dict: dict, modules=None) -> list[str]:
     it; more than half); [] when none does. What a file holds, for an error message."""
     from flax.traverse_util import flatten_dict
 
-    from fsg_jax import models
     from fsg_jax.models import torch_import as ti
 
     keys, scores = {k for k in torch_pickle.normalise_keys(state_dict) if not k.endswith("num_batches_tracked")}, {}
@@ -184,7 +184,6 @@ def import_file(name: str, pth: str, explicit: dict | None = None, trunk_only: b
     """(variables, TorchFile, build overrides used, overrides read from the weights) of one upstream file.
 
     Errors name the file: a mismatch names its first key then a few lines, and what the file holds."""
-    from fsg_jax import models
     from fsg_jax.models import torch_import
 
     f = torch_pickle.read_torch_file(pth)

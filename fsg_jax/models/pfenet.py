@@ -134,8 +134,3 @@ class PFENet(nn.Module):
     def __call__(self, query, supports, support_masks, seeds=None, train: bool = False, return_aux: bool = False):
         check_episode(query, supports, support_masks)
         return self.decode(query, self.encode_support(supports, support_masks, None, train), train, return_aux)
-
-
-def torch_overrides() -> dict:
-    """No leaf of PFENet needs a non-default transform."""
-    return {}

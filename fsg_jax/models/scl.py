@@ -144,8 +144,3 @@ class SCLPFENet(PFENet):
         extra = {"query_aux": [upsample_logits(a, size) for a in aux]}
         extra.update(support_code.get("support_outputs", {}))
         return logits, extra
-
-
-def torch_overrides() -> dict:
-    """No leaf of SCL-PFENet needs a non-default transform."""
-    return {}

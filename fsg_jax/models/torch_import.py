@@ -19,7 +19,6 @@ from typing import Any, Callable, Mapping
 
 import flax.linen as nn
 import jax
-import jax.numpy as jnp
 import numpy as np
 from flax.traverse_util import flatten_dict, unflatten_dict
 
@@ -116,30 +115,6 @@ def strip_prefix(state_dict: Mapping[str, Any], prefix: str) -> dict[str, Any]:
 # (docs/fidelity.md). A head import ignores them; a backbone / few-shot import of such a file uses them.
 EMBEDDED = {"backbone": "backbone_model.", "fss": "few_shot_model."}
 TRUNK_NAMES = ("asgnet", "pfenet", "scl")  # the few-shot models with a ResNet trunk (`trunk_only` imports)
-EXAMPLE_SIZE = 65  # any size works for parameter shapes; 65 satisfies ASGNet's (H - 1) % 8 == 0
-
-
-def example_inputs(name: str, module) -> tuple:
-    """Dummy inputs (zeros) for `module.init` of registry model `name` (shapes only matter)."""
-    if hasattr(module, "example_inputs"):  # a module may declare its own
-        return tuple(module.example_inputs())
-    s, cin = EXAMPLE_SIZE, getattr(module, "in_channels", None)
-    z = lambda *shape, dtype=jnp.float32: jnp.zeros(shape, dtype)  # noqa: E731
-    if name in ("backbone", "resnet50_v2"):
-        return (z(1, s, s, cin or 3),)
-    if name in ("angle", "width"):
-        return (z(1, s, s, 1), z(1, s, s, cin - 1))
-    if name == "quality":
-        return (z(1, s, s, 2), z(1, s, s, 2))
-    if name in ("ggcnn", "ggcnn2", "grconvnet"):
-        return (z(1, 96, 96, cin),)
-    if name in models.FEW_SHOT_NAMES or name == "fsgnet":  # query (fsgnet: + depth), supports, masks, seeds
-        k = int(getattr(module, "shots", 1) or 1)
-        fss = getattr(module, "fss", module)  # FSGNet's few-shot module, or the module itself
-        sp = int(getattr(fss, "max_sp", 1) or 1)  # ASGNet's seed slots; the others ignore their seeds
-        depth = (z(1, s, s, 1),) if name == "fsgnet" else ()
-        return (z(1, s, s, 3), *depth, z(1, k, s, s, 3), z(1, k, s, s), z(1, k, sp, 2, dtype=jnp.int32))
-    raise ValueError(f"no example inputs for model {name!r}")
 
 
 def template(name: str, module, inputs: tuple | None = None) -> tuple[dict, dict[str, Any]]:
@@ -148,7 +123,7 @@ def template(name: str, module, inputs: tuple | None = None) -> tuple[dict, dict
     `jax.eval_shape` computes nothing; the `ConvTranspose2d` leaves are found by intercepting the modules
     while tracing init.
     """
-    inputs = example_inputs(name, module) if inputs is None else inputs
+    inputs = models.example_inputs(name, module) if inputs is None else inputs
     transposed: set[str] = set()
 
     def record(next_fun, args, kwargs, context):
@@ -177,7 +152,7 @@ def convert(name: str, state_dict: Mapping[str, Any], *, strict: bool = True, tr
             log: Callable[[str], None] | None = None, **build_overrides) -> dict:
     """Upstream `state_dict` -> Flax variables ``{'params', 'batch_stats'}`` for registry model `name`:
     ``models.build(name, **infer_overrides(...), **build_overrides)``'s init shapes filled by
-    `convert_state_dict`. A module class may define ``torch_overrides()`` / ``prepare_torch_state_dict(sd)``.
+    `convert_state_dict`.
 
     `fsgnet` takes ``{'fss', 'backbone', 'angle', 'width', 'quality'} -> state_dict``. `resnet50_v2` reads
     PSPNet's `resnet50_v2.pth` (`fc.*` dropped); `trunk_only` (asgnet / pfenet / scl) converts only the ResNet
@@ -204,10 +179,6 @@ def convert_module(name: str, module, state_dict: Mapping[str, Any], *, strict: 
     if trunk_only:
         sd = {k: v for k, v in sd.items() if k.startswith("layer")}
         variables = resnet.trunk_only(variables)
-    if hasattr(module, "prepare_torch_state_dict"):
-        sd = module.prepare_torch_state_dict(sd)
-    if hasattr(module, "torch_overrides"):
-        overrides.update(module.torch_overrides())
     what = f"{name} ({type(module).__name__}{', trunk only' if trunk_only else ''})"
     out = convert_state_dict(variables, sd, overrides=overrides, strict=strict, what=what, log=log)
     out.setdefault("batch_stats", {})

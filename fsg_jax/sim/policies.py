@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from fsg_jax.data.antipodal import FINGER_HEIGHT, FINGER_WIDTH, MAX_WIDTH_M
-from fsg_jax.data.decode import KINDS
+from fsg_jax.models import KINDS
 from fsg_jax.sim.geometry import PixelGrasp
 
 ORACLE_ANGLES = np.arange(18) * np.pi / 18 - np.pi / 2  # candidate closing directions, 10 deg apart

@@ -28,7 +28,7 @@ import numpy as np
 
 from fsg_jax.data import synth_library, synth_render
 from fsg_jax.data.output_files import check_replaceable
-from fsg_jax.data.decode import KINDS
+from fsg_jax.models import KINDS
 from fsg_jax.sim import policies
 from fsg_jax.sim.gripper import PhysicsConfig
 from fsg_jax.sim.protocol import TrialConfig, run_protocol
@@ -38,7 +38,7 @@ from fsg_jax.sim.report import table_markdown, write_report
 # entry points
 
 BUILTIN_POLICIES = ("oracle", "random")
-MODELS = KINDS  # the evaluation's model kinds (`fsg_jax.data.decode`)
+MODELS = KINDS  # the evaluation's model kinds (`fsg_jax.models`)
 
 
 def make_policy(policy_or_checkpoint, model_name: str, seed: int = 0, frame_width: int = 1280):

@@ -25,7 +25,6 @@ machinery outlives the call). Without an explicit step it falls back from an unr
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import sys
 

@@ -49,11 +49,11 @@ import jax.numpy as jnp
 
 from fsg_jax.data.bins import ANGLE_BACKGROUND_BIN, WIDTH_BACKGROUND_BIN
 from fsg_jax.data.episodes import EpisodeSpec, any_class, few_shot_classes, grasp_target_classes
-from fsg_jax.models import BASELINE_MODULES, FSGNET_MODULES, MODULES
+from fsg_jax.models import FSGNET_MODULES, HEAD_MODULES, MODULES
 from fsg_jax.models import variables as variables_layout
 from fsg_jax.models.baseline_maps import baseline_inputs, resize_grasp_maps
 from fsg_jax.models.fewshot_common import normalize_rgb
-from fsg_jax.models.fsgnet import HEAD_MODULES, FSGNet, normalize_depth
+from fsg_jax.models.fsgnet import FSGNet, normalize_depth
 from fsg_jax.train import losses
 
 MAX_CLASSES = 256  # class ids of the per-class validation sums (GraspNet has 88 objects)
@@ -63,21 +63,6 @@ HOST_SEEDS = ("asgnet",)  # few-shot modules whose support seeds are placed on t
 # the batch keys a step receives (the episodes' other keys stay on the host)
 DEVICE_KEYS = ("query_rgb", "query_depth_mm", "fss_label", "grasp", "angle", "width", "quality", "supports",
                "support_masks", "seeds", "target_id")
-
-
-def init_inputs(module: str, size: int, shots: int, max_sp: int) -> tuple:
-    """Zero inputs of one module's `init` (batch 1, `size` square)."""
-    z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
-    if module == "fss":  # query, supports, support masks, seeds
-        return (z(1, size, size, 3), z(1, shots, size, size, 3), jnp.zeros((1, shots, size, size), jnp.int32),
-                jnp.zeros((1, shots, max_sp, 2), jnp.int32))
-    if module == "backbone":  # depth
-        return (z(1, size, size, 1),)
-    if module in ("angle", "width"):  # depth, backbone logits
-        return (z(1, size, size, 1), z(1, size, size, 2))
-    if module in BASELINE_MODULES:  # models.baseline_maps.baseline_inputs: depth, or [depth, RGB]
-        return (z(1, size, size, 1 if module == "ggcnn" else 4),)
-    return (z(1, size, size, 2), z(1, size, size, 2))  # quality: backbone logits, fss logits
 
 
 def module_index(name: str) -> int:

@@ -45,12 +45,12 @@ from fsg_jax.data.dataset import OfflineDataset
 from fsg_jax.data.episodes import EpisodeSampler
 from fsg_jax.data.loader import BatchLoader
 from fsg_jax.data.output_files import atomic_path, check_replaceable, hold_lock
-from fsg_jax.models import build
+from fsg_jax.models import build, example_inputs
 from fsg_jax.models import variables as variables_layout
 from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import distributed, partition, run_guards
 from fsg_jax.train.config import check_pretrained, validate_config
-from fsg_jax.train.stages import (DEVICE_KEYS, FSS_TRUNK, Stage, get_stage, init_inputs, mark_frozen_trunk,
+from fsg_jax.train.stages import (DEVICE_KEYS, FSS_TRUNK, Stage, get_stage, mark_frozen_trunk,
                                   module_index, stage_loss)
 from fsg_jax.xla_options import FAST_COMPILE, RUN_FAST
 
@@ -66,17 +66,22 @@ def build_models(config, stage: Stage) -> dict:
             for name in stage.modules}
 
 
-def init_variables(models: dict, config) -> dict:
+def init_variables(models: dict, config, abstract: bool = False) -> dict:
     """Random variables of every module, from fold_in(PRNGKey(seed), module index), in the one layout
-    ``{collection: {module: ...}}`` (`fsg_jax.models.variables`)."""
+    ``{collection: {module: ...}}`` (`fsg_jax.models.variables`); with `abstract`, their shapes only
+    (`jax.eval_shape`: nothing is computed)."""
     key = jax.random.PRNGKey(config.seed)
     d = config.data
     out: dict = {}
     for name, model in models.items():
         k = jax.random.fold_in(key, module_index(name))
-        init = jax.jit(lambda k, *x, model=model: model.init(k, *x, train=False), compiler_options=FAST_COMPILE)
-        v = init(k, *init_inputs(name, d.image_size, d.shots, d.max_sp))
-        out = variables_layout.with_module(out, name, jax.tree.map(np.asarray, {c: dict(t) for c, t in v.items()}))
+        init = lambda k, *x, model=model: model.init(k, *x, train=False)  # noqa: E731
+        inputs = example_inputs(name, model, d.image_size, d.shots, d.max_sp)
+        if abstract:
+            v = jax.eval_shape(init, k, *inputs)
+        else:
+            v = jax.tree.map(np.asarray, jax.jit(init, compiler_options=FAST_COMPILE)(k, *inputs))
+        out = variables_layout.with_module(out, name, {c: dict(t) for c, t in v.items()})
     return out
 
 

@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 
 from fsg_jax.data.seeds import place_seed_points_batch
-from fsg_jax.models import asgnet as asgnet_mod
 from fsg_jax.models import cpu
 from fsg_jax.models.asgnet import ASGNet, allocate_prototypes, cluster_shot, seed_count
 from fsg_jax.models.fewshot_common import normalize_rgb
@@ -410,7 +409,6 @@ def test_argument_errors_name_the_argument(episode, flax_variables):
 def test_normalize_rgb():
     x = np.array([[0.485, 0.456, 0.406], [0.714, 0.68, 0.631]], np.float32) * 255
     np.testing.assert_allclose(np.asarray(normalize_rgb(x)), [[0, 0, 0], [1, 1, 1]], atol=1e-5)
-    assert asgnet_mod.torch_overrides() == {}
 
 
 def test_prior_passes_no_gradient():
@@ -462,7 +460,7 @@ def test_asgnet_frozen_trunk_runs_on_running_averages(episode, flax_variables):
 
     out, eval_q, eval_s = run(v, jax.random.PRNGKey(0))
     out2, _, _ = run(v, jax.random.PRNGKey(1))
-    (logits, state), (logits_free, state_free) = out[True], out[False]
+    (logits, state), (_, state_free) = out[True], out[False]
     feats = _trunk_outputs(state["intermediates"])
     assert len(feats) == 2  # train mode: supports and query through the trunk separately
     support_feats, query_feats = feats

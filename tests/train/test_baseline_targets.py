@@ -4,7 +4,6 @@ import math
 
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from fsg_jax.data import augment
 from fsg_jax.data.episodes import EpisodeSampler, EpisodeSpec, InMemoryDataset

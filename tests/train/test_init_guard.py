@@ -8,7 +8,6 @@ import os
 
 import jax
 import numpy as np
-import optax
 import pytest
 
 from fsg_jax.cli import main

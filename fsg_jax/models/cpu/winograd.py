@@ -112,7 +112,7 @@ def winograd_conv3x3(x: jnp.ndarray, w: jnp.ndarray, padding, dilation: int = 1)
         raise ValueError(f"padding must be >= 0 and dilation >= 1, got {padding}, {dilation}")
     n, h, wd, _ = x.shape
     co = w.shape[-1]
-    d, m, a = dilation, TILE, ALPHA
+    d, m = dilation, TILE
     ho, wo = h + pt + pb - 2 * d, wd + pl + pr - 2 * d
     if ho < 1 or wo < 1:
         raise ValueError(f"input {x.shape[1:3]} with padding {padding} is smaller than the dilated kernel")
