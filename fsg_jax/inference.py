@@ -40,8 +40,9 @@ import numpy as np
 
 from fsg_jax import models as models_lib
 from fsg_jax.data.bins import angle_bin_centres, width_bin_centres
-from fsg_jax.data.decode import (SEED_AVG_SP_AREA, ViewGeometry, decode_grasp, query_view,
-                               support_seeds, support_views, upstream_border_px, width_map_key)
+from fsg_jax.data.decode import (ViewGeometry, decode_grasp, query_view, support_seeds, support_views,
+                                 upstream_border_px, width_map_key)
+from fsg_jax.data.seeds import SEED_AVG_SP_AREA
 from fsg_jax.models import MODULES_OF_KIND
 from fsg_jax.models.baseline_maps import baseline_inputs, post_process, resize_grasp_maps
 from fsg_jax.models.fewshot_common import normalize_rgb

@@ -50,10 +50,11 @@ import numpy as np
 
 from fsg_jax.data.bins import opening_px_mm
 from fsg_jax.data.decode import support_views
+from fsg_jax.data.graspnet import KINECT_K
 from fsg_jax.data.output_files import check_output_dir
 from fsg_jax.data.plausibility import depth_warnings
 from fsg_jax.data.rects import rect_corners
-from fsg_jax.data.synth_render import KINECT_K, KINECT_SIZE
+from fsg_jax.data.synth_render import KINECT_SIZE
 from fsg_jax.eval.metrics import pred_rect
 from fsg_jax.models import GRASP_NETWORKS
 

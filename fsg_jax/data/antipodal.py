@@ -35,11 +35,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import ConvexHull
 
-from fsg_jax.data.grasps import NUM_ANGLES, NUM_DEPTHS, NUM_VIEWS, generate_views, viewpoint_params_to_matrix
+from fsg_jax.data.grasps import DEPTH_BASE, NUM_ANGLES, NUM_DEPTHS, NUM_VIEWS, generate_views, viewpoint_params_to_matrix
 
 FINGER_HEIGHT = 0.02  # m, jaw size along z
 FINGER_WIDTH = 0.01  # m, jaw thickness along y (and palm thickness along x)
-DEPTH_BASE = 0.02  # m, palm inner face behind the grasp point
 MAX_WIDTH_M = 0.1  # m, largest opening
 JAW_CLEARANCE_M = 0.005  # m, opening margin on each side of the contacts
 ANGLES = (np.arange(NUM_ANGLES) * np.pi / NUM_ANGLES).astype(np.float32)

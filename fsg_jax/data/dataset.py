@@ -24,12 +24,12 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
+from fsg_jax.data.graspnet import SPLIT_ORDER
 from fsg_jax.data.output_files import atomic_path, remove_path, replace_path, temporary_sibling
 from fsg_jax.data.shards import PNG_FIELDS, iter_shard_examples
 
 BUILDER_NAME = "graspnet_planar"
 VERSION = "1.0.0"
-SPLIT_ORDER = ("train", "test_seen", "test_similar", "test_novel")
 
 
 def encode_png(image: np.ndarray, what: str = "image") -> bytes:

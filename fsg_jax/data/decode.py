@@ -29,18 +29,18 @@ import numpy as np
 
 from fsg_jax.data.augment import augment_query, augment_support, view_window
 from fsg_jax.data.bins import WIDTH_UNITS, opening_px_mm
-from fsg_jax.data.seeds import feature_grid_size, place_seed_points_batch
+from fsg_jax.data.grasps import GRASP_HEIGHT
+from fsg_jax.data.heatmaps import UPSTREAM_SIZE_PX
+from fsg_jax.data.seeds import SEED_AVG_SP_AREA, feature_grid_size, place_seed_points_batch
 
 UPSTREAM_PEAK_MIN_DISTANCE = 20  # px of upstream's 721-px view: peak_local_max(min_distance=20) excludes that border
-UPSTREAM_VIEW = 721
-GRASPNET_JAW_M = 0.02  # GraspNet's finger size across the closing axis (K2 - K3 = 2 x 0.01 m)
-SEED_AVG_SP_AREA = 100  # upstream's feature-grid cells per superpixel
+GRASPNET_JAW_M = GRASP_HEIGHT  # GraspNet's jaw size across the closing axis (graspnetAPI's K2 - K3)
 UNKNOWN_DEPTH_MM = 1000.0  # a frame without any valid depth: the grasp is placed 1 m away
 
 
 def upstream_border_px(size: int) -> int:
     """Upstream's excluded border (20 px of 721) scaled to a view of `size` px (1 px at least)."""
-    return max(1, int(round(UPSTREAM_PEAK_MIN_DISTANCE * size / UPSTREAM_VIEW)))
+    return max(1, int(round(UPSTREAM_PEAK_MIN_DISTANCE * size / UPSTREAM_SIZE_PX)))
 
 
 def jaw_px_at_depth(z_m, fx: float, jaw_m: float = GRASPNET_JAW_M):

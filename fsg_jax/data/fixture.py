@@ -15,10 +15,10 @@ import cv2
 import numpy as np
 import scipy.io
 
-from fsg_jax.data.graspnet import IMAGE_SHAPE
+from fsg_jax.data.antipodal import MU_GRID
+from fsg_jax.data.grasps import NUM_ANGLES, NUM_DEPTHS, NUM_VIEWS
+from fsg_jax.data.graspnet import IMAGE_SHAPE, KINECT_K
 
-KINECT_K = np.array([[631.54864502, 0.0, 638.43517329], [0.0, 631.20751953, 366.49904066], [0.0, 0.0, 1.0]])
-MU_GRID = np.round(np.arange(1, 11) / 10.0, 1).astype(np.float32)
 
 
 def rotation_x(deg: float) -> np.ndarray:
@@ -79,14 +79,14 @@ def write_meta(path: str, objects: list[tuple[int, np.ndarray]], camk: np.ndarra
 def random_labels(rng: np.random.Generator, num_points: int, radius: float, invalid_frac: float = 0.3) -> dict[str, np.ndarray]:
     """Label arrays with GraspNet's shapes: angles a*pi/12, depths (d+1)*0.01, random widths and mu."""
     points = rng.uniform(-radius, radius, (num_points, 3)).astype(np.float32)
-    offsets = np.zeros((num_points, 300, 12, 4, 3), np.float32)
-    offsets[..., 0] = (np.arange(12) * np.pi / 12)[None, None, :, None]
-    offsets[..., 1] = ((np.arange(4) + 1) * 0.01)[None, None, None, :]
+    offsets = np.zeros((num_points, NUM_VIEWS, NUM_ANGLES, NUM_DEPTHS, 3), np.float32)
+    offsets[..., 0] = (np.arange(NUM_ANGLES) * np.pi / NUM_ANGLES)[None, None, :, None]
+    offsets[..., 1] = ((np.arange(NUM_DEPTHS) + 1) * 0.01)[None, None, None, :]
     # widths mostly per (point, view, angle), sometimes different per depth (so not all depth copies dedupe)
-    base = rng.uniform(0.01, 0.14, (num_points, 300, 12, 1))
-    per_depth = rng.uniform(0.01, 0.14, (num_points, 300, 12, 4))
-    offsets[..., 2] = np.where(rng.random((num_points, 300, 12, 4)) < 0.2, per_depth, base)
-    scores = rng.choice(MU_GRID, size=(num_points, 300, 12, 4))
+    base = rng.uniform(0.01, 0.14, (num_points, NUM_VIEWS, NUM_ANGLES, 1))
+    per_depth = rng.uniform(0.01, 0.14, (num_points, NUM_VIEWS, NUM_ANGLES, NUM_DEPTHS))
+    offsets[..., 2] = np.where(rng.random((num_points, NUM_VIEWS, NUM_ANGLES, NUM_DEPTHS)) < 0.2, per_depth, base)
+    scores = rng.choice(MU_GRID, size=(num_points, NUM_VIEWS, NUM_ANGLES, NUM_DEPTHS))
     scores[rng.random(scores.shape) < invalid_frac] = -1.0
     collision = rng.random(scores.shape) < 0.1
     return {"points": points, "offsets": offsets, "scores": scores.astype(np.float32), "collision": collision}

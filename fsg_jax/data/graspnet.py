@@ -36,7 +36,9 @@ SPLITS: dict[str, range] = {
     "test": range(100, 190),
     "all": range(0, 190),
 }
+SPLIT_ORDER = ("train", "test_seen", "test_similar", "test_novel")  # the four disjoint splits, in scene order
 IMAGE_SHAPE = (720, 1280)  # (H, W) of both GraspNet cameras
+KINECT_K = np.array([[631.54864502, 0.0, 638.43517329], [0.0, 631.20751953, 366.49904066], [0.0, 0.0, 1.0]])
 
 
 class GraspNetFormatError(ValueError):

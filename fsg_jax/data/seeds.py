@@ -22,6 +22,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import distance_transform_edt, gaussian_filter
 
+SEED_AVG_SP_AREA = 100  # upstream's feature-grid cells per superpixel
+
 
 def feature_grid_size(image_size: int, stride: int = 8) -> int:
     """Upstream's down-sampled side: int((size - 1) / stride + 1) (721 -> 91, 473 -> 60)."""
@@ -42,7 +44,7 @@ def resize_mask_nearest(mask: np.ndarray, down_size: tuple[int, int]) -> np.ndar
 
 
 def place_seed_points(mask: np.ndarray, down_size: int | tuple[int, int], max_num_sp: int = 5,
-                      avg_sp_area: int = 100) -> np.ndarray:
+                      avg_sp_area: int = SEED_AVG_SP_AREA) -> np.ndarray:
     """Seeds of one support mask: (max_num_sp, 2) int32 (row, col) on the `down_size` grid, zero padded.
 
     `mask`: (H, W) label array; pixels == 1 are the target (255 = ignore counts as background, as
@@ -76,7 +78,7 @@ def place_seed_points(mask: np.ndarray, down_size: int | tuple[int, int], max_nu
 
 
 def place_seed_points_batch(masks: np.ndarray, down_size: int | tuple[int, int], max_num_sp: int = 5,
-                            avg_sp_area: int = 100) -> np.ndarray:
+                            avg_sp_area: int = SEED_AVG_SP_AREA) -> np.ndarray:
     """`place_seed_points` over leading axes: (..., H, W) -> (..., max_num_sp, 2) int32."""
     masks = np.asarray(masks)
     flat = masks.reshape((-1,) + masks.shape[-2:])

@@ -15,10 +15,10 @@ import cv2
 import numpy as np
 
 from fsg_jax.data import antipodal
+from fsg_jax.data.graspnet import IMAGE_SHAPE, KINECT_K
 from fsg_jax.data.synth_library import face_uvs
 
-KINECT_K = np.array([[631.54864502, 0.0, 638.43517329], [0.0, 631.20751953, 366.49904066], [0.0, 0.0, 1.0]])
-KINECT_SIZE = (1280, 720)  # (W, H)
+KINECT_SIZE = IMAGE_SHAPE[::-1]  # (W, H)
 CAMERA_DISTANCE_M = (0.32, 0.40)
 NEAR, FAR = 0.05, 3.0
 

@@ -61,7 +61,7 @@ import numpy as np
 
 from fsg_jax.data import antipodal
 from fsg_jax.data.fixture import write_annotation_xml
-from fsg_jax.data.graspnet import SPLITS
+from fsg_jax.data.graspnet import SPLIT_ORDER, SPLITS
 from fsg_jax.data.output_files import (check_replaceable, make_dirs, remove_created, remove_path, remove_stale_siblings,
                                        replace_path, savez_deterministic, temporary_sibling)
 from fsg_jax.data.synth_library import FEW_SHOT_FOLDS, ClassSpec, build_class_specs, class_groups, class_polytope
@@ -70,7 +70,6 @@ from fsg_jax.data.synth_render import (KINECT_SIZE, kinect_camk, kinect_noise, l
 from fsg_jax.data.synth_writers import write_meta_mat, write_model, write_png
 
 CAMERA = "kinect"
-SPLIT_ORDER = ("train", "test_seen", "test_similar", "test_novel")
 SPLIT_FRACTIONS = (0.5, 0.1, 0.2, 0.2)
 SURFACE_SAMPLES = 600  # dense model points written to nontextured.ply and used by the tests
 FORMAT_VERSION = 1

@@ -40,8 +40,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fsg_jax.data import synth_library, synth_render
+from fsg_jax.data.graspnet import KINECT_K
 from fsg_jax.data.synth_library import texture_image
-from fsg_jax.data.synth_render import KINECT_K, KINECT_SIZE
+from fsg_jax.data.synth_render import KINECT_SIZE
 from fsg_jax.data.synth_writers import write_png
 from fsg_jax.sim import geometry
 from fsg_jax.sim.gripper import (OUTCOMES, AttemptResult, PhysicsConfig, create_gripper, down_rotation, execute_grasp,

@@ -29,11 +29,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from fsg_jax.data.augment import IGNORE_LABEL
 from fsg_jax.data.bins import (ANGLE_BACKGROUND_BIN, NUM_ANGLE_BINS, NUM_WIDTH_BINS, angle_bin_centres,
                                width_bin_centres_mm)
 from fsg_jax.models.baseline_maps import WIDTH_SCALE_MM
 
-IGNORE_LABEL = 255
 # upstream train.py weights (angle: 1 everywhere but the background bin; width: its 16-class list)
 UPSTREAM_ANGLE_WEIGHTS = tuple(0.2 if b == ANGLE_BACKGROUND_BIN else 1.0 for b in range(NUM_ANGLE_BINS))
 UPSTREAM_WIDTH_WEIGHTS_16 = (0.1, 2, 2, 2, 2, 2, 2, 1.5, 1, 1, 1, 1, 0.8, 0.8, 0.8, 0.3)
