@@ -40,8 +40,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from fsg_jax.data import convert as convert_mod  # noqa: E402
 from fsg_jax.data.dataset import write_dataset  # noqa: E402
-from fsg_jax.data.fixture import KINECT_K, random_labels, rotation_x, rotation_z, write_annotation_xml, write_meta  # noqa: E402
-from fsg_jax.data.graspnet import IMAGE_SHAPE  # noqa: E402
+from fsg_jax.data.fixture import random_labels, rotation_x, rotation_z, write_frame  # noqa: E402
+from fsg_jax.data.graspnet import IMAGE_SHAPE, KINECT_K  # noqa: E402
 from fsg_jax.data.shards import scene_source, shard_path  # noqa: E402
 
 SCENES, VIEWS, CAMERAS = 190, 256, 2
@@ -98,22 +98,7 @@ def write_root(root: str, num_objects: int, num_points: int, frames: tuple[int, 
         for ann in range(num_frames):
             inv = np.linalg.inv(cam_poses[ann])
             objs = [(oid, inv @ p) for oid, p in zip(ids, poses0)]
-            write_annotation_xml(os.path.join(cdir, "annotations", f"{ann:04d}.xml"), objs)
-            write_meta(os.path.join(cdir, "meta", f"{ann:04d}.mat"), objs, KINECT_K)
-            rgb = (rng.integers(70, 110, (h, w, 3))).astype(np.uint8)
-            depth = (520 + rng.integers(-3, 4, (h, w))).astype(np.uint16)
-            label = np.zeros((h, w), np.uint8)
-            for oid, pose in objs:
-                x, y, z = pose[:3, 3]
-                u, v = KINECT_K[0, 0] * x / z + KINECT_K[0, 2], KINECT_K[1, 1] * y / z + KINECT_K[1, 2]
-                r = int(round(0.03 * KINECT_K[0, 0] / z))
-                colour = tuple(int(c) for c in rng.integers(40, 255, 3))
-                cv2.circle(rgb, (int(round(u)), int(round(v))), r, colour, -1)
-                cv2.circle(depth, (int(round(u)), int(round(v))), r, int(round(z * 1000)), -1)
-                cv2.circle(label, (int(round(u)), int(round(v))), r, oid + 1, -1)
-            cv2.imwrite(os.path.join(cdir, "rgb", f"{ann:04d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-            cv2.imwrite(os.path.join(cdir, "depth", f"{ann:04d}.png"), depth)
-            cv2.imwrite(os.path.join(cdir, "label", f"{ann:04d}.png"), label)
+            write_frame(cdir, ann, objs, KINECT_K, (h, w), rng, noisy=True)
 
 
 def timed(fn, *args):

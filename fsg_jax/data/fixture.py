@@ -92,6 +92,33 @@ def random_labels(rng: np.random.Generator, num_points: int, radius: float, inva
     return {"points": points, "offsets": offsets, "scores": scores.astype(np.float32), "collision": collision}
 
 
+def write_frame(cdir: str, ann: int, objects: list[tuple[int, np.ndarray]], camk: np.ndarray,
+                shape: tuple[int, int], rng: np.random.Generator, noisy: bool = False) -> None:
+    """Frame `ann` of a camera folder: its annotation XML, meta .mat and RGB / depth / label PNGs, each object
+    (id, pose in camera coordinates) a 3 cm disc on a flat background 0.52 m away (`noisy`: a speckled one, which
+    compresses like a real frame)."""
+    h, w = shape
+    write_annotation_xml(os.path.join(cdir, "annotations", f"{ann:04d}.xml"), objects)
+    write_meta(os.path.join(cdir, "meta", f"{ann:04d}.mat"), objects, camk)
+    if noisy:
+        rgb = (rng.integers(70, 110, (h, w, 3))).astype(np.uint8)
+        depth = (520 + rng.integers(-3, 4, (h, w))).astype(np.uint16)
+    else:
+        rgb, depth = np.full((h, w, 3), 90, np.uint8), np.full((h, w), 520, np.uint16)
+    label = np.zeros((h, w), np.uint8)
+    for oid, pose in objects:
+        x, y, z = pose[:3, 3]
+        centre = (int(round(camk[0, 0] * x / z + camk[0, 2])), int(round(camk[1, 1] * y / z + camk[1, 2])))
+        r = int(round(0.03 * camk[0, 0] / z))
+        colour = tuple(int(c) for c in rng.integers(40, 255, 3))
+        cv2.circle(rgb, centre, r, colour, -1)
+        cv2.circle(depth, centre, r, int(round(z * 1000)), -1)
+        cv2.circle(label, centre, r, oid + 1, -1)
+    cv2.imwrite(os.path.join(cdir, "rgb", f"{ann:04d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(os.path.join(cdir, "depth", f"{ann:04d}.png"), depth)
+    cv2.imwrite(os.path.join(cdir, "label", f"{ann:04d}.png"), label)
+
+
 def write_fixture(root: str, seed: int = 0, num_points: int = 6, scene_ids=(0, 130), image_shape=IMAGE_SHAPE) -> dict:
     """Write the fixture under `root`; returns what was written (poses, ids) for the tests."""
     rng = np.random.default_rng(seed)
@@ -141,22 +168,7 @@ def write_fixture(root: str, seed: int = 0, num_points: int = 6, scene_ids=(0, 1
         for ann in range(cam_poses.shape[0]):
             inv = np.linalg.inv(cam_poses[ann])
             objs = [(oid, inv @ p) for oid, p in zip(ids, poses0)]
-            write_annotation_xml(os.path.join(cdir, "annotations", f"{ann:04d}.xml"), objs)
-            write_meta(os.path.join(cdir, "meta", f"{ann:04d}.mat"), objs, camk)
-            rgb = np.full((h, w, 3), 90, np.uint8)
-            depth = np.full((h, w), 520, np.uint16)
-            label = np.zeros((h, w), np.uint8)
-            for oid, pose in objs:
-                x, y, z = pose[:3, 3]
-                u, v = camk[0, 0] * x / z + camk[0, 2], camk[1, 1] * y / z + camk[1, 2]
-                r = int(round(0.03 * camk[0, 0] / z))
-                colour = tuple(int(c) for c in rng.integers(40, 255, 3))
-                cv2.circle(rgb, (int(round(u)), int(round(v))), r, colour, -1)
-                cv2.circle(depth, (int(round(u)), int(round(v))), r, int(round(z * 1000)), -1)
-                cv2.circle(label, (int(round(u)), int(round(v))), r, oid + 1, -1)
-            cv2.imwrite(os.path.join(cdir, "rgb", f"{ann:04d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-            cv2.imwrite(os.path.join(cdir, "depth", f"{ann:04d}.png"), depth)
-            cv2.imwrite(os.path.join(cdir, "label", f"{ann:04d}.png"), label)
+            write_frame(cdir, ann, objs, camk, (h, w), rng)
             frames.append(objs)
         info["scenes"][scene] = {"object_ids": ids, "camera_poses": cam_poses, "frames": frames}
     return info
