@@ -10,7 +10,7 @@ import numpy as np
 
 from fsg_jax.data.dataset import OfflineDataset
 from fsg_jax.data.heatmaps import compact_patch_corners
-from fsg_jax.data.output_files import atomic_path, check_output_file
+from fsg_jax.data.output_files import check_output_file, save_figure
 from fsg_jax.data.plausibility import depth_warnings
 
 
@@ -39,12 +39,10 @@ def summary(ds) -> str:
 
 def draw_frame(ex: dict, path: str, title: str = "") -> str:
     """A 2x3 panel PNG: RGB with rect centres, depth, label, owner, angle and width maps."""
-    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend and figure list are left alone
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(2, 3, figsize=(15, 6.5))
+    fig = Figure(figsize=(15, 6.5))
+    axes = fig.subplots(2, 3)
     owner = ex["owner"]
     mask = owner > 0
     rows, cols = np.nonzero((ex["label"] > 0) | mask)
@@ -78,12 +76,7 @@ def draw_frame(ex: dict, path: str, title: str = "") -> str:
         ax.set_axis_off()
     fig.suptitle(title)
     fig.tight_layout()
-    try:
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=80, format="png")
-    finally:
-        plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=80)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

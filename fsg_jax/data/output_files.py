@@ -185,6 +185,13 @@ def atomic_path(final: str, is_dir: bool = False) -> Iterator[str]:
         raise
 
 
+def save_figure(fig, path: str, dpi: int) -> str:
+    """Write a matplotlib `Figure` as a PNG at `path`, atomically (see `atomic_path`)."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    return path
+
+
 def savez_deterministic(path: str, arrays: dict[str, np.ndarray], compress: bool = True) -> None:
     """np.savez(_compressed) layout with fixed zip timestamps, so equal arrays give equal bytes; written
     atomically."""

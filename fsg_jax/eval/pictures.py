@@ -13,6 +13,7 @@ from typing import Mapping
 
 import numpy as np
 
+from fsg_jax.data.output_files import save_figure
 from fsg_jax.data.rects import rect_corners
 from fsg_jax.eval.evaluate import episode_record
 from fsg_jax.eval.metrics import pred_rect
@@ -30,17 +31,15 @@ def draw_episode(path: str, example: Mapping, item: Mapping, maps: Mapping, reco
                  title: str = "") -> str:
     """Write one episode's picture. `example`: the decoded query frame; `item`: the episode (model view,
     supports); `maps`: the runner's maps of this episode; `record`: its `episode_record` (grasp, outcomes)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend and figure list are left alone
 
     supports = np.asarray(item["supports"])
     masks = np.asarray(item["support_masks"])
     k = supports.shape[0]
     panels_bottom = ["fss fg", "fss bg", "fss mask", "Q / score", "GT target"]
     ncols = max(2 + k, len(panels_bottom))
-    fig, axes = plt.subplots(2, ncols, figsize=(2.3 * ncols, 4.9), squeeze=False)
+    fig = Figure(figsize=(2.3 * ncols, 4.9))
+    axes = fig.subplots(2, ncols, squeeze=False)
     for ax in axes.ravel():
         ax.axis("off")
     target = int(item["target_id"])
@@ -93,9 +92,7 @@ def draw_episode(path: str, example: Mapping, item: Mapping, maps: Mapping, reco
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 def draw_episodes(ds, sink: Mapping[int, Mapping], spec, out_dir: str, split: str, records: Mapping | None = None) -> list[str]:

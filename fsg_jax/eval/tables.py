@@ -41,6 +41,7 @@ import math
 from pathlib import Path
 from typing import Mapping
 
+from fsg_jax.data.output_files import save_figure
 from fsg_jax.eval.metrics import METRICS, SegmentationIoU, accuracy_cell
 
 # Table II row order and labels, as in the paper.
@@ -314,14 +315,12 @@ def _json_safe(obj):
 
 def plot_table2(results: Mapping, path: Path) -> Path:
     """Grouped bar chart of Table II: per split, per metric, ours (with 95 % CI) beside the paper's."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend and figure list are left alone
 
     records = table2_records(results)
     colors = ["#4C72B0", "#DD8452", "#55A868", "#C44E52"]
-    fig, axes = plt.subplots(1, len(SPLITS), figsize=(13, 5.2), sharey=True)
+    fig = Figure(figsize=(13, 5.2))
+    axes = fig.subplots(1, len(SPLITS), sharey=True)
     n_models = len(TABLE2_MODELS)
     width = 0.8 / (2 * n_models)
     for ax, (split, split_label) in zip(axes, SPLITS):
@@ -349,8 +348,7 @@ def plot_table2(results: Mapping, path: Path) -> Path:
     fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
     fig.suptitle("Table II: ours (solid, 95 % Wilson CI) vs paper (hatched; Barcellona et al., ICRA 2023)")
     fig.tight_layout(rect=(0, 0.12, 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, str(path), dpi=110)
     return path
 
 

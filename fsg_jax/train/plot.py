@@ -6,7 +6,7 @@ import argparse
 import json
 import os
 
-from fsg_jax.data.output_files import atomic_path, check_output_file
+from fsg_jax.data.output_files import check_output_file, save_figure
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,12 +36,10 @@ def read_metrics(workdir: str) -> list[dict]:
 def plot_curves(workdirs: list[str], out: str) -> str:
     runs = [(w, read_metrics(w)) for w in workdirs]  # every input and the output checked before drawing
     check_output_file(out, "--out")
-    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend and figure list are left alone
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
     for w, rows in runs:
         name = os.path.basename(os.path.normpath(w))
         colour = None
@@ -56,12 +54,7 @@ def plot_curves(workdirs: list[str], out: str) -> str:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    try:
-        with atomic_path(out) as tmp:
-            fig.savefig(tmp, dpi=100, format="png")
-    finally:
-        plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=100)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -117,6 +117,17 @@ def test_png_is_a_real_chart(tmp_path):
     assert len(colours) > 50  # bars, hatches, text: not a blank canvas
 
 
+def test_drawing_leaves_the_callers_matplotlib_alone(tmp_path):
+    matplotlib = pytest.importorskip("matplotlib")
+    backend = matplotlib.rcParams["backend"]
+    matplotlib.rcParams["backend"] = "svg"  # a caller's own backend (a notebook's, say)
+    try:
+        T.write_tables(_results(), tmp_path)
+        assert matplotlib.rcParams["backend"] == "svg"  # no matplotlib.use("Agg") behind the caller's back
+    finally:
+        matplotlib.rcParams["backend"] = backend
+
+
 def test_unknown_keys_are_rejected():
     with pytest.raises(ValueError, match="unknown model"):
         T.table2_records({"table2": {"FSG-Net": {}}})
