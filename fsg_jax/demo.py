@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import time
 
@@ -206,8 +207,6 @@ def simulate(out: str, root: str, rows: dict, table2: dict, trials: int = DEMO_S
     Resumable: a model whose ``OUT/sim/<model>/results.json`` exists is reloaded, not rerun; a model's report
     is written to ``<model>.partial`` and renamed when complete. `overrides`: `TrialConfig` fields (tests use
     a smaller resolution). Returns {'results': {model: results}, 'paths', 'markdown', 'seconds': {model: s}}."""
-    import shutil
-
     sim_dir = os.path.join(out, "sim")
     settings = {**sim_trials.synthetic_settings(root), **overrides}
     objects = len(class_groups(settings["num_classes"])["novel"])

@@ -31,12 +31,12 @@ from dataclasses import asdict, dataclass
 from typing import Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from fsg_jax.data.convert_beam import pipeline_args, run_scene_jobs
-from fsg_jax.data.dataset import BUILDER_NAME, SPLIT_ORDER, VERSION, encode_png, write_dataset
-from fsg_jax.data.graspnet import GraspNetFormatError, GraspNetRoot, scene_split
-from fsg_jax.data.grasps import scene_rects
-from fsg_jax.data.grasps import FrameRects
+from fsg_jax.data.dataset import BUILDER_NAME, VERSION, encode_png, write_dataset
+from fsg_jax.data.graspnet import SPLIT_ORDER, GraspNetFormatError, GraspNetRoot, scene_split
+from fsg_jax.data.grasps import FrameRects, scene_rects
 from fsg_jax.data.heatmaps import UPSTREAM_MAX_RECTS_PER_OBJECT, grasp_maps, subsample_per_object
 from fsg_jax.data.output_files import check_replaceable, remove_stale_siblings
 from fsg_jax.data.shards import SHARD_DIR, read_shard_source, scene_source, shard_index, shard_path, write_shard
@@ -191,8 +191,6 @@ def convert(root: str, out: str, splits: Sequence[str] | None = None, scenes: Se
             beam: Sequence[str] | None = None) -> str:
     """Convert `root` into `out`; returns the dataset folder. Resumable (see the module docstring). `beam`:
     Beam pipeline flags (`convert_beam.pipeline_args`) to convert the scenes on a Beam runner instead."""
-    from tqdm import tqdm
-
     check_replaceable(out, "--out", (SHARD_DIR, BUILDER_NAME), resumable=True)  # resumes only its own output
     gn = GraspNetRoot(root, params.camera)
     wanted, rebuilt = select_scenes(gn, root, splits, scenes, params.camera)

@@ -58,6 +58,7 @@ from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from fsg_jax.data import antipodal
 from fsg_jax.data.fixture import write_annotation_xml
@@ -240,8 +241,6 @@ def _run_task(task):
 def write_dataset(s: Settings, specs: list[ClassSpec], scene_objects: dict[int, list[int]], workers: int,
                   progress: bool) -> None:
     """Every model, grasp label and scene of the dataset, into `s.out`."""
-    from tqdm import tqdm
-
     for sub in OUTPUT_DIRS:
         os.makedirs(os.path.join(s.out, sub), exist_ok=True)
     bar = tqdm(total=len(specs) + len(scene_objects), desc="synth", unit="item", disable=not progress)

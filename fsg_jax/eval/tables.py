@@ -35,6 +35,7 @@ Outputs of :func:`write_tables`: ``tables.md`` (both tables), ``table2.csv``, ``
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
@@ -380,8 +381,6 @@ def main(argv: list[str] | None = None) -> int:
 
     Accepts either a results dict or a ``tables.json`` written earlier (its ``results`` entry is used).
     """
-    import argparse
-
     parser = argparse.ArgumentParser(prog="python -m fsg_jax.eval.tables", description=main.__doc__.splitlines()[0])
     parser.add_argument("results", type=Path, help="results JSON (see the fsg_jax.eval.tables docstring)")
     parser.add_argument("out_dir", type=Path)

@@ -33,11 +33,15 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import sys
+import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from tqdm import tqdm
 
 from fsg_jax.data import synth_library, synth_render
 from fsg_jax.data.graspnet import KINECT_K
@@ -215,8 +219,6 @@ def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress:
     The class textures go to a temporary directory (pybullet reads them when a body is created) that is
     removed however the run ends: normally, on an exception, on Ctrl-C, and on SIGTERM (turned into
     SystemExit while the protocol runs, when this is the main thread and nobody else handles SIGTERM)."""
-    import tempfile
-
     with _sigterm_as_exit(), tempfile.TemporaryDirectory(prefix="fsg_sim_textures_") as texture_dir:
         return _run_protocol(policy, cfg, texture_dir, progress)
 
@@ -224,9 +226,6 @@ def run_protocol(policy, cfg: TrialConfig, out_dir: str | None = None, progress:
 @contextlib.contextmanager
 def _sigterm_as_exit():
     """SIGTERM -> SystemExit inside the block (so `finally` / `with` clean-up runs, e.g. on `timeout`)."""
-    import signal
-    import threading
-
     if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
         yield
         return
@@ -243,7 +242,6 @@ def _sigterm_as_exit():
 
 def _run_protocol(policy, cfg: TrialConfig, texture_dir: str, progress: bool) -> dict:
     import pybullet as pb
-    from tqdm import tqdm
 
     t_start = time.perf_counter()
     timing = {"settle": 0.0, "supports": 0.0, "policy": 0.0, "physics": 0.0}

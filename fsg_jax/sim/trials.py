@@ -21,6 +21,8 @@ The protocol is `fsg_jax.sim.protocol` (its knobs: `TrialConfig`), the report `f
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
 import json
 import os
 
@@ -161,9 +163,6 @@ def config_overrides(args: argparse.Namespace) -> dict:
 
 def physics_config(overrides: list[str]) -> PhysicsConfig:
     """PhysicsConfig with 'key=value' overrides (values as Python literals)."""
-    import ast
-    import dataclasses
-
     known = {f.name: f.type for f in dataclasses.fields(PhysicsConfig)}
     values = {}
     for item in overrides:

@@ -11,6 +11,10 @@ size (equal at 721) and the internal size is an argument.
 
 from __future__ import annotations
 
+import sys
+import types
+import warnings
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -292,10 +296,6 @@ def save_as_upstream(module: nn.Module, path, legacy: bool = False, classes: dic
     instance's class a same-named subclass living there; afterwards both are undone, so a later load
     cannot use any of this code. `legacy` writes PyTorch's pre-1.6 (non-zip) format.
     """
-    import sys
-    import types
-    import warnings
-
     classes = {**UPSTREAM_CLASSES, **(classes or {})}
     created, swapped = [], []
     try:
