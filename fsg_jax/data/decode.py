@@ -1,5 +1,6 @@
 """The host side of the one path from a frame to a grasp: the model view and one host decoder (`decode_grasp`:
-border, validity, fallbacks, camera geometry) that `fsg-jax predict`, `fsg-jax sim-trials`, the Table II evaluation and the Python API share.
+border, validity, fallbacks, camera geometry) that `fsg-jax predict`, `fsg-jax sim-trials`, the Table II
+evaluation and the Python API share.
 
 numpy only, no JAX at import (the simulator and `--help` load it); `fsg_jax.inference.Predictor` is the
 public face that runs the programs and calls it.

@@ -34,9 +34,9 @@ import json
 import os
 import sys
 
+from fsg_jax import models
 from fsg_jax.data.output_files import (check_replaceable, make_dirs, read_json_object, remove_created, remove_path,
                                        replace_path, temporary_sibling)
-from fsg_jax import models
 from fsg_jax.models import torch_pickle
 
 META_FILE = "import_weights.json"
