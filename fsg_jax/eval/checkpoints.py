@@ -17,6 +17,9 @@ from fsg_jax.models import MODULES_OF_KIND, import_cli
 from fsg_jax.models import variables as variables_layout
 from fsg_jax.train import checkpoint as ckpt
 
+# The model view of a run whose meta does not record it (an import-weights dir has no data section)
+DEFAULT_VIEW = {"image_size": 65, "crop_size": None, "shots": 5, "max_sp": 5}
+
 
 def imported_module(path: str) -> tuple[str, dict, dict] | None:
     """(FSG-Net module, its ``config.model`` entries, variables) of an `fsg-jax import-weights` dir (None when
@@ -57,11 +60,7 @@ def load_modules(paths: Sequence[str], needed: Sequence[str] | None = None) -> t
         r = ckpt.restore_workdir(path, mngr)
         mc = r["meta"].get("model") or {}
         for name in variables_layout.modules_of(r["params"]):
-            over = dict(mc.get(name) or {})
-            if name == "fss":
-                models[name] = models_lib.build(mc.get("fss_name", "asgnet"), **over)
-            else:
-                models[name] = models_lib.build(name, **over)
+            models[name] = models_lib.build_module(mc, name)
             variables = variables_layout.with_module(variables, name, variables_layout.module_variables(r["params"], name))
         meta = {**meta, **{k: v for k, v in r["meta"].items() if k != "model"}}
         meta.setdefault("model", {}).update(mc)
@@ -92,18 +91,25 @@ def export_modules(out: str, paths: Sequence[str], modules: Sequence[str] | None
     return out
 
 
+def model_view(meta: dict) -> dict:
+    """{image_size, crop_size, shots, max_sp, uses_seeds} of the run `meta` describes: its data section's
+    view (DEFAULT_VIEW where it records none), and whether its few-shot module takes host-placed support seeds (ASGNet's)."""
+    data = meta.get("data") or {}
+    view = {k: data.get(k) or v for k, v in DEFAULT_VIEW.items()}
+    return {**view, "uses_seeds": models_lib.fss_name(meta.get("model") or {}) in models_lib.HOST_SEEDS}
+
+
 def load_predictor(paths: Sequence[str], kind: str = "fsgnet", batch_size: int = 1,
                    program: Callable = plain_program) -> Predictor:
-    """The `Predictor` of model `kind` from work dirs (`load_modules`), with the evaluation's model view
-    (data.image_size, default 65, and crop_size), seeds (data.max_sp; ASGNet's when model.fss_name is
-    asgnet) and programs: what `fsg-jax tables`, `fsg-jax predict` and the simulated trials run."""
+    """The `Predictor` of model `kind` from work dirs (`load_modules`), with the evaluation's model view and
+    seeds (`model_view`) and programs: what `fsg-jax tables`, `fsg-jax predict` and the simulated trials run."""
     if kind not in MODULES_OF_KIND:
         raise ValueError(f"unknown model kind {kind!r}; known: {tuple(MODULES_OF_KIND)}")
     models, variables, meta = load_modules(list(paths), MODULES_OF_KIND[kind])
-    data = meta.get("data") or {}
-    return Predictor(models, variables, batch_size, kind=kind, image_size=int(data.get("image_size") or 65),
-                     crop_size=data.get("crop_size"), max_sp=int(data.get("max_sp", 5)),
-                     uses_seeds=(meta.get("model") or {}).get("fss_name", "asgnet") == "asgnet", program=program)
+    view = model_view(meta)
+    return Predictor(models, variables, batch_size, kind=kind, image_size=int(view["image_size"]),
+                     crop_size=view["crop_size"], max_sp=int(view["max_sp"]), uses_seeds=view["uses_seeds"],
+                     program=program)
 
 
 def load_imported_predictor(path: str, model_config: dict | None = None, variables=None,

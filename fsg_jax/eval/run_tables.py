@@ -33,7 +33,7 @@ import time
 from fsg_jax.data.dataset import OfflineDataset
 from fsg_jax.eval import evaluate as ev
 from fsg_jax.eval import runners
-from fsg_jax.eval.checkpoints import load_modules
+from fsg_jax.eval.checkpoints import load_modules, model_view
 from fsg_jax.eval.evaluate import EvalSpec
 from fsg_jax.eval.metrics import METRICS, UNSCORABLE_RULES
 from fsg_jax.eval.pictures import draw_episodes
@@ -99,13 +99,12 @@ def check_splits(config, ds) -> None:
 
 
 def _spec(config, split, meta, classes=None):
-    d = meta.get("data", {})
-    e = config.eval
-    return EvalSpec(split=split, episodes=int(e.episodes), image_size=int(e.get("image_size") or d.get("image_size", 65)),
-                    crop_size=e.get("crop_size") or d.get("crop_size"), shots=int(d.get("shots", 5)),
-                    max_sp=int(d.get("max_sp", 5)), seed=int(e.seed), batch_size=int(e.batch_size),
-                    asgnet_seeds=meta.get("model", {}).get("fss_name", "asgnet") == "asgnet",
-                    classes=classes, min_support_frames=e.get("min_support_frames"), unscorable=str(e.unscorable))
+    view, e = model_view(meta), config.eval
+    return EvalSpec(split=split, episodes=int(e.episodes), image_size=int(e.get("image_size") or view["image_size"]),
+                    crop_size=e.get("crop_size") or view["crop_size"], shots=int(view["shots"]),
+                    max_sp=int(view["max_sp"]), seed=int(e.seed), batch_size=int(e.batch_size),
+                    asgnet_seeds=view["uses_seeds"], classes=classes, min_support_frames=e.get("min_support_frames"),
+                    unscorable=str(e.unscorable))
 
 
 def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> dict:

@@ -52,6 +52,8 @@ REGISTRY: dict[str, tuple[str, dict]] = {
     "fsgnet": ("fsg_jax.models.fsgnet:FSGNet", {}),
 }
 FEW_SHOT_NAMES = ("asgnet", "pfenet", "scl", "prototype_fss")
+DEFAULT_FSS = "asgnet"  # FSG-Net's few-shot module (the paper's) when a model section names none
+HOST_SEEDS = ("asgnet",)  # few-shot modules whose support seeds are placed on the host (`fsg_jax.data.seeds`)
 # The sub-trees of the variables: FSG-Net's five modules, then the class-agnostic Table II baselines. A
 # module's index in MODULES is fixed (its init and dropout rngs are folded in with it).
 FSGNET_MODULES = ("fss", "backbone", "angle", "width", "quality")
@@ -148,8 +150,13 @@ def build_module(section, name: str):
     if name not in MODULES:
         raise ValueError(f"unknown module {name!r}; modules: {', '.join(MODULES)}")
     if name == "fss":
-        return build(section.get("fss_name") or "asgnet", **dict(section.get("fss") or {}))
+        return build(fss_name(section), **dict(section.get("fss") or {}))
     return build(name, **dict(section.get(name) or {}))
+
+
+def fss_name(section) -> str:
+    """The few-shot registry name of a ``config.model``-style section (DEFAULT_FSS when it names none)."""
+    return section.get("fss_name") or DEFAULT_FSS
 
 
 def build_modules(section, names) -> dict:
@@ -157,7 +164,7 @@ def build_modules(section, names) -> dict:
     return {name: build_module(section, name) for name in names}
 
 
-def _build_fsgnet(fss_name: str = "asgnet", fss: Any = None, dtype: Any = None, internal_size: Any = None,
+def _build_fsgnet(fss_name: str = DEFAULT_FSS, fss: Any = None, dtype: Any = None, internal_size: Any = None,
                   width_classes: int | None = None, **parts):
     unknown = sorted(set(parts) - set(HEAD_MODULES))
     if unknown:

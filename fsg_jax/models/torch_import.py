@@ -193,7 +193,7 @@ def _convert_fsgnet(parts: Mapping[str, Mapping[str, Any]], *, strict: bool = Tr
     model = models.build("fsgnet", **build_overrides)
     out: dict = {"params": {}, "batch_stats": {}}
     for part in models.FSGNET_MODULES:
-        kind = build_overrides.get("fss_name", "asgnet") if part == "fss" else part
+        kind = models.fss_name(build_overrides) if part == "fss" else part
         v = convert_module(kind, getattr(model, part).clone(parent=None), parts[part], strict=strict, log=log)
         out["params"][part], out["batch_stats"][part] = v.get("params", {}), v.get("batch_stats", {})
     return out

@@ -49,7 +49,7 @@ import jax.numpy as jnp
 
 from fsg_jax.data.bins import ANGLE_BACKGROUND_BIN, WIDTH_BACKGROUND_BIN
 from fsg_jax.data.episodes import EpisodeSpec, any_class, few_shot_classes, grasp_target_classes
-from fsg_jax.models import FSGNET_MODULES, HEAD_MODULES, MODULES
+from fsg_jax.models import FSGNET_MODULES, HEAD_MODULES, HOST_SEEDS, MODULES
 from fsg_jax.models import variables as variables_layout
 from fsg_jax.models.baseline_maps import baseline_inputs, resize_grasp_maps
 from fsg_jax.models.fewshot_common import normalize_rgb
@@ -58,7 +58,6 @@ from fsg_jax.train import losses
 
 MAX_CLASSES = 256  # class ids of the per-class validation sums (GraspNet has 88 objects)
 FSS_TRUNK = r"^fss/layer[0-4][./]"  # the few-shot module's ResNet trunk (`layer0`-`layer4`)
-HOST_SEEDS = ("asgnet",)  # few-shot modules whose support seeds are placed on the host (`data.seeds`)
 
 # the batch keys a step receives (the episodes' other keys stay on the host)
 DEVICE_KEYS = ("query_rgb", "query_depth_mm", "fss_label", "grasp", "angle", "width", "quality", "supports",
