@@ -14,6 +14,9 @@ default) counts an episode whose target has no GT rect in the view as a failure 
 A_SemGR, 'exclude' leaves it out of their denominators (`fsg_jax.eval.metrics.AccuracyTable`); every row
 reports how many there were.
 
+A tables config holds every key of `TABLE_KEYS`, `EVAL_KEYS` (``config.eval``) and `ROW_KEYS` (each row) and
+no other (`experiments/table2.py` writes them all); `check_table_config` names a missing or unknown one.
+
 Outputs (DIR): ``results.json`` (the `fsg_jax.eval.tables` input + per-row summaries), the files of
 `write_tables` (tables.md, table2.csv, fss_miou.csv, tables.json, table2.png) and, with
 ``config.pictures > 0``, Fig. 3-style PNGs of the first episodes of the FSG-Net row in ``DIR/pictures``.
@@ -38,30 +41,50 @@ from fsg_jax.eval.evaluate import EvalSpec
 from fsg_jax.eval.metrics import METRICS, UNSCORABLE_RULES
 from fsg_jax.eval.pictures import draw_episodes
 from fsg_jax.eval.tables import write_tables
-from fsg_jax.models import FSS_KIND
+from fsg_jax.models import FSS_KIND, KINDS
 from fsg_jax.train import checkpoint as ckpt
 from fsg_jax.train import distributed
 from fsg_jax.train.config import load_config
 
 TABLES_MARKERS = ("results.json", "episodes", "pictures")  # what run_tables writes into --out
+# Every key of a tables config, each written in the config file: the top level, config.eval, one row
+TABLE_KEYS = ("data_path", "splits", "eval", "rows", "fss", "fss_split", "pictures", "oracle")
+EVAL_KEYS = ("episodes", "fss_episodes", "fss_shots", "seed", "batch_size", "image_size", "crop_size",
+             "min_support_frames", "unscorable")
+ROW_KEYS = ("kind", "workdirs")
 
 
 def _exists(paths) -> list[str]:
     return [p for p in paths if not os.path.isdir(p)]
 
 
+def _check_keys(section, keys: tuple[str, ...], where: str) -> None:
+    have = set(section.keys()) if hasattr(section, "keys") else set()
+    missing, unknown = [k for k in keys if k not in have], sorted(have - set(keys))
+    if missing or unknown:
+        found = [f"missing {', '.join(missing)}"] * bool(missing) + [f"unknown {', '.join(unknown)}"] * bool(unknown)
+        raise ValueError(f"{where}: {'; '.join(found)} (its keys: {', '.join(keys)})")
+
+
 def check_table_config(config) -> None:
-    """The counts a tables config must get right, each named by its key (ValueError)."""
-    counts = {"eval.episodes": (config.eval.get("episodes"), 1), "eval.batch_size": (config.eval.get("batch_size"), 1),
-              "pictures": (config.get("pictures", 0), 0)}
-    if config.get("fss"):
-        counts["eval.fss_episodes"] = (config.eval.get("fss_episodes"), 1)
+    """The keys of a tables config (all present, none unknown), its row kinds and counts, each error naming
+    its key (ValueError)."""
+    _check_keys(config, TABLE_KEYS, "config")
+    _check_keys(config.eval, EVAL_KEYS, "config.eval")
+    for row, rc in config.rows.items():
+        _check_keys(rc, ROW_KEYS, f"config.rows.{row}")
+        if rc.kind not in KINDS:
+            raise ValueError(f"config.rows.{row}.kind must be one of {', '.join(KINDS)}, got {rc.kind!r}")
+    counts = {"eval.episodes": (config.eval.episodes, 1), "eval.batch_size": (config.eval.batch_size, 1),
+              "pictures": (config.pictures, 0)}
+    if config.fss:
+        counts["eval.fss_episodes"] = (config.eval.fss_episodes, 1)
     for key, (value, low) in counts.items():
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"config.{key} must be an integer >= {low}, got {value!r}")
-    if config.eval.get("unscorable") not in UNSCORABLE_RULES:
+    if config.eval.unscorable not in UNSCORABLE_RULES:
         raise ValueError(f"config.eval.unscorable must be one of {', '.join(map(repr, UNSCORABLE_RULES))}, got "
-                         f"{config.eval.get('unscorable')!r}")
+                         f"{config.eval.unscorable!r}")
 
 
 def _planned(config) -> tuple[list[str], list[str], list[str]]:
@@ -72,7 +95,7 @@ def _planned(config) -> tuple[list[str], list[str], list[str]]:
         missing += gone
         if not gone:
             rows.append(row)
-    for module, by_fold in (config.get("fss") or {}).items():
+    for module, by_fold in config.fss.items():
         for fold, wd in by_fold.items():
             if _exists([wd]):
                 missing.append(wd)
@@ -100,10 +123,10 @@ def check_splits(config, ds) -> None:
 
 def _spec(config, split, meta, classes=None):
     view, e = model_view(meta), config.eval
-    return EvalSpec(split=split, episodes=int(e.episodes), image_size=int(e.get("image_size") or view["image_size"]),
-                    crop_size=e.get("crop_size") or view["crop_size"], shots=int(view["shots"]),
+    return EvalSpec(split=split, episodes=int(e.episodes), image_size=int(e.image_size or view["image_size"]),
+                    crop_size=e.crop_size or view["crop_size"], shots=int(view["shots"]),
                     max_sp=int(view["max_sp"]), seed=int(e.seed), batch_size=int(e.batch_size),
-                    asgnet_seeds=view["uses_seeds"], classes=classes, min_support_frames=e.get("min_support_frames"),
+                    asgnet_seeds=view["uses_seeds"], classes=classes, min_support_frames=e.min_support_frames,
                     unscorable=str(e.unscorable))
 
 
@@ -117,7 +140,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
     split_over = {"share": (distributed.process_index(), distributed.process_count()), "sync": distributed.sync}
     ep_dir = os.path.join(out, "episodes")
     results = {"meta": {"dataset": config.data_path, "episodes_per_split": int(config.eval.episodes),
-                        "fss_split": config.fss_split, "fss_episodes": int(config.eval.get("fss_episodes") or 0),
+                        "fss_split": config.fss_split, "fss_episodes": int(config.eval.fss_episodes or 0),
                         "seed": int(config.eval.seed), "unscorable": str(config.eval.unscorable)},
                "table2": {}, "fss": {}}
     summaries = {}
@@ -134,7 +157,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
         for split in config.splits:
             spec = _spec(config, split, meta)
             summaries_meta[split] = meta
-            keep = range(int(config.get("pictures", 0))) if rc.kind == "fsgnet" else ()
+            keep = range(int(config.pictures)) if rc.kind == "fsgnet" else ()
             sink = picture_sink.setdefault(split, {}) if keep else None
             s = ev.evaluate(ds, runner, spec, out_dir=ep_dir, row=row, progress=progress, keep_maps=keep,
                             maps_sink=sink, **split_over)
@@ -150,7 +173,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
         if rc.kind == "fsgnet" and keep and primary:
             for split, sink in picture_sink.items():
                 draw_episodes(ds, sink, _spec(config, split, meta), os.path.join(out, "pictures"), split)
-    if config.get("oracle", False) and results["table2"]:  # GT maps through the same path: an upper bound
+    if config.oracle and results["table2"]:  # GT maps through the same path: an upper bound
         any_meta = {"data": {}}
         for split in config.splits:
             spec = _spec(config, split, summaries_meta.get(split, any_meta))
@@ -160,7 +183,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
                 results["meta"][f"oracle_{m}_{split}_pct"] = round(100 * s["accuracy"][m]["accuracy"], 1)
             log(f"[tables] oracle (GT maps) {split}: " + ", ".join(
                 f"{m} {100 * s['accuracy'][m]['accuracy']:.1f}" for m in METRICS) + f", unscorable {s['unscorable']}")
-    for module, folds in (config.get("fss") or {}).items():
+    for module, folds in config.fss.items():
         entry = {"fold_miou": {}, "fold_fb_iou": {}, "n_episodes": {}, "fold_class_iou": {}, "fold_val_miou": {},
                  "fold_val_view": {}, "fold_val_episodes": {}}
         for fold, wd in folds.items():
@@ -177,7 +200,7 @@ def run_tables(config, out: str, progress: bool = True, log=print, ds=None) -> d
                 continue
             runner = runners.make_runner(FSS_KIND, models, variables)
             spec = _spec(config, config.fss_split, meta, classes)
-            shots = config.eval.get("fss_shots") or spec.shots  # one protocol for every module (SCL trains 1-shot)
+            shots = config.eval.fss_shots or spec.shots  # one protocol for every module (SCL trains 1-shot)
             spec = type(spec)(**{**spec.__dict__, "episodes": int(config.eval.fss_episodes), "shots": int(shots)})
             s = ev.evaluate(ds, runner, spec, out_dir=ep_dir, row=f"fss_{module}_fold{fold}", progress=progress,
                             **split_over)

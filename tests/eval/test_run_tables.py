@@ -63,7 +63,7 @@ def test_run_tables_plumbing(tmp_path):
     c = ml_collections.ConfigDict(type_safe=False)
     c.data_path = "unused"
     c.splits = ["test_similar", "test_novel"]
-    c.eval = dict(episodes=3, fss_episodes=2, seed=3, batch_size=2, image_size=None, crop_size=None,
+    c.eval = dict(episodes=3, fss_episodes=2, fss_shots=None, seed=3, batch_size=2, image_size=None, crop_size=None,
                   min_support_frames=1, unscorable="fail")
     c.rows = dict(fsgnet=dict(kind="fsgnet", workdirs=[workdir]),
                   backbone_fss=dict(kind="backbone_fss", workdirs=[workdir]),
@@ -71,6 +71,7 @@ def test_run_tables_plumbing(tmp_path):
     c.fss = {}
     c.fss_split = "test_seen"
     c.pictures = 1
+    c.oracle = False
     logs = []
     r = run_tables(c, str(tmp_path / "out"), progress=False, log=logs.append, ds=ds)
     assert set(r["results"]["table2"]) == {"fsgnet", "backbone_fss"}
@@ -144,8 +145,9 @@ def test_fss_configs_match_the_table_work_dirs():
 
 
 def test_tables_config_and_split_checks_come_before_any_evaluation(tmp_path):
-    """Counts out of range name their key; no row to run, or a split the dataset lacks, fails before any
-    work dir is loaded (the work dir here is an empty folder: loading it would fail differently)."""
+    """Missing or unknown keys, a bad row kind and counts out of range name their key; no row to run, or a
+    split the dataset lacks, fails before any work dir is loaded (the work dir here is an empty folder:
+    loading it would fail differently)."""
     import ml_collections
 
     from fsg_jax.eval.run_tables import run_tables
@@ -156,14 +158,24 @@ def test_tables_config_and_split_checks_come_before_any_evaluation(tmp_path):
     def config(**changes):
         c = ml_collections.ConfigDict(type_safe=False)
         c.data_path, c.splits, c.fss_split, c.pictures, c.fss = "unused", ["test_similar"], "test_seen", 0, {}
-        c.eval = dict(episodes=3, fss_episodes=2, seed=3, batch_size=2, unscorable="fail")
+        c.oracle = False
+        c.eval = dict(episodes=3, fss_episodes=2, fss_shots=None, seed=3, batch_size=2, image_size=None,
+                      crop_size=None, min_support_frames=None, unscorable="fail")
         c.rows = dict(fsgnet=dict(kind="fsgnet", workdirs=[str(tmp_path / "wd")]))
         for key, value in changes.items():
             section, _, leaf = key.rpartition("__")
             (c[section] if section else c)[leaf] = value
         return c
 
-    cases = [(config(eval__episodes=0), r"^config.eval.episodes must be an integer >= 1, got 0$"),
+    without_oracle, typo = config(), config(eval__episode=3)
+    del without_oracle["oracle"]
+    cases = [(without_oracle, r"^config: missing oracle \(its keys: data_path, splits, eval, rows, fss, fss_split, "
+                              r"pictures, oracle\)$"),
+             (typo, r"^config.eval: unknown episode \(its keys: episodes, "),
+             (config(rows={"fsgnet": {"kind": "fsgnet"}}), r"^config.rows.fsgnet: missing workdirs "),
+             (config(rows={"fsgnet": {"kind": "fsg", "workdirs": []}}),
+              r"^config.rows.fsgnet.kind must be one of fsgnet, backbone_fss, ggcnn_fss, grconvnet_fss, got 'fsg'$"),
+             (config(eval__episodes=0), r"^config.eval.episodes must be an integer >= 1, got 0$"),
              (config(eval__batch_size=True), r"^config.eval.batch_size must be an integer >= 1, got True$"),
              (config(pictures=-1), r"^config.pictures must be an integer >= 0, got -1$"),
              (config(eval__unscorable="skip"), r"^config.eval.unscorable must be one of 'fail', 'exclude', got 'skip'$"),

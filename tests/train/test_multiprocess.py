@@ -48,9 +48,9 @@ ds = toy_dataset(seed=1, frames={"test_seen": 6}, min_class_pixels=64)
 for ex in ds._splits["test_seen"]:
     ex["camK"] = np.array([[80.0, 0, 31.5], [0, 80.0, 23.5], [0, 0, 1]])
 c = ml_collections.ConfigDict(type_safe=False)
-c.data_path, c.splits, c.rows, c.fss_split, c.pictures = "unused", ["test_seen"], {}, "test_seen", 0
-c.eval = dict(episodes=2, fss_episodes=7, seed=3, batch_size=2, image_size=None, crop_size=None, min_support_frames=1,
-              unscorable="fail")
+c.data_path, c.splits, c.rows, c.fss_split, c.pictures, c.oracle = "unused", ["test_seen"], {}, "test_seen", 0, False
+c.eval = dict(episodes=2, fss_episodes=7, fss_shots=None, seed=3, batch_size=2, image_size=None, crop_size=None,
+              min_support_frames=1, unscorable="fail")
 c.fss = {"asgnet": {"0": tables[0]}}
 run_tables(c, tables[1], progress=False, log=lambda m: None, ds=ds)
 """
