@@ -116,7 +116,7 @@ def stage_config(name: str, data: str, runs: str, folds):
     cfg = load_config(experiment_path(f"{file}:{arg}"))
     cfg.data.path = data
     cfg.data.folds = [list(f) for f in folds]
-    for module in [k for k in (cfg.get("init") or {}).keys() if k != "allow_random"]:
+    for module in [k for k in cfg.init.keys() if k != "allow_random"]:
         src = {"backbone": "backbone", "fss": "fss_fold3"}.get(module, module)
         cfg.init[module] = os.path.join(runs, src)
     if cfg.stage in ("fss", "quality"):
