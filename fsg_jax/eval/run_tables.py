@@ -71,6 +71,9 @@ def check_table_config(config) -> None:
     its key (ValueError)."""
     _check_keys(config, TABLE_KEYS, "config")
     _check_keys(config.eval, EVAL_KEYS, "config.eval")
+    for key, shape in (("rows", "{row: {kind, workdirs}}"), ("fss", "{module: {fold: workdir}}")):
+        if not hasattr(config[key], "items"):
+            raise ValueError(f"config.{key} must be a dict {shape} ({{}} for none), got {config[key]!r}")
     for row, rc in config.rows.items():
         _check_keys(rc, ROW_KEYS, f"config.rows.{row}")
         if rc.kind not in KINDS:

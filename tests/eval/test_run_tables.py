@@ -173,6 +173,7 @@ def test_tables_config_and_split_checks_come_before_any_evaluation(tmp_path):
                               r"pictures, oracle\)$"),
              (typo, r"^config.eval: unknown episode \(its keys: episodes, "),
              (config(rows={"fsgnet": {"kind": "fsgnet"}}), r"^config.rows.fsgnet: missing workdirs "),
+             (config(fss=None), r"^config.fss must be a dict \{module: \{fold: workdir\}\} \(\{\} for none\), got None$"),
              (config(rows={"fsgnet": {"kind": "fsg", "workdirs": []}}),
               r"^config.rows.fsgnet.kind must be one of fsgnet, backbone_fss, ggcnn_fss, grconvnet_fss, got 'fsg'$"),
              (config(eval__episodes=0), r"^config.eval.episodes must be an integer >= 1, got 0$"),
