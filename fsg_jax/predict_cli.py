@@ -50,11 +50,10 @@ import numpy as np
 
 from fsg_jax.data.bins import opening_px_mm
 from fsg_jax.data.decode import support_views
-from fsg_jax.data.graspnet import KINECT_K
+from fsg_jax.data.graspnet import kinect_camk
 from fsg_jax.data.output_files import check_output_dir
 from fsg_jax.data.plausibility import depth_warnings
 from fsg_jax.data.rects import rect_corners
-from fsg_jax.data.synth_render import KINECT_SIZE
 from fsg_jax.eval.metrics import pred_rect
 from fsg_jax.models import GRASP_NETWORKS
 
@@ -173,14 +172,6 @@ def query_pairs(rgb: str, depth: str) -> tuple[list[tuple[str, str]], bool]:
     return pairs, True
 
 
-def default_camk(shape) -> np.ndarray:
-    h, w = shape[:2]
-    k = np.array(KINECT_K, np.float64)
-    k[0] *= w / KINECT_SIZE[0]
-    k[1] *= h / KINECT_SIZE[1]
-    return k
-
-
 def grasp_pose(x, y, theta, z, k) -> dict:
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
     p = [(x - cx) * z / fx, (y - cy) * z / fy, z]
@@ -258,7 +249,7 @@ def predict_baseline(args, queries, camk, camk_source, batch) -> list[dict] | di
     predictor = BaselinePredictor(args.model, args.checkpoint[0], args.size)
     out = []
     for rp, dp, rgb, depth in queries:
-        k = camk if camk is not None else default_camk(depth.shape)
+        k = camk if camk is not None else kinect_camk(depth.shape[1::-1])
         g, view = predictor.predict(rgb, depth)
         res = {"query": {"rgb": rp, "depth": dp, "width": int(depth.shape[1]), "height": int(depth.shape[0])},
                "model": args.model, "grasp": None, "pose_camera": None,
@@ -322,7 +313,7 @@ def predict_files(args) -> list[dict] | dict:
     supports, masks = load_supports(args.support, predictor.image_size)
     out = []
     for rp, dp, rgb, depth in queries:
-        k = camk if camk is not None else default_camk(depth.shape)
+        k = camk if camk is not None else kinect_camk(depth.shape[1::-1])
         g, _ = predictor.grasp(rgb, depth, supports, masks, k)
         res = {"query": {"rgb": rp, "depth": dp, "width": int(depth.shape[1]), "height": int(depth.shape[0])},
                "grasp": {"x": g["x"], "y": g["y"], "theta_rad": g["theta"], "theta_deg": float(np.rad2deg(g["theta"])),

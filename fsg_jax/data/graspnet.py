@@ -39,6 +39,15 @@ SPLITS: dict[str, range] = {
 SPLIT_ORDER = ("train", "test_seen", "test_similar", "test_novel")  # the four disjoint splits, in scene order
 IMAGE_SHAPE = (720, 1280)  # (H, W) of both GraspNet cameras
 KINECT_K = np.array([[631.54864502, 0.0, 638.43517329], [0.0, 631.20751953, 366.49904066], [0.0, 0.0, 1.0]])
+KINECT_SIZE = IMAGE_SHAPE[::-1]  # (W, H) of the frames KINECT_K describes
+
+
+def kinect_camk(size: tuple[int, int]) -> np.ndarray:
+    """KINECT_K scaled to an image of `size` = (W, H) resampled from the full frame."""
+    k = np.array(KINECT_K, np.float64)
+    k[0] *= size[0] / KINECT_SIZE[0]
+    k[1] *= size[1] / KINECT_SIZE[1]
+    return k
 
 
 class GraspNetFormatError(ValueError):

@@ -2,7 +2,7 @@
 
 Cameras. F views per scene on a hemisphere around the clutter, 0.32-0.40 m away, tilted 5-35 deg from the
 table normal, azimuth stepping 360/F deg (like GraspNet's arcs); Azure Kinect intrinsics at 1280 x 720
-(`kinect_camk` scales them to other sizes). The pybullet (TinyRenderer, CPU) projection matrix is built from
+(`fsg_jax.data.graspnet.kinect_camk` scales them to other sizes). The pybullet (TinyRenderer, CPU) projection matrix is built from
 camK so that a camera-frame point (x, y, z) lands on pixel (fx x/z + cx, fy y/z + cy), pixel centres at
 integers.
 """
@@ -15,20 +15,10 @@ import cv2
 import numpy as np
 
 from fsg_jax.data import antipodal
-from fsg_jax.data.graspnet import IMAGE_SHAPE, KINECT_K
 from fsg_jax.data.synth_library import face_uvs
 
-KINECT_SIZE = IMAGE_SHAPE[::-1]  # (W, H)
 CAMERA_DISTANCE_M = (0.32, 0.40)
 NEAR, FAR = 0.05, 3.0
-
-
-def kinect_camk(size: tuple[int, int]) -> np.ndarray:
-    """The Azure Kinect camK scaled to an image of `size` = (W, H)."""
-    k = KINECT_K.copy()
-    k[0] *= size[0] / KINECT_SIZE[0]
-    k[1] *= size[1] / KINECT_SIZE[1]
-    return k
 
 
 def look_at_cameras(rng: np.random.Generator, frames: int, target: np.ndarray) -> np.ndarray:

@@ -62,12 +62,11 @@ from tqdm import tqdm
 
 from fsg_jax.data import antipodal
 from fsg_jax.data.fixture import write_annotation_xml
-from fsg_jax.data.graspnet import SPLIT_ORDER, SPLITS
+from fsg_jax.data.graspnet import KINECT_SIZE, SPLIT_ORDER, SPLITS, kinect_camk
 from fsg_jax.data.output_files import (check_replaceable, make_dirs, remove_created, remove_path, remove_stale_siblings,
                                        replace_path, savez_deterministic, temporary_sibling)
 from fsg_jax.data.synth_library import FEW_SHOT_FOLDS, ClassSpec, build_class_specs, class_groups, class_polytope
-from fsg_jax.data.synth_render import (KINECT_SIZE, kinect_camk, kinect_noise, look_at_cameras, render,
-                                       settle_objects, table_colour)
+from fsg_jax.data.synth_render import kinect_noise, look_at_cameras, render, settle_objects, table_colour
 from fsg_jax.data.synth_writers import write_meta_mat, write_model, write_png
 
 CAMERA = "kinect"

@@ -112,11 +112,3 @@ def tilted_camera(distance_m: float, tilt_deg: float, centre_xy=(0.0, 0.0)) -> n
     pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
     pose[:3, 3] = np.array([centre_xy[0], centre_xy[1], 0.0]) - distance_m * z
     return pose
-
-
-def scaled_camk(camk: np.ndarray, full_size: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
-    """Intrinsics of a (W, H) = `size` image resampled from `full_size` (the synthetic generator's rule)."""
-    k = np.array(camk, np.float64)
-    k[0] *= size[0] / full_size[0]
-    k[1] *= size[1] / full_size[1]
-    return k

@@ -44,9 +44,8 @@ import numpy as np
 from tqdm import tqdm
 
 from fsg_jax.data import synth_library, synth_render
-from fsg_jax.data.graspnet import KINECT_K
+from fsg_jax.data.graspnet import kinect_camk
 from fsg_jax.data.synth_library import texture_image
-from fsg_jax.data.synth_render import KINECT_SIZE
 from fsg_jax.data.synth_writers import write_png
 from fsg_jax.sim import geometry
 from fsg_jax.sim.gripper import (OUTCOMES, AttemptResult, PhysicsConfig, create_gripper, down_rotation, execute_grasp,
@@ -82,7 +81,7 @@ class TrialConfig:
 
     @property
     def camk(self) -> np.ndarray:
-        return geometry.scaled_camk(KINECT_K, KINECT_SIZE, self.resolution)
+        return kinect_camk(self.resolution)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -346,7 +345,7 @@ def strip_frame(pb, scene: Scene, target: int, cfg: TrialConfig) -> np.ndarray:
     """An oblique view (0.4 m away, 55 deg from vertical) of the target's surroundings, gripper included."""
     centre = scene.poses[target, :3, 3] * [1, 1, 0] + [0, 0, 0.1]
     eye = centre + 0.4 * np.array([0.0, -np.sin(np.deg2rad(55)), np.cos(np.deg2rad(55))])
-    k = geometry.scaled_camk(KINECT_K, KINECT_SIZE, cfg.strip_resolution)
+    k = kinect_camk(cfg.strip_resolution)
     rgb, _, _ = render_view(pb, scene.client, look_at(eye, centre), cfg.strip_resolution, k, scene.table_rgb, scene.table)
     return rgb
 

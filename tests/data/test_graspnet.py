@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fsg_jax.data import graspnet
-from fsg_jax.data.graspnet import GraspNetFormatError, GraspNetRoot
+from fsg_jax.data.graspnet import KINECT_K, KINECT_SIZE, GraspNetFormatError, GraspNetRoot, kinect_camk
 
 
 def test_splits():
@@ -106,3 +106,14 @@ def test_bad_root_and_camera(tmp_path):
         GraspNetRoot(tmp_path / "nope")
     with pytest.raises(ValueError, match="camera must be"):
         GraspNetRoot(tmp_path, camera="zed")
+
+
+def test_kinect_camk_scales_the_full_frame_intrinsics():
+    assert KINECT_SIZE == (1280, 720)
+    np.testing.assert_array_equal(kinect_camk(KINECT_SIZE), KINECT_K)
+    half = kinect_camk((640, 360))  # both axes halved: focal lengths and principal point halve, the last row stays
+    np.testing.assert_allclose(half, [[315.77432251, 0.0, 319.217586645], [0.0, 315.603759765, 183.24952033],
+                                      [0.0, 0.0, 1.0]], rtol=1e-12)
+    wide = kinect_camk((320, 720))  # only the width quartered: fy and cy unchanged
+    np.testing.assert_allclose(wide[1], KINECT_K[1], rtol=1e-12)
+    np.testing.assert_allclose(wide[0], KINECT_K[0] / 4, rtol=1e-12)

@@ -16,7 +16,7 @@ from fsg_jax.data import antipodal as ap
 from fsg_jax.data import synth_library as lib
 from fsg_jax.data import synth_render as rend
 from fsg_jax.data import synthetic as syn
-from fsg_jax.data.graspnet import GraspNetRoot, scene_split
+from fsg_jax.data.graspnet import KINECT_K, KINECT_SIZE, GraspNetRoot, scene_split
 from fsg_jax.data.grasps import load_rects, viewpoint_params_to_matrix
 
 TINY = dict(frames=2, objects=3, num_classes=10, points=6, seed=0, workers=1, progress=False)
@@ -78,7 +78,7 @@ def test_reader_loads_every_file(tiny):
         assert 1 <= len(ids) <= TINY["objects"] and len(set(ids)) == len(ids)
         group = {"train": "seen", "test_seen": "seen", "test_similar": "similar", "test_novel": "novel"}[scene_split(scene)]
         assert set(ids) <= set(groups[group])
-        np.testing.assert_allclose(gn.camK(scene), rend.KINECT_K)
+        np.testing.assert_allclose(gn.camK(scene), KINECT_K)
         poses = gn.camera_poses(scene)
         assert poses.shape == (TINY["frames"], 4, 4)
         np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
@@ -95,7 +95,7 @@ def test_reader_loads_every_file(tiny):
             assert set(np.unique(label)) <= {0} | {i + 1 for i in ids}
             meta = gn.meta(scene, ann)
             assert list(meta.object_ids) == ids and meta.factor_depth == 1000.0
-            np.testing.assert_allclose(meta.intrinsics, rend.KINECT_K)
+            np.testing.assert_allclose(meta.intrinsics, KINECT_K)
             xml = gn.annotation_poses(scene, ann)
             assert [oid for oid, _ in xml] == ids
             for (_, pose_xml), pose_meta in zip(xml, meta.poses):
@@ -182,8 +182,8 @@ def test_reduced_resolution_scales_camk(tmp_path):
     syn.generate(root, [0], frames=1, objects=2, num_classes=4, points=2, resolution=(320, 180), progress=False)
     gn = GraspNetRoot(root)
     camk = gn.camK(0)
-    np.testing.assert_allclose(camk[0], rend.KINECT_K[0] / 4)
-    np.testing.assert_allclose(camk[1], rend.KINECT_K[1] / 4)
+    np.testing.assert_allclose(camk[0], KINECT_K[0] / 4)
+    np.testing.assert_allclose(camk[1], KINECT_K[1] / 4)
     label, depth_m = gn.label(0, 0, shape=(180, 320)), gn.depth(0, 0, shape=(180, 320)) / 1000.0
     for obj_id, pose in zip(gn.meta(0, 0).object_ids, gn.meta(0, 0).poses):
         cam = model_surface(root, int(obj_id)) @ pose[:3, :3].T + pose[:3, 3]
@@ -502,7 +502,7 @@ def test_projection_matrix_reproduces_camk_to_the_pixel():
     """A box rendered straight down covers exactly the pixels whose centres its projected top face holds."""
     import pybullet as pb
 
-    camk = rend.KINECT_K
+    camk = KINECT_K
     client = pb.connect(pb.DIRECT)
     try:
         half = [0.05, 0.03, 0.01]
@@ -513,7 +513,7 @@ def test_projection_matrix_reproduces_camk_to_the_pixel():
         cam[:3, 3] = [0.0, 0.0, 0.4]
         for shift in ([0.0, 0.0], [0.0003, 0.0002], [0.0123, -0.0071]):
             pb.resetBasePositionAndOrientation(body, [*shift, 0.0], [0, 0, 0, 1], physicsClientId=client)
-            _, depth, seg = rend.render(pb, client, cam, camk, rend.KINECT_SIZE)
+            _, depth, seg = rend.render(pb, client, cam, camk, KINECT_SIZE)
             rows, cols = np.nonzero(seg == body)
             corners = np.array([[x, y, 0.01] for x in (-0.05, 0.05) for y in (-0.03, 0.03)]) + [*shift, 0.0]
             in_cam = corners @ cam[:3, :3] - cam[:3, :3].T @ cam[:3, 3]
