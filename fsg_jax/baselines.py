@@ -34,7 +34,6 @@ from fsg_jax.models import import_cli, torch_import
 from fsg_jax.models.baseline_maps import post_process
 from fsg_jax.models.ggcnn import normalize_depth_ggcnn
 
-BASELINES = models.GRASP_NETWORKS
 VIEW_SIZE = {"ggcnn": 300, "ggcnn2": 300, "grconvnet": 224}  # upstream's network input (crop side, px)
 WIDTH_SCALE_PX = 150.0  # the width map is opening_px / 150 (`post_process` scales by WIDTH_SCALE_MM, the same 150)
 PEAK_MIN_DISTANCE = 20
@@ -133,8 +132,8 @@ class BaselinePredictor:
     """A released baseline from an `import-weights` checkpoint: `predict(rgb, depth_mm) -> grasp dict | None`."""
 
     def __init__(self, name: str, checkpoint: str, size: int | None = None):
-        if name not in BASELINES:
-            raise ValueError(f"--model {name!r}: a baseline is one of {', '.join(BASELINES)}")
+        if name not in models.GRASP_NETWORKS:
+            raise ValueError(f"--model {name!r}: a baseline is one of {', '.join(models.GRASP_NETWORKS)}")
         if not os.path.isdir(checkpoint):
             raise FileNotFoundError(f"{checkpoint} (--checkpoint, an import-weights directory) does not exist")
         model = import_cli.read_meta(checkpoint).get("model") or {}

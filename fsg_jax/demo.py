@@ -64,7 +64,6 @@ DEMO_SYNTH = dict(frames=6, objects=4, classes=32, points=16, resolution=(320, 1
 # approach cone keeps grasps on every object (docs/fidelity.md)
 DEMO_MAX_APPROACH_ANGLE = 0.5
 STAGES = ("backbone", "angle", "width", "fss_fold3", "quality")
-BASELINES = BASELINE_MODULES  # the Table II baselines the demo trains
 DEMO_SIM_TRIALS = 25  # x the library's 4 novel classes = 100 attempts per model, as the paper's 10 x 10
 # few-shot module -> its work dirs' prefix (+ fold), as experiments/table2.py names them; config fss_<module>.py
 FSS_MODULES = {"asgnet": "fss_fold", "pfenet": "fss_pfenet_fold", "scl": "fss_scl_fold"}
@@ -136,7 +135,7 @@ def train_all(data: str, runs: str, folds, fss_folds=(3,), progress: bool = True
     """Train every demo stage into `runs`; `fss_modules` other than ASGNet (FSG-Net's) are trained at fold 3
     after everything else, for the few-shot table only."""
     times = {}
-    names = list(STAGES[:3]) + [f"fss_fold{f}" for f in sorted(set(fss_folds) | {3})] + ["quality"] + list(BASELINES)
+    names = list(STAGES[:3]) + [f"fss_fold{f}" for f in sorted(set(fss_folds) | {3})] + ["quality"] + list(BASELINE_MODULES)
     names += [f"{FSS_MODULES[m]}3" for m in fss_modules if m != "asgnet"]
     for i, name in enumerate(names):
         wd = os.path.join(runs, name)

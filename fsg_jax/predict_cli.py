@@ -58,13 +58,12 @@ from fsg_jax.eval.metrics import pred_rect
 from fsg_jax.models import GRASP_NETWORKS
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-BASELINES = GRASP_NETWORKS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rgb", required=True, help="query RGB image, or a folder of them (batch mode)")
     parser.add_argument("--depth", required=True, help="query depth PNG (uint16 mm), or a folder (batch mode)")
-    parser.add_argument("--model", default="fsgnet", choices=("fsgnet",) + BASELINES,
+    parser.add_argument("--model", default="fsgnet", choices=("fsgnet",) + GRASP_NETWORKS,
                         help="fsgnet (semantic, needs --support) or a class-agnostic baseline (no supports): "
                              "--checkpoint is then an `fsg-jax import-weights` dir of its released weights")
     parser.add_argument("--support", default=None, help="folder of NAME.png + NAME_mask.png support pairs (fsgnet)")
